@@ -1,0 +1,115 @@
+"""The one detection type of the package: labelled feature positions in one image."""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from .errors import InputError
+
+
+class Detection:
+    """Labelled pixel positions of target features in one image.
+
+    Parameters
+    ----------
+    points : (N, 2) float
+        Pixel positions (u, v) — the centre of the top-left pixel is (0, 0).
+    ids : (N,) int
+        Feature ids as the target defines them (``row * cols + col``), unique.
+    image_size : (width, height)
+    quality : (N,) float, optional
+        Per-feature quality (detector specific; larger is better).
+    ellipses : (N, 5) float, optional
+        Fitted ellipses (cx, cy, a, b, angle_deg) for circle targets.
+    info : dict, optional
+        Anything else the detector wants to say (method, bias correction applied, timings, ...).
+    """
+
+    def __init__(self, points, ids, image_size, *, quality=None, ellipses=None, info: Mapping | None = None):
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2:
+            if pts.size == 0:
+                pts = pts.reshape(0, 2)
+            else:
+                raise InputError(f"Detection points must have shape (N, 2), got {pts.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise InputError("Detection points must be finite")
+        ids_a = np.asarray(ids)
+        if ids_a.size == 0:
+            ids_a = ids_a.reshape(0).astype(np.int64)
+        if ids_a.shape != (pts.shape[0],) or not np.issubdtype(ids_a.dtype, np.integer):
+            if ids_a.shape == (pts.shape[0],) and np.issubdtype(ids_a.dtype, np.floating) and np.all(ids_a == np.round(ids_a)):
+                ids_a = ids_a.astype(np.int64)
+            else:
+                raise InputError(f"Detection ids must be ({pts.shape[0]},) integers, got {ids_a.shape} {ids_a.dtype}")
+        ids_a = ids_a.astype(np.int64)
+        if np.unique(ids_a).size != ids_a.size:
+            raise InputError("Detection ids must be unique")
+        if np.any(ids_a < 0):
+            raise InputError("Detection ids must be >= 0")
+        try:
+            w, h = image_size
+            self.image_size = (int(w), int(h))
+        except Exception:
+            raise InputError(f"image_size must be (width, height), got {image_size!r}") from None
+        self.points = pts
+        self.ids = ids_a
+        self.quality = None if quality is None else np.asarray(quality, dtype=np.float64)
+        self.ellipses = None if ellipses is None else np.asarray(ellipses, dtype=np.float64)
+        for name, a in (("quality", self.quality), ("ellipses", self.ellipses)):
+            if a is not None and a.shape[0] != pts.shape[0]:
+                raise InputError(f"Detection {name} must have one row per point")
+        self.info: dict[str, Any] = dict(info or {})
+
+    def __len__(self) -> int:
+        return int(self.ids.size)
+
+    def subset(self, mask) -> "Detection":
+        """The detections selected by a boolean mask or an index array."""
+        m = np.asarray(mask)
+        return Detection(
+            self.points[m], self.ids[m], self.image_size,
+            quality=None if self.quality is None else self.quality[m],
+            ellipses=None if self.ellipses is None else self.ellipses[m], info=self.info,
+        )
+
+    def lookup(self, ids) -> np.ndarray:
+        """Pixel positions of the given ids (NaN rows for ids not detected)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        out = np.full((ids.size, 2), np.nan)
+        order = np.argsort(self.ids)
+        pos = np.searchsorted(self.ids[order], ids)
+        pos = np.clip(pos, 0, max(self.ids.size - 1, 0))
+        if self.ids.size:
+            hit = self.ids[order][pos] == ids
+            out[hit] = self.points[order][pos[hit]]
+        return out
+
+    def common(self, other: "Detection") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(ids, points_self, points_other)`` for ids present in both detections."""
+        ids = np.intersect1d(self.ids, other.ids)
+        return ids, self.lookup(ids), other.lookup(ids)
+
+    def to_dict(self) -> dict:
+        d: dict[str, Any] = {
+            "image_size": list(self.image_size),
+            "ids": self.ids.tolist(),
+            "points": self.points.tolist(),
+        }
+        if self.quality is not None:
+            d["quality"] = self.quality.tolist()
+        if self.ellipses is not None:
+            d["ellipses"] = self.ellipses.tolist()
+        if self.info:
+            d["info"] = self.info
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "Detection":
+        return cls(d["points"], d["ids"], tuple(d["image_size"]), quality=d.get("quality"),
+                   ellipses=d.get("ellipses"), info=d.get("info"))
+
+    def __repr__(self) -> str:
+        return f"Detection({len(self)} points, image_size={self.image_size})"

@@ -1,0 +1,457 @@
+"""Lens-model registry: pure, vectorised projection functions with analytic Jacobians.
+
+Every lens model of the package is one entry of :data:`REGISTRY`.  A model maps a 3-D point (or a
+ray) in the camera frame to a pixel and back.  All radially symmetric models here share the same
+geometry (Zhao 2019, eqs 15-16)::
+
+    theta = atan2(||(x, y)||, z)            incidence angle, works beyond 90 degrees
+    phi   = atan2(y, x)                     azimuth
+    u = r(theta) * cos(phi) * mu + u0
+    v = r(theta) * sin(phi) * mv + v0
+
+and differ only in the radial function ``r(theta)`` (eqs 4-9):
+
+=================  ======================  =====================================
+name               r(theta)                radial parameters
+=================  ======================  =====================================
+perspective        f tan(theta)            f
+stereographic      2 f tan(theta / 2)      f
+equidistant        f theta                 f
+equisolid          2 f sin(theta / 2)      f
+orthographic       f sin(theta)            f
+kannala_brandt     k1 t + k2 t^3 + ... +   k1 ... kn   (n = 1 ... 5)
+                   k5 t^9
+=================  ======================  =====================================
+
+The full parameter vector is ``radial parameters + [mu, mv, u0, v0]``.  ``r`` is in the units of
+the focal length (the paper uses mm) and ``mu, mv`` in pixels per that unit, so only the products
+``k_i * mu`` and ``k_i * mv`` are observable: calibration holds ``mu`` fixed (the scale gauge).
+
+Functions never return sentinels: a point outside a model's valid range projects to NaN and
+``valid`` is False; a pixel outside the image of the valid range unprojects to a NaN ray.
+
+Adding a model is adding one entry (a :class:`LensModel` instance) to :data:`REGISTRY`; the
+generic tests in ``tests/test_models.py`` run over every entry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .errors import InputError, ModelError
+
+COMMON_PARAMS = ("mu", "mv", "u0", "v0")
+KB_MAX_TERMS = 5
+
+
+class LensModel:
+    """Base of the registry entries.
+
+    Subclasses implement :meth:`project`, :meth:`unproject` and :meth:`project_jacobians` on raw
+    arrays (no validation: that is :class:`stereo_fisheye.CameraModel`'s job) and
+    :meth:`check_params`.
+    """
+
+    name: str
+    param_names: tuple[str, ...]
+
+    @property
+    def n_params(self) -> int:
+        return len(self.param_names)
+
+    def check_params(self, params: np.ndarray) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def theta_limit(self, params: np.ndarray) -> float:  # pragma: no cover - interface
+        """Largest incidence angle (rad) at which the model is valid and one-to-one."""
+        raise NotImplementedError
+
+    def project(self, p: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError  # pragma: no cover - interface
+
+    def project_jacobians(self, p: np.ndarray, params: np.ndarray):
+        raise NotImplementedError  # pragma: no cover - interface
+
+    def unproject(self, q: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError  # pragma: no cover - interface
+
+    def __repr__(self) -> str:
+        return f"<LensModel {self.name} {self.param_names}>"
+
+
+@dataclass(frozen=True)
+class _Radial:
+    """r(theta) of a radially symmetric model and what the generic code needs of it."""
+
+    r: Callable[[np.ndarray, np.ndarray], np.ndarray]  # (theta, radial params) -> r
+    dr_dtheta: Callable[[np.ndarray, np.ndarray], np.ndarray]
+    dr_dparams: Callable[[np.ndarray, np.ndarray], np.ndarray]  # -> (..., n_radial)
+    inverse: Callable[[np.ndarray, np.ndarray, float], np.ndarray] | None  # (r, params, theta_max)
+    limit: Callable[[np.ndarray], float]
+
+
+class RadialModel(LensModel):
+    """A radially symmetric model: a radial function plus the common pixel mapping."""
+
+    def __init__(self, name: str, radial_names: tuple[str, ...], radial: _Radial, doc: str = ""):
+        self.name = name
+        self.radial_names = radial_names
+        self.param_names = radial_names + COMMON_PARAMS
+        self._radial = radial
+        self.doc = doc
+
+    # -- parameters ------------------------------------------------------------------------
+    def split(self, params: np.ndarray) -> tuple[np.ndarray, float, float, float, float]:
+        n = len(self.radial_names)
+        mu, mv, u0, v0 = params[n : n + 4]
+        return params[:n], mu, mv, u0, v0
+
+    def check_params(self, params: np.ndarray) -> None:
+        if params.shape != (self.n_params,):
+            raise ModelError(
+                f"model {self.name!r} takes {self.n_params} parameters {self.param_names}, "
+                f"got {params.shape[0] if params.ndim == 1 else params.shape}"
+            )
+        if not np.all(np.isfinite(params)):
+            bad = [n for n, x in zip(self.param_names, params) if not np.isfinite(x)]
+            raise ModelError(f"model {self.name!r}: parameters {bad} are not finite")
+        _, mu, mv, _, _ = self.split(params)
+        if mu <= 0 or mv <= 0:
+            raise ModelError(f"model {self.name!r}: pixel scales mu, mv must be > 0 (got {mu}, {mv})")
+        if self.theta_limit(params) <= 0:
+            raise ModelError(
+                f"model {self.name!r}: r(theta) is not increasing at theta = 0 "
+                f"(first radial parameter {params[0]} must be > 0); the polynomial has no "
+                "monotonic range and cannot be inverted"
+            )
+
+    def theta_limit(self, params: np.ndarray) -> float:
+        return float(self._radial.limit(params[: len(self.radial_names)]))
+
+    def radius(self, theta: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """r(theta) in focal-length units (before the pixel scales)."""
+        return self._radial.r(np.asarray(theta, float), params[: len(self.radial_names)])
+
+    def radius_derivative(self, theta: np.ndarray, params: np.ndarray) -> np.ndarray:
+        return self._radial.dr_dtheta(np.asarray(theta, float), params[: len(self.radial_names)])
+
+    # -- projection --------------------------------------------------------------------------
+    def _geometry(self, p: np.ndarray, params: np.ndarray):
+        kr, mu, mv, u0, v0 = self.split(params)
+        x, y, z = p[..., 0], p[..., 1], p[..., 2]
+        rho = np.hypot(x, y)
+        n2 = rho * rho + z * z
+        theta = np.arctan2(rho, z)
+        tmax = self.theta_limit(params)
+        valid = (theta <= tmax) & (n2 > 0) & np.isfinite(theta)
+        th = np.where(valid, theta, 0.0)
+        r = self._radial.r(th, kr)
+        on_axis = rho <= 0
+        rho_s = np.where(on_axis, 1.0, rho)
+        # s = r(theta) / rho; on the axis the limit r'(0) / z
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.where(on_axis, self._radial.dr_dtheta(np.zeros_like(th), kr) / np.where(z > 0, z, np.nan), r / rho_s)
+        return kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, s, on_axis, valid
+
+    def project(self, p: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, s, on_axis, valid = self._geometry(p, params)
+        valid = valid & np.isfinite(s)
+        q = np.stack([mu * s * x + u0, mv * s * y + v0], axis=-1)
+        q[~valid] = np.nan
+        return q, valid
+
+    def project_jacobians(self, p: np.ndarray, params: np.ndarray):
+        """Pixels, d q / d p (..., 2, 3), d q / d params (..., 2, P) and the validity mask."""
+        kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, s, on_axis, valid = self._geometry(p, params)
+        valid = valid & np.isfinite(s)
+        drdt = self._radial.dr_dtheta(th, kr)
+        n2s = np.where(n2 > 0, n2, 1.0)
+        # s(rho, z) = r(theta(rho, z)) / rho
+        ds_drho_over_rho = np.where(on_axis, 0.0, (drdt * z * rho / n2s - r) / (rho_s**3))
+        ds_dz = -drdt / n2s
+        ds_dx = ds_drho_over_rho * x
+        ds_dy = ds_drho_over_rho * y
+        shape = p.shape[:-1]
+        J_p = np.empty(shape + (2, 3))
+        J_p[..., 0, 0] = mu * (s + x * ds_dx)
+        J_p[..., 0, 1] = mu * x * ds_dy
+        J_p[..., 0, 2] = mu * x * ds_dz
+        J_p[..., 1, 0] = mv * y * ds_dx
+        J_p[..., 1, 1] = mv * (s + y * ds_dy)
+        J_p[..., 1, 2] = mv * y * ds_dz
+        nr = len(self.radial_names)
+        J_k = np.empty(shape + (2, self.n_params))
+        # d s / d k = (d r / d k) / rho  (on the axis: d r'(0) / d k / z)
+        dr_dk = self._radial.dr_dparams(th, kr)
+        # every radial function here has r'(0) = its first parameter (k1 or f)
+        e0 = np.zeros(nr)
+        e0[0] = 1.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            on_axis_dk = e0 / z[..., None]
+            ds_dk = np.where(on_axis[..., None], on_axis_dk, dr_dk / rho_s[..., None])
+        J_k[..., 0, :nr] = mu * x[..., None] * ds_dk
+        J_k[..., 1, :nr] = mv * y[..., None] * ds_dk
+        J_k[..., 0, nr] = s * x
+        J_k[..., 1, nr] = 0.0
+        J_k[..., 0, nr + 1] = 0.0
+        J_k[..., 1, nr + 1] = s * y
+        J_k[..., 0, nr + 2] = 1.0
+        J_k[..., 1, nr + 2] = 0.0
+        J_k[..., 0, nr + 3] = 0.0
+        J_k[..., 1, nr + 3] = 1.0
+        q = np.stack([mu * s * x + u0, mv * s * y + v0], axis=-1)
+        for a in (q, J_p, J_k):
+            a[~valid] = np.nan
+        return q, J_p, J_k, valid
+
+    # -- unprojection ------------------------------------------------------------------------
+    def unproject(self, q: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        kr, mu, mv, u0, v0 = self.split(params)
+        xd = (q[..., 0] - u0) / mu
+        yd = (q[..., 1] - v0) / mv
+        rd = np.hypot(xd, yd)
+        tmax = self.theta_limit(params)
+        theta = self.inverse_radius(rd, params)
+        valid = np.isfinite(theta) & (theta <= tmax)
+        rs = np.where(rd > 0, rd, 1.0)
+        c = np.where(rd > 0, xd / rs, 1.0)
+        sn = np.where(rd > 0, yd / rs, 0.0)
+        st = np.sin(theta)
+        v = np.stack([st * c, st * sn, np.cos(theta)], axis=-1)
+        v[~valid] = np.nan
+        return v, valid
+
+    def inverse_radius(self, rd: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """theta with r(theta) = rd on [0, theta_limit]; NaN where there is none."""
+        kr = params[: len(self.radial_names)]
+        tmax = self.theta_limit(params)
+        rd = np.asarray(rd, float)
+        if self._radial.inverse is not None:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                th = self._radial.inverse(rd, kr, tmax)
+        else:
+            th = _bracketed_newton(lambda t: self._radial.r(t, kr), lambda t: self._radial.dr_dtheta(t, kr), rd, tmax)
+        th = np.where((rd >= 0) & np.isfinite(rd) & (th <= tmax + 1e-12), th, np.nan)
+        return np.minimum(th, tmax)
+
+
+def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60) -> np.ndarray:
+    """Solve f(t) = target for t in [0, tmax], f increasing there; NaN where target > f(tmax).
+
+    Newton steps safeguarded by a bisection bracket, so it always converges on the monotonic range.
+    """
+    target = np.asarray(target, float)
+    fmax = f(np.array(tmax))
+    out = np.full(target.shape, np.nan)
+    ok = np.isfinite(target) & (target >= 0) & (target <= fmax * (1 + 1e-15) + 1e-300)
+    y = target[ok]
+    lo = np.zeros_like(y)
+    hi = np.full_like(y, tmax)
+    d0 = df(np.zeros(1))[0]
+    t = np.clip(y / d0, 0.0, tmax)
+    for _ in range(iters):
+        fv = f(t) - y
+        lo = np.where(fv <= 0, t, lo)
+        hi = np.where(fv > 0, t, hi)
+        d = df(t)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = t - fv / d
+        bad = ~np.isfinite(tn) | (tn <= lo) | (tn >= hi)
+        tn = np.where(bad, 0.5 * (lo + hi), tn)
+        if np.all(np.abs(tn - t) <= 1e-15 * np.maximum(1.0, np.abs(t))):
+            t = tn
+            break
+        t = tn
+    out[ok] = t
+    return out
+
+
+# -- the classic projections (eqs 4-8) ----------------------------------------------------------
+
+
+def _const(v: float) -> Callable[[np.ndarray], float]:
+    return lambda k: v if k[0] > 0 else 0.0
+
+
+def _classic(name: str, r, drdt, inv, limit: float, doc: str) -> RadialModel:
+    return RadialModel(
+        name,
+        ("f",),
+        _Radial(
+            r=lambda t, k: k[0] * r(t),
+            dr_dtheta=lambda t, k: k[0] * drdt(t),
+            dr_dparams=lambda t, k: r(t)[..., None],
+            inverse=lambda rd, k, tmax: inv(rd / k[0]),
+            limit=_const(limit),
+        ),
+        doc,
+    )
+
+
+_HALF_PI = np.pi / 2
+
+PERSPECTIVE = _classic(
+    "perspective", np.tan, lambda t: 1.0 / np.cos(t) ** 2, np.arctan,
+    np.nextafter(_HALF_PI, 0), "central projection r = f tan(theta) (eq 4), valid below 90 degrees",
+)
+STEREOGRAPHIC = _classic(
+    "stereographic", lambda t: 2 * np.tan(t / 2), lambda t: 1.0 / np.cos(t / 2) ** 2,
+    lambda x: 2 * np.arctan(x / 2), np.nextafter(np.pi, 0), "r = 2 f tan(theta / 2) (eq 5)",
+)
+EQUIDISTANT = _classic(
+    "equidistant", lambda t: t, np.ones_like, lambda x: x, np.pi, "r = f theta (eq 6)",
+)
+EQUISOLID = _classic(
+    "equisolid", lambda t: 2 * np.sin(t / 2), lambda t: np.cos(t / 2),
+    lambda x: 2 * np.arcsin(np.where(x <= 2, x / 2, np.nan)), np.pi, "r = 2 f sin(theta / 2) (eq 7)",
+)
+ORTHOGRAPHIC = _classic(
+    "orthographic", np.sin, np.cos, lambda x: np.arcsin(np.where(x <= 1, x, np.nan)), _HALF_PI,
+    "r = f sin(theta) (eq 8)",
+)
+
+
+# -- the general odd polynomial (eq 9) -----------------------------------------------------------
+
+
+def kb_monotonic_limit(k: np.ndarray) -> float:
+    """First theta in (0, pi] where r'(theta) = sum (2i-1) k_i theta^(2i-2) stops being > 0.
+
+    Returns 0 when r'(0) = k1 <= 0 (no monotonic range), pi when r' > 0 on all of (0, pi].
+    """
+    k = np.asarray(k, float)
+    if k[0] <= 0:
+        return 0.0
+    # r'(theta) as a polynomial in s = theta^2: sum (2i-1) k_i s^(i-1)
+    c = np.array([(2 * i + 1) * k[i] for i in range(len(k))])
+    if len(c) == 1:
+        return float(np.pi)
+    roots = np.roots(c[::-1])
+    real = roots[np.abs(roots.imag) <= 1e-12 * np.maximum(1.0, np.abs(roots))].real
+    real = real[real > 0]
+    lim = np.pi
+    if real.size:
+        lim = min(lim, float(np.sqrt(real.min())))
+    # guard against round-off of np.roots: step back until r' > 0 strictly
+    t = lim
+    for _ in range(60):
+        if np.polyval(c[::-1], t * t) > 0:
+            break
+        t *= 1 - 1e-9
+    return float(t)
+
+
+def _kb_model(n: int) -> RadialModel:
+    powers = np.arange(n) * 2 + 1  # 1, 3, 5, 7, 9
+
+    def r(t, k):
+        t = np.asarray(t, float)
+        out = np.zeros_like(t)
+        for ki, pw in zip(k[::-1], powers[::-1]):  # Horner in t^2
+            out = out * t * t + ki
+        return out * t
+
+    def drdt(t, k):
+        t = np.asarray(t, float)
+        out = np.zeros_like(t)
+        for ki, pw in zip(k[::-1], powers[::-1]):
+            out = out * t * t + pw * ki
+        return out
+
+    def drdk(t, k):
+        t = np.asarray(t, float)
+        return np.stack([t**pw for pw in powers], axis=-1)
+
+    return RadialModel(
+        "kannala_brandt",
+        tuple(f"k{i + 1}" for i in range(n)),
+        _Radial(r=r, dr_dtheta=drdt, dr_dparams=drdk, inverse=None, limit=kb_monotonic_limit),
+        f"r = k1 theta + ... + k{n} theta^{2 * n - 1} (eq 9), valid on its monotonic range",
+    )
+
+
+KANNALA_BRANDT = {n: _kb_model(n) for n in range(1, KB_MAX_TERMS + 1)}
+
+CLASSIC_MODELS = ("perspective", "stereographic", "equidistant", "equisolid", "orthographic")
+
+REGISTRY: dict[str, LensModel] = {
+    m.name: m for m in (PERSPECTIVE, STEREOGRAPHIC, EQUIDISTANT, EQUISOLID, ORTHOGRAPHIC)
+}
+REGISTRY["kannala_brandt"] = KANNALA_BRANDT[KB_MAX_TERMS]
+
+# Models with a variable number of parameters: name -> {n_params: model}
+_VARIANTS: dict[str, dict[int, LensModel]] = {
+    "kannala_brandt": {m.n_params: m for m in KANNALA_BRANDT.values()},
+}
+
+
+def register_model(model: LensModel, variants: dict[int, LensModel] | None = None) -> None:
+    """Add a model to the registry (optionally with variants keyed by parameter count)."""
+    REGISTRY[model.name] = model
+    if variants:
+        _VARIANTS[model.name] = dict(variants)
+
+
+def list_models() -> list[str]:
+    """Names of every registered lens model."""
+    return sorted(REGISTRY)
+
+
+def get_model(name: str, n_params: int | None = None, n_terms: int | None = None) -> LensModel:
+    """The registry entry for ``name``.
+
+    ``n_terms`` (1-5) picks the number of polynomial terms of ``kannala_brandt``; ``n_params`` picks
+    the variant that takes that many parameters (how a parameter vector selects it).
+
+    Raises
+    ------
+    ModelError
+        For an unknown name, or a parameter count / term count the model does not have.
+    """
+    if not isinstance(name, str) or name not in REGISTRY:
+        raise ModelError(f"unknown lens model {name!r}; known models: {', '.join(list_models())}")
+    variants = _VARIANTS.get(name)
+    if n_terms is not None:
+        if name != "kannala_brandt" or not (1 <= int(n_terms) <= KB_MAX_TERMS) or int(n_terms) != n_terms:
+            raise ModelError(f"n_terms={n_terms!r}: only kannala_brandt has 1..{KB_MAX_TERMS} polynomial terms")
+        return KANNALA_BRANDT[int(n_terms)]
+    if n_params is not None and variants is not None:
+        if n_params not in variants:
+            counts = sorted(variants)
+            raise ModelError(
+                f"model {name!r} takes one of {counts} parameters "
+                f"({', '.join(str(m.param_names) for m in variants.values())}); got {n_params}"
+            )
+        return variants[n_params]
+    return REGISTRY[name]
+
+
+def as_points(p, what: str = "points", nan_ok: bool = False) -> np.ndarray:
+    """Validate an (N, 3) or (..., 3) float array of points or rays."""
+    return _as_array(p, 3, what, nan_ok)
+
+
+def as_pixels(q, what: str = "pixels", nan_ok: bool = False) -> np.ndarray:
+    """Validate an (N, 2) or (..., 2) float array of pixel coordinates."""
+    return _as_array(q, 2, what, nan_ok)
+
+
+def _as_array(a, last: int, what: str, nan_ok: bool) -> np.ndarray:
+    try:
+        arr = np.asarray(a)
+    except Exception as exc:  # pragma: no cover - exotic objects
+        raise InputError(f"{what}: cannot be read as an array ({exc})") from exc
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise InputError(f"{what}: expected a numeric array, got dtype {arr.dtype}")
+    if np.iscomplexobj(arr):
+        raise InputError(f"{what}: complex values are not coordinates")
+    if arr.ndim < 1 or arr.shape[-1] != last:
+        raise InputError(f"{what}: expected shape (N, {last}), got {arr.shape}")
+    arr = arr.astype(np.float64, copy=False)
+    if not nan_ok and not np.all(np.isfinite(arr)):
+        n = int(np.sum(~np.all(np.isfinite(arr), axis=-1)))
+        raise InputError(f"{what}: {n} rows are not finite (NaN or inf)")
+    return arr
