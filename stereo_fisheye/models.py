@@ -350,7 +350,7 @@ def _kb_model(n: int) -> RadialModel:
     def r(t, k):
         t = np.asarray(t, float)
         out = np.zeros_like(t)
-        for ki, pw in zip(k[::-1], powers[::-1]):  # Horner in t^2
+        for ki in k[::-1]:  # Horner in t^2
             out = out * t * t + ki
         return out * t
 
