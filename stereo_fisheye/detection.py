@@ -113,3 +113,23 @@ class Detection:
 
     def __repr__(self) -> str:
         return f"Detection({len(self)} points, image_size={self.image_size})"
+
+
+def detect(image, target, camera=None) -> "Detection | None":
+    """Detect any supported target in an image: dispatches on the target's kind.
+
+    ``CircleGridTarget`` -> :func:`stereo_fisheye.detect_circle_grid`,
+    ``CheckerboardTarget`` -> :func:`stereo_fisheye.detect_checkerboard`.  Returns a
+    :class:`Detection` or ``None`` when no target can be labelled reliably.
+    """
+    from .targets import CheckerboardTarget, CircleGridTarget
+
+    if isinstance(target, CircleGridTarget):
+        from .detect import detect_circle_grid
+
+        return detect_circle_grid(image, target, camera=camera)
+    if isinstance(target, CheckerboardTarget):
+        from .checkerboard import detect_checkerboard
+
+        return detect_checkerboard(image, target, camera=camera)
+    raise InputError(f"no detector for target {target!r}")

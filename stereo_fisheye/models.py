@@ -455,3 +455,7 @@ def _as_array(a, last: int, what: str, nan_ok: bool) -> np.ndarray:
         n = int(np.sum(~np.all(np.isfinite(arr), axis=-1)))
         raise InputError(f"{what}: {n} rows are not finite (NaN or inf)")
     return arr
+
+
+# further registry entries live in their own module
+from . import models_extra  # noqa: E402,F401
