@@ -65,6 +65,10 @@ class LensModel:
     def check_params(self, params: np.ndarray) -> None:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def example_params(self) -> np.ndarray:  # pragma: no cover - interface
+        """A typical parameter vector (for a 1280x960 image), used by the generic registry tests."""
+        raise NotImplementedError
+
     def theta_limit(self, params: np.ndarray) -> float:  # pragma: no cover - interface
         """Largest incidence angle (rad) at which the model is valid and one-to-one."""
         raise NotImplementedError
@@ -104,6 +108,10 @@ class RadialModel(LensModel):
         self.doc = doc
 
     # -- parameters ------------------------------------------------------------------------
+    def example_params(self) -> np.ndarray:
+        radial = [1.0, -0.02, 0.002, -0.0002, 0.00001][: len(self.radial_names)]
+        return np.array(radial + [300.0, 303.0, 641.2, 479.6])
+
     def split(self, params: np.ndarray) -> tuple[np.ndarray, float, float, float, float]:
         n = len(self.radial_names)
         mu, mv, u0, v0 = params[n : n + 4]
