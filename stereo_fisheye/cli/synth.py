@@ -1,0 +1,72 @@
+"""``stereo-fisheye synth``: render a synthetic stereo (or mono) data set with its ground truth."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .common import progress
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="render synthetic fisheye views of a target with ground truth",
+        description="Render a circle-grid (or checkerboard) target through known fisheye cameras: writes "
+        "left/ and right/ PNGs (or images/ with --mono), truth.json (cameras, rig, board poses, true "
+        "projections of every feature centre, 3-D centres) and rig.json / camera.json.",
+    )
+    p.add_argument("--out", required=True, help="output folder (created; must not hold a data set already)")
+    p.add_argument("--lens", default="equisolid",
+                   choices=["perspective", "stereographic", "equidistant", "equisolid", "orthographic"])
+    p.add_argument("--fov", type=float, default=185.0, help="full field of view in degrees (default 185)")
+    p.add_argument("--size", default="1280x960", help="image size WxH (default 1280x960)")
+    p.add_argument("--baseline", type=float, default=0.12, help="stereo baseline in metres (default 0.12)")
+    p.add_argument("--pairs", type=int, default=10, help="number of pairs / views (default 10)")
+    p.add_argument("--mono", action="store_true", help="one camera only (images/)")
+    p.add_argument("--target", help="target file (default: 9x7 circles, 40 mm pitch)")
+    p.add_argument("--distance", default="0.3,0.8", help="board distance range in metres (default 0.3,0.8)")
+    p.add_argument("--noise", type=float, default=2.0, help="noise sigma in grey levels (default 2)")
+    p.add_argument("--blur", type=float, default=0.7, help="optical blur sigma in pixels (default 0.7)")
+    p.add_argument("--decentering", type=float, default=0.0,
+                   help="size of an extra decentring distortion (p1 = p2 = value; e.g. 2e-5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true", help="write into a folder that already holds a data set")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from .. import save_camera, save_rig
+    from ..errors import InputError
+    from ..synthetic import Decentering, RenderOptions, classic_camera, make_dataset, make_rig, parse_size
+    from ..targets import CircleGridTarget, load_target
+
+    out = Path(args.out)
+    if (out / "truth.json").exists() and not args.force:
+        raise InputError(f"{out} already holds a data set (truth.json); use --force to overwrite it")
+    if args.pairs < 1:
+        raise InputError("--pairs must be at least 1")
+    size = parse_size(args.size)
+    target = load_target(args.target) if args.target else CircleGridTarget(7, 9, 0.04, 0.012)
+    try:
+        dmin, dmax = (float(x) for x in args.distance.split(","))
+    except ValueError:
+        raise InputError(f"--distance must be MIN,MAX in metres, got {args.distance!r}") from None
+    opt = RenderOptions(noise_sigma=args.noise, blur_sigma=args.blur,
+                        decentering=Decentering(args.decentering, args.decentering))
+    if args.mono:
+        what = classic_camera(args.lens, args.fov, size)
+    else:
+        what = make_rig(args.lens, args.fov, size, args.baseline, seed=args.seed)
+    make_dataset(what, target, args.pairs, out_dir=out, options=opt, seed=args.seed, distance=(dmin, dmax),
+                 progress=lambda it: progress(it, total=args.pairs, desc="rendering"))
+    if args.mono:
+        save_camera(what, out / "camera.json", made_by="stereo-fisheye synth (ground truth)")
+    else:
+        save_rig(what, out / "rig.json", made_by="stereo-fisheye synth (ground truth)")
+    from ..targets import save_target
+
+    save_target(target, out / "target.yaml")
+    print(f"wrote {args.pairs} {'views' if args.mono else 'pairs'} of a {args.fov:g} degree {args.lens} "
+          f"{'camera' if args.mono else 'rig'} to {out}")
+    return 0
