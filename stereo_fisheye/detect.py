@@ -1,0 +1,412 @@
+"""Circle-grid detection on fisheye images: found, labelled, sub-pixel, bias-corrected centres.
+
+Pipeline (METHODS.md section 2, with no operator):
+
+1. **Candidates.**  The image is turned grey and scaled to its robust dark/bright levels; dark
+   blobs below a local mean are kept if they fill their moment ellipse, do not touch the image
+   border (cut circles are never used) and are neither tiny nor huge.
+2. **Labels.**  Each blob's ellipse gives the local foreshortening of the board, so in the frame
+   where a blob is a unit circle its grid neighbours lie at ``pitch / radius`` in four directions
+   at right angles.  Labels grow from a seed one step at a time, so rows may curve as strongly as a
+   fisheye bends them; any conflict removes the blobs involved.  The lattice is mapped onto the
+   target's rows and columns; see :func:`detect_circle_grid` for the rules that make the labels
+   unambiguous (or make the detector return ``None``).
+3. **Sub-pixel centres.**  Edge points where the grey profile on 64 rays across each circle's
+   rim crosses the mid level between the circle's dark and the board's bright level (bicubic
+   samples), fitted by a conic, with outlier rays dropped.
+4. **Bias correction** (with ``camera=``): the circle of the target's radius in the board plane
+   that best explains the edge rays (``camera.unproject``) is found in space and its centre
+   projected with ``camera.project`` -- the image of the circle's true centre
+   (:mod:`stereo_fisheye.detect_bias`).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .camera import CameraModel
+from .detect_bias import board_pose, fit_circles_in_space
+from .detect_blobs import (
+    _sample,
+    ellipse_params,
+    find_blobs,
+    normalise_image,
+    refine_ellipses,
+    sqrtm_2x2,
+)
+from .detect_grid import ROTATIONS, check_smoothness, grid_direction, label_lattice
+from .detection import Detection
+from .errors import DetectionError, InputError
+from .rig import StereoRig
+from .targets import CircleGridTarget
+
+METHOD = "stereo_fisheye.detect/1"
+MIN_POINTS = 6  # fewer labelled circles are not worth returning
+CLOSED_LEVEL = 0.75  # fraction of the dark-to-bright range a board-edge test needs everywhere
+
+
+def _check_target(target) -> CircleGridTarget:
+    if not isinstance(target, CircleGridTarget):
+        raise InputError(f"detect_circle_grid needs a CircleGridTarget, got {type(target).__name__}")
+    return target
+
+
+def _check_camera(camera, shape: tuple[int, int], what: str = "camera") -> CameraModel | None:
+    if camera is None:
+        return None
+    if not isinstance(camera, CameraModel):
+        raise InputError(f"{what} must be a CameraModel or None, got {type(camera).__name__}")
+    h, w = shape
+    if tuple(camera.image_size) != (w, h):
+        raise InputError(f"{what} is for {camera.image_size[0]} x {camera.image_size[1]} images, "
+                         f"the image is {w} x {h}")
+    return camera
+
+
+def _min_pitch_px(target: CircleGridTarget) -> float:
+    """Smallest image pitch (pixels) at which circles are still big enough to be found."""
+    return 2.0 * np.sqrt(9 / np.pi) * target.pitch / target.radius / 2.0 * 1.0 + 1.0
+
+
+def _check_fits(target: CircleGridTarget, w: int, h: int) -> None:
+    p = _min_pitch_px(target)
+    big, small = max(target.rows, target.cols), min(target.rows, target.cols)
+    if (big - 1) * p > max(w, h) or (small - 1) * p > min(w, h):
+        raise DetectionError(
+            f"a {target.rows} x {target.cols} circle grid cannot fit a {w} x {h} image with circles large "
+            f"enough to measure (needs at least {p:.1f} pixels per pitch); use a smaller target or a larger image"
+        )
+
+
+def _side_closed(g, centres, A, levels, cr, axis: int, sign: int, margin: float) -> bool:
+    """Whether the board visibly ends beyond the outermost line of the lattice on one side.
+
+    For every circle of the outermost line (along ``axis``, on side ``sign``) that has an inner
+    neighbour, the next grid position is extrapolated; there the image must be inside the picture
+    and uniformly board-bright over a disc the size of the circle.  At least one position must be
+    tested and all tested positions must pass.
+    """
+    h, w = g.shape
+    key = {tuple(x): i for i, x in enumerate(cr.tolist())}
+    ext = cr[:, axis].max() if sign > 0 else cr[:, axis].min()
+    step = np.zeros(2, int)
+    step[axis] = sign
+    tested = 0
+    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    unit = np.stack([np.cos(ang), np.sin(ang)], -1)
+    for i in np.flatnonzero(cr[:, axis] == ext):
+        j = key.get(tuple(cr[i] - step))
+        if j is None:
+            continue
+        pred = 2 * centres[i] - centres[j]
+        rad = float(np.linalg.norm(A[i], 2))
+        if not (margin + rad <= pred[0] <= w - 1 - margin - rad and margin + rad <= pred[1] <= h - 1 - margin - rad):
+            continue  # beyond the picture: no evidence either way
+        pts = np.concatenate([pred[None], pred + 0.5 * unit @ A[i].T, pred + 1.0 * unit @ A[i].T])
+        vals = _sample(g, pts)
+        dark, bright = levels[i]
+        if np.min(vals) < dark + CLOSED_LEVEL * (bright - dark):
+            return False
+        tested += 1
+    return tested > 0
+
+
+def _assign_ids(g, ab, centres, A, levels, target: CircleGridTarget):
+    """(col, row) of every lattice point, or None when the labelling is ambiguous.
+
+    Returns ``(colrow (m, 2), rule)``.
+    """
+    dims = (target.cols, target.rows)
+    margin = 2.0
+    feasible = []
+    for k, M in enumerate(ROTATIONS):
+        cr = ab @ M.T
+        lo, hi = cr.min(0), cr.max(0)
+        ext = hi - lo + 1
+        if ext[0] > dims[0] or ext[1] > dims[1]:
+            continue
+        off = np.zeros(2, int)
+        fail = False
+        for axis in (0, 1):
+            if ext[axis] == dims[axis]:
+                off[axis] = -lo[axis]
+                continue
+            low = _side_closed(g, centres, A, levels, cr, axis, -1, margin)
+            high = _side_closed(g, centres, A, levels, cr, axis, +1, margin)
+            if low and not high:
+                off[axis] = -lo[axis]
+            elif high and not low:
+                off[axis] = dims[axis] - 1 - hi[axis]
+            else:
+                fail = True
+                break
+        if not fail:
+            feasible.append((k, cr + off))
+    if not feasible:
+        return None
+    ks = {k for k, _ in feasible}
+    if target.rows != target.cols and not (ks <= {0, 2} or ks <= {1, 3}):
+        return None  # rows and columns cannot be told apart
+    # the stated rule: of the labellings the target's symmetry allows, take the one whose columns
+    # run most nearly to the right (+u) in the image
+    best = max(feasible, key=lambda kc: grid_direction(centres, kc[1])[0][0])
+    return best[1], len(feasible)
+
+
+def _detect(g: np.ndarray, target: CircleGridTarget, camera: CameraModel | None, info: dict) -> Detection | None:
+    h, w = g.shape
+    ratio = target.pitch / target.radius
+    window = int(np.clip(min(w, h) / min(target.rows, target.cols), 15, min(w, h) // 2))
+    max_area = 3.0 * w * h / target.n_points
+    blobs = find_blobs(g, window, max_area)
+    info["n_candidates"] = len(blobs)
+    if len(blobs) < MIN_POINTS:
+        info["reason"] = "too few circle-like blobs"
+        return None
+    lat = label_lattice(blobs, ratio, target.n_points, min_points=MIN_POINTS)
+    if lat is None:
+        info["reason"] = "no consistent grid among the blobs"
+        return None
+    cen0 = blobs.centres[lat.index]
+    smooth = check_smoothness(cen0, lat.ab)
+    idx, ab = lat.index[smooth], lat.ab[smooth]
+    A0 = 2.0 * sqrtm_2x2(blobs.cov[idx])
+    c, A, edges, wts, rms, levels, ok = refine_ellipses(g, blobs.centres[idx], A0)
+    # the sub-pixel centre must stay close to the blob's: otherwise the edges were not this circle's
+    minor = ellipse_params(c, A)[:, 3]
+    ok &= np.linalg.norm(c - blobs.centres[idx], axis=1) < 0.25 * minor + 0.5
+    c, A, edges, wts, rms, levels, ab = c[ok], A[ok], edges[ok], wts[ok], rms[ok], levels[ok], ab[ok]
+    if len(c) < MIN_POINTS:
+        info["reason"] = "too few circles with clean edges"
+        return None
+    got = _assign_ids(g, ab, c, A, levels, target)
+    if got is None:
+        info["reason"] = "the visible part of the grid does not fix the labels (partial board)"
+        return None
+    cr, n_options = got
+    ids = cr[:, 1] * target.cols + cr[:, 0]
+    info["label_options"] = int(n_options)
+    order = np.argsort(ids)
+    ids, c, A, edges, wts, rms = ids[order], c[order], A[order], edges[order], wts[order], rms[order]
+    points = c.copy()
+    ellipses = ellipse_params(c, A)
+    keep = np.ones(len(ids), bool)
+    info["bias_corrected"] = False
+    if camera is not None:
+        bp = target.points()[ids]
+        pose = board_pose(camera, bp, c, edges, wts, target.radius)
+        if pose is None:
+            info["bias_note"] = "board pose fit failed; centres are ellipse centres"
+        else:
+            R, t, prms = pose
+            C, okc = fit_circles_in_space(camera, edges, wts, bp @ R.T + t, R[:, 2], target.radius)
+            q = camera.project(np.where(okc[:, None], C, 1.0), nan_ok=True)
+            okc &= np.all(np.isfinite(q), axis=1)
+            okc &= np.linalg.norm(np.nan_to_num(q, nan=1e9) - c, axis=1) < 0.2 * ellipses[:, 3] + 0.5
+            points = np.where(okc[:, None], q, c)
+            keep = okc
+            info["bias_corrected"] = True
+            info["board_in_cam"] = {"R": R.tolist(), "t": t.tolist()}
+            info["pose_rms_px"] = prms
+    quality = 1.0 / (1.0 + rms / 0.05)
+    det = Detection(points[keep], ids[keep], (w, h), quality=quality[keep], ellipses=ellipses[keep], info=info)
+    if len(det) < MIN_POINTS:
+        info["reason"] = "too few circles after bias correction"
+        return None
+    return det
+
+
+def detect_circle_grid(image, target: CircleGridTarget, camera: CameraModel | None = None) -> Detection | None:
+    """Find and label the circles of a circle-grid target in one (fisheye) image.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3|4) array, uint8, uint16 or float
+        Grey, BGR or BGRA.  Dark circles on a bright board.
+    target : CircleGridTarget
+        Rows, columns, pitch and radius (metres) of the grid.
+    camera : CameraModel, optional
+        The camera that took the image (its ``image_size`` must match).  With it every centre is
+        **bias-corrected**: the image of the circle's true centre, from a fit of the circle in
+        space through ``camera.unproject``/``camera.project``.  Without it the centres are the
+        centres of the fitted ellipses, which are *not* the images of the circle centres: on the
+        project's renderer (160-200 degree lenses, 1280 x 960, boards at 0.3-0.8 m tilted up to
+        60 degrees, 9 x 7 grid of 12 mm circles) that bias has an RMS of 0.08 px and reaches
+        0.5 px (more for larger circles near the edge of the image circle).  A roughly right camera
+        (e.g. a first calibration) removes most of it.
+
+    Returns
+    -------
+    Detection or None
+        ``points`` (N, 2) pixel centres (the centre of the top-left pixel is (0, 0)), ``ids``
+        (N,) ``row * cols + col``, sorted; ``ellipses`` (N, 5) the fitted ellipses (cx, cy, a, b,
+        angle_deg) -- their centres are the uncorrected centres; ``quality`` (N,) in (0, 1],
+        ``1 / (1 + edge_rms / 0.05 px)``; ``info`` with ``bias_corrected``, the number of
+        candidates, ``board_in_cam`` (with a camera), timing.  ``None`` when no grid can be labelled
+        with certainty; ``detection.info`` is then not available, so the reason is given by
+        :func:`detect_circle_grid_explain`.
+
+    Labelling rules
+    ---------------
+    * Only whole circles are used: blobs touching the image border or merged with the dark
+      outside of the image circle are never labelled.
+    * The board must be seen from its printed side (the normal case), which fixes the
+      handedness: columns run along board x, rows along board y.
+    * The labels need the extent of the grid.  If every row and column of the grid has at least one
+      detected circle, the offsets follow.  If a side of the grid is missing (cut by the image edge
+      or occluded), the detector looks beyond the outermost detected line on both sides: where the
+      next grid positions are inside the picture and plain board-bright, the board ends there; the
+      labels are accepted only if exactly one side of each short direction ends that way.
+      Otherwise ``None`` -- a wrong label is far worse than a missing one.  (An occluder as bright
+      and plain as the board, placed exactly beyond the outermost visible line, could fool this.)
+    * **Symmetry rule**: a symmetric grid looks the same turned by 180 degrees (and by 90 degrees
+      when rows == cols).  Of the labellings the symmetry allows, the detector takes the one whose
+      columns run most nearly towards +u (rightwards in the image): id 0 is at the left end of the
+      rows.  Boards whose rows are near vertical in one image may flip between images; use
+      :func:`detect_circle_grid_pair` for stereo pairs.
+
+    Raises
+    ------
+    InputError
+        Image not a 2-D grey or 3-D colour array, empty, unsupported dtype, non-finite values,
+        smaller than 16 x 16; target not a CircleGridTarget; camera of another image size.
+    DetectionError
+        The target cannot fit the image at a measurable circle size.
+
+    Examples
+    --------
+    >>> import stereo_fisheye as sf
+    >>> from stereo_fisheye import synthetic as S
+    >>> target = sf.CircleGridTarget(7, 9, 0.04, 0.012)
+    >>> cam = S.classic_camera("equisolid", 185, (640, 480))
+    >>> R, t = S.random_board_poses(target, 1, cam, seed=1)[0]
+    >>> det = sf.detect_circle_grid(S.render_view(cam, target, R, t), target, camera=cam)
+    >>> len(det)
+    63
+    """
+    t0 = time.perf_counter()
+    info: dict = {"method": METHOD}
+    det = detect_circle_grid_explain(image, target, camera, info)
+    if det is not None:
+        det.info["time_s"] = time.perf_counter() - t0
+    return det
+
+
+def detect_circle_grid_explain(image, target: CircleGridTarget, camera: CameraModel | None = None,
+                               info: dict | None = None) -> Detection | None:
+    """As :func:`detect_circle_grid`; ``info`` (a dict you pass) receives the reason for ``None``."""
+    info = {} if info is None else info
+    info.setdefault("method", METHOD)
+    target = _check_target(target)
+    g, ninfo = normalise_image(image)
+    info.update(ninfo)
+    h, w = np.asarray(image).shape[:2]
+    camera = _check_camera(camera, (h, w))
+    _check_fits(target, w, h)
+    if g is None:
+        info["reason"] = "the image has no contrast (blank, all black or all white)"
+        return None
+    return _detect(g, target, camera, info)
+
+
+# -- symmetric relabelling and stereo pairs -------------------------------------------------------------
+
+
+def grid_symmetries(target: CircleGridTarget) -> list[np.ndarray]:
+    """Id permutations of the target's rotational symmetries (identity first).
+
+    ``perm[i]`` is the id that circle ``i`` gets when the board is turned: two (0 and 180
+    degrees) for rows != cols, four for a square grid.
+    """
+    ids = np.arange(target.n_points)
+    cr = np.stack([ids % target.cols, ids // target.cols], -1)
+    out = []
+    for M in ROTATIONS:
+        c2 = cr @ M.T
+        c2 = c2 - c2.min(0)
+        if c2[:, 0].max() + 1 == target.cols and c2[:, 1].max() + 1 == target.rows:
+            out.append(c2[:, 1] * target.cols + c2[:, 0])
+    return out
+
+
+def _relabel(det: Detection, perm: np.ndarray) -> Detection:
+    new = perm[det.ids]
+    order = np.argsort(new)
+    d = det.subset(order)
+    return Detection(d.points, new[order], d.image_size, quality=d.quality, ellipses=d.ellipses, info=dict(det.info))
+
+
+def _colrow(det: Detection, target: CircleGridTarget) -> np.ndarray:
+    return np.stack([det.ids % target.cols, det.ids // target.cols], -1)
+
+
+def detect_circle_grid_pair(left, right, target: CircleGridTarget, rig: StereoRig | None = None):
+    """Detect the circle grid in both images of a stereo pair with labels that agree.
+
+    Each image is detected with :func:`detect_circle_grid` (with ``rig.left`` / ``rig.right`` as
+    cameras when a rig is given, so the centres are bias-corrected).  A symmetric grid can be
+    labelled in two (square: four) ways; the left image's labelling is kept and the right image's is
+    turned to match it:
+
+    * with a rig: the board pose fitted in the left image is carried to the right camera and
+      projected; the right labelling whose centres land nearest wins (it must be clearly nearest);
+    * without a rig: the labelling whose row and column directions agree with the left image's
+      (the two cameras of a rig are mounted with the same roll, to within 45 degrees).
+
+    Returns
+    -------
+    (Detection or None, Detection or None)
+        ``(left, right)``; the right detection is ``None`` when the two labellings cannot be
+        matched with certainty (``left.info["pair"]`` says why).  ``info["pair"]`` records how the
+        labels were matched.
+
+    Raises
+    ------
+    InputError
+        As :func:`detect_circle_grid`, and when ``rig`` is not a StereoRig.
+    """
+    if rig is not None and not isinstance(rig, StereoRig):
+        raise InputError(f"rig must be a StereoRig or None, got {type(rig).__name__}")
+    target = _check_target(target)
+    dl = detect_circle_grid(left, target, rig.left if rig is not None else None)
+    dr = detect_circle_grid(right, target, rig.right if rig is not None else None)
+    if dl is None or dr is None:
+        return dl, dr
+    syms = grid_symmetries(target)
+    choice, how = None, ""
+    if rig is not None and "board_in_cam" in dl.info:
+        R = np.asarray(dl.info["board_in_cam"]["R"])
+        t = np.asarray(dl.info["board_in_cam"]["t"])
+        pts = target.points() @ (rig.R @ R).T + (rig.R @ t + rig.t)
+        pred = rig.right.project(pts, nan_ok=True)
+        errs = []
+        for perm in syms:
+            e = np.linalg.norm(pred[perm[dr.ids]] - dr.points, axis=1)
+            errs.append(np.nanmedian(e) if np.isfinite(e).any() else np.inf)
+        errs = np.array(errs)
+        order = np.argsort(errs)
+        spacing = np.median(dr.ellipses[:, 2]) * target.pitch / target.radius
+        if errs[order[0]] < 0.35 * spacing and (len(errs) == 1 or errs[order[1]] > 2.0 * errs[order[0]]):
+            choice, how = int(order[0]), "rig"
+    if choice is None:
+        cl, rl = grid_direction(dl.points, _colrow(dl, target))
+        scores = []
+        for perm in syms:
+            cr_r = np.stack([perm[dr.ids] % target.cols, perm[dr.ids] // target.cols], -1)
+            cc, rr = grid_direction(dr.points, cr_r)
+            scores.append(float(cl @ cc + rl @ rr))
+        scores = np.array(scores)
+        order = np.argsort(-scores)
+        if scores[order[0]] > 1.0 and (len(scores) == 1 or scores[order[0]] - scores[order[1]] > 0.8):
+            choice, how = int(order[0]), "directions"
+    if choice is None:
+        dl.info["pair"] = "the right image's labels could not be matched to the left's with certainty"
+        return dl, None
+    dr = _relabel(dr, syms[choice])
+    dl.info["pair"] = dr.info["pair"] = {"matched_by": how, "right_turned": choice != 0}
+    return dl, dr
+
+
+__all__ = ["detect_circle_grid", "detect_circle_grid_pair", "detect_circle_grid_explain", "grid_symmetries"]

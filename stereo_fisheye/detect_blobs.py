@@ -1,0 +1,325 @@
+"""Dark-blob candidates and sub-pixel ellipse fits for the circle-grid detector.
+
+The helpers of :mod:`stereo_fisheye.detect`: image normalisation, blob candidates from a local
+(adaptive) threshold, and sub-pixel edge points on rays across each blob's boundary, fitted by a
+conic.  Pure maths on arrays; no file I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+MAX_CANDIDATES = 4000  # blobs kept for grid search; more is clutter (bounded work per image)
+MIN_AREA = 9  # pixels; smaller blobs cannot give a trustworthy centre
+N_RAYS = 64  # edge samples per circle
+
+
+def normalise_image(image) -> tuple[np.ndarray | None, dict]:
+    """Grey float32 image scaled so that the robust dark/bright levels are ~0 and ~1.
+
+    Accepts (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA arrays of uint8, uint16, float32 or
+    float64 (finite).  Returns ``(None, info)`` for an image without usable contrast (all black,
+    all white, constant).
+
+    Raises
+    ------
+    InputError
+        Not an array, empty, wrong number of dimensions or channels, unsupported dtype, non-finite
+        float values, or smaller than 16 x 16 pixels.
+    """
+    import cv2
+
+    if image is None:
+        raise InputError("image is None (was the file read?)")
+    try:
+        img = np.asarray(image)
+    except Exception:
+        raise InputError(f"image must be an array, got {type(image).__name__}") from None
+    if img.dtype == object or img.size == 0:
+        raise InputError(f"image is empty or not numeric (shape {img.shape}, dtype {img.dtype})")
+    if img.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        raise InputError(
+            f"image dtype {img.dtype} is not supported; give uint8, uint16 or float32/float64 (grey or colour)"
+        )
+    if img.ndim == 3 and img.shape[2] in (1, 3, 4):
+        if img.shape[2] == 1:
+            img = img[..., 0]
+        else:
+            code = cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+            src = img.astype(np.float32) if img.dtype == np.float64 else img
+            img = cv2.cvtColor(np.ascontiguousarray(src), code)
+    elif img.ndim != 2:
+        raise InputError(f"image must have shape (H, W), (H, W, 3) or (H, W, 4); got {img.shape}")
+    h, w = img.shape
+    if h < 16 or w < 16:
+        raise InputError(f"image of {w} x {h} pixels is too small to hold a circle grid (at least 16 x 16)")
+    g = img.astype(np.float32)
+    if img.dtype.kind == "f" and not np.all(np.isfinite(g)):
+        raise InputError("image has non-finite (NaN or inf) pixel values")
+    step = max(1, int(np.sqrt(h * w / 250_000)))
+    sub = g[::step, ::step]
+    lo, hi = np.percentile(sub, [0.5, 99.5])
+    full = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(img.dtype, max(abs(hi), abs(lo), 1e-12))
+    info = {"level_low": float(lo), "level_high": float(hi), "dtype": str(img.dtype)}
+    # a grid needs contrast: at least ~3 % of the full scale (8 grey levels of an 8-bit image)
+    if not np.isfinite(hi - lo) or (hi - lo) < 0.03 * full:
+        return None, info
+    g = (g - lo) * np.float32(1.0 / (hi - lo))
+    return g, info
+
+
+@dataclass
+class Blobs:
+    """Dark-blob candidates: centres (n, 2), second moments (n, 2, 2) and areas (n,), pixels."""
+
+    centres: np.ndarray
+    cov: np.ndarray
+    area: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.area.size)
+
+    def subset(self, idx) -> "Blobs":
+        return Blobs(self.centres[idx], self.cov[idx], self.area[idx])
+
+
+def find_blobs(g: np.ndarray, window: int, max_area: float, offset: float = 0.06) -> Blobs:
+    """Dark, filled, roughly elliptical blobs of a normalised image.
+
+    A pixel is dark where the lightly smoothed image is below the local mean over a ``window``
+    square less ``offset``.  Connected components that touch the image border (cut circles),
+    are too small or too large, or do not fill their moment ellipse are dropped.
+    """
+    import cv2
+
+    h, w = g.shape
+    gs = cv2.GaussianBlur(g, (0, 0), 1.0)
+    win = int(window) | 1
+    mean = cv2.boxFilter(gs, -1, (win, win), borderType=cv2.BORDER_REFLECT)
+    mask = (gs < mean - offset).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    x, y, bw, bh, area = (stats[:, i] for i in range(5))
+    ok = (area >= MIN_AREA) & (area <= max_area) & (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h)
+    ok[0] = False
+    # a filled ellipse of area A has a bounding box of at least A / (pi/4) ... within bounds
+    ok &= (bw * bh) < 6.0 * area + 20
+    keep = np.flatnonzero(ok)
+    if keep.size == 0:
+        return Blobs(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0))
+    # second moments of the kept components (vectorised over dark pixels)
+    lut = np.full(n, -1, np.int64)
+    lut[keep] = np.arange(keep.size)
+    ys, xs = np.nonzero(mask)
+    k = lut[labels[ys, xs]]
+    sel = k >= 0
+    k, xs, ys = k[sel], xs[sel].astype(np.float64), ys[sel].astype(np.float64)
+    m = keep.size
+    s0 = np.bincount(k, minlength=m).astype(np.float64)
+    sx = np.bincount(k, xs, m)
+    sy = np.bincount(k, ys, m)
+    cx, cy = sx / s0, sy / s0
+    dx, dy = xs - cx[k], ys - cy[k]
+    cxx = np.bincount(k, dx * dx, m) / s0 + 1.0 / 12
+    cyy = np.bincount(k, dy * dy, m) / s0 + 1.0 / 12
+    cxy = np.bincount(k, dx * dy, m) / s0
+    cov = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
+    det = cxx * cyy - cxy * cxy
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fill = s0 / (4 * np.pi * np.sqrt(np.maximum(det, 1e-12)))
+        tr = cxx + cyy
+        disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+        ratio = np.sqrt(np.maximum(tr / 2 - disc, 0) / np.maximum(tr / 2 + disc, 1e-12))
+    good = (fill > 0.72) & (fill < 1.25) & (ratio > 0.1)
+    blobs = Blobs(np.stack([cx, cy], -1)[good], cov[good], s0[good])
+    if len(blobs) > MAX_CANDIDATES:
+        order = np.argsort(np.abs(np.log(fill[good])))[:MAX_CANDIDATES]
+        blobs = blobs.subset(np.sort(order))
+    return blobs
+
+
+def sqrtm_2x2(M: np.ndarray) -> np.ndarray:
+    """Symmetric square roots of symmetric positive 2 x 2 matrices (..., 2, 2)."""
+    a, b, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
+    s = np.sqrt(np.maximum(a * d - b * b, 0))
+    t = np.sqrt(np.maximum(a + d + 2 * s, 1e-300))
+    out = np.empty_like(M)
+    out[..., 0, 0] = (a + s) / t
+    out[..., 1, 1] = (d + s) / t
+    out[..., 0, 1] = out[..., 1, 0] = b / t
+    return out
+
+
+def inv_2x2(M: np.ndarray) -> np.ndarray:
+    a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(M)
+    out[..., 0, 0] = d / det
+    out[..., 0, 1] = -b / det
+    out[..., 1, 0] = -c / det
+    out[..., 1, 1] = a / det
+    return out
+
+
+# -- sub-pixel edges and ellipse fits ------------------------------------------------------------------
+
+
+def _sample(g: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bicubic samples of ``g`` at pixel positions ``pts`` (..., 2); border values replicate."""
+    import cv2
+
+    shp = pts.shape[:-1]
+    flat = pts.reshape(-1, 2).astype(np.float32)
+    n = flat.shape[0]
+    cols = 1024
+    rows = -(-n // cols)
+    pad = np.zeros((rows * cols, 2), np.float32)
+    pad[:n] = flat
+    mx = pad[:, 0].reshape(rows, cols)
+    my = pad[:, 1].reshape(rows, cols)
+    out = cv2.remap(g, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1)[:n].reshape(shp).astype(np.float64)
+
+
+def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
+                half_width: float = 3.5, step: float = 0.25):
+    """Sub-pixel edge points of dark ellipses on rays through their centres.
+
+    Parameters
+    ----------
+    g : normalised grey image (float32)
+    centres : (n, 2) approximate centres (pixels)
+    A : (n, 2, 2) maps the unit circle onto the approximate ellipse: ``x = c + A @ (cos t, sin t)``
+    half_width : pixels searched either side of the approximate edge along each ray
+
+    Returns
+    -------
+    pts : (n, K, 2) edge points (pixels), where the profile crosses the mid level between the
+        circle's dark level and the board's bright level (linear interpolation between bicubic
+        samples ``step`` pixels apart)
+    ok : (n, K) bool, whether the ray gave an edge point
+    levels : (n, 2) dark and bright levels
+    """
+    t = np.arange(n_rays) * (2 * np.pi / n_rays)
+    unit = np.stack([np.cos(t), np.sin(t)], -1)  # (K, 2)
+    dirs = np.einsum("nij,kj->nki", A, unit)  # (n, K, 2) centre -> approximate edge
+    rad = np.linalg.norm(dirs, axis=-1)  # (n, K) pixels
+    u = dirs / rad[..., None]
+    offs = np.arange(-half_width, half_width + 1e-9, step)  # (S,)
+    dist = np.maximum(rad[..., None] + offs, 0.15 * rad[..., None])  # (n, K, S) distance from centre
+    pts = centres[:, None, None, :] + u[:, :, None, :] * dist[..., None]
+    prof = _sample(g, pts)  # (n, K, S)
+    inner = _sample(g, centres[:, None, :] + 0.35 * dirs)  # (n, K)
+    dark = np.median(inner, axis=1)
+    bright = np.median(prof.max(axis=2), axis=1)
+    level = 0.5 * (dark + bright)
+    above = prof >= level[:, None, None]
+    first = np.argmax(above, axis=2)  # first sample at or above the level
+    ok = above.any(axis=2) & (first > 0) & ((bright - dark) > 0.15)[:, None]
+    # the profile must stay dark before the crossing (no bright speck inside) -- approximately:
+    i1 = np.clip(first, 1, offs.size - 1)
+    i0 = i1 - 1
+    p0 = np.take_along_axis(prof, i0[..., None], 2)[..., 0]
+    p1 = np.take_along_axis(prof, i1[..., None], 2)[..., 0]
+    d0 = np.take_along_axis(dist, i0[..., None], 2)[..., 0]
+    d1 = np.take_along_axis(dist, i1[..., None], 2)[..., 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = (level[:, None] - p0) / (p1 - p0)
+    f = np.clip(np.nan_to_num(f, nan=0.5), 0, 1)
+    de = d0 + f * (d1 - d0)
+    ok &= first < offs.size - 1  # a crossing at the last sample is not bracketed by the search
+    edge = centres[:, None, :] + u * de[..., None]
+    return edge, ok, np.stack([dark, bright], -1)
+
+
+def fit_conics(pts: np.ndarray, w: np.ndarray):
+    """Weighted algebraic conic fits, one per row: ``pts`` (n, K, 2), weights ``w`` (n, K).
+
+    Returns ``(centre (n, 2), A (n, 2, 2), conic (n, 6), ok (n,))`` where the ellipse is
+    ``centre + A @ (cos t, sin t)``; ``ok`` is False where the fit is not an ellipse.
+    """
+    wsum = np.maximum(w.sum(1), 1e-12)
+    m = (pts * w[..., None]).sum(1) / wsum[:, None]
+    d = pts - m[:, None, :]
+    s = np.sqrt(np.maximum(((d**2).sum(-1) * w).sum(1) / wsum, 1e-12))
+    x = d[..., 0] / s[:, None]
+    y = d[..., 1] / s[:, None]
+    D = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], -1)  # (n, K, 6)
+    S = np.einsum("nki,nkj,nk->nij", D, D, w)
+    evals, evecs = np.linalg.eigh(S)
+    c = evecs[..., :, 0]  # smallest eigenvalue
+    a, b, cc, dd, e, f = (c[:, i] for i in range(6))
+    det = 4 * a * cc - b * b
+    ok = det > 1e-12 * (a * a + cc * cc + b * b)
+    det_s = np.where(ok, det, 1.0)
+    x0 = (b * e - 2 * cc * dd) / det_s
+    y0 = (b * dd - 2 * a * e) / det_s
+    # value of the conic at the centre; ellipse: Q(p - p0) = -F0 with Q = [[a, b/2], [b/2, c]]
+    F0 = a * x0 * x0 + b * x0 * y0 + cc * y0 * y0 + dd * x0 + e * y0 + f
+    Q = np.stack([np.stack([a, b / 2], -1), np.stack([b / 2, cc], -1)], -2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        Qn = Q / (-F0)[:, None, None]
+    # positive definite?
+    tr = Qn[:, 0, 0] + Qn[:, 1, 1]
+    dt = Qn[:, 0, 0] * Qn[:, 1, 1] - Qn[:, 0, 1] ** 2
+    ok &= np.isfinite(tr) & (tr > 0) & (dt > 0)
+    Qn = np.where(ok[:, None, None], Qn, np.eye(2))
+    # x^T Qn x = 1  ->  x = Qn^(-1/2) u
+    A = sqrtm_2x2(inv_2x2(Qn)) * s[:, None, None]
+    centre = m + np.stack([x0, y0], -1) * s[:, None]
+    conic = c
+    return centre, A, conic, ok
+
+
+def ellipse_residuals(pts: np.ndarray, centre: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """Approximate geometric distance (pixels) of points (n, K, 2) from ellipses ``centre + A u``."""
+    Ai = inv_2x2(A)
+    z = np.einsum("nij,nkj->nki", Ai, pts - centre[:, None, :])
+    rz = np.linalg.norm(z, axis=-1)
+    # radial distance in the normalised frame, scaled back by the local radius
+    back = np.linalg.norm(np.einsum("nij,nkj->nki", A, z / np.maximum(rz, 1e-12)[..., None]), axis=-1)
+    return (rz - 1.0) * back
+
+
+def ellipse_params(centre: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """(n, 5) ellipses (cx, cy, a, b, angle_deg) from ``centre`` and ``A`` (major axis angle)."""
+    M = np.einsum("nij,nkj->nik", A, A)
+    a_, b_, d_ = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    tr, det = a_ + d_, a_ * d_ - b_ * b_
+    disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+    l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 0)
+    ang = 0.5 * np.degrees(np.arctan2(2 * b_, a_ - d_))
+    return np.stack([centre[:, 0], centre[:, 1], np.sqrt(l1), np.sqrt(l2), ang], -1)
+
+
+def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iterations: int = 2):
+    """Sub-pixel ellipses fitted to edge points, with outlier rays dropped.
+
+    Returns ``(centre (n, 2), A (n, 2, 2), edge points (n, K, 2), weights (n, K), rms (n,),
+    levels (n, 2), ok (n,))``; ``levels`` are the dark and bright grey levels of each circle.
+    """
+    c, Ac = centres.astype(np.float64), A.astype(np.float64)
+    ok_all = np.ones(c.shape[0], bool)
+    pts = w = levels = None
+    for it in range(iterations):
+        pts, ok, levels = edge_points(g, c, Ac, half_width=3.5 if it == 0 else 2.0)
+        w = ok.astype(np.float64)
+        for _ in range(2):
+            cn, An, _, okf = fit_conics(pts, w)
+            res = ellipse_residuals(pts, cn, An)
+            with np.errstate(invalid="ignore"):
+                r_abs = np.where(w > 0, np.abs(res), np.nan)
+                med = np.nanmedian(np.where(np.isfinite(r_abs).any(1)[:, None], r_abs, 0.0), axis=1)
+            thr = np.maximum(4.0 * 1.4826 * med, 0.15)
+            w = (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
+        cn, An, _, okf = fit_conics(pts, w)
+        good = okf & (w.sum(1) >= 0.6 * w.shape[1])
+        ok_all &= good
+        c = np.where(good[:, None], cn, c)
+        Ac = np.where(good[:, None, None], An, Ac)
+    res = ellipse_residuals(pts, c, Ac)
+    rms = np.sqrt((res**2 * w).sum(1) / np.maximum(w.sum(1), 1))
+    return c, Ac, pts, w, rms, levels, ok_all

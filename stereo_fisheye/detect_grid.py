@@ -1,0 +1,241 @@
+"""Grid labelling for the circle-grid detector: blob graph, lattice growth, ids.
+
+Each blob's moment ellipse gives the local affine map of the board (a circle images to an ellipse
+with the same local foreshortening as the grid around it).  In the frame where a blob's ellipse
+is a unit circle, the grid neighbours of a circle lie at ``pitch / radius`` in four directions at
+right angles, and the diagonals at ``sqrt(2)`` times that: a scale- and tilt-invariant test that
+works however curved the rows are, because it is applied one step at a time.  Labels grow from a
+seed over these steps; any conflict (one blob reached with two labels, or two blobs with one
+label) removes the blobs involved, and the grid is relabelled.  Pure maths; no file I/O.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from .detect_blobs import Blobs, inv_2x2, sqrtm_2x2
+
+# lattice steps in the order of their direction angle: +a, +b, -a, -b (b = a turned by +90 deg in
+# (u, v) coordinates, i.e. clockwise on the screen)
+STEPS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])
+ANGLE_TOL = np.radians(22.0)
+DIST_LO, DIST_HI = 0.72, 1.20  # accepted neighbour distance / (pitch / radius)
+
+
+@dataclass
+class Lattice:
+    """Lattice coordinates ``ab`` (m, 2) of the blobs ``index`` (m,) (indices into the candidates)."""
+
+    index: np.ndarray
+    ab: np.ndarray
+    conflicts: int
+
+
+def neighbour_edges(blobs: Blobs, ratio: float, k: int = 8):
+    """Candidate grid-neighbour pairs ``(i, j)`` and their direction angle in the normalised frame.
+
+    ``ratio`` is pitch / radius of the target.  Returns arrays ``i, j, angle`` with both
+    directions of every accepted pair.
+    """
+    from scipy.spatial import cKDTree
+
+    n = len(blobs)
+    if n < 2:
+        e = np.zeros(0, np.int64)
+        return e, e, np.zeros(0)
+    kk = min(k, n - 1)
+    tree = cKDTree(blobs.centres)
+    _, nb = tree.query(blobs.centres, kk + 1)
+    i = np.repeat(np.arange(n), kk)
+    j = nb[:, 1:].reshape(-1)
+    keep = j < n
+    i, j = i[keep], j[keep]
+    # unique unordered pairs
+    a, b = np.minimum(i, j), np.maximum(i, j)
+    key = np.unique(a * n + b)
+    a, b = key // n, key % n
+    # normalised offset with the mean of the two ellipses: A A^T = 4 cov
+    M = 2.0 * (blobs.cov[a] + blobs.cov[b])
+    W = inv_2x2(sqrtm_2x2(M))
+    d = blobs.centres[b] - blobs.centres[a]
+    dn = np.einsum("nij,nj->ni", W, d)
+    dist = np.linalg.norm(dn, axis=1) / ratio
+    area_ratio = blobs.area[a] / blobs.area[b]
+    ok = (dist > DIST_LO) & (dist < DIST_HI) & (area_ratio < 3.0) & (area_ratio > 1 / 3.0)
+    # each blob's own ellipse must agree on the distance too (guards against odd pairs)
+    for s in (a, b):
+        Ws = inv_2x2(sqrtm_2x2(4.0 * blobs.cov[s]))
+        ds = np.linalg.norm(np.einsum("nij,nj->ni", Ws, d), axis=1) / ratio
+        ok &= (ds > DIST_LO * 0.9) & (ds < DIST_HI * 1.1)
+    a, b, dn = a[ok], b[ok], dn[ok]
+    ang = np.arctan2(dn[:, 1], dn[:, 0])
+    ii = np.concatenate([a, b])
+    jj = np.concatenate([b, a])
+    aa = np.concatenate([ang, np.arctan2(-dn[:, 1], -dn[:, 0])])
+    return ii, jj, aa
+
+
+def _wrap(x):
+    return (x + np.pi) % (2 * np.pi) - np.pi
+
+
+def _adjacency(n, ii, jj, aa):
+    order = np.argsort(ii, kind="stable")
+    ii, jj, aa = ii[order], jj[order], aa[order]
+    starts = np.searchsorted(ii, np.arange(n + 1))
+    return [(jj[starts[v]:starts[v + 1]], aa[starts[v]:starts[v + 1]]) for v in range(n)]
+
+
+def _cross_score(nbrs, angs):
+    """How well a blob's neighbours form a cross; returns (score, reference angle)."""
+    if nbrs.size < 3:
+        return -1.0, 0.0
+    best = (-1.0, 0.0)
+    for ref in angs:
+        rel = _wrap(angs - ref)
+        m = np.round(rel / (np.pi / 2))
+        dev = np.abs(rel - m * np.pi / 2)
+        hit = dev < ANGLE_TOL
+        slots = np.unique(np.mod(m[hit], 4))
+        score = slots.size - dev[hit].mean() if hit.any() else 0.0
+        if score > best[0]:
+            best = (float(score), float(ref))
+    return best
+
+
+def grow_lattice(n: int, ii, jj, aa, allowed: np.ndarray, seed: int, ref: float):
+    """Breadth-first lattice labelling from ``seed`` whose +a direction has angle ``ref``."""
+    adj = _adjacency(n, ii, jj, aa)
+    label: dict[int, tuple[int, int]] = {seed: (0, 0)}
+    owner: dict[tuple[int, int], int] = {(0, 0): seed}
+    refs = {seed: ref}
+    bad: set[int] = set()
+    q = deque([seed])
+    while q:
+        v = q.popleft()
+        nb, an = adj[v]
+        sel = allowed[nb]
+        nb, an = nb[sel], an[sel]
+        if nb.size == 0:
+            continue
+        r = refs[v]
+        rel = _wrap(an - r)
+        m = np.round(rel / (np.pi / 2)).astype(int)
+        dev = rel - m * np.pi / 2
+        hit = np.abs(dev) < ANGLE_TOL
+        if not hit.any():
+            continue
+        # local refinement of the reference angle from all neighbours that fit
+        r = float(r + np.arctan2(np.sin(dev[hit]).mean(), np.cos(dev[hit]).mean()))
+        refs[v] = r
+        # two neighbours in one direction: ambiguous, skip that direction
+        slots = np.mod(m, 4)
+        la, lb = label[v]
+        for s in range(4):
+            cand = nb[hit & (slots == s)]
+            if cand.size != 1:
+                continue
+            w = int(cand[0])
+            lab = (la + int(STEPS[s, 0]), lb + int(STEPS[s, 1]))
+            if w in label:
+                if label[w] != lab:
+                    bad.update((v, w))
+                continue
+            if lab in owner:
+                bad.update((w, owner[lab]))
+                continue
+            label[w] = lab
+            owner[lab] = w
+            # +a direction at w: from the actual step v -> w (follows curved rows)
+            refs[w] = float(an[hit & (slots == s)][0] - s * np.pi / 2)
+            q.append(w)
+    idx = np.array(sorted(label), dtype=np.int64)
+    ab = np.array([label[int(k)] for k in idx], dtype=np.int64).reshape(-1, 2)
+    return idx, ab, bad
+
+
+def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int = 4) -> Lattice | None:
+    """The largest consistently labelled lattice among the blobs, or None."""
+    n = len(blobs)
+    if n < min_points:
+        return None
+    ii, jj, aa = neighbour_edges(blobs, ratio)
+    if ii.size == 0:
+        return None
+    allowed = np.ones(n, bool)
+    degree = np.bincount(ii, minlength=n)
+    adj = _adjacency(n, ii, jj, aa)
+    # seeds: blobs with a full cross of neighbours, nearest the middle of such blobs first
+    scores = np.full(n, -1.0)
+    refs = np.zeros(n)
+    for v in np.flatnonzero(degree >= 3):
+        scores[v], refs[v] = _cross_score(*adj[v])
+    cand = np.flatnonzero(scores >= 3.5)
+    if cand.size == 0:
+        cand = np.flatnonzero(scores >= 2.5)
+    if cand.size == 0:
+        return None
+    best: Lattice | None = None
+    tried = 0
+    visited = np.zeros(n, bool)
+    med = np.median(blobs.centres[cand], axis=0)
+    order = cand[np.argsort(np.linalg.norm(blobs.centres[cand] - med, axis=1))]
+    for seed in order:
+        if visited[seed] or tried >= 6:
+            continue
+        tried += 1
+        allowed_s = allowed.copy()
+        for _round in range(4):
+            idx, ab, bad = grow_lattice(n, ii, jj, aa, allowed_s, int(seed), float(refs[seed]))
+            if not bad:
+                break
+            allowed_s[list(bad)] = False
+            if not allowed_s[seed]:
+                break
+        visited[idx] = True
+        if bad or not allowed_s[seed]:
+            continue
+        lat = Lattice(idx, ab, 0)
+        if best is None or idx.size > best.index.size:
+            best = lat
+        if idx.size >= 0.5 * max_points:
+            break
+    if best is None or best.index.size < min_points:
+        return None
+    return best
+
+
+def check_smoothness(centres: np.ndarray, ab: np.ndarray, tol: float = 0.5) -> np.ndarray:
+    """Mask of points whose position fits the rows and columns through their neighbours.
+
+    A point is rejected if the second difference along a or b (``p[k+1] - 2 p[k] + p[k-1]``)
+    exceeds ``tol`` times the local step length.
+    """
+    lut = {tuple(x): i for i, x in enumerate(ab.tolist())}
+    ok = np.ones(len(ab), bool)
+    for i, (a, b) in enumerate(ab.tolist()):
+        for da, db in ((1, 0), (0, 1)):
+            j0 = lut.get((a - da, b - db))
+            j1 = lut.get((a + da, b + db))
+            if j0 is None or j1 is None:
+                continue
+            step = 0.5 * np.linalg.norm(centres[j1] - centres[j0])
+            sec = np.linalg.norm(centres[j1] - 2 * centres[i] + centres[j0])
+            if sec > tol * step:
+                ok[i] = False
+    return ok
+
+
+ROTATIONS = (np.array([[1, 0], [0, 1]]), np.array([[0, 1], [-1, 0]]),
+             np.array([[-1, 0], [0, -1]]), np.array([[0, -1], [1, 0]]))  # (col, row) = M @ (a, b)
+
+
+def grid_direction(points: np.ndarray, cr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean image directions (unit) of increasing column and row: affine fit of points to (col, row)."""
+    X = np.column_stack([cr.astype(np.float64), np.ones(len(cr))])
+    coef, *_ = np.linalg.lstsq(X, points, rcond=None)
+    ec, er = coef[0], coef[1]
+    return ec / max(np.linalg.norm(ec), 1e-12), er / max(np.linalg.norm(er), 1e-12)
