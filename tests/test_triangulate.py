@@ -1,0 +1,274 @@
+"""Triangulation: exact on truth, optimal under noise, honest covariance, explicit failures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import stereo_fisheye as sf
+from stereo_fisheye import synthetic as syn
+from stereo_fisheye.rig import rodrigues
+
+triangulate = sf.triangulate  # bind the function before the module is imported by name
+T = __import__("stereo_fisheye.triangulate", fromlist=["Triangulation"])
+Status = T.TriangulationStatus
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return syn.make_rig("equisolid", 185, seed=3)
+
+
+def _scene(rig, n=2000, seed=0, rmin=0.3, rmax=2.0):
+    """Random points in view of both cameras, many beyond 90 degrees off either axis."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(4 * n, 3))
+    X /= np.linalg.norm(X, axis=1)[:, None]
+    X *= rng.uniform(rmin, rmax, (4 * n, 1))
+    ql, vl = rig.left.project_valid(X, nan_ok=True)
+    qr, vr = rig.right.project_valid(rig.to_right(X), nan_ok=True)
+    Xr = rig.to_right(X)
+    th_l = np.arctan2(np.hypot(X[:, 0], X[:, 1]), X[:, 2])
+    th_r = np.arctan2(np.hypot(Xr[:, 0], Xr[:, 1]), Xr[:, 2])
+    margin = np.radians(0.5)  # so that pixel noise keeps the points inside the image circle
+    inside = (th_l < rig.left.theta_max - margin) & (th_r < rig.right.theta_max - margin)
+    m = np.flatnonzero(vl & vr & inside)[:n]
+    assert m.size == n
+    return X[m], ql[m], qr[m]
+
+
+def _cost(rig, X, ql, qr):
+    rl = rig.left.project(X, nan_ok=True) - ql
+    rr = rig.right.project(rig.to_right(X), nan_ok=True) - qr
+    return np.sum(rl**2, axis=1) + np.sum(rr**2, axis=1)
+
+
+@pytest.mark.parametrize("method", ["midpoint", "optimal"])
+def test_exact_on_truth_including_beyond_90_degrees(rig, method):
+    X, ql, qr = _scene(rig)
+    theta_l = np.degrees(np.arctan2(np.hypot(X[:, 0], X[:, 1]), X[:, 2]))
+    assert np.sum(theta_l > 90) > 20  # the scene really has points behind the image plane
+    Y = triangulate(rig, ql, qr, method=method)
+    assert Y.shape == X.shape
+    np.testing.assert_allclose(Y, X, atol=1e-9)
+
+
+def test_kannala_brandt_rig(rig):
+    # a kannala_brandt rig (the calibrated model) fitted to nothing in particular: still exact on truth
+    kb = sf.CameraModel("kannala_brandt", [1.0, -0.03, 0.002, 0.0, 0.0, 320.0, 321.0, 640.0, 478.0], (1280, 960),
+                        fov=185)
+    kbr = sf.CameraModel("kannala_brandt", [1.0, -0.028, 0.0015, 0.0, 0.0, 318.0, 318.5, 642.0, 481.0], (1280, 960),
+                         fov=185)
+    r2 = sf.StereoRig(kb, kbr, rig.R, rig.t)
+    X, ql, qr = _scene(r2, n=300, seed=5)
+    for method in ("midpoint", "optimal"):
+        np.testing.assert_allclose(triangulate(r2, ql, qr, method=method), X, atol=1e-8)
+
+
+def test_single_point_shape(rig):
+    X = np.array([0.1, 0.05, 0.7])
+    Y = triangulate(rig, rig.left.project(X[None])[0], rig.right.project(rig.to_right(X[None]))[0])
+    assert Y.shape == (3,)
+    np.testing.assert_allclose(Y, X, atol=1e-10)
+
+
+def test_optimal_minimises_reprojection_error(rig):
+    X, ql, qr = _scene(rig, n=500, seed=1)
+    rng = np.random.default_rng(2)
+    ql = ql + rng.normal(0, 0.5, ql.shape)
+    qr = qr + rng.normal(0, 0.5, qr.shape)
+    Xo = triangulate(rig, ql, qr, method="optimal")
+    Xm = triangulate(rig, ql, qr, method="midpoint")
+    ok = np.isfinite(Xo).all(1)
+    assert ok.sum() >= 495 and np.array_equal(ok, np.isfinite(Xm).all(1))  # a noisy pixel may leave the image circle
+    Xo, Xm, ql, qr = Xo[ok], Xm[ok], ql[ok], qr[ok]
+    co = _cost(rig, Xo, ql, qr)
+    assert np.all(co <= _cost(rig, Xm, ql, qr) + 1e-12)
+    # a stationary point: a Gauss-Newton step built from finite-difference Jacobians (no analytic
+    # derivative involved) would move the reprojection by less than 1e-3 px
+    def resid(Y):
+        return np.concatenate([rig.left.project(Y) - ql, rig.right.project(rig.to_right(Y)) - qr], axis=1)
+
+    r0 = resid(Xo)
+    h = 1e-6 * np.linalg.norm(Xo, axis=1, keepdims=True)
+    J = np.stack([(resid(Xo + h * e) - resid(Xo - h * e)) / (2 * h) for e in np.eye(3)], axis=2)  # (n, 4, 3)
+    step = -np.linalg.solve(np.swapaxes(J, 1, 2) @ J, np.einsum("nki,nk->ni", J, r0)[:, :, None])[:, :, 0]
+    moved = np.linalg.norm(np.einsum("nki,ni->nk", J, step), axis=1)
+    assert moved.max() < 1e-3, moved.max()
+
+
+def test_full_output_fields(rig):
+    X, ql, qr = _scene(rig, n=200, seed=4)
+    tr = triangulate(rig, ql, qr, full_output=True)
+    assert isinstance(tr, T.Triangulation)
+    assert tr.valid.all() and tr.status_counts() == {"OK": 200}
+    assert np.nanmax(tr.reprojection_error) < 1e-8
+    # parallax against the angle between the true rays
+    c = rig.right_center_in_left
+    a, b = X, X - c
+    ang = np.arccos(np.sum(a * b, 1) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1))
+    np.testing.assert_allclose(tr.parallax, ang, atol=1e-8)
+
+
+def test_parallel_rays_are_nan_with_flag(rig):
+    # points at infinity: the same direction seen from both cameras
+    d = np.array([[0.0, 0.0, 1.0], [0.3, -0.2, 0.9], [1.0, 0.0, 0.0]])
+    ql = rig.left.project(d)
+    qr = rig.right.project(d @ rig.R.T)
+    tr = triangulate(rig, ql, qr, full_output=True)
+    assert np.all(tr.status == Status.PARALLEL)
+    assert np.all(np.isnan(tr.points))
+    assert np.all(np.isnan(triangulate(rig, ql, qr, method="midpoint")))
+
+
+def test_intersection_behind_the_cameras_is_nan_with_flag(rig):
+    P = np.array([[0.0, 0.0, -1.0], [0.2, 0.1, -0.8]])  # behind the left camera
+    v_left = -P  # the left ray points away from P (so the lines meet behind it)
+    c = rig.right_center_in_left
+    w = -(P - c)  # same for the right camera
+    ql = rig.left.project(v_left)
+    qr = rig.right.project(w @ rig.R.T)
+    for method in ("midpoint", "optimal"):
+        tr = triangulate(rig, ql, qr, method=method, full_output=True)
+        assert np.all(tr.status == Status.BEHIND), tr.status
+        assert np.all(np.isnan(tr.points))
+
+
+def test_invalid_pixels_are_nan_with_flag(rig):
+    X, ql, qr = _scene(rig, n=4, seed=6)
+    ql[1] = np.nan
+    qr[2] = [5.0, 5.0]  # the image corner: outside the image circle
+    tr = triangulate(rig, ql, qr, full_output=True)
+    assert list(tr.status) == [Status.OK, Status.INVALID_PIXEL, Status.INVALID_PIXEL, Status.OK]
+    assert np.isnan(tr.points[1:3]).all() and np.isfinite(tr.points[[0, 3]]).all()
+
+
+def test_pixel_covariance_is_honest_and_sigma_estimate(rig):
+    X, ql, qr = _scene(rig, n=4000, seed=7)
+    rng = np.random.default_rng(8)
+    sigma = 0.3
+    qln = ql + rng.normal(0, sigma, ql.shape)
+    qrn = qr + rng.normal(0, sigma, qr.shape)
+    for method in ("optimal", "midpoint"):
+        Y, C = triangulate(rig, qln, qrn, method=method, return_covariance=True, pixel_sigma=sigma)
+        ok = np.isfinite(Y).all(1)
+        assert ok.mean() > 0.998  # a point right on the baseline may come out behind a camera: flagged
+        e = Y[ok] - X[ok]
+        C = C[ok]
+        chi2 = np.einsum("ni,nij,nj->n", e, np.linalg.inv(C), e)
+        assert 2.85 < chi2.mean() < 3.15, (method, chi2.mean())  # chi-square with 3 dof
+        assert 0.93 < np.mean(chi2 < 7.815) < 0.97  # its 95 % quantile
+    tr = triangulate(rig, qln, qrn, full_output=True, return_covariance=True)
+    assert tr.sigma_estimated and tr.sigma_dof == tr.valid.sum() > 3990
+    assert abs(tr.pixel_sigma[0, 0] / sigma - 1) < 0.04
+    # the estimated sigma gives the same covariance as the true one, up to the estimate's ratio
+    _, C = triangulate(rig, qln, qrn, return_covariance=True, pixel_sigma=sigma)
+    np.testing.assert_allclose(tr.covariance, C * (tr.pixel_sigma[0, 0] / sigma) ** 2, rtol=1e-6)
+    assert np.isnan(tr.covariance[~tr.valid]).all()
+
+
+def test_pixel_sigma_weights_the_two_images(rig):
+    X, ql, qr = _scene(rig, n=300, seed=9)
+    rng = np.random.default_rng(10)
+    qrn = qr + rng.normal(0, 1.0, qr.shape)
+    tr = triangulate(rig, ql, qrn, pixel_sigma=[1e-3, 1.0], full_output=True)
+    # the nearly exact left image dominates: its residual is (almost) zero
+    assert np.nanmax(tr.reprojection_error[:, 0]) < 1e-3 * np.nanmax(tr.reprojection_error[:, 1]) + 1e-9
+    assert tr.pixel_sigma.shape == (300, 2) and tr.pixel_sigma[0, 0] == 1e-3
+
+
+def _perturbed(rig, d):
+    """The rig with its parameters moved by d = (left params, right params, w, t)."""
+    pl, pr = len(rig.left.params), len(rig.right.params)
+    L = rig.left.with_params(rig.left.params + d[:pl])
+    Rc = rig.right.with_params(rig.right.params + d[pl : pl + pr])
+    return sf.StereoRig(L, Rc, rodrigues(d[pl + pr : pl + pr + 3]) @ rig.R, rig.t + d[pl + pr + 3 :])
+
+
+def test_calibration_sensitivity_matches_finite_differences(rig):
+    X, ql, qr = _scene(rig, n=20, seed=11)
+    P = len(rig.left.params) + len(rig.right.params) + 6
+    tr = triangulate(rig, ql, qr, return_covariance=True, calibration_covariance=np.eye(P) * 1e-8, full_output=True)
+    G = tr.calibration_jacobian
+    assert G.shape == (20, 3, P) and len(tr.calibration_names) == P
+    h = 1e-6
+    for k in range(P):
+        e = np.zeros(P)
+        e[k] = h
+        fd = (triangulate(_perturbed(rig, e), ql, qr, tol=1e-9) - triangulate(_perturbed(rig, -e), ql, qr, tol=1e-9)) / (2 * h)
+        np.testing.assert_allclose(G[:, :, k], fd, atol=1e-6 * max(1.0, np.abs(fd).max()))
+
+
+def test_calibration_covariance_is_honest(rig):
+    """Draw calibration errors from a covariance, triangulate truth pixels with the wrong rig that
+    carries that covariance: the errors follow the reported (pixel-free) covariance."""
+    X, ql, qr = _scene(rig, n=50, seed=12, rmax=1.0)
+    pl, pr = len(rig.left.params), len(rig.right.params)
+    sd = np.concatenate([[1e-4, 0.0, 0.05, 0.1, 0.1], [1e-4, 0.0, 0.05, 0.1, 0.1], [2e-4] * 3, [2e-4] * 3])
+    Sigma = np.diag(sd**2)
+    rng = np.random.default_rng(13)
+    chi2 = []
+    for _ in range(40):
+        d = rng.normal(0, 1, sd.size) * sd
+        wrong = _perturbed(rig, d)
+        wrong = sf.StereoRig(wrong.left.with_params(wrong.left.params, covariance=Sigma[:pl, :pl]),
+                             wrong.right.with_params(wrong.right.params, covariance=Sigma[pl : pl + pr, pl : pl + pr]),
+                             wrong.R, wrong.t, covariance=Sigma[pl + pr :, pl + pr :])
+        tr = triangulate(wrong, ql, qr, return_covariance=True, pixel_sigma=1e-6, full_output=True)
+        e = tr.points - X
+        Cc = tr.covariance_calibration
+        chi2.append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(Cc + tr.covariance_pixel), e))
+    chi2 = np.concatenate(chi2)
+    assert 2.6 < chi2.mean() < 3.4, chi2.mean()
+
+
+def test_joint_covariance_blocks(rig):
+    X, ql, qr = _scene(rig, n=5, seed=14)
+    cam = rig.left.with_params(rig.left.params, covariance=np.eye(len(rig.left.params)) * 1e-6)
+    r2 = sf.StereoRig(cam, rig.right, rig.R, rig.t, covariance=np.eye(6) * 1e-8)
+    tr = triangulate(r2, ql, qr, return_covariance=True, pixel_sigma=0.1, full_output=True)
+    J = tr.joint_covariance([1, 3])
+    assert J.shape == (6, 6)
+    np.testing.assert_allclose(J[:3, :3], tr.covariance[1], rtol=1e-10, atol=1e-20)
+    S1, S3 = tr.calibration_jacobian[1], tr.calibration_jacobian[3]
+    np.testing.assert_allclose(J[:3, 3:], S1 @ tr.calibration_param_covariance @ S3.T, rtol=1e-10, atol=1e-20)
+    np.testing.assert_allclose(J, J.T, atol=1e-20)
+    assert tr.std().shape == (5, 3)
+    plain = triangulate(rig, ql, qr, full_output=True)
+    with pytest.raises(sf.InputError):
+        plain.joint_covariance()
+    with pytest.raises(sf.InputError):
+        plain.std()
+
+
+def test_bad_input(rig):
+    q = np.zeros((3, 2))
+    with pytest.raises(sf.InputError, match="StereoRig"):
+        triangulate(rig.left, q, q)
+    with pytest.raises(sf.InputError, match="method"):
+        triangulate(rig, q, q, method="dlt")
+    with pytest.raises(sf.InputError, match="same shape"):
+        triangulate(rig, q, np.zeros((4, 2)))
+    with pytest.raises(sf.InputError, match=r"\(N, 2\)"):
+        triangulate(rig, np.zeros((3, 3)), np.zeros((3, 3)))
+    with pytest.raises(sf.InputError, match="numeric"):
+        triangulate(rig, [["a", "b"]], [["c", "d"]])
+    with pytest.raises(sf.InputError, match="pixel_sigma"):
+        triangulate(rig, q, q, pixel_sigma=-1.0)
+    with pytest.raises(sf.InputError, match="pixel_sigma"):
+        triangulate(rig, q, q, pixel_sigma=np.ones(5))
+    with pytest.raises(sf.InputError, match="pixel_sigma"):
+        triangulate(rig, q, q, pixel_sigma="x")
+    with pytest.raises(sf.InputError, match="calibration_covariance"):
+        triangulate(rig, q, q, return_covariance=True, calibration_covariance=np.eye(3))
+    with pytest.raises(sf.InputError, match="min_parallax"):
+        triangulate(rig, q, q, min_parallax=-1)
+    with pytest.raises(sf.InputError, match="max_iter"):
+        triangulate(rig, q, q, max_iter=1)
+
+
+def test_empty_input(rig):
+    Y = triangulate(rig, np.zeros((0, 2)), np.zeros((0, 2)))
+    assert Y.shape == (0, 3)
+    tr = triangulate(rig, np.zeros((0, 2)), np.zeros((0, 2)), return_covariance=True, full_output=True)
+    assert tr.covariance.shape == (0, 3, 3)
