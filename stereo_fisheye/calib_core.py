@@ -1,0 +1,418 @@
+"""Bundle adjustment core of the calibration: observations, parameter blocks, sparse LM.
+
+Internal module of :mod:`stereo_fisheye.calibrate` (no public names).  One problem holds one or
+two cameras, an optional rig transform (camera 1 relative to camera 0) and one pose per board
+placement, always in camera 0's frame (the rig's left frame)::
+
+    p_0   = R_b @ X + t_b                 board point in camera 0      (board pose b)
+    p_1   = R_rig @ p_0 + t_rig           the same point in camera 1   (X_right = R X_left + t)
+    q     = camera_c.project(p_c)         through the registry's project_jacobians
+
+Parameter blocks (Ceres style): the intrinsics of each camera (any subset may be held fixed; the
+scale gauge ``mu`` always is), the rig transform and each board pose.  Rotations are updated on
+the manifold: ``R <- exp(omega) @ R``, so the Jacobian of a rotated point ``a = R X`` with respect
+to ``omega`` at ``omega = 0`` is ``-[a]_x`` and that of a pixel row ``g`` is ``a x g``.
+
+The solver is Levenberg-Marquardt with Marquardt's diagonal scaling on the normal equations built
+from the sparse block Jacobian (scipy.sparse): the Jacobian has at most ``n_intrinsics + 12``
+non-zeros per row, the normal matrix is small (6 per board + intrinsics) and is solved densely.
+Residual weights give IRLS robust losses; the caller does the k-sigma rejection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from .models import LensModel
+from .rig import rodrigues
+
+RAYLEIGH_MEDIAN = float(np.sqrt(2 * np.log(2)))  # median of |e| / sigma for isotropic 2-D noise
+
+
+@dataclass
+class Observations:
+    """Every labelled point of every view: one row per point."""
+
+    cam: np.ndarray  # (N,) camera index 0 / 1
+    pose: np.ndarray  # (N,) board-pose index
+    X: np.ndarray  # (N, 3) board coordinates (m)
+    q: np.ndarray  # (N, 2) measured pixels
+    view: np.ndarray  # (N,) input view (pair) index
+    ids: np.ndarray  # (N,) feature ids
+
+    @property
+    def n(self) -> int:
+        return int(self.cam.size)
+
+    @staticmethod
+    def concat(parts: list["Observations"]) -> "Observations":
+        if not parts:
+            z = np.zeros(0, dtype=np.int64)
+            return Observations(z, z, np.zeros((0, 3)), np.zeros((0, 2)), z, z)
+        return Observations(*(np.concatenate([getattr(p, f) for p in parts]) for f in
+                              ("cam", "pose", "X", "q", "view", "ids")))
+
+
+@dataclass
+class State:
+    """Current values of every parameter block and which are free."""
+
+    lenses: list[LensModel]
+    intr: list[np.ndarray]
+    free_intr: list[np.ndarray]  # bool per intrinsic parameter
+    R_pose: np.ndarray  # (B, 3, 3)
+    t_pose: np.ndarray  # (B, 3)
+    free_pose: np.ndarray  # (B,) bool
+    R_rig: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t_rig: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    free_rig: bool = False
+
+    def copy(self) -> "State":
+        return State(list(self.lenses), [p.copy() for p in self.intr], [f.copy() for f in self.free_intr],
+                     self.R_pose.copy(), self.t_pose.copy(), self.free_pose.copy(), self.R_rig.copy(),
+                     self.t_rig.copy(), self.free_rig)
+
+    @property
+    def n_cams(self) -> int:
+        return len(self.lenses)
+
+
+class Layout:
+    """Where the free parameters of a :class:`State` sit.
+
+    The *camera block* holds the free intrinsics of each camera, then the rig transform (6); the
+    *pose blocks* hold 6 parameters (rotation increment, translation) per free board pose.  The
+    full parameter vector (and the columns of :func:`jacobian_sparse`) is the camera block
+    followed by the pose blocks in board order.
+    """
+
+    def __init__(self, st: State):
+        off = 0
+        self.intr_cols: list[np.ndarray] = []  # per camera: column of each intrinsic (-1 fixed)
+        for f in st.free_intr:
+            cols = np.full(f.size, -1, dtype=np.int64)
+            cols[f] = off + np.arange(int(f.sum()))
+            off += int(f.sum())
+            self.intr_cols.append(cols)
+        self.rig_col = -1
+        if st.free_rig and st.n_cams > 1:
+            self.rig_col = off
+            off += 6
+        self.n_cam = off
+        self.pose_index = np.full(st.free_pose.size, -1, dtype=np.int64)  # local index of a free pose
+        nf = int(st.free_pose.sum())
+        self.pose_index[st.free_pose] = np.arange(nf)
+        self.n_pose = nf
+        self.pose_col = np.where(self.pose_index >= 0, off + 6 * self.pose_index, -1)
+        self.n = off + 6 * nf
+
+
+@dataclass
+class Blocks:
+    """Per-observation Jacobian blocks: camera-block part and pose part."""
+
+    cam_groups: list  # per camera: (obs indices (n,), global camera columns (k,), J (n, 2, k))
+    J_pose: np.ndarray  # (N, 2, 6) w.r.t. the pose of each observation
+    pose_idx: np.ndarray  # (N,) local free-pose index, -1 when the pose is fixed
+
+
+def _cross_rows(a: np.ndarray, J: np.ndarray) -> np.ndarray:
+    """Rows ``a x J[k]`` for J (N, 2, 3): the Jacobian of pixels w.r.t. a left rotation increment."""
+    return np.cross(a[:, None, :], J)
+
+
+def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | None = None):
+    """Residuals ``e = project - q`` (N, 2), validity (N,) and the Jacobian :class:`Blocks`.
+
+    Invalid projections (outside a model's valid range) give NaN residual rows and zero Jacobian
+    rows; the caller decides what to do with them.
+    """
+    N = obs.n
+    e = np.full((N, 2), np.nan)
+    valid = np.zeros(N, dtype=bool)
+    pb = np.einsum("nij,nj->ni", st.R_pose[obs.pose], obs.X)  # rotated board points
+    p0 = pb + st.t_pose[obs.pose]
+    if jac:
+        layout = layout or Layout(st)
+        groups = []
+        J_pose = np.zeros((N, 2, 6))
+    for c in range(st.n_cams):
+        sel = np.flatnonzero(obs.cam == c)
+        if sel.size == 0:
+            continue
+        pc = p0[sel] if c == 0 else p0[sel] @ st.R_rig.T + st.t_rig
+        lens, params = st.lenses[c], st.intr[c]
+        if jac:
+            q, Jp, Jk, ok = lens.project_jacobians(pc, params)
+        else:
+            q, ok = lens.project(pc, params)
+        e[sel] = q - obs.q[sel]
+        ok = ok & np.all(np.isfinite(e[sel]), axis=1)
+        valid[sel] = ok
+        if not jac:
+            continue
+        Jp = np.where(ok[:, None, None], Jp, 0.0)
+        Jk = np.where(ok[:, None, None], Jk, 0.0)
+        icols = layout.intr_cols[c]
+        free = icols >= 0
+        cols = [icols[free]]
+        parts = [Jk[:, :, free]]
+        Jp_pose = Jp if c == 0 else Jp @ st.R_rig
+        J_pose[sel] = np.concatenate([_cross_rows(pb[sel], Jp_pose), Jp_pose], axis=2)
+        if c > 0 and layout.rig_col >= 0:
+            parts.append(np.concatenate([_cross_rows(pc - st.t_rig, Jp), Jp], axis=2))
+            cols.append(layout.rig_col + np.arange(6))
+        groups.append((sel, np.concatenate(cols), np.concatenate(parts, axis=2)))
+    if not jac:
+        return e, valid, None
+    return e, valid, Blocks(groups, J_pose, layout.pose_index[obs.pose])
+
+
+def jacobian_sparse(st: State, obs: Observations) -> sp.csr_matrix:
+    """The full Jacobian (2N, n_free) as a sparse matrix, columns as :class:`Layout` (for checks)."""
+    layout = Layout(st)
+    _, _, B = evaluate(st, obs, True, layout)
+    rows, cols, vals = [], [], []
+    for sel, gcols, J in B.cam_groups:
+        for comp in (0, 1):
+            rows.append(np.repeat(2 * sel + comp, gcols.size))
+            cols.append(np.tile(gcols, sel.size))
+            vals.append(J[:, comp, :].reshape(-1))
+    m = B.pose_idx >= 0
+    idx = np.flatnonzero(m)
+    pc = layout.n_cam + 6 * B.pose_idx[m]
+    for comp in (0, 1):
+        rows.append(np.repeat(2 * idx + comp, 6))
+        cols.append((pc[:, None] + np.arange(6)).reshape(-1))
+        vals.append(B.J_pose[m, comp, :].reshape(-1))
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(2 * obs.n, layout.n))
+
+
+def _segment_sum(keys: np.ndarray, vals: np.ndarray, n_keys: int) -> np.ndarray:
+    """Sum of ``vals`` rows per integer key (0..n_keys-1), vectorised (sort + reduceat)."""
+    out = np.zeros((n_keys,) + vals.shape[1:])
+    if keys.size == 0:
+        return out
+    order = np.argsort(keys, kind="stable")
+    k = keys[order]
+    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    out[k[starts]] = np.add.reduceat(vals[order], starts, axis=0)
+    return out
+
+
+@dataclass
+class Normal:
+    """Normal equations ``A = J^T W J``, ``g = J^T W e`` in block form."""
+
+    U: np.ndarray  # (n_cam, n_cam)
+    W: np.ndarray  # (P, n_cam, 6)
+    V: np.ndarray  # (P, 6, 6)
+    gc: np.ndarray  # (n_cam,)
+    gp: np.ndarray  # (P, 6)
+    cost: float
+
+
+def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout) -> Normal:
+    use = w > 0
+    ew = np.where(use[:, None], e, 0.0) * w[:, None]  # W e
+    cost = float(np.sum(np.where(use[:, None], e, 0.0) ** 2 * w[:, None]))
+    nc, P = layout.n_cam, layout.n_pose
+    U = np.zeros((nc, nc))
+    gc = np.zeros(nc)
+    W = np.zeros((P, nc, 6))
+    pm = (B.pose_idx >= 0) & use
+    Jpw = B.J_pose * w[:, None, None]
+    V = _segment_sum(B.pose_idx[pm], np.einsum("nki,nkj->nij", Jpw[pm], B.J_pose[pm]), P)
+    gp = _segment_sum(B.pose_idx[pm], np.einsum("nki,nk->ni", B.J_pose[pm], ew[pm]), P)
+    for sel, cols, J in B.cam_groups:
+        if cols.size == 0:
+            continue
+        ws = w[sel]
+        Jw = J * ws[:, None, None]
+        U[np.ix_(cols, cols)] += np.einsum("nki,nkj->ij", Jw, J)
+        gc[cols] += np.einsum("nki,nk->i", J, ew[sel])
+        m = pm[sel]
+        if m.any():
+            Wn = np.einsum("nki,nkj->nij", Jw[m], B.J_pose[sel][m])
+            W[:, cols, :] += _segment_sum(B.pose_idx[sel][m], Wn, P)
+    return Normal(U, W, V, gc, gp, cost)
+
+
+def solve_damped(N: Normal, lam: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Solve ``(A + lam diag(A)) dx = -g`` by the Schur complement on the pose blocks.
+
+    Returns ``(dx_cam, dx_pose (P, 6))`` or None when the system is singular.
+    """
+    dU = np.diag(N.U).copy()
+    dV = np.diagonal(N.V, axis1=1, axis2=2).copy()
+    scale = max(dU.max() if dU.size else 0.0, dV.max() if dV.size else 0.0, 1e-300)
+    dU = np.maximum(dU, 1e-12 * scale)
+    dV = np.maximum(dV, 1e-12 * scale)
+    V = N.V + lam * dV[:, :, None] * np.eye(6)
+    U = N.U + lam * np.diag(dU)
+    try:
+        Vinv = np.linalg.inv(V) if V.shape[0] else V
+        if N.U.shape[0]:
+            WV = np.einsum("pij,pjk->pik", N.W, Vinv)  # (P, nc, 6)
+            S = U - np.einsum("pik,plk->il", WV, N.W)
+            rhs = -(N.gc - np.einsum("pik,pk->i", WV, N.gp))
+            dc = np.linalg.solve(S, rhs)
+        else:
+            dc = np.zeros(0)
+        dp = -np.einsum("pij,pj->pi", Vinv, N.gp + np.einsum("pki,k->pi", N.W, dc))
+    except np.linalg.LinAlgError:
+        return None
+    if not (np.all(np.isfinite(dc)) and np.all(np.isfinite(dp))):
+        return None
+    return dc, dp
+
+
+def apply_step(st: State, dc: np.ndarray, dp: np.ndarray, layout: Layout) -> State:
+    """A new state moved by the camera-block step ``dc`` and the pose steps ``dp`` (P, 6)."""
+    new = st.copy()
+    for c in range(st.n_cams):
+        cols = layout.intr_cols[c]
+        f = cols >= 0
+        new.intr[c][f] = st.intr[c][f] + dc[cols[f]]
+    if layout.rig_col >= 0:
+        d = dc[layout.rig_col : layout.rig_col + 6]
+        new.R_rig = rodrigues(d[:3]) @ st.R_rig
+        new.t_rig = st.t_rig + d[3:]
+    idx = np.flatnonzero(layout.pose_index >= 0)
+    if idx.size:
+        d = dp[layout.pose_index[idx]]
+        new.R_pose[idx] = rodrigues(d[:, :3]) @ st.R_pose[idx]
+        new.t_pose[idx] = st.t_pose[idx] + d[:, 3:]
+    return new
+
+
+@dataclass
+class LMInfo:
+    cost: float
+    iterations: int
+    converged: bool
+    n_invalid: int
+
+
+def _params_ok(st: State) -> bool:
+    for lens, p in zip(st.lenses, st.intr):
+        try:
+            lens.check_params(p)
+        except Exception:
+            return False
+    return True
+
+
+def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None = None,
+                        max_iter: int = 50, ftol: float = 1e-10) -> tuple[State, LMInfo]:
+    """Minimise ``sum_n w_n |e_n|^2`` over the free parameters of ``st``.
+
+    Observations that do not project at the start are left out (weight 0); a step that makes any
+    of the others invalid, or a camera's parameters physically invalid, is refused like a step
+    that raises the cost.  Stops when a step lowers the cost by less than ``ftol`` (relative).
+    """
+    w = np.ones(obs.n) if weights is None else np.asarray(weights, float)
+    layout = Layout(st)
+    e, valid, B = evaluate(st, obs, True, layout)
+    w = np.where(valid, w, 0.0)
+    use = w > 0
+    if layout.n == 0 or not use.any():
+        cost = float(np.sum(w[use] * np.sum(e[use] ** 2, axis=1)))
+        return st, LMInfo(cost, 0, True, int((~valid).sum()))
+    Ne = normal_equations(e, B, w, layout)
+    lam = 1e-4
+    it = 0
+    converged = False
+    while it < max_iter:
+        it += 1
+        improved = False
+        for _ in range(10):
+            sol = solve_damped(Ne, lam)
+            if sol is None:
+                lam *= 10
+                continue
+            cand = apply_step(st, *sol, layout)
+            if not _params_ok(cand):
+                lam *= 10
+                continue
+            e2, valid2, _ = evaluate(cand, obs, False)
+            if not np.all(valid2[use]):
+                lam *= 10
+                continue
+            cost2 = float(np.sum(e2[use] ** 2 * w[use][:, None]))
+            if cost2 < Ne.cost:
+                improved = True
+                break
+            lam *= 10
+        if not improved:
+            converged = True  # no step lowers the cost: at a minimum to working precision
+            break
+        rel = (Ne.cost - cost2) / max(Ne.cost, 1e-300)
+        st = cand
+        e, valid, B = evaluate(st, obs, True, layout)
+        Ne = normal_equations(e, B, w, layout)
+        lam = max(lam / 10, 1e-9)
+        if rel < ftol:
+            converged = True
+            break
+    return st, LMInfo(Ne.cost, it, converged, int((~valid).sum()))
+
+
+def covariance(st: State, obs: Observations, weights: np.ndarray | None = None) -> tuple[np.ndarray, Layout, float]:
+    """``(cov, layout, s2)``: covariance of the camera block (intrinsics, rig), ``s2 * S^-1``.
+
+    ``S`` is the Schur complement of the pose blocks in ``J^T W J``: its inverse is exactly the
+    camera block of the inverse normal matrix, i.e. the covariance with the poses marginalised.
+    ``s2`` is the weighted residual variance ``sum w |e|^2 / (2 N - n_free)`` (1 when the
+    weights are inverse variances and the model fits).
+    """
+    layout = Layout(st)
+    e, valid, B = evaluate(st, obs, True, layout)
+    w = np.ones(obs.n) if weights is None else np.asarray(weights, float)
+    w = np.where(valid, w, 0.0)
+    Ne = normal_equations(e, B, w, layout)
+    dof = max(2 * int((w > 0).sum()) - layout.n, 1)
+    s2 = Ne.cost / dof
+    nc = layout.n_cam
+    if nc == 0:
+        return np.zeros((0, 0)), layout, s2
+    try:
+        Vinv = np.linalg.inv(Ne.V) if Ne.V.shape[0] else Ne.V
+        S = Ne.U - np.einsum("pij,pjk,plk->il", Ne.W, Vinv, Ne.W)
+        cov = np.linalg.inv(S) * s2
+    except np.linalg.LinAlgError:
+        cov = np.full((nc, nc), np.inf)
+    return cov, layout, s2
+
+
+def residual_norms(st: State, obs: Observations) -> tuple[np.ndarray, np.ndarray]:
+    """``(|e| (N,), valid (N,))``: reprojection-error length of every observation (px)."""
+    e, valid, _ = evaluate(st, obs, False)
+    return np.where(valid, np.hypot(e[:, 0], e[:, 1]), np.nan), valid
+
+
+def robust_sigma(norms: np.ndarray) -> float:
+    """Noise sigma per image axis from error lengths, by the Rayleigh median (robust to outliers)."""
+    n = norms[np.isfinite(norms)]
+    if n.size == 0:
+        return float("nan")
+    return float(np.median(n) / RAYLEIGH_MEDIAN)
+
+
+def irls_weights(norms: np.ndarray, scale: float, loss: str) -> np.ndarray:
+    """IRLS weights of a robust loss on error lengths, ``scale`` in pixels."""
+    n = np.nan_to_num(norms, nan=np.inf)
+    if loss == "linear":
+        return np.where(np.isfinite(n), 1.0, 0.0)
+    z = n / max(scale, 1e-12)
+    if loss == "huber":
+        return np.where(z <= 1, 1.0, 1.0 / np.maximum(z, 1e-300))
+    if loss == "cauchy":
+        return 1.0 / (1.0 + z * z)
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z * z)
+    raise ValueError(loss)  # pragma: no cover - validated by the caller

@@ -1,0 +1,134 @@
+"""Automatic starting values of a calibration, as in Zhao 2019 §4.2-4.3 (internal module).
+
+Intrinsics (§4.2)
+    principal point at the image centre (eq 17; in this package's pixel convention the centre of
+    a w x h image is ((w - 1) / 2, (h - 1) / 2)); the pixel scale from the image size and a field
+    of view guess (eq 18); k1, k2 from a least-squares fit of r = k1 theta + k2 theta^3 to the
+    equidistant curve r = f theta sampled over 0-75 degrees, k3..k5 = 0.
+
+    Eq 18 divides the half width by the half field of view for ``mu`` and the half height for
+    ``mv``; for a circular fisheye image both are the image-circle radius, so here both scales are
+    ``min(w, h) / 2 / (f * fov / 2)`` (square pixels; the aspect is refined later).  The focal
+    length ``f`` is the unit of r (f = 1): only k_i * mu is observable and ``mu`` stays fixed at
+    its seed value (the scale gauge).
+
+Board poses (§4.3)
+    a 2-D DLT (homography, eq 19) from the ~9 centres nearest the principal point, each lifted to
+    a ray through the seed model, decomposed to rotation and translation (eqs 20-27).  The rays
+    are first turned so that their mean is the optical axis of a virtual camera (boards far off
+    axis, even beyond 90 degrees, stay well conditioned); the decomposition is the orthonormal
+    (polar) one of ``[h1 h2 h1 x h2]``, robust to noise, instead of the paper's angle formulas.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .models import LensModel, get_model
+
+SEED_FOVS = (100.0, 130.0, 160.0, 190.0, 220.0)  # degrees: guesses tried, best residual wins
+N_CENTRAL = 9
+
+
+def seed_kannala_brandt(image_size: tuple[int, int], fov_deg: float, n_terms: int = 5,
+                        f: float = 1.0) -> tuple[LensModel, np.ndarray]:
+    """The paper's seed camera: kannala_brandt with ``n_terms`` terms (eq 17, 18, §4.2 fit)."""
+    w, h = image_size
+    half = np.radians(fov_deg) / 2
+    m = (min(w, h) / 2) / (f * half)  # eq 18, image circle inscribed in the shorter side
+    th = np.radians(np.linspace(0.0, 75.0, 76))
+    A = np.stack([th, th**3], axis=1)
+    k12 = np.linalg.lstsq(A, f * th, rcond=None)[0]  # r = k1 t + k2 t^3 fitted to r = f t
+    k = np.zeros(n_terms)
+    k[: min(2, n_terms)] = k12[: min(2, n_terms)]
+    lens = get_model("kannala_brandt", n_terms=n_terms)
+    return lens, np.concatenate([k, [m, m, (w - 1) / 2.0, (h - 1) / 2.0]])
+
+
+def _normalise(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    c = p.mean(axis=0)
+    d = np.sqrt(np.mean(np.sum((p - c) ** 2, axis=1)))
+    s = np.sqrt(2) / max(d, 1e-300)
+    T = np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1]])
+    return (p - c) * s, T
+
+
+def homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray | None:
+    """DLT homography (eq 19) mapping ``src`` (n, 2) to ``dst`` (n, 2); None when degenerate."""
+    if src.shape[0] < 4:
+        return None
+    a, Ta = _normalise(src)
+    b, Tb = _normalise(dst)
+    n = a.shape[0]
+    M = np.zeros((2 * n, 9))
+    M[0::2, 0:2] = a
+    M[0::2, 2] = 1
+    M[0::2, 6:8] = -b[:, :1] * a
+    M[0::2, 8] = -b[:, 0]
+    M[1::2, 3:5] = a
+    M[1::2, 5] = 1
+    M[1::2, 6:8] = -b[:, 1:] * a
+    M[1::2, 8] = -b[:, 1]
+    _, s, vt = np.linalg.svd(M, full_matrices=False)
+    # 8 constraints are needed: a (near) collinear point set leaves the solution undetermined
+    if s[7] <= 1e-9 * s[0]:
+        return None
+    H = np.linalg.inv(Tb) @ vt[-1].reshape(3, 3) @ Ta
+    return H / np.linalg.norm(H)
+
+
+def _rotation_to_axis(m: np.ndarray) -> np.ndarray:
+    """A rotation taking the unit vector ``m`` to +z."""
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(m, z)
+    s = np.linalg.norm(v)
+    c = float(m @ z)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    K = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]]) / s
+    ang = np.arctan2(s, c)
+    return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * (K @ K)
+
+
+def pose_from_homography(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Board pose ``X_cam = R X_board + t`` from ``H ~ [r1 r2 t]`` (eqs 20-27, polar form)."""
+    h1, h2, h3 = H[:, 0], H[:, 1], H[:, 2]
+    lam = 2.0 / (np.linalg.norm(h1) + np.linalg.norm(h2))
+    if h3[2] * lam < 0:  # the board is in front of the (virtual) camera
+        lam = -lam
+    r1, r2 = lam * h1, lam * h2
+    M = np.stack([r1, r2, np.cross(r1, r2)], axis=1)
+    u, _, vt = np.linalg.svd(M)
+    R = u @ vt
+    if np.linalg.det(R) < 0:  # pragma: no cover - M has a positive determinant by construction
+        R = u @ np.diag([1, 1, -1]) @ vt
+    return R, lam * h3
+
+
+def seed_pose(q: np.ndarray, X: np.ndarray, lens: LensModel, params: np.ndarray,
+              n_central: int = N_CENTRAL, principal_point: np.ndarray | None = None):
+    """Pose of one view from its ~9 centres nearest the principal point (§4.3).
+
+    Returns ``(R, t)`` or None when the points cannot give a pose (fewer than 4 that unproject,
+    collinear, or rays spread over more than a hemisphere).
+    """
+    pp = principal_point if principal_point is not None else params[-2:]
+    order = np.argsort(np.hypot(q[:, 0] - pp[0], q[:, 1] - pp[1]))
+    for subset in (order[:n_central], order):
+        v, ok = lens.unproject(q[subset], params)
+        if ok.sum() < 4:
+            continue
+        v, Xs = v[ok], X[subset][ok]
+        m = v.mean(axis=0)
+        if np.linalg.norm(m) < 1e-6:
+            continue
+        Rv = _rotation_to_axis(m / np.linalg.norm(m))
+        w = v @ Rv.T
+        if np.any(w[:, 2] <= 0.05):
+            continue
+        H = homography(Xs[:, :2], w[:, :2] / w[:, 2:])
+        if H is None:
+            continue
+        R, t = pose_from_homography(H)
+        return Rv.T @ R, Rv.T @ t
+    return None

@@ -1,0 +1,1245 @@
+"""Calibration of one fisheye camera or a stereo rig from views of a planar target (Zhao 2019 §4.2-4.4).
+
+Pipeline (METHODS.md §3)
+------------------------
+1. **Seed** (paper §4.2-4.3, automatic, no user guess for 120-200 degree lenses): principal point
+   at the image centre, pixel scale from the image size and a field-of-view guess (eq 18), k1, k2
+   fitted to r = f theta over 0-75 degrees; per view a homography (2-D DLT, eq 19) on the ~9
+   centres nearest the principal point, lifted to rays through the seed model and decomposed to a
+   pose.  Several field-of-view guesses are tried; the one whose poses fit best wins.
+2. **Refine**: Levenberg-Marquardt over intrinsics and every board pose (and, for a rig, the rig
+   transform) with analytic Jacobians (the registry's ``project_jacobians`` chained with the pose
+   derivatives) and the sparse block structure; staged poses -> core (first radial parameter, mv,
+   u0, v0) -> distortion; a robust loss (IRLS) in the stages, then k-sigma rejection of points and
+   views, then a plain least-squares fit on the inliers, whose normal matrix gives the covariance.
+3. **Gauge**: only ``k_i * mu`` (and ``f * mu``) is observable, so ``mu`` is held fixed at its seed
+   value; its row and column of the covariance are zero.
+4. **Detect <-> calibrate**: when images are given, they are detected again with the calibrated
+   camera (bias-corrected centres) and the calibration is refined again while that lowers the
+   error.
+
+Bad input raises :class:`~stereo_fisheye.errors.InputError` (wrong types, sizes, ids beyond the
+target) or :class:`~stereo_fisheye.errors.CalibrationError` (fewer than 3 usable views, all views
+fronto-parallel, the data do not fit); views and points that do not fit are dropped and listed
+with the reason in ``.rejected``.  A calibration is never returned silently bad.
+
+Example
+-------
+>>> import numpy as np, stereo_fisheye as sf
+>>> from stereo_fisheye import synthetic
+>>> rig = synthetic.make_rig("equisolid", 185.0)
+>>> target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
+>>> ds = synthetic.make_dataset(rig.left, target, 8, render=False, seed=1)
+>>> views = [sf.Detection(*_truth_points(ds, i), rig.left.image_size) for i in range(8)]  # doctest: +SKIP
+>>> cal = sf.calibrate_camera(views, target)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import calib_core as core
+from . import calib_seed as seed
+from .camera import CameraModel, provenance
+from .detection import Detection
+from .errors import CalibrationError, InputError, ModelError
+from .models import LensModel, RadialModel, get_model
+from .rig import StereoRig, rotation_vector
+from .targets import PlanarTarget
+
+GAUGE = "mu"  # the parameter held fixed: only k_i * mu is observable
+LOSSES = ("huber", "cauchy", "soft_l1", "linear")
+DECENTERED = "kannala_brandt_decentered"
+
+
+# -- results ---------------------------------------------------------------------------------
+
+
+@dataclass
+class CameraCalibration:
+    """Result of :func:`calibrate_camera` (and one side of :func:`calibrate_rig`).
+
+    Attributes
+    ----------
+    camera : CameraModel
+        The calibrated camera, with ``covariance`` set and provenance in ``meta``.
+    rms : float
+        Pixels: root mean square of each inlier point's reprojection-error length,
+        ``sqrt(mean(|e|^2))`` as ``cv2.fisheye.calibrate`` reports it.
+    per_view : list of dict
+        One entry per view that was used: ``view`` (name), ``index``, ``n`` (points), ``rms``,
+        ``max`` (px).
+    covariance : (P, P) ndarray
+        Covariance of ``camera.params`` (the gauge ``mu`` and fixed parameters have zero rows).
+    param_std : (P,) ndarray
+        Standard deviations, ``sqrt(diag(covariance))``.
+    rejected : list of dict
+        Views and points dropped, each ``{"view", "index", "reason", "ids"}`` (``ids`` None when
+        the whole view was dropped).
+    poses : list
+        Board pose ``(R, t)`` in the camera frame (``X_cam = R X_board + t``) per input view,
+        None for views not used.
+    sigma : float
+        Robust estimate of the detection noise per image axis (px).
+    """
+
+    camera: CameraModel
+    rms: float
+    per_view: list[dict]
+    covariance: np.ndarray
+    param_std: np.ndarray
+    rejected: list[dict]
+    poses: list
+    names: list[str]
+    sigma: float
+    detections: list = field(default_factory=list, repr=False)
+    residuals: list = field(default_factory=list, repr=False)  # per view (ids, (n, 2) px) or None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        return self.camera.param_names
+
+    @property
+    def n_views(self) -> int:
+        return len(self.per_view)
+
+    def worst_view(self) -> dict | None:
+        return max(self.per_view, key=lambda v: v["rms"]) if self.per_view else None
+
+    def summary(self) -> dict:
+        """A JSON-friendly digest (what goes into the camera's ``meta``)."""
+        return {
+            "rms_px": self.rms,
+            "sigma_px": self.sigma,
+            "n_views": self.n_views,
+            "n_points": int(sum(v["n"] for v in self.per_view)),
+            "per_view": self.per_view,
+            "rejected": self.rejected,
+            "param_std": {n: float(s) for n, s in zip(self.param_names, self.param_std)},
+            "gauge": f"{GAUGE} held fixed (only k_i * mu is observable)",
+            **{k: v for k, v in self.info.items() if k in ("seed_fov_deg", "theta_max_observed_deg",
+                                                               "redetect_rounds", "model_choice")},
+        }
+
+
+@dataclass
+class RigCalibration:
+    """Result of :func:`calibrate_rig`.
+
+    Attributes
+    ----------
+    rig : StereoRig
+        ``X_right = R @ X_left + t`` (metres) with its 6x6 ``covariance`` (rotation vector of a
+        small left-multiplied rotation, then t) and provenance in ``meta``.
+    rms : float
+        Pixels, over the inlier points of both cameras (as cv2.fisheye.stereoCalibrate).
+    left, right : CameraCalibration
+        Per-camera results from the joint adjustment (covariances are blocks of the joint one).
+    covariance : (6, 6) ndarray
+        Covariance of the rig transform.
+    per_view : list of dict
+        Per pair: ``view``, ``index``, ``rms_left``, ``rms_right``, ``n_left``, ``n_right``.
+    rejected : list of dict
+        Views, points and pair constraints dropped, with ``side`` and the reason.
+    poses : list
+        Board pose in the left frame per pair (None when unused).
+    """
+
+    rig: StereoRig
+    rms: float
+    left: CameraCalibration
+    right: CameraCalibration
+    covariance: np.ndarray
+    per_view: list[dict]
+    rejected: list[dict]
+    poses: list
+    names: list[str]
+    info: dict = field(default_factory=dict)
+
+    @property
+    def rig_std(self) -> np.ndarray:
+        """(6,) standard deviations of (rotation vector (rad), t (m))."""
+        return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
+
+
+# -- inputs ------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Views:
+    dets: list  # Detection | None per view
+    names: list[str]
+    sources: list  # image array or path (for re-detection) or None
+    rejected: list[dict]
+    image_size: tuple[int, int]
+
+
+def _view_name(v, i: int, names: Sequence[str] | None) -> str:
+    if names is not None:
+        return str(names[i])
+    if isinstance(v, (str, os.PathLike)):
+        return Path(v).name
+    return f"view {i}"
+
+
+def _check_target(target) -> PlanarTarget:
+    if not isinstance(target, PlanarTarget):
+        raise InputError(
+            f"target must be a CircleGridTarget or CheckerboardTarget (sf.load_target), got {type(target).__name__}")
+    return target
+
+
+def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", detector=None,
+             progress=None) -> _Views:
+    """Turn images / paths / Detections into Detections, validated against the target."""
+    from . import io as _io
+
+    if isinstance(views, (str, os.PathLike, np.ndarray, Detection)) or not isinstance(views, Iterable):
+        raise InputError(f"{side}views must be a sequence of images (arrays or paths) or Detections")
+    views = list(views)
+    if names is not None and len(names) != len(views):
+        raise InputError(f"{side}names: {len(names)} names for {len(views)} views")
+    dets, nm, src, rejected = [], [], [], []
+    it: Iterable = enumerate(views)
+    if progress is not None:
+        it = progress(it)
+    for i, v in it:
+        name = _view_name(v, i, names)
+        nm.append(name)
+        if v is None:
+            dets.append(None)
+            src.append(None)
+            continue
+        if isinstance(v, Detection):
+            dets.append(v)
+            src.append(None)
+            continue
+        if isinstance(v, (str, os.PathLike)):
+            img = _io.read_image(v, grey=True)
+        elif isinstance(v, np.ndarray):
+            if v.ndim not in (2, 3) or v.size == 0:
+                raise InputError(f"{side}{name}: an image must be an (H, W) or (H, W, 3) array, got shape {v.shape}")
+            img = _io.to_grey(v)
+        else:
+            raise InputError(f"{side}{name}: expected an image (array or path) or a Detection, got {type(v).__name__}")
+        det = _detect(img, target, None, detector)
+        dets.append(det)
+        src.append(img)
+        if det is None:
+            rejected.append({"view": name, "index": i, "side": side.strip() or None,
+                             "reason": "no target detected in the image", "ids": None})
+    sizes = {}
+    for i, d in enumerate(dets):
+        if d is not None:
+            sizes.setdefault(tuple(d.image_size), i)
+    if image_size is not None:
+        try:
+            isz = (int(image_size[0]), int(image_size[1]))
+        except Exception:
+            raise InputError(f"image_size must be (width, height), got {image_size!r}") from None
+        for i, d in enumerate(dets):
+            if d is not None and tuple(d.image_size) != isz:
+                raise InputError(f"{side}{nm[i]}: image size {d.image_size} differs from image_size={isz}")
+    elif len(sizes) > 1:
+        (s0, i0), (s1, i1) = list(sizes.items())[:2]
+        raise InputError(f"{side}views have different image sizes: {nm[i0]} is {s0}, {nm[i1]} is {s1}")
+    elif not sizes:
+        raise CalibrationError(f"{side}no view has a detection (of {len(views)} views); nothing to calibrate")
+    else:
+        isz = next(iter(sizes))
+    for i, d in enumerate(dets):
+        if d is None or len(d) == 0:
+            continue
+        if d.ids.max() >= target.n_points:
+            raise InputError(
+                f"{side}{nm[i]}: feature ids go up to {int(d.ids.max())} but the target {target!r} has "
+                f"{target.n_points} features: wrong target (rows x cols)?")
+    return _Views(dets, nm, src, rejected, isz)
+
+
+def _detect(img, target, camera, detector):
+    if detector is not None:
+        return detector(img, target, camera)
+    from .detection import detect
+
+    return detect(img, target, camera=camera)
+
+
+# -- models and stages -------------------------------------------------------------------------
+
+
+def _lens_for(model: str, n_terms: int) -> LensModel:
+    if not isinstance(model, str):
+        raise ModelError(f"model must be a registry name (str), got {type(model).__name__}")
+    if model == "kannala_brandt":
+        return get_model("kannala_brandt", n_terms=n_terms)
+    if model == DECENTERED:
+        return get_model(DECENTERED, n_params=int(n_terms) + 6)  # k1..kn, p1, p2, mu, mv, u0, v0
+    return get_model(model)
+
+
+def _radial_count(lens: LensModel) -> int:
+    return len(lens.radial_names) if isinstance(lens, RadialModel) else 1
+
+
+def _convert_seed(lens: LensModel, kb_params: np.ndarray, n_kb: int) -> np.ndarray:
+    """Seed parameters of ``lens`` from the kannala_brandt seed: same r'(0) * mu, no distortion."""
+    mu, mv, u0, v0 = kb_params[n_kb: n_kb + 4]
+    k = kb_params[:n_kb]
+    p = np.zeros(lens.n_params)
+    names = lens.param_names
+    if lens.name in ("kannala_brandt", DECENTERED):
+        nk = _radial_count(lens)
+        p[:min(nk, n_kb)] = k[:min(nk, n_kb)]
+    else:
+        p[0] = k[0]  # f of a classic projection or of the pinhole: same focal length in pixels
+    p[names.index("mu")], p[names.index("mv")] = mu, mv
+    p[names.index("u0")], p[names.index("v0")] = u0, v0
+    return p
+
+
+def _stages(lens: LensModel, fix: Sequence[str]) -> list[np.ndarray]:
+    """Free masks of the stages poses -> core -> distortion (the gauge and ``fix`` always fixed)."""
+    names = lens.param_names
+    fixed = {GAUGE, *fix}
+    core_names = {names[0], "mv", "u0", "v0"}
+    s0 = np.zeros(len(names), dtype=bool)
+    s1 = np.array([n in core_names and n not in fixed for n in names])
+    s2 = np.array([n not in fixed for n in names])
+    out = [s0, s1]
+    if (s2 != s1).any():
+        out.append(s2)
+    return out
+
+
+def _check_fix(lens: LensModel, fix) -> tuple[str, ...]:
+    if isinstance(fix, str):
+        fix = (fix,)
+    fix = tuple(fix or ())
+    bad = [f for f in fix if f not in lens.param_names]
+    if bad:
+        raise InputError(f"fix: {bad} are not parameters of {lens.name!r} {lens.param_names}")
+    return fix
+
+
+@dataclass
+class _Opts:
+    loss: str = "huber"
+    outlier_k: float = 5.0
+    outlier_floor_px: float = 0.1
+    view_k: float = 3.0
+    min_points: int = 6
+    max_rms: float | None = 2.0
+    max_iter: int = 50
+    fronto_deg: float = 5.0
+    max_focal_rel_std: float = 0.02
+
+
+def _opts(loss, outlier_k, min_points, max_rms) -> _Opts:
+    if loss not in LOSSES:
+        raise InputError(f"loss must be one of {LOSSES}, got {loss!r}")
+    if not (isinstance(outlier_k, (int, float)) and outlier_k > 1):
+        raise InputError(f"outlier_k must be a number > 1 (sigmas), got {outlier_k!r}")
+    if not (isinstance(min_points, (int, np.integer)) and min_points >= 4):
+        raise InputError(f"min_points must be an integer >= 4, got {min_points!r}")
+    if max_rms is not None and not (isinstance(max_rms, (int, float)) and max_rms > 0):
+        raise InputError(f"max_rms must be None or a positive number of pixels, got {max_rms!r}")
+    return _Opts(loss=loss, outlier_k=float(outlier_k), min_points=int(min_points), max_rms=max_rms)
+
+
+# -- observations --------------------------------------------------------------------------------
+
+
+def _observations(dets: list, target: PlanarTarget, cam: int, pose_of_view: dict[int, int]) -> core.Observations:
+    pts = target.points()
+    parts = []
+    for i, d in enumerate(dets):
+        if d is None or i not in pose_of_view or len(d) == 0:
+            continue
+        n = len(d)
+        parts.append(core.Observations(
+            np.full(n, cam, dtype=np.int64), np.full(n, pose_of_view[i], dtype=np.int64), pts[d.ids],
+            d.points.astype(float), np.full(n, i, dtype=np.int64), d.ids.copy()))
+    return core.Observations.concat(parts)
+
+
+def _sub(obs: core.Observations, m: np.ndarray) -> core.Observations:
+    return core.Observations(obs.cam[m], obs.pose[m], obs.X[m], obs.q[m], obs.view[m], obs.ids[m])
+
+
+# -- the adjustment with rejection -------------------------------------------------------------
+
+
+class _Problem:
+    """Observations + state + which observations are in, with the rejection bookkeeping."""
+
+    def __init__(self, st: core.State, obs: core.Observations, names: list[list[str]], opts: _Opts,
+                 cam_weight: np.ndarray | None = None, sides: tuple[str | None, ...] = (None,)):
+        self.st = st
+        self.obs = obs
+        self.active = np.ones(obs.n, dtype=bool)
+        self.names = names  # names[cam][view]
+        self.opts = opts
+        self.cam_weight = np.ones(st.n_cams) if cam_weight is None else np.asarray(cam_weight, float)
+        self.sides = sides
+        self.rejected: list[dict] = []
+        self.image = obs.view * 2 + obs.cam  # one key per image
+
+    def _entry(self, img: int, reason: str, ids=None) -> dict:
+        v, c = divmod(int(img), 2)
+        return {"view": self.names[c][v], "index": v, "side": self.sides[c], "reason": reason,
+                "ids": None if ids is None else [int(i) for i in ids]}
+
+    def weights(self, robust: bool) -> np.ndarray:
+        norms, valid = core.residual_norms(self.st, self.obs)
+        w = self.active & valid
+        base = self.cam_weight[self.obs.cam] * w
+        if not robust or self.opts.loss == "linear":
+            return base
+        z = np.full(self.obs.n, np.nan)
+        for c in range(self.st.n_cams):
+            m = w & (self.obs.cam == c)
+            if m.any():
+                s = core.robust_sigma(norms[m])
+                z[m] = norms[m] / max(s, 1e-6)
+        return base * core.irls_weights(z, 3.0, self.opts.loss)
+
+    def fit(self, free_intr: list[np.ndarray] | None = None, robust: bool = True, rounds: int = 2,
+            max_iter: int | None = None) -> core.LMInfo:
+        if free_intr is not None:
+            self.st.free_intr = [f.copy() for f in free_intr]
+        self._freeze_empty_poses()
+        info = None
+        for _ in range(rounds if robust and self.opts.loss != "linear" else 1):
+            w = self.weights(robust)
+            self.st, info = core.levenberg_marquardt(self.st, self.obs, w, max_iter or self.opts.max_iter)
+        return info  # type: ignore[return-value]
+
+    def _freeze_empty_poses(self) -> None:
+        seen = np.zeros(self.st.R_pose.shape[0], dtype=bool)
+        seen[self.obs.pose[self.active]] = True
+        self.st.free_pose = self.st.free_pose & seen
+
+    def image_stats(self) -> dict[int, tuple[int, float, float]]:
+        norms, valid = core.residual_norms(self.st, self.obs)
+        out = {}
+        m = self.active & valid
+        for img in np.unique(self.image[m]):
+            s = m & (self.image == img)
+            e = norms[s]
+            out[int(img)] = (int(s.sum()), float(np.sqrt(np.mean(e * e))), float(e.max()))
+        return out
+
+    def reject(self) -> bool:
+        """One round of k-sigma rejection of points, then of images; True when anything changed."""
+        o = self.opts
+        norms, valid = core.residual_norms(self.st, self.obs)
+        changed = False
+        thr = np.zeros(self.st.n_cams)
+        for c in range(self.st.n_cams):
+            m = self.active & valid & (self.obs.cam == c)
+            s = core.robust_sigma(norms[m]) if m.any() else 0.0
+            thr[c] = max(o.outlier_k * s, o.outlier_floor_px)
+        bad_pt = self.active & (~valid | (norms > thr[self.obs.cam]))
+        for img in np.unique(self.image[self.active]):
+            m = self.active & (self.image == img)
+            n = int(m.sum())
+            b = bad_pt & m
+            nb = int(b.sum())
+            if nb == 0:
+                continue
+            changed = True
+            n_inv = int((b & ~valid).sum())
+            if nb > 0.25 * n or n - nb < o.min_points:
+                med = float(np.nanmedian(np.where(m & valid, norms, np.nan))) if (m & valid).any() else float("nan")
+                self.rejected.append(self._entry(
+                    img, f"{nb} of {n} points do not fit (median error {med:.3g} px, threshold "
+                    f"{thr[img % 2]:.3g} px{f'; {n_inv} beyond the model valid range' if n_inv else ''}): "
+                    "swapped or mislabelled ids, a wrong target or a bad detection"))
+                self.active[m] = False
+            else:
+                parts = []
+                if nb - n_inv:
+                    parts.append(f"reprojection error above {thr[img % 2]:.3g} px "
+                                 f"({o.outlier_k:g} sigma): " + ", ".join(
+                                     f"{x:.3g}" for x in np.sort(norms[b & valid])[::-1][:5]) + " px")
+                if n_inv:
+                    parts.append(f"{n_inv} beyond the valid range of the model")
+                self.rejected.append(self._entry(img, f"{nb} outlier points: " + "; ".join(parts),
+                                                 self.obs.ids[b]))
+                self.active[b] = False
+        stats = self.image_stats()
+        for c in range(self.st.n_cams):
+            imgs = [k for k in stats if k % 2 == c]
+            if len(imgs) < 3:
+                continue
+            med = float(np.median([stats[k][1] for k in imgs]))
+            for k in imgs:
+                rms = stats[k][1]
+                if rms > o.view_k * med and rms > max(3 * o.outlier_floor_px, thr[c] / o.outlier_k * 2):
+                    self.rejected.append(self._entry(
+                        k, f"fits much worse than the other views (rms {rms:.3g} px vs median {med:.3g} px)"))
+                    self.active[self.image == k] = False
+                    changed = True
+        return changed
+
+    def refine(self, stages: list[list[np.ndarray]], max_rounds: int = 5) -> None:
+        for free in stages:
+            self.fit(free, robust=True)
+        for _ in range(max_rounds):
+            if not self.reject():
+                break
+            self.fit(None, robust=True, rounds=1)
+        self.fit(None, robust=False)
+        # a last check with the least-squares fit
+        if self.reject():
+            self.fit(None, robust=False)
+
+    def reject_mirrored(self, target: PlanarTarget) -> None:
+        """Drop images that see the board from behind when most see its front (mirrored ids)."""
+        for c in range(self.st.n_cams):
+            imgs = np.unique(self.image[self.active & (self.obs.cam == c)])
+            if imgs.size == 0:
+                continue
+            side = {}
+            for img in imgs:
+                b = int(self.obs.pose[self.image == img][0])
+                R, t = self._pose_in_cam(b, c)
+                centre = R @ target.center() + t
+                side[int(img)] = float(R[:, 2] @ centre) > 0
+            n_front = sum(side.values())
+            if n_front * 2 < len(side):
+                continue  # most views see the back: a consistent mirrored labelling, keep all
+            for img, front in side.items():
+                if not front:
+                    self.rejected.append(self._entry(
+                        img, "the board is seen from behind (mirrored row/column order of the ids?)"))
+                    self.active[self.image == img] = False
+
+    def _pose_in_cam(self, b: int, c: int) -> tuple[np.ndarray, np.ndarray]:
+        R, t = self.st.R_pose[b], self.st.t_pose[b]
+        if c == 1:
+            return self.st.R_rig @ R, self.st.R_rig @ t + self.st.t_rig
+        return R, t
+
+    def usable_views(self, c: int) -> dict[int, int]:
+        m = self.active & (self.obs.cam == c)
+        v, n = np.unique(self.obs.view[m], return_counts=True)
+        return {int(a): int(b) for a, b in zip(v, n) if b >= self.opts.min_points}
+
+
+# -- single camera -------------------------------------------------------------------------------
+
+
+@dataclass
+class _Mono:
+    prob: _Problem
+    lens: LensModel
+    image_size: tuple[int, int]
+    views: _Views
+    pose_of_view: dict[int, int]
+    seed_fov: float | None
+
+
+def _seed_state(lens: LensModel, params: np.ndarray, obs: core.Observations, n_poses: int,
+                pose_seed_lens: LensModel, pose_seed_params: np.ndarray):
+    R = np.tile(np.eye(3), (n_poses, 1, 1))
+    t = np.tile([0.0, 0.0, 1.0], (n_poses, 1))
+    ok = np.zeros(n_poses, dtype=bool)
+    for b in range(n_poses):
+        m = obs.pose == b
+        if m.sum() < 4:
+            continue
+        p = seed.seed_pose(obs.q[m], obs.X[m], pose_seed_lens, pose_seed_params)
+        if p is not None:
+            R[b], t[b] = p
+            ok[b] = True
+    st = core.State([lens], [params.copy()], [np.zeros(lens.n_params, dtype=bool)], R, t, ok.copy())
+    return st, ok
+
+
+def _fov_candidates(fov_guesses) -> tuple[float, ...]:
+    if fov_guesses is None:
+        return seed.SEED_FOVS
+    try:
+        fovs = tuple(float(f) for f in np.atleast_1d(fov_guesses))
+    except (TypeError, ValueError):
+        raise InputError(f"fov_guess must be a number or numbers of degrees, got {fov_guesses!r}") from None
+    if not fovs or any(not (10 < f < 360) for f in fovs):
+        raise InputError(f"fov_guess must be in (10, 360) degrees, got {fov_guesses!r}")
+    return fovs
+
+
+def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: tuple[str, ...],
+                    initial: CameraModel | None, fov_guesses, opts: _Opts, side: str | None = None) -> _Mono:
+    dets = views.dets
+    rejected = list(views.rejected)
+    pose_of_view: dict[int, int] = {}
+    for i, d in enumerate(dets):
+        if d is None:
+            continue
+        if len(d) < opts.min_points:
+            rejected.append({"view": views.names[i], "index": i, "side": side,
+                             "reason": f"only {len(d)} points (at least {opts.min_points} are needed)", "ids": None})
+            continue
+        pose_of_view[i] = len(pose_of_view)
+    _require_views(len(pose_of_view), views.names, rejected, side)
+    obs = _observations(dets, target, 0, pose_of_view)
+    nb = len(pose_of_view)
+    seed_fov = None
+    if initial is not None:
+        if not isinstance(initial, CameraModel):
+            raise InputError(f"initial must be a CameraModel, got {type(initial).__name__}")
+        if tuple(initial.image_size) != tuple(views.image_size):
+            raise InputError(f"initial camera is for images of {initial.image_size}, the views are {views.image_size}")
+        if initial.lens is lens:
+            params = initial.params.copy()
+        elif initial.model in ("kannala_brandt", DECENTERED) or isinstance(initial.lens, RadialModel):
+            params = _from_camera(lens, initial)
+        else:
+            params = _convert_seed(lens, _kb_from_camera(initial), 5)
+        st, ok = _seed_state(lens, params, obs, nb, initial.lens, initial.params)
+    else:
+        best = None
+        for fov in _fov_candidates(fov_guesses):
+            kb_lens, kb = seed.seed_kannala_brandt(views.image_size, fov, 5)
+            # the seed polynomial is r = f theta: lift through the closed-form equidistant entry
+            eq, eqp = get_model("equidistant"), np.r_[kb[0], kb[5:9]]
+            st, ok = _seed_state(kb_lens, kb, obs, nb, eq, eqp)
+            if ok.sum() < 3:
+                continue
+            prob = _Problem(st, _sub(obs, ok[obs.pose]), [views.names], opts)
+            prob.fit(None, robust=True, rounds=1, max_iter=10)
+            norms, valid = core.residual_norms(prob.st, prob.obs)
+            score = float(np.median(np.where(valid, norms, 1e6)))
+            if best is None or score < best[0]:
+                best = (score, fov, kb, prob.st, ok)
+        if best is None:
+            raise CalibrationError(
+                f"{side + ': ' if side else ''}no field-of-view guess gives a pose for 3 views; are these views of "
+                f"{target!r}?")
+        _, seed_fov, kb, st_kb, ok = best
+        params = _convert_seed(lens, kb, 5)
+        st = core.State([lens], [params], [np.zeros(lens.n_params, dtype=bool)], st_kb.R_pose.copy(),
+                        st_kb.t_pose.copy(), ok.copy())
+    for i, b in pose_of_view.items():
+        if not ok[b]:
+            rejected.append({"view": views.names[i], "index": i, "side": side,
+                             "reason": "no pose: the central points are collinear or do not unproject", "ids": None})
+    prob = _Problem(st, obs, [views.names], opts, sides=(side,))
+    prob.active &= ok[obs.pose]
+    prob.rejected = rejected
+    stages = _stages(lens, fix)
+    prob.fit([stages[0]], robust=True)
+    prob.reject_mirrored(target)
+    prob.refine([[s] for s in stages[1:]])
+    _require_views(len(prob.usable_views(0)), views.names, prob.rejected, side)
+    return _Mono(prob, lens, views.image_size, views, pose_of_view, seed_fov)
+
+
+def _from_camera(lens: LensModel, cam: CameraModel) -> np.ndarray:
+    """Parameters of ``lens`` taken over from a camera of a related model (by name, zero otherwise)."""
+    p = np.zeros(lens.n_params)
+    for j, n in enumerate(lens.param_names):
+        if n in cam.param_names:
+            p[j] = cam.param(n)
+    if p[0] == 0:
+        p[0] = cam.params[0]
+    return p
+
+
+def _kb_from_camera(cam: CameraModel) -> np.ndarray:
+    fx, _ = cam.focal_pixels()
+    mu = cam.param("mu")
+    return np.array([fx / mu, 0, 0, 0, 0, mu, cam.param("mv"), cam.param("u0"), cam.param("v0")])
+
+
+def _require_views(n: int, names: list[str], rejected: list[dict], side: str | None) -> None:
+    if n >= 3:
+        return
+    why = "; ".join(f"{r['view']}: {r['reason']}" for r in rejected if r.get("ids") is None) or "no views given"
+    raise CalibrationError(
+        f"{side + ' camera: ' if side else ''}only {n} usable view(s) of {len(names)}; at least 3 are needed "
+        f"(and more, tilted by 20-50 degrees and reaching the image edges, for a good calibration). "
+        f"Rejected: {why}")
+
+
+def _check_observable(prob: _Problem, c: int, side: str | None) -> None:
+    """CalibrationError when every board is fronto-parallel or the focal length is undetermined."""
+    o = prob.opts
+    tilts = []
+    for b in _view_poses(prob, c).values():
+        R, _ = prob._pose_in_cam(b, c)
+        tilts.append(np.degrees(np.arccos(min(1.0, abs(R[2, 2])))))
+    if tilts and max(tilts) < o.fronto_deg:
+        raise CalibrationError(
+            f"{side + ' camera: ' if side else ''}all {len(tilts)} views are fronto-parallel (largest board tilt "
+            f"{max(tilts):.2f} degrees): the focal length is unobservable; tilt the board by 20-50 degrees in "
+            "some views")
+
+
+def _view_poses(prob: _Problem, c: int) -> dict[int, int]:
+    m = prob.active & (prob.obs.cam == c)
+    out = {}
+    for v, b in zip(prob.obs.view[m], prob.obs.pose[m]):
+        out.setdefault(int(v), int(b))
+    return out
+
+
+def _observed_theta_max(prob: _Problem, c: int) -> float:
+    m = prob.active & (prob.obs.cam == c)
+    if not m.any():
+        return float("nan")
+    p = np.einsum("nij,nj->ni", prob.st.R_pose[prob.obs.pose[m]], prob.obs.X[m]) + prob.st.t_pose[prob.obs.pose[m]]
+    if c == 1:
+        p = p @ prob.st.R_rig.T + prob.st.t_rig
+    return float(np.degrees(np.max(np.arctan2(np.hypot(p[:, 0], p[:, 1]), p[:, 2]))))
+
+
+def _camera_result(prob: _Problem, c: int, cov_full: np.ndarray, layout: core.Layout, views: _Views,
+                   target: PlanarTarget, image_size, s2: float, extra_info: dict) -> CameraCalibration:
+    lens = prob.st.lenses[c]
+    params = prob.st.intr[c].copy()
+    P = lens.n_params
+    cols = layout.intr_cols[c]
+    cov = np.zeros((P, P))
+    f = np.flatnonzero(cols >= 0)
+    cov[np.ix_(f, f)] = cov_full[np.ix_(cols[f], cols[f])]
+    cov = 0.5 * (cov + cov.T)
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    norms, valid = core.residual_norms(prob.st, prob.obs)
+    e_all, _, _ = core.evaluate(prob.st, prob.obs, jac=False)
+    m = prob.active & valid & (prob.obs.cam == c)
+    rms = float(np.sqrt(np.mean(norms[m] ** 2))) if m.any() else float("nan")
+    per_view, poses, resid = [], [None] * len(views.names), [None] * len(views.names)
+    vp = _view_poses(prob, c)
+    for v in sorted(vp):
+        s = m & (prob.obs.view == v)
+        e = norms[s]
+        per_view.append({"view": views.names[v], "index": v, "n": int(s.sum()),
+                         "rms": float(np.sqrt(np.mean(e * e))), "max": float(e.max())})
+        poses[v] = prob._pose_in_cam(vp[v], c)
+        resid[v] = (prob.obs.ids[s].copy(), e_all[s].copy())
+    sigma = core.robust_sigma(norms[m]) if m.any() else float("nan")
+    rejected = [r for r in prob.rejected if r.get("side") == prob.sides[c]]
+    info = {"theta_max_observed_deg": _observed_theta_max(prob, c), "s2": s2, **extra_info}
+    # the camera itself, with provenance
+    cam = CameraModel(lens, params, image_size, covariance=cov)
+    cal = CameraCalibration(cam, rms, per_view, cov, std, rejected, poses, list(views.names), sigma,
+                            list(views.dets), resid, info)
+    cam.meta = provenance(calibration={**cal.summary(), "target": target.to_dict(), "model": lens.name})
+    return cal
+
+
+def _check_quality(cal: CameraCalibration, opts: _Opts, side: str | None) -> None:
+    who = f"{side} camera: " if side else ""
+    if opts.max_rms is not None and not cal.rms <= opts.max_rms:
+        raise CalibrationError(
+            f"{who}the views do not fit the model (rms {cal.rms:.3g} px > max_rms={opts.max_rms:g} px): wrong "
+            f"target geometry, a lens outside the model ({cal.camera.model}), or bad detections; worst view "
+            f"{cal.worst_view()['view'] if cal.per_view else '-'}")
+    k0 = cal.camera.params[0]
+    rel = cal.param_std[0] / abs(k0) if k0 else np.inf
+    if not rel <= opts.max_focal_rel_std:
+        raise CalibrationError(
+            f"{who}the focal length is not determined by these views (relative std {rel:.2g}); use more views, "
+            "tilted by 20-50 degrees, covering the whole image")
+
+
+def calibrate_camera(
+    views: Sequence,
+    target: PlanarTarget,
+    model: str = "kannala_brandt",
+    n_terms: int = 5,
+    image_size: tuple[int, int] | None = None,
+    *,
+    names: Sequence[str] | None = None,
+    fix: Sequence[str] = (),
+    initial: CameraModel | None = None,
+    fov_guess: float | Sequence[float] | None = None,
+    loss: str = "huber",
+    outlier_k: float = 5.0,
+    min_points: int = 6,
+    max_rms: float | None = 2.0,
+    decentering: bool | str = False,
+    redetect: bool = True,
+    detector: Callable | None = None,
+    progress: Callable | None = None,
+) -> CameraCalibration:
+    """Calibrate one camera from views of a planar target.
+
+    Parameters
+    ----------
+    views : sequence of images ((H, W) / (H, W, 3) arrays or paths) or :class:`Detection`
+        One entry per view; ``None`` entries (nothing detected) are allowed and reported.  Images
+        are detected with :func:`stereo_fisheye.detection.detect` (or ``detector``).
+    target : CircleGridTarget or CheckerboardTarget
+        Detection ids index ``target.points()``; partial boards are fine.
+    model : str
+        A registry name: ``kannala_brandt`` (default, eq 9), ``kannala_brandt_decentered``, one of
+        the five classic projections, or ``pinhole_brown`` (the classic model, for comparison).
+    n_terms : int
+        Polynomial terms of ``kannala_brandt`` (1-5).
+    image_size : (width, height), optional
+        Checked against the detections (default: theirs).
+    names : sequence of str, optional
+        View names for the reports (default: file names or ``view i``).
+    fix : sequence of str
+        Parameters held at their starting value (``mu`` always is: the scale gauge).
+    initial : CameraModel, optional
+        A starting camera.  Never required: the default seed is automatic (paper §4.2-4.3).
+    fov_guess : float or sequence of float, optional
+        Field-of-view guesses in degrees for the seed (default: 100, 130, 160, 190, 220; the one
+        whose poses fit best is kept).
+    loss : {"huber", "cauchy", "soft_l1", "linear"}
+        Robust loss of the staged fits (the last fit is plain least squares on the inliers).
+    outlier_k : float
+        Points with an error above ``outlier_k`` robust sigmas are rejected; views with more than
+        a quarter of such points are rejected whole.
+    min_points : int
+        Fewest points a view must keep.
+    max_rms : float or None
+        Pixels; a final rms above it raises :class:`CalibrationError` (None: no limit, e.g. to
+        look at how a wrong model fails).
+    decentering : bool or "auto"
+        Use ``kannala_brandt_decentered`` (True), or let cross-validation over the views decide
+        ("auto": kept only when it lowers the held-out error by more than 2 %).
+    redetect : bool
+        With images: detect again with the calibrated camera and refine while the error drops.
+    detector : callable (image, target, camera) -> Detection or None, optional
+    progress : callable wrapping an iterable, optional
+        E.g. ``tqdm``; wraps the detection loop.
+
+    Returns
+    -------
+    CameraCalibration
+
+    Raises
+    ------
+    InputError
+        Views not a sequence, unreadable images, different image sizes, ids beyond the target,
+        bad options.
+    CalibrationError
+        Fewer than 3 usable views, all views fronto-parallel, an undetermined focal length, or a
+        final rms above ``max_rms``; the message names the views and reasons.
+    """
+    target = _check_target(target)
+    opts = _opts(loss, outlier_k, min_points, max_rms)
+    if decentering not in (True, False, "auto"):
+        raise InputError(f"decentering must be True, False or 'auto', got {decentering!r}")
+    if decentering is True and model == "kannala_brandt":
+        model = DECENTERED
+    lens = _lens_for(model, n_terms)
+    fix = _check_fix(lens, fix)
+    vw = _prepare(views, target, image_size, names, detector=detector, progress=progress)
+    mono = _calibrate_mono(vw, target, lens, fix, initial, fov_guess, opts)
+    cal = _finish_mono(mono, target, opts)
+    if decentering == "auto" and model == "kannala_brandt":
+        cal = _choose_decentering(cal, mono, vw, target, n_terms, fix, opts)
+    if redetect and any(s is not None for s in vw.sources):
+        cal = _redetect_loop(cal, vw, target, cal.camera.lens, fix, opts, detector, None)
+    return cal
+
+
+def _finish_mono(mono: _Mono, target: PlanarTarget, opts: _Opts, side: str | None = None,
+                 extra: dict | None = None) -> CameraCalibration:
+    prob = mono.prob
+    _check_observable(prob, 0, side)
+    cov, layout, s2 = core.covariance(prob.st, prob.obs, prob.active.astype(float))
+    info = {"seed_fov_deg": mono.seed_fov, **(extra or {})}
+    cal = _camera_result(prob, 0, cov, layout, mono.views, target, mono.image_size, s2, info)
+    cal.info["_mono"] = mono
+    _check_quality(cal, opts, side)
+    return cal
+
+
+def _redetect_loop(cal: CameraCalibration, vw: _Views, target, lens, fix, opts, detector, side,
+                   rounds: int = 2) -> CameraCalibration:
+    """Detect again with the current camera (bias-corrected centres) while that lowers the error."""
+    n_done = 0
+    for _ in range(rounds):
+        dets = []
+        for i, src in enumerate(vw.sources):
+            if src is None:
+                dets.append(vw.dets[i])
+                continue
+            dets.append(_detect(src, target, cal.camera, detector))
+        vw2 = _Views(dets, vw.names, vw.sources, [r for r in vw.rejected if "no target" not in r["reason"]],
+                     vw.image_size)
+        for i, d in enumerate(dets):
+            if d is None and vw.sources[i] is not None:
+                vw2.rejected.append({"view": vw.names[i], "index": i, "side": side,
+                                     "reason": "no target detected in the image", "ids": None})
+        try:
+            mono = _calibrate_mono(vw2, target, lens, fix, cal.camera, None, opts, side)
+            new = _finish_mono(mono, target, opts, side)
+        except CalibrationError:
+            break
+        if not new.rms < cal.rms:
+            break
+        n_done += 1
+        cal, vw = new, vw2
+    cal.info["redetect_rounds"] = n_done
+    cal.camera.meta["calibration"]["redetect_rounds"] = n_done
+    return cal
+
+
+# -- model choice by cross-validation ------------------------------------------------------------
+
+
+def _holdout_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _Opts, k: int = 5) -> float:
+    """K-fold cross-validation over views: fit on the others, fit only the poses of the held-out views."""
+    prob = mono.prob
+    views = sorted(_view_poses(prob, 0))
+    if len(views) < 4:
+        return float("nan")
+    k = min(k, len(views))
+    folds = [views[i::k] for i in range(k)]
+    sq, n = 0.0, 0
+    stages = _stages(lens, fix)
+    for fold in folds:
+        test = np.isin(prob.obs.view, fold) & prob.active
+        train = ~np.isin(prob.obs.view, fold) & prob.active
+        st = core.State([lens], [params.copy()], [stages[-1].copy()], prob.st.R_pose.copy(),
+                        prob.st.t_pose.copy(), prob.st.free_pose.copy())
+        st_tr, _ = core.levenberg_marquardt(st, _sub(prob.obs, train), None, opts.max_iter)
+        st_te = st_tr.copy()
+        st_te.free_intr = [np.zeros(lens.n_params, dtype=bool)]
+        o_te = _sub(prob.obs, test)
+        st_te, _ = core.levenberg_marquardt(st_te, o_te, None, opts.max_iter)
+        norms, valid = core.residual_norms(st_te, o_te)
+        sq += float(np.sum(norms[valid] ** 2))
+        n += int(valid.sum())
+    return float(np.sqrt(sq / max(n, 1)))
+
+
+def _choose_decentering(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_terms, fix, opts):
+    lens_p = mono.lens
+    lens_d = _lens_for(DECENTERED, n_terms)
+    params_d = _from_camera(lens_d, cal.camera)
+    h_plain = _holdout_rms(mono, lens_p, cal.camera.params, fix, opts)
+    h_dec = _holdout_rms(mono, lens_d, params_d, fix, opts)
+    choice = {"criterion": "5-fold cross-validation over views (held-out rms, px)",
+              "kannala_brandt": h_plain, DECENTERED: h_dec}
+    if np.isfinite(h_dec) and h_dec < 0.98 * h_plain:
+        mono_d = _calibrate_mono(vw, target, lens_d, fix, cal.camera, None, opts)
+        new = _finish_mono(mono_d, target, opts)
+        choice["chosen"] = DECENTERED
+        new.info["model_choice"] = choice
+        new.camera.meta["calibration"]["model_choice"] = choice
+        return new
+    choice["chosen"] = "kannala_brandt"
+    cal.info["model_choice"] = choice
+    cal.camera.meta["calibration"]["model_choice"] = choice
+    return cal
+
+
+# -- stereo rig ----------------------------------------------------------------------------------
+
+
+def _relative_poses(left: CameraCalibration, right: CameraCalibration):
+    pairs = [i for i in range(len(left.poses)) if left.poses[i] is not None and right.poses[i] is not None]
+    rel = {}
+    for i in pairs:
+        Rl, tl = left.poses[i]
+        Rr, tr = right.poses[i]
+        R = Rr @ Rl.T
+        rel[i] = (R, tr - R @ tl)
+    return rel
+
+
+def _robust_rig(rel: dict, rot_floor_deg: float = 0.25, t_floor: float = 0.002, k: float = 6.0):
+    """Robust mean of per-pair relative poses and the pairs that disagree with it."""
+    keys = list(rel)
+    Rs = np.array([rel[i][0] for i in keys])
+    ts = np.array([rel[i][1] for i in keys])
+
+    def ang(Ra, Rb):
+        c = (np.trace(Ra @ Rb.T, axis1=-2, axis2=-1) - 1) / 2
+        return np.degrees(np.arccos(np.clip(c, -1, 1)))
+
+    # medoid, then mean of the inliers
+    D = np.array([ang(Rs, R) for R in Rs])
+    Dt = np.linalg.norm(ts[:, None] - ts[None], axis=-1)
+    med = int(np.argmin(np.median(D, axis=1) / max(rot_floor_deg, 1e-9) + np.median(Dt, axis=1) / t_floor))
+    da, dt = D[med], Dt[med]
+    sa = 1.4826 * np.median(da) if len(keys) > 2 else 0.0
+    st_ = 1.4826 * np.median(dt) if len(keys) > 2 else 0.0
+    inl = (da <= max(k * sa, rot_floor_deg)) & (dt <= max(k * st_, t_floor))
+    if inl.sum() == 0:  # pragma: no cover - the medoid is always an inlier
+        inl[med] = True
+    u, _, vt = np.linalg.svd(Rs[inl].sum(axis=0))
+    R = u @ np.diag([1, 1, np.linalg.det(u @ vt)]) @ vt
+    t = ts[inl].mean(axis=0)
+    bad = {keys[j]: (float(ang(Rs[j], R)), float(np.linalg.norm(ts[j] - t))) for j in range(len(keys)) if not inl[j]}
+    return R, t, bad
+
+
+def calibrate_rig(
+    left_views: Sequence,
+    right_views: Sequence,
+    target: PlanarTarget,
+    model: str = "kannala_brandt",
+    n_terms: int = 5,
+    image_size: tuple[int, int] | None = None,
+    *,
+    names: Sequence[str] | None = None,
+    fix: Sequence[str] = (),
+    fov_guess: float | Sequence[float] | None = None,
+    loss: str = "huber",
+    outlier_k: float = 5.0,
+    min_points: int = 6,
+    max_rms: float | None = 2.0,
+    redetect: bool = True,
+    detector: Callable | None = None,
+    progress: Callable | None = None,
+) -> RigCalibration:
+    """Calibrate a stereo rig: both cameras' intrinsics, the rig transform and every board pose.
+
+    Each camera is first calibrated alone (:func:`calibrate_camera`'s pipeline); the rig transform
+    is seeded by a robust mean of the per-pair relative poses; then one joint adjustment runs over
+    both cameras' intrinsics, ``X_right = R X_left + t`` and every board pose in the left frame,
+    each camera's residuals weighted by its inverse noise variance.  Pairs where only one side sees
+    the board still constrain that camera.  A pair whose relative pose disagrees with the rig
+    (board moved between exposures, labels inconsistent between sides) keeps its two views as
+    independent boards and is listed in ``.rejected``.
+
+    Parameters
+    ----------
+    left_views, right_views : sequences of equal length
+        Pair i is ``(left_views[i], right_views[i])``: images, paths, Detections or None.
+    target, model, n_terms, names, fix, fov_guess, loss, outlier_k, min_points, max_rms, redetect,
+    detector, progress
+        As :func:`calibrate_camera` (``fix`` applies to both cameras).
+    image_size : (width, height) or ((w, h), (w, h)), optional
+        Checked against the detections.
+
+    Returns
+    -------
+    RigCalibration
+
+    Raises
+    ------
+    InputError
+        Sequences of different lengths, bad views (as :func:`calibrate_camera`).
+    CalibrationError
+        Either camera has fewer than 3 usable views, or the joint fit does not meet ``max_rms``.
+    """
+    target = _check_target(target)
+    opts = _opts(loss, outlier_k, min_points, max_rms)
+    try:
+        nl, nr = len(left_views), len(right_views)
+    except TypeError:
+        raise InputError("left_views and right_views must be sequences of images or Detections") from None
+    if nl != nr:
+        raise InputError(f"left_views has {nl} views but right_views has {nr}: pair i is (left[i], right[i])")
+    sizes: list = [image_size, image_size]
+    if image_size is not None and len(image_size) == 2 and not np.isscalar(image_size[0]):
+        sizes = [tuple(image_size[0]), tuple(image_size[1])]
+    lens = _lens_for(model, n_terms)
+    fix = _check_fix(lens, fix)
+    vl = _prepare(left_views, target, sizes[0], names, "left ", detector, progress)
+    vr = _prepare(right_views, target, sizes[1], names, "right ", detector, progress)
+    cal_l = _finish_mono(_calibrate_mono(vl, target, lens, fix, None, fov_guess, opts, "left"), target, opts, "left")
+    cal_r = _finish_mono(_calibrate_mono(vr, target, lens, fix, None, fov_guess, opts, "right"), target, opts, "right")
+    if redetect and any(s is not None for s in vl.sources + vr.sources):
+        cal_l = _redetect_loop(cal_l, vl, target, lens, fix, opts, detector, "left")
+        cal_r = _redetect_loop(cal_r, vr, target, lens, fix, opts, detector, "right")
+        vl = cal_l.info["_mono"].views
+        vr = cal_r.info["_mono"].views
+    return _joint(cal_l, cal_r, vl, vr, target, lens, fix, opts)
+
+
+def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _Views, target, lens, fix,
+           opts: _Opts) -> RigCalibration:
+    rel = _relative_poses(cal_l, cal_r)
+    if not rel:
+        raise CalibrationError("no pair has the board detected in both cameras: the rig transform is unobservable")
+    R_rig, t_rig, bad = _robust_rig(rel)
+    rejected: list[dict] = []
+    names = vl.names
+    for i, (da, dt) in bad.items():
+        rejected.append({"view": names[i], "index": i, "side": "pair", "ids": None,
+                         "reason": f"pair constraint dropped: its relative pose differs from the rig by {da:.3g} deg / "
+                                   f"{dt * 1000:.3g} mm (board moved between exposures, or the sides label the "
+                                   "board differently); its views still calibrate each camera"})
+    mono_l, mono_r = cal_l.info["_mono"], cal_r.info["_mono"]
+    pl, pr = mono_l.prob, mono_r.prob
+    # board poses in the left frame: one per pair, two for a split pair
+    n = len(names)
+    pose_l: dict[int, int] = {}
+    pose_r: dict[int, int] = {}
+    Rs, ts = [], []
+    for i in range(n):
+        has_l = cal_l.poses[i] is not None
+        has_r = cal_r.poses[i] is not None
+        if has_l:
+            pose_l[i] = len(Rs)
+            Rs.append(cal_l.poses[i][0])
+            ts.append(cal_l.poses[i][1])
+        if has_r:
+            if has_l and i not in bad:
+                pose_r[i] = pose_l[i]
+            else:
+                Rr, tr = cal_r.poses[i]
+                pose_r[i] = len(Rs)
+                Rs.append(R_rig.T @ Rr)
+                ts.append(R_rig.T @ (tr - t_rig))
+    if not Rs:  # pragma: no cover - the monocular fits guarantee views
+        raise CalibrationError("no usable pair")
+
+    def side_obs(prob: _Problem, cam: int, pose_of: dict[int, int]):
+        m = prob.active & np.isin(prob.obs.view, list(pose_of))
+        o = _sub(prob.obs, m)
+        o.cam = np.full(o.n, cam, dtype=np.int64)
+        o.pose = np.array([pose_of[int(v)] for v in o.view], dtype=np.int64)
+        return o
+
+    obs = core.Observations.concat([side_obs(pl, 0, pose_l), side_obs(pr, 1, pose_r)])
+    free = [_stages(lens, fix)[-1], _stages(lens, fix)[-1]]
+    st = core.State([lens, lens], [pl.st.intr[0].copy(), pr.st.intr[0].copy()], free,
+                    np.array(Rs), np.array(ts), np.ones(len(Rs), dtype=bool), R_rig, t_rig, True)
+    w_cam = np.array([1.0 / max(cal_l.sigma, 1e-4) ** 2, 1.0 / max(cal_r.sigma, 1e-4) ** 2])
+    prob = _Problem(st, obs, [vl.names, vr.names], opts, w_cam, sides=("left", "right"))
+    prob.rejected = [r for r in cal_l.rejected + cal_r.rejected] + rejected
+    prob.refine([free])
+    # per-pair consistency after the joint fit: a pair much worse jointly than alone is split
+    split = _inconsistent_pairs(prob, cal_l, cal_r, pose_l, pose_r)
+    if split:
+        for i, ratio in split.items():
+            b_new = prob.st.R_pose.shape[0]
+            prob.st.R_pose = np.concatenate([prob.st.R_pose, (R_rig.T @ cal_r.poses[i][0])[None]])
+            prob.st.t_pose = np.concatenate([prob.st.t_pose, (R_rig.T @ (cal_r.poses[i][1] - prob.st.t_rig))[None]])
+            prob.st.free_pose = np.concatenate([prob.st.free_pose, [True]])
+            m = (prob.obs.view == i) & (prob.obs.cam == 1)
+            prob.obs.pose[m] = b_new
+            prob.rejected.append({"view": names[i], "index": i, "side": "pair", "ids": None,
+                                  "reason": f"pair constraint dropped: it fits {ratio:.3g}x worse with the rig than "
+                                            "alone (board moved between exposures?); its views still calibrate each "
+                                            "camera"})
+        prob.st.R_pose[-len(split):] = [prob.st.R_rig.T @ cal_r.poses[i][0] for i in split]
+        prob.st.t_pose[-len(split):] = [prob.st.R_rig.T @ (cal_r.poses[i][1] - prob.st.t_rig) for i in split]
+        prob.refine([free])
+    for c, side in ((0, "left"), (1, "right")):
+        _require_views(len(prob.usable_views(c)), names, prob.rejected, side)
+        _check_observable(prob, c, side)
+    cov, layout, s2 = core.covariance(prob.st, prob.obs, prob.active * w_cam[prob.obs.cam])
+    left = _camera_result(prob, 0, cov, layout, vl, target, vl.image_size, s2, {"seed_fov_deg": cal_l.info.get("seed_fov_deg")})
+    right = _camera_result(prob, 1, cov, layout, vr, target, vr.image_size, s2, {"seed_fov_deg": cal_r.info.get("seed_fov_deg")})
+    rc = layout.rig_col
+    cov_rig = cov[rc:rc + 6, rc:rc + 6].copy()
+    cov_rig = 0.5 * (cov_rig + cov_rig.T)
+    norms, valid = core.residual_norms(prob.st, prob.obs)
+    m = prob.active & valid
+    rms = float(np.sqrt(np.mean(norms[m] ** 2)))
+    per_view, poses = [], [None] * n
+    for i in range(n):
+        row = {"view": names[i], "index": i}
+        any_ = False
+        for c, side in ((0, "left"), (1, "right")):
+            s = m & (prob.obs.view == i) & (prob.obs.cam == c)
+            row[f"n_{side}"] = int(s.sum())
+            row[f"rms_{side}"] = float(np.sqrt(np.mean(norms[s] ** 2))) if s.any() else None
+            any_ |= bool(s.any())
+        if any_:
+            per_view.append(row)
+            if i in pose_l and (m & (prob.obs.view == i) & (prob.obs.cam == 0)).any():
+                b = pose_l[i]
+            else:
+                b = int(prob.obs.pose[(prob.obs.view == i) & (prob.obs.cam == 1)][0])
+            poses[i] = (prob.st.R_pose[b].copy(), prob.st.t_pose[b].copy())
+    summary = {"rms_px": rms, "rms_left_px": left.rms, "rms_right_px": right.rms, "n_pairs": len(per_view),
+               "per_view": per_view, "rejected": prob.rejected, "target": target.to_dict(), "model": lens.name,
+               "rig_std": {"rotation_deg": np.degrees(np.sqrt(np.diag(cov_rig)[:3])).tolist(),
+                           "translation_mm": (1000 * np.sqrt(np.diag(cov_rig)[3:])).tolist()},
+               "gauge": f"{GAUGE} held fixed in both cameras"}
+    rig = StereoRig(left.camera, right.camera, prob.st.R_rig, prob.st.t_rig, covariance=cov_rig,
+                    meta=provenance(calibration=summary))
+    for cal in (left, right):
+        cal.info.pop("_mono", None)
+    if opts.max_rms is not None and not rms <= opts.max_rms:
+        raise CalibrationError(f"the rig does not fit (rms {rms:.3g} px > max_rms={opts.max_rms:g} px)")
+    return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.rejected, poses, list(names),
+                          {"s2": s2, "rig_rotvec": rotation_vector(prob.st.R_rig)})
+
+
+def _inconsistent_pairs(prob: _Problem, cal_l, cal_r, pose_l, pose_r, ratio_max: float = 2.5) -> dict[int, float]:
+    """Pairs sharing one board pose whose joint rms is far above their per-camera rms."""
+    stats = prob.image_stats()
+    mono = {}
+    for c, cal in ((0, cal_l), (1, cal_r)):
+        for v in cal.per_view:
+            mono[(v["index"], c)] = v["rms"]
+    out = {}
+    for i, b in pose_l.items():
+        if pose_r.get(i) != b:
+            continue
+        worst = 0.0
+        for c in (0, 1):
+            k = 2 * i + c
+            if k in stats and (i, c) in mono:
+                sig = (cal_l, cal_r)[c].sigma
+                joint, alone = stats[k][1], mono[(i, c)]
+                if joint > ratio_max * alone and joint > 3 * sig:
+                    worst = max(worst, joint / alone)
+        if worst:
+            out[i] = worst
+    return out
+
+
+# -- projection difference (until sf.compare_cameras exists, see compare.py) ------------------
+
+
+def _projection_difference(a: CameraModel, b: CameraModel, theta_max_deg: float | None = 85.0,
+                           step_px: float = 8.0) -> dict:
+    """Pixel distance between ``b.project(a.unproject(q))`` and ``q`` over a grid of ``a``'s image.
+
+    Rays up to ``theta_max_deg`` (and within both cameras' valid ranges) over the whole image; no
+    rotation is fitted between the two cameras.  Returns ``rms``, ``max``, ``p95`` (px), ``n``
+    (rays compared) and ``n_invalid`` (rays ``b`` cannot project).  Private stand-in for
+    ``sf.compare_cameras`` (another module) — used by the split-halves check and the tests.
+    """
+    w, h = a.image_size
+    uu, vv = np.meshgrid(np.arange(0, w, step_px), np.arange(0, h, step_px))
+    q = np.stack([uu.ravel(), vv.ravel()], -1).astype(float)
+    ray, ok = a.unproject_valid(q)
+    th = np.degrees(np.arccos(np.clip(ray[:, 2], -1, 1)))
+    if theta_max_deg is not None:
+        ok &= th <= theta_max_deg
+    q2, ok2 = b.project_valid(np.where(ok[:, None], ray, [0.0, 0.0, 1.0]), nan_ok=True)
+    both = ok & ok2
+    d = np.hypot(*(q2[both] - q[both]).T)
+    return {"rms": float(np.sqrt(np.mean(d**2))) if d.size else float("nan"),
+            "max": float(d.max()) if d.size else float("nan"),
+            "p95": float(np.percentile(d, 95)) if d.size else float("nan"),
+            "n": int(both.sum()), "n_invalid": int((ok & ~ok2).sum()),
+            "theta_max_deg": theta_max_deg}
+
+
+def split_halves(views: Sequence, target: PlanarTarget, **kw: Any) -> dict:
+    """Cross-validation: calibrate the even and the odd views apart and compare the two cameras.
+
+    Returns ``{"a": CameraCalibration, "b": CameraCalibration, "difference": {...}}`` where the
+    difference (px) is taken over rays up to the smaller of the two calibrations' largest observed
+    incidence angles (beyond it both extrapolate).  Keyword arguments go to
+    :func:`calibrate_camera`.
+    """
+    views = list(views)
+    if len(views) < 6:
+        raise InputError(f"split halves needs at least 6 views (3 per half), got {len(views)}")
+    names = kw.pop("names", None)
+    names = list(names) if names is not None else [_view_name(v, i, None) for i, v in enumerate(views)]
+    a = calibrate_camera(views[0::2], target, names=names[0::2], **kw)
+    b = calibrate_camera(views[1::2], target, names=names[1::2], **kw)
+    tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
+    diff = _projection_difference(a.camera, b.camera, tmax)
+    return {"a": a, "b": b, "difference": diff}
+
+
+__all__ = ["calibrate_camera", "calibrate_rig", "CameraCalibration", "RigCalibration", "split_halves"]
