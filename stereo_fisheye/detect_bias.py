@@ -30,6 +30,37 @@ def _kabsch(B: np.ndarray, X: np.ndarray, w: np.ndarray):
     return R, mx - R @ mb
 
 
+def _refine_pose(R, t, B, V, iterations: int = 15):
+    """Gauss-Newton on the unit-ray differences ``normalise(R B + t) - V``; ``(None, None)`` on failure."""
+    for _ in range(iterations):
+        RB = B @ R.T
+        P = RB + t
+        nP = np.linalg.norm(P, axis=1)
+        if not np.all(nP > 0):
+            return None, None
+        p = P / nP[:, None]
+        r = p - V
+        # d p / d P = (I - p p^T) / |P|;  d P / d omega = -[R B]_x (left perturbation), d P / d t = I
+        Jn = (np.eye(3)[None] - p[:, :, None] * p[:, None, :]) / nP[:, None, None]
+        S = np.zeros((len(B), 3, 3))
+        S[:, 0, 1], S[:, 0, 2], S[:, 1, 2] = RB[:, 2], -RB[:, 1], RB[:, 0]
+        S[:, 1, 0], S[:, 2, 0], S[:, 2, 1] = -RB[:, 2], RB[:, 1], -RB[:, 0]
+        J = np.concatenate([Jn @ S, Jn], axis=2).reshape(-1, 6)
+        H = J.T @ J
+        g = J.T @ r.reshape(-1)
+        try:
+            dx = -np.linalg.solve(H + 1e-12 * np.trace(H) * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            return None, None
+        R = rodrigues(dx[:3]) @ R
+        t = t + dx[3:]
+        if np.linalg.norm(dx[:3]) < 1e-10 and np.linalg.norm(dx[3:]) < 1e-10 * max(np.linalg.norm(t), 1e-9):
+            break
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
+        return None, None
+    return R, t
+
+
 def board_pose(camera: CameraModel, board_pts: np.ndarray, centres: np.ndarray, edges: np.ndarray,
                w: np.ndarray, radius: float):
     """Pose ``(R, t)`` of the board (``X_cam = R X_board + t``) from circle centres and edges.
@@ -39,8 +70,6 @@ def board_pose(camera: CameraModel, board_pts: np.ndarray, centres: np.ndarray, 
     angles between the rays of the ellipse centres and of the posed board points.  Returns
     ``(R, t, rms_px)`` or ``None`` when too few rays are valid or the fit fails.
     """
-    from scipy.optimize import least_squares
-
     rays, ok = camera.unproject_valid(centres, nan_ok=True)
     n, K = edges.shape[:2]
     er, eok = camera.unproject_valid(edges.reshape(-1, 2), nan_ok=True)
@@ -52,28 +81,16 @@ def board_pose(camera: CameraModel, board_pts: np.ndarray, centres: np.ndarray, 
     good = ok & (eok.sum(1) >= K // 3)
     if good.sum() < 4:
         return None
-    amax = np.nanpercentile(np.where(good[:, None], ang, 0.0), 90, axis=1)
+    amax = np.where(eok, ang, -1.0).max(axis=1)
     dist = radius / np.tan(np.clip(amax, 1e-6, 1.5))
     X = rays * dist[:, None]
     R0, t0 = _kabsch(board_pts[good], X[good], np.ones(int(good.sum())))
     B = board_pts[good]
     V = rays[good]
 
-    def resid(x):
-        P = B @ rodrigues(x[:3]).T @ R0.T + x[3:]
-        P = P / np.linalg.norm(P, axis=1, keepdims=True)
-        return (P - V).ravel()
-
-    try:
-        sol = least_squares(resid, np.concatenate([np.zeros(3), t0]), method="lm", max_nfev=200,
-                            x_scale=np.array([1.0, 1.0, 1.0, *np.maximum(np.abs(t0), 1e-3)]))
-    except (ValueError, np.linalg.LinAlgError):
+    R, t = _refine_pose(R0, t0, B, V)
+    if R is None:
         return None
-    if not np.all(np.isfinite(sol.x)):
-        return None
-    # B @ rodrigues(x).T @ R0.T == B @ (R0 @ rodrigues(x)).T
-    R = R0 @ rodrigues(sol.x[:3])
-    t = sol.x[3:]
     q = camera.project(board_pts @ R.T + t, nan_ok=True)
     err = np.linalg.norm(q - centres, axis=1)
     rms = float(np.sqrt(np.nanmean(err[good] ** 2))) if np.isfinite(err[good]).any() else np.inf
@@ -107,9 +124,11 @@ def fit_circles_in_space(camera: CameraModel, edges: np.ndarray, w: np.ndarray, 
         f = dn - radius
         # d f / d C = (d / |d|)^T (e n^T / (n.e) - I)
         u = d / dn_s[..., None]
-        J = np.einsum("nki,nkij->nkj", u, (e[..., :, None] * nrm[None, None, None, :]) / ne[..., None, None] - I3)
-        JtJ = np.einsum("nki,nkj,nk->nij", J, J, wk) + 1e-18 * I3
-        Jtf = np.einsum("nki,nk,nk->ni", J, f, wk)
+        # u^T (e n^T / (n.e) - I) = ((u.e) / (n.e)) n^T - u^T
+        J = ((u * e).sum(-1) / ne)[..., None] * nrm - u
+        Jw = J * wk[..., None]
+        JtJ = np.matmul(Jw.transpose(0, 2, 1), J) + 1e-18 * I3
+        Jtf = (Jw * f[..., None]).sum(1)
         try:
             step = np.linalg.solve(JtJ, -Jtf[..., None])[..., 0]
         except np.linalg.LinAlgError:

@@ -14,7 +14,7 @@ import numpy as np
 from .errors import InputError
 
 MAX_CANDIDATES = 4000  # blobs kept for grid search; more is clutter (bounded work per image)
-MIN_AREA = 9  # pixels; smaller blobs cannot give a trustworthy centre
+MIN_AREA = 6  # pixels; smaller blobs cannot give a trustworthy centre
 N_RAYS = 64  # edge samples per circle
 
 
@@ -60,7 +60,7 @@ def normalise_image(image) -> tuple[np.ndarray | None, dict]:
     g = img.astype(np.float32)
     if img.dtype.kind == "f" and not np.all(np.isfinite(g)):
         raise InputError("image has non-finite (NaN or inf) pixel values")
-    step = max(1, int(np.sqrt(h * w / 250_000)))
+    step = max(1, int(np.sqrt(h * w / 40_000)))
     sub = g[::step, ::step]
     lo, hi = np.percentile(sub, [0.5, 99.5])
     full = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(img.dtype, max(abs(hi), abs(lo), 1e-12))
@@ -97,7 +97,7 @@ def find_blobs(g: np.ndarray, window: int, max_area: float, offset: float = 0.06
     import cv2
 
     h, w = g.shape
-    gs = cv2.GaussianBlur(g, (0, 0), 1.0)
+    gs = cv2.blur(g, (3, 3))
     win = int(window) | 1
     mean = cv2.boxFilter(gs, -1, (win, win), borderType=cv2.BORDER_REFLECT)
     mask = (gs < mean - offset).astype(np.uint8)
@@ -105,28 +105,25 @@ def find_blobs(g: np.ndarray, window: int, max_area: float, offset: float = 0.06
     x, y, bw, bh, area = (stats[:, i] for i in range(5))
     ok = (area >= MIN_AREA) & (area <= max_area) & (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h)
     ok[0] = False
-    # a filled ellipse of area A has a bounding box of at least A / (pi/4) ... within bounds
+    # a filled ellipse's bounding box is at most ~ 4/pi ... (1/ratio) times its area: drop rags
     ok &= (bw * bh) < 6.0 * area + 20
     keep = np.flatnonzero(ok)
-    if keep.size == 0:
-        return Blobs(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0))
-    # second moments of the kept components (vectorised over dark pixels)
-    lut = np.full(n, -1, np.int64)
-    lut[keep] = np.arange(keep.size)
-    ys, xs = np.nonzero(mask)
-    k = lut[labels[ys, xs]]
-    sel = k >= 0
-    k, xs, ys = k[sel], xs[sel].astype(np.float64), ys[sel].astype(np.float64)
+    if keep.size > 3 * MAX_CANDIDATES:  # clutter or noise: keep the largest, bounded work
+        keep = keep[np.argsort(-area[keep], kind="stable")[: 3 * MAX_CANDIDATES]]
     m = keep.size
-    s0 = np.bincount(k, minlength=m).astype(np.float64)
-    sx = np.bincount(k, xs, m)
-    sy = np.bincount(k, ys, m)
-    cx, cy = sx / s0, sy / s0
-    dx, dy = xs - cx[k], ys - cy[k]
-    cxx = np.bincount(k, dx * dx, m) / s0 + 1.0 / 12
-    cyy = np.bincount(k, dy * dy, m) / s0 + 1.0 / 12
-    cxy = np.bincount(k, dx * dy, m) / s0
-    cov = np.stack([np.stack([cxx, cxy], -1), np.stack([cxy, cyy], -1)], -2)
+    cen = np.zeros((m, 2))
+    cov = np.zeros((m, 2, 2))
+    for r, lab in enumerate(keep):
+        x0, y0, ww, hh = int(x[lab]), int(y[lab]), int(bw[lab]), int(bh[lab])
+        roi = (labels[y0:y0 + hh, x0:x0 + ww] == lab).astype(np.uint8)
+        mo = cv2.moments(roi, binaryImage=True)
+        m00 = mo["m00"]
+        cen[r] = (x0 + mo["m10"] / m00, y0 + mo["m01"] / m00)
+        cov[r, 0, 0] = mo["mu20"] / m00 + 1.0 / 12
+        cov[r, 1, 1] = mo["mu02"] / m00 + 1.0 / 12
+        cov[r, 0, 1] = cov[r, 1, 0] = mo["mu11"] / m00
+    s0 = area[keep].astype(np.float64)
+    cxx, cyy, cxy = cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1]
     det = cxx * cyy - cxy * cxy
     with np.errstate(invalid="ignore", divide="ignore"):
         fill = s0 / (4 * np.pi * np.sqrt(np.maximum(det, 1e-12)))
@@ -134,7 +131,7 @@ def find_blobs(g: np.ndarray, window: int, max_area: float, offset: float = 0.06
         disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
         ratio = np.sqrt(np.maximum(tr / 2 - disc, 0) / np.maximum(tr / 2 + disc, 1e-12))
     good = (fill > 0.72) & (fill < 1.25) & (ratio > 0.1)
-    blobs = Blobs(np.stack([cx, cy], -1)[good], cov[good], s0[good])
+    blobs = Blobs(cen[good], cov[good], s0[good])
     if len(blobs) > MAX_CANDIDATES:
         order = np.argsort(np.abs(np.log(fill[good])))[:MAX_CANDIDATES]
         blobs = blobs.subset(np.sort(order))
@@ -248,7 +245,7 @@ def fit_conics(pts: np.ndarray, w: np.ndarray):
     x = d[..., 0] / s[:, None]
     y = d[..., 1] / s[:, None]
     D = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], -1)  # (n, K, 6)
-    S = np.einsum("nki,nkj,nk->nij", D, D, w)
+    S = np.matmul((D * w[..., None]).transpose(0, 2, 1), D)
     evals, evecs = np.linalg.eigh(S)
     c = evecs[..., :, 0]  # smallest eigenvalue
     a, b, cc, dd, e, f = (c[:, i] for i in range(6))
@@ -277,10 +274,13 @@ def fit_conics(pts: np.ndarray, w: np.ndarray):
 def ellipse_residuals(pts: np.ndarray, centre: np.ndarray, A: np.ndarray) -> np.ndarray:
     """Approximate geometric distance (pixels) of points (n, K, 2) from ellipses ``centre + A u``."""
     Ai = inv_2x2(A)
-    z = np.einsum("nij,nkj->nki", Ai, pts - centre[:, None, :])
-    rz = np.linalg.norm(z, axis=-1)
+    d = pts - centre[:, None, :]
+    zx = Ai[:, None, 0, 0] * d[..., 0] + Ai[:, None, 0, 1] * d[..., 1]
+    zy = Ai[:, None, 1, 0] * d[..., 0] + Ai[:, None, 1, 1] * d[..., 1]
+    rz = np.hypot(zx, zy)
+    ux, uy = zx / np.maximum(rz, 1e-12), zy / np.maximum(rz, 1e-12)
     # radial distance in the normalised frame, scaled back by the local radius
-    back = np.linalg.norm(np.einsum("nij,nkj->nki", A, z / np.maximum(rz, 1e-12)[..., None]), axis=-1)
+    back = np.hypot(A[:, None, 0, 0] * ux + A[:, None, 0, 1] * uy, A[:, None, 1, 0] * ux + A[:, None, 1, 1] * uy)
     return (rz - 1.0) * back
 
 
@@ -310,10 +310,9 @@ def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iteration
         for _ in range(2):
             cn, An, _, okf = fit_conics(pts, w)
             res = ellipse_residuals(pts, cn, An)
-            with np.errstate(invalid="ignore"):
-                r_abs = np.where(w > 0, np.abs(res), np.nan)
-                med = np.nanmedian(np.where(np.isfinite(r_abs).any(1)[:, None], r_abs, 0.0), axis=1)
-            thr = np.maximum(4.0 * 1.4826 * med, 0.15)
+            r_abs = np.abs(np.nan_to_num(res, nan=0.0))
+            mad = (r_abs * w).sum(1) / np.maximum(w.sum(1), 1)  # mean absolute residual
+            thr = np.maximum(5.0 * mad, 0.15)
             w = (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
         cn, An, _, okf = fit_conics(pts, w)
         good = okf & (w.sum(1) >= 0.6 * w.shape[1])

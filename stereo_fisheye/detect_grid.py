@@ -22,7 +22,7 @@ from .detect_blobs import Blobs, inv_2x2, sqrtm_2x2
 # (u, v) coordinates, i.e. clockwise on the screen)
 STEPS = np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])
 ANGLE_TOL = np.radians(22.0)
-DIST_LO, DIST_HI = 0.72, 1.20  # accepted neighbour distance / (pitch / radius)
+DIST_LO, DIST_HI = 0.70, 1.50  # accepted neighbour distance / (pitch / radius); diagonals are told apart by angle
 
 
 @dataclass
@@ -37,15 +37,16 @@ class Lattice:
 def neighbour_edges(blobs: Blobs, ratio: float, k: int = 8):
     """Candidate grid-neighbour pairs ``(i, j)`` and their direction angle in the normalised frame.
 
-    ``ratio`` is pitch / radius of the target.  Returns arrays ``i, j, angle`` with both
-    directions of every accepted pair.
+    ``ratio`` is pitch / radius of the target.  Returns arrays ``i, j, angle, distance`` with both
+    directions of every accepted pair (distance in units of ``ratio``).  Diagonal neighbours
+    (``sqrt(2)`` farther) may be among them: the growth tells them apart by angle.
     """
     from scipy.spatial import cKDTree
 
     n = len(blobs)
     if n < 2:
         e = np.zeros(0, np.int64)
-        return e, e, np.zeros(0)
+        return e, e, np.zeros(0), np.zeros(0)
     kk = min(k, n - 1)
     tree = cKDTree(blobs.centres)
     _, nb = tree.query(blobs.centres, kk + 1)
@@ -70,31 +71,36 @@ def neighbour_edges(blobs: Blobs, ratio: float, k: int = 8):
         Ws = inv_2x2(sqrtm_2x2(4.0 * blobs.cov[s]))
         ds = np.linalg.norm(np.einsum("nij,nj->ni", Ws, d), axis=1) / ratio
         ok &= (ds > DIST_LO * 0.9) & (ds < DIST_HI * 1.1)
-    a, b, dn = a[ok], b[ok], dn[ok]
+    a, b, dn, dist = a[ok], b[ok], dn[ok], dist[ok]
     ang = np.arctan2(dn[:, 1], dn[:, 0])
     ii = np.concatenate([a, b])
     jj = np.concatenate([b, a])
     aa = np.concatenate([ang, np.arctan2(-dn[:, 1], -dn[:, 0])])
-    return ii, jj, aa
+    return ii, jj, aa, np.concatenate([dist, dist])
 
 
 def _wrap(x):
     return (x + np.pi) % (2 * np.pi) - np.pi
 
 
-def _adjacency(n, ii, jj, aa):
+def _adjacency(n, ii, jj, aa, dd):
     order = np.argsort(ii, kind="stable")
-    ii, jj, aa = ii[order], jj[order], aa[order]
+    ii, jj, aa, dd = ii[order], jj[order], aa[order], dd[order]
     starts = np.searchsorted(ii, np.arange(n + 1))
-    return [(jj[starts[v]:starts[v + 1]], aa[starts[v]:starts[v + 1]]) for v in range(n)]
+    return [(jj[starts[v]:starts[v + 1]], aa[starts[v]:starts[v + 1]], dd[starts[v]:starts[v + 1]])
+            for v in range(n)]
 
 
-def _cross_score(nbrs, angs):
-    """How well a blob's neighbours form a cross; returns (score, reference angle)."""
+def _cross_score(nbrs, angs, dists):
+    """How well a blob's neighbours form a cross; returns (score, reference angle).
+
+    The reference (the +a direction) is taken from one of the two nearest neighbours: in the
+    normalised frame the nearest neighbours are grid-axis neighbours, diagonals are sqrt(2) farther.
+    """
     if nbrs.size < 3:
         return -1.0, 0.0
     best = (-1.0, 0.0)
-    for ref in angs:
+    for ref in angs[np.argsort(dists)[:2]]:
         rel = _wrap(angs - ref)
         m = np.round(rel / (np.pi / 2))
         dev = np.abs(rel - m * np.pi / 2)
@@ -106,9 +112,8 @@ def _cross_score(nbrs, angs):
     return best
 
 
-def grow_lattice(n: int, ii, jj, aa, allowed: np.ndarray, seed: int, ref: float):
+def grow_lattice(adj, allowed: np.ndarray, seed: int, ref: float):
     """Breadth-first lattice labelling from ``seed`` whose +a direction has angle ``ref``."""
-    adj = _adjacency(n, ii, jj, aa)
     label: dict[int, tuple[int, int]] = {seed: (0, 0)}
     owner: dict[tuple[int, int], int] = {(0, 0): seed}
     refs = {seed: ref}
@@ -116,7 +121,7 @@ def grow_lattice(n: int, ii, jj, aa, allowed: np.ndarray, seed: int, ref: float)
     q = deque([seed])
     while q:
         v = q.popleft()
-        nb, an = adj[v]
+        nb, an, _ = adj[v]
         sel = allowed[nb]
         nb, an = nb[sel], an[sel]
         if nb.size == 0:
@@ -162,20 +167,17 @@ def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int =
     n = len(blobs)
     if n < min_points:
         return None
-    ii, jj, aa = neighbour_edges(blobs, ratio)
+    ii, jj, aa, dd = neighbour_edges(blobs, ratio)
     if ii.size == 0:
         return None
     allowed = np.ones(n, bool)
     degree = np.bincount(ii, minlength=n)
-    adj = _adjacency(n, ii, jj, aa)
-    # seeds: blobs with a full cross of neighbours, nearest the middle of such blobs first
-    scores = np.full(n, -1.0)
-    refs = np.zeros(n)
-    for v in np.flatnonzero(degree >= 3):
-        scores[v], refs[v] = _cross_score(*adj[v])
-    cand = np.flatnonzero(scores >= 3.5)
+    adj = _adjacency(n, ii, jj, aa, dd)
+    # seeds: blobs with a full cross of neighbours, nearest the middle of the well-connected blobs
+    # first (scores computed lazily: most images need one seed)
+    cand = np.flatnonzero(degree >= 4)
     if cand.size == 0:
-        cand = np.flatnonzero(scores >= 2.5)
+        cand = np.flatnonzero(degree >= 3)
     if cand.size == 0:
         return None
     best: Lattice | None = None
@@ -183,13 +185,19 @@ def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int =
     visited = np.zeros(n, bool)
     med = np.median(blobs.centres[cand], axis=0)
     order = cand[np.argsort(np.linalg.norm(blobs.centres[cand] - med, axis=1))]
+    refs = np.zeros(n)
+    scored = 0
     for seed in order:
-        if visited[seed] or tried >= 6:
+        if visited[seed] or tried >= 6 or scored >= 200:
+            continue
+        scored += 1
+        score, refs[seed] = _cross_score(*adj[seed])
+        if score < 3.5:
             continue
         tried += 1
         allowed_s = allowed.copy()
         for _round in range(4):
-            idx, ab, bad = grow_lattice(n, ii, jj, aa, allowed_s, int(seed), float(refs[seed]))
+            idx, ab, bad = grow_lattice(adj, allowed_s, int(seed), float(refs[seed]))
             if not bad:
                 break
             allowed_s[list(bad)] = False
