@@ -1,0 +1,993 @@
+"""Checkerboard detection on fisheye images: find the inner corners, label them, refine them.
+
+Pipeline
+--------
+1. **Find** a lattice of corners.  OpenCV's classic detector (``cv2.findChessboardCorners``) finds
+   whole boards quickly and copes with fisheye images of moderate distortion; when it fails (strong
+   distortion, a board cut by the image border or the image circle, an occluded corner) our own
+   lattice grower takes over: saddle-point candidates from the Hessian of the smoothed image, each
+   checked for the four-sector X pattern of a checkerboard corner, grown into a lattice from a seed
+   by predicting each neighbour from the two before it (so the lattice may bend with the lens).
+2. **Label** the lattice with target ids ``row * cols + col`` (see *Labelling rule* below).  A
+   partial lattice is labelled only where the labels are unambiguous.
+3. **Refine** every corner to sub-pixel accuracy with a saddle-point fit: a weighted quadratic
+   surface fitted to the smoothed intensity in a small window, moved to its saddle point until it
+   stops moving.  An ideal X junction of two straight edges is point-symmetric about its centre,
+   so the fit is unbiased there whatever the angle between the edges.  Under strong fisheye
+   distortion the edges are curved; when ``camera=`` is given the window is therefore sampled on a
+   small *locally undistorted* (perspective) patch about the corner's ray, where the edges are
+   straight again, and the patch solution is projected back through the camera.
+
+Labelling rule
+--------------
+* The board is seen from its printed side, so the labelling keeps the board's handedness: in
+  the image (u right, v down) turning from the board's +x axis (increasing column) to its +y
+  axis (increasing row) is clockwise.  Mirror labellings are never produced.
+* The corner squares of the board are taken to be dark (the OpenCV pattern convention and the one
+  :mod:`stereo_fisheye.synthetic` renders): square ``(-1, -1)`` next to corner 0 is dark.  When
+  ``rows + cols`` is odd this fixes id 0 uniquely (the board is not symmetric under a half turn).
+* When the pattern *is* symmetric under a half turn (``rows + cols`` even, e.g. 8 x 6; also for
+  square boards, under quarter turns), the image decides: **the board's +x axis points to the right
+  in the image** — of the equivalent labellings the one whose mean row direction (id 0 -> id
+  ``cols - 1``) has the largest rightward component ``du / |d|`` is chosen.  ``info["orientation"]``
+  says which rule decided and ``info["orientation_margin"]`` how clearly (near 0: the board's rows
+  are nearly vertical in the image).
+* A stereo pair must share one labelling of the board.  Near the vertical the image rule can
+  pick different labellings in the two images; :func:`align_pair_labels` relabels the right
+  detection to agree with the left one (by the direction of the board's axes in both images).
+* A partial lattice smaller than the target is placed on the board only when its position is
+  fixed: it spans the whole board in that direction, or the board's edge is seen on that side
+  (the predicted next corner lies well inside the image and shows no X junction there).  A lattice
+  larger than the target means a wrong target file: the image is rejected and ``info`` of the
+  returned failure says so (see :func:`detect_checkerboard_verbose`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .detection import Detection
+from .errors import DetectionError, InputError
+from .targets import CheckerboardTarget
+
+# --- image preparation -------------------------------------------------------------------------
+
+
+def _prepare(image) -> tuple[np.ndarray, np.ndarray]:
+    """``(grey float32 in 0..255, grey uint8 normalised)`` of an image array."""
+    import cv2
+
+    if not isinstance(image, np.ndarray):
+        raise InputError(f"image must be a NumPy array (H, W) or (H, W, 3), got {type(image).__name__}")
+    img = image
+    if img.ndim == 3 and img.shape[2] in (1, 3, 4):
+        if img.shape[2] == 1:
+            img = img[..., 0]
+        else:
+            src = img if img.dtype in (np.uint8, np.uint16, np.float32) else img.astype(np.float32)
+            img = cv2.cvtColor(src, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if img.ndim != 2:
+        raise InputError(f"image must have shape (H, W), (H, W, 3) or (H, W, 4), got {image.shape}")
+    if img.shape[0] < 16 or img.shape[1] < 16:
+        raise InputError(f"image of shape {img.shape} is too small for a checkerboard")
+    if img.dtype == np.bool_ or not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
+        raise InputError(f"image dtype {img.dtype} is not a grey-level type")
+    f = img.astype(np.float32)
+    if not np.all(np.isfinite(f)):
+        raise InputError("image has non-finite pixels")
+    sub = f[::4, ::4]
+    lo, hi = float(np.percentile(sub, 0.5)), float(np.percentile(sub, 99.5))
+    if hi - lo <= 0:
+        return np.zeros_like(f), np.zeros(f.shape, np.uint8)
+    g = (f - lo) * (255.0 / (hi - lo))
+    g8 = np.clip(g, 0, 255).astype(np.uint8)
+    return g.astype(np.float32), g8
+
+
+# --- lattices ------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Lattice:
+    """Corner positions with integer lattice coordinates (i along one board axis, j the other)."""
+
+    ij: np.ndarray  # (K, 2) int
+    pts: np.ndarray  # (K, 2) float pixels
+    method: str
+    # board edges seen at the lattice's border: keys 'i-', 'i+', 'j-', 'j+' -> True (edge seen)
+    edges: dict = field(default_factory=dict)
+
+    def neighbours(self) -> tuple[np.ndarray, np.ndarray]:
+        """Index of the +i and +j neighbour of every point (-1 where absent)."""
+        key = {tuple(v): k for k, v in enumerate(self.ij.tolist())}
+        ni = np.array([key.get((a + 1, b), -1) for a, b in self.ij.tolist()], dtype=int)
+        nj = np.array([key.get((a, b + 1), -1) for a, b in self.ij.tolist()], dtype=int)
+        return ni, nj
+
+
+def _local_spacing(lat: _Lattice) -> np.ndarray:
+    """Per-point distance to its nearest lattice neighbour (pixels)."""
+    key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
+    out = np.full(len(lat.pts), np.nan)
+    for k, (a, b) in enumerate(lat.ij.tolist()):
+        ds = []
+        for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            m = key.get((a + da, b + db))
+            if m is not None:
+                ds.append(np.linalg.norm(lat.pts[m] - lat.pts[k]))
+        if ds:
+            out[k] = min(ds)
+    return out
+
+
+def _axis_vectors(lat: _Lattice) -> tuple[np.ndarray, np.ndarray]:
+    """Per-point image vectors of one lattice step along +i and +j (central/one-sided differences)."""
+    key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
+    ex = np.full((len(lat.pts), 2), np.nan)
+    ey = np.full((len(lat.pts), 2), np.nan)
+    for k, (a, b) in enumerate(lat.ij.tolist()):
+        for out, (da, db) in ((ex, (1, 0)), (ey, (0, 1))):
+            p, m = key.get((a + da, b + db)), key.get((a - da, b - db))
+            if p is not None and m is not None:
+                out[k] = (lat.pts[p] - lat.pts[m]) / 2
+            elif p is not None:
+                out[k] = lat.pts[p] - lat.pts[k]
+            elif m is not None:
+                out[k] = lat.pts[k] - lat.pts[m]
+    return ex, ey
+
+
+def _sample(img: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Bicubic samples of ``img`` at pixel positions ``q`` (..., 2); NaN outside the image."""
+    import cv2
+
+    shp = q.shape[:-1]
+    qq = q.reshape(-1, 2).astype(np.float32)
+    n = qq.shape[0]
+    # cv2.remap maps must be < 32767 on a side: lay the samples out as a (rows, 4096) map
+    width = 4096
+    rows = (n + width - 1) // width
+    pad = rows * width - n
+    qq = np.nan_to_num(qq, nan=-100.0)
+    mx = np.concatenate([qq[:, 0], np.zeros(pad, np.float32)]).reshape(rows, width)
+    my = np.concatenate([qq[:, 1], np.zeros(pad, np.float32)]).reshape(rows, width)
+    out = cv2.remap(img, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    out = out.reshape(-1)[:n].astype(np.float64)
+    h, w = img.shape
+    inside = (qq[:, 0] >= 1) & (qq[:, 0] <= w - 2) & (qq[:, 1] >= 1) & (qq[:, 1] <= h - 2)
+    out[~inside] = np.nan
+    return out.reshape(shp)
+
+
+def _corner_colours(smooth: np.ndarray, lat: _Lattice) -> np.ndarray:
+    """+1 where the squares on the lattice's (+i, +j) diagonal of a corner are dark, -1 where the
+    other diagonal is, 0 where it cannot be told."""
+    ex, ey = _axis_vectors(lat)
+    d1 = 0.5 * (ex + ey)
+    d2 = 0.5 * (ex - ey)
+    p = lat.pts
+    s = np.stack([p + d1, p - d1, p + d2, p - d2], 1)
+    val = _sample(smooth, s)
+    a = val[:, 0] + val[:, 1]
+    b = val[:, 2] + val[:, 3]
+    with np.errstate(invalid="ignore"):
+        c = np.sign(b - a)
+    return np.nan_to_num(c, nan=0.0)
+
+
+# --- OpenCV's whole-board detectors ------------------------------------------------------------
+
+
+def _opencv_lattice(g8: np.ndarray, target: CheckerboardTarget, slow: bool) -> _Lattice | None:
+    import cv2
+
+    size = (target.cols, target.rows)
+    tries = [
+        ("opencv-classic", lambda: cv2.findChessboardCorners(
+            g8, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)),
+        ("opencv-classic-fq", lambda: cv2.findChessboardCorners(
+            g8, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FILTER_QUADS)),
+    ]
+    if slow:
+        tries.append(("opencv-sb", lambda: cv2.findChessboardCornersSB(
+            g8, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE)))
+    for name, fn in tries:
+        ok, corners = fn()
+        if ok and corners is not None and len(corners) == target.n_points:
+            pts = corners.reshape(-1, 2).astype(np.float64)
+            r, c = np.divmod(np.arange(target.n_points), target.cols)
+            return _Lattice(np.stack([c, r], 1), pts, name)
+    return None
+
+
+# --- our lattice grower (partial boards, strong distortion) -----------------------------------
+
+
+def _saddle_candidates(smooth: np.ndarray, sigma: float, max_n: int = 3000) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel positions and strengths of saddle points of the smoothed image (Hessian det < 0)."""
+    import cv2
+
+    s = cv2.GaussianBlur(smooth, (0, 0), sigma)
+    dxx = cv2.Sobel(s, cv2.CV_32F, 2, 0, ksize=3)
+    dyy = cv2.Sobel(s, cv2.CV_32F, 0, 2, ksize=3)
+    dxy = cv2.Sobel(s, cv2.CV_32F, 1, 1, ksize=3)
+    resp = np.maximum(dxy * dxy - dxx * dyy, 0)  # -det(H): large at X junctions
+    resp[:3] = 0
+    resp[-3:] = 0
+    resp[:, :3] = 0
+    resp[:, -3:] = 0
+    k = max(3, int(2 * round(sigma * 1.5) + 1))
+    dil = cv2.dilate(resp, np.ones((k, k), np.uint8))
+    thr = 0.02 * float(np.percentile(resp[resp > 0], 99.9)) if np.any(resp > 0) else 0.0
+    peak = (resp >= dil) & (resp > thr)
+    v, u = np.nonzero(peak)
+    strength = resp[v, u]
+    order = np.argsort(-strength)[:max_n]
+    return np.stack([u[order], v[order]], 1).astype(np.float64), strength[order]
+
+
+def _ring_test(smooth: np.ndarray, pts: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Check the X pattern on a ring around each point.
+
+    Returns ``(ok, contrast, edge_angles (N, 4))``: ok where the ring shows exactly four
+    alternating sectors (two dark, two bright, opposite sectors alike); the angles (rad) of the
+    four dark/bright transitions, in increasing order.
+    """
+    n_a = 48
+    ang = np.arange(n_a) * (2 * np.pi / n_a)
+    ring = np.stack([np.cos(ang), np.sin(ang)], -1) * radius
+    val = _sample(smooth, pts[:, None, :] + ring[None])
+    ok = np.all(np.isfinite(val), axis=1)
+    val = np.nan_to_num(val)
+    lo = np.percentile(val, 10, axis=1)
+    hi = np.percentile(val, 90, axis=1)
+    contrast = hi - lo
+    mid = (lo + hi) / 2
+    b = val > mid[:, None]
+    trans = b != np.roll(b, -1, axis=1)
+    ok &= trans.sum(1) == 4
+    ok &= contrast > 12.0
+    # opposite sectors alike: value at angle a close to value at a + pi
+    opp = np.abs(val - np.roll(val, n_a // 2, axis=1)).mean(1)
+    ok &= opp < 0.35 * contrast
+    edges = np.full((len(pts), 4), np.nan)
+    for k in np.nonzero(ok)[0]:
+        idx = np.nonzero(trans[k])[0]
+        # sub-sample the crossing of the mid level
+        a0 = val[k, idx] - mid[k]
+        a1 = val[k, (idx + 1) % n_a] - mid[k]
+        frac = a0 / (a0 - a1)
+        edges[k] = (idx + frac) * (2 * np.pi / n_a)
+    return ok, contrast, edges
+
+
+def _grow_lattice(pts: np.ndarray, edges: np.ndarray, spacing_hint: np.ndarray) -> _Lattice | None:
+    """Grow the largest lattice through candidate corners (pixels ``pts``)."""
+    from scipy.spatial import cKDTree
+
+    n = len(pts)
+    if n < 4:
+        return None
+    tree = cKDTree(pts)
+    # for each candidate the 4 lattice directions are along its edge lines; the nearest candidate
+    # in a cone around each direction is a neighbour
+    best: _Lattice | None = None
+    used_seeds = 0
+    order = np.argsort(-spacing_hint)  # arbitrary but deterministic
+    assigned_any = np.zeros(n, bool)
+
+    def find_near(q: np.ndarray, tol: float, exclude: set) -> int:
+        dd, ii = tree.query(q, k=3)
+        for d, i in zip(np.atleast_1d(dd), np.atleast_1d(ii)):
+            if np.isfinite(d) and d <= tol and int(i) not in exclude:
+                return int(i)
+        return -1
+
+    for seed in order:
+        if assigned_any[seed] or used_seeds > 30:
+            continue
+        used_seeds += 1
+        e = edges[seed]
+        if not np.all(np.isfinite(e)):
+            continue
+        # the two line directions through the corner
+        dirs = np.stack([np.cos(e), np.sin(e)], -1)
+        d1, d2 = dirs[0], dirs[1]
+        step = spacing_hint[seed]
+        # neighbours along +-d1, +-d2
+        nb = {}
+        for key, d in (((1, 0), d1), ((-1, 0), -d1), ((0, 1), d2), ((0, -1), -d2)):
+            # search the candidate closest to the ray p + s d within a cone
+            dd, ii = tree.query(pts[seed], k=min(12, n))
+            bestk, bests = -1, np.inf
+            for i in ii[1:]:
+                v = pts[i] - pts[seed]
+                along = v @ d
+                if along <= 0:
+                    continue
+                perp = abs(v[0] * d[1] - v[1] * d[0])
+                if perp < 0.3 * along and along < 3 * step and along < bests:
+                    bestk, bests = int(i), along
+            nb[key] = bestk
+        if min(nb.values()) < 0:
+            continue
+        grid: dict[tuple[int, int], int] = {(0, 0): int(seed)}
+        for key, i in nb.items():
+            grid[key] = i
+        if len(set(grid.values())) != 5:
+            continue
+        # grow: repeatedly predict neighbours of the border from two collinear predecessors
+        changed = True
+        while changed:
+            changed = False
+            taken = set(grid.values())
+            for (a, b), k in list(grid.items()):
+                for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                    t = (a + da, b + db)
+                    if t in grid:
+                        continue
+                    prev = grid.get((a - da, b - db))
+                    if prev is not None:
+                        pred = 2 * pts[k] - pts[prev]
+                        tol = 0.3 * np.linalg.norm(pts[k] - pts[prev])
+                        # second-order prediction where three points are known
+                        prev2 = grid.get((a - 2 * da, b - 2 * db))
+                        if prev2 is not None:
+                            pred = 3 * pts[k] - 3 * pts[prev] + pts[prev2]
+                    else:
+                        # predict from a perpendicular neighbour's step (parallelogram)
+                        side = None
+                        for sa, sb in ((db, da), (-db, -da)):
+                            s1 = grid.get((a + sa, b + sb))
+                            s2 = grid.get((a + sa + da, b + sb + db))
+                            if s1 is not None and s2 is not None:
+                                side = (s1, s2)
+                                break
+                        if side is None:
+                            continue
+                        pred = pts[k] + pts[side[1]] - pts[side[0]]
+                        tol = 0.3 * np.linalg.norm(pts[side[1]] - pts[side[0]])
+                    i = find_near(pred, tol, taken)
+                    if i >= 0:
+                        grid[t] = i
+                        taken.add(i)
+                        changed = True
+        if len(grid) < 4:
+            continue
+        assigned = np.array(list(grid.values()))
+        assigned_any[assigned] = True
+        if best is None or len(grid) > len(best.pts):
+            ij = np.array(list(grid.keys()))
+            best = _Lattice(ij - ij.min(0), pts[assigned], "lattice")
+    return best
+
+
+def _board_edges(smooth: np.ndarray, lat: _Lattice, valid_mask: np.ndarray | None) -> dict:
+    """What lies beyond each border of the lattice (keys ``i-``, ``i+``, ``j-``, ``j+``):
+
+    ``"edge"``   the next row of corners would be well inside the image but shows no X junctions:
+                 the board ends there;
+    ``"more"``   most of the next row shows X junctions: the board goes on;
+    ``"unseen"`` the next row is mostly outside the image (or its image circle), so nothing can be said.
+    """
+    key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
+    imax, jmax = lat.ij.max(0)
+    h, w = smooth.shape
+    out = {}
+    for name, axis, val, sgn in (("i-", 0, 0, -1), ("i+", 0, imax, 1), ("j-", 1, 0, -1), ("j+", 1, jmax, 1)):
+        preds, rads = [], []
+        d = (sgn, 0) if axis == 0 else (0, sgn)
+        for (a, b), k in key.items():
+            if (a, b)[axis] != val:
+                continue
+            prev = key.get((a - d[0], b - d[1]))
+            if prev is None:
+                continue
+            step = lat.pts[k] - lat.pts[prev]
+            preds.append(lat.pts[k] + step)
+            rads.append(np.linalg.norm(step))
+        if not preds:
+            out[name] = "unseen"
+            continue
+        preds = np.array(preds)
+        rads = np.array(rads)
+        m = 0.5 * rads
+        inside = (preds[:, 0] > m) & (preds[:, 0] < w - 1 - m) & (preds[:, 1] > m) & (preds[:, 1] < h - 1 - m)
+        if valid_mask is not None and np.any(inside):
+            qi = np.clip(np.round(preds).astype(int), 0, [w - 1, h - 1])
+            inside &= valid_mask[qi[:, 1], qi[:, 0]]
+        if inside.sum() < max(2, 0.6 * len(preds)):
+            out[name] = "unseen"
+            continue
+        ok, _, _ = _ring_test(smooth, preds[inside], max(2.0, 0.3 * float(np.median(rads))))
+        frac = float(ok.mean())
+        out[name] = "edge" if frac < 0.2 else ("more" if frac > 0.6 else "unseen")
+    return out
+
+
+# --- sub-pixel refinement --------------------------------------------------------------------------
+
+
+def _window(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    r = np.arange(-radius, radius + 1, dtype=np.float64)
+    dx, dy = np.meshgrid(r, r)
+    off = np.stack([dx.ravel(), dy.ravel()], -1)
+    m = (off**2).sum(1) <= (radius + 0.5) ** 2
+    off = off[m]
+    sw = 0.6 * radius
+    wgt = np.exp(-(off**2).sum(1) / (2 * sw * sw))
+    return off, wgt
+
+
+def _quadratic_solver(off: np.ndarray, wgt: np.ndarray) -> np.ndarray:
+    x, y = off[:, 0], off[:, 1]
+    A = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], 1)
+    Aw = A * wgt[:, None]
+    return np.linalg.solve(A.T @ Aw, Aw.T)  # (6, M): coefficients = P @ samples
+
+
+class _ImageMap:
+    """Refinement windows sampled directly in the image (patch pixel = image pixel)."""
+
+    def __init__(self, pts: np.ndarray):
+        self.pts = pts
+        self.good = np.ones(len(pts), bool)
+
+    def start(self, sel: np.ndarray) -> np.ndarray:
+        return self.pts[sel].copy()
+
+    def to_image(self, sel: np.ndarray, c: np.ndarray) -> np.ndarray:
+        return c
+
+
+class _CameraMap:
+    """Windows sampled on the tangent plane of each corner's ray: a small perspective patch in which
+    the board's edges are straight (the lens's distortion is removed by the camera model)."""
+
+    def __init__(self, camera, pts: np.ndarray):
+        self.camera = camera
+        v = camera.unproject(pts, nan_ok=True)
+        a = np.where(np.abs(v[:, 1:2]) < 0.9, np.array([[0.0, 1.0, 0.0]]), np.array([[1.0, 0.0, 0.0]]))
+        e1 = np.cross(a, v)
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = np.cross(v, e1)
+        _, Jp, _, _ = camera.project_jacobians(v, nan_ok=True)
+        A = np.stack([np.einsum("nij,nj->ni", Jp, e1), np.einsum("nij,nj->ni", Jp, e2)], -1)  # (N, 2, 2)
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        self.v, self.e1, self.e2 = v, e1, e2
+        self.f = np.sqrt(np.abs(det))  # patch pixels per tangent-plane unit (area preserving)
+        self.good = np.all(np.isfinite(v), 1) & np.isfinite(self.f) & (self.f > 0)
+
+    def start(self, sel: np.ndarray) -> np.ndarray:
+        return np.zeros((sel.size, 2))
+
+    def to_image(self, sel: np.ndarray, c: np.ndarray) -> np.ndarray:
+        shp = c.shape
+        c = c.reshape(sel.size, -1, 2)
+        pp = c / self.f[sel][:, None, None]
+        rays = self.v[sel][:, None, :] + pp[..., :1] * self.e1[sel][:, None, :] + pp[..., 1:] * self.e2[sel][:, None, :]
+        return self.camera.project(rays.reshape(-1, 3), nan_ok=True).reshape(shp)
+
+
+class _LatticeMap:
+    """Windows sampled in board coordinates: a quadratic map from lattice offsets to pixels, fitted
+    to the neighbouring corners (up to two steps away), straightens the board's curved edges
+    without a lens model."""
+
+    def __init__(self, lat: "_Lattice"):
+        key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
+        n = len(lat.pts)
+        self.coef = np.full((n, 6, 2), np.nan)
+        self.good = np.zeros(n, bool)
+        for k, (a, b) in enumerate(lat.ij.tolist()):
+            rows, tgt, wts = [], [], []
+            for da in range(-2, 3):
+                for db in range(-2, 3):
+                    m = key.get((a + da, b + db))
+                    if m is None:
+                        continue
+                    rows.append([1.0, da, db, da * da, da * db, db * db])
+                    tgt.append(lat.pts[m] - lat.pts[k])
+                    wts.append(np.exp(-(da * da + db * db) / 2.0))
+            if len(rows) < 6:
+                continue
+            A = np.array(rows) * np.sqrt(wts)[:, None]
+            B = np.array(tgt) * np.sqrt(wts)[:, None]
+            if np.linalg.matrix_rank(A, tol=1e-6) < 6:
+                continue
+            self.coef[k] = np.linalg.lstsq(A, B, rcond=None)[0]
+            self.good[k] = True
+        self.pts = lat.pts
+        J = self.coef[:, 1:3, :]  # d pixel / d (di, dj)
+        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        self.L = np.sqrt(np.abs(det))  # patch pixels per lattice step
+        self.good &= np.isfinite(self.L) & (self.L > 2)
+
+    def _board(self, sel, c):
+        return c / self.L[sel].reshape((-1,) + (1,) * (c.ndim - 1))
+
+    def start(self, sel: np.ndarray) -> np.ndarray:
+        # invert the map's linear part at the corner's own position
+        J = self.coef[sel, 1:3, :]
+        d = self.pts[sel] - self.pts[sel] - self.coef[sel, 0, :]
+        st = np.linalg.solve(np.transpose(J, (0, 2, 1)), d[..., None])[..., 0]
+        return st * self.L[sel][:, None]
+
+    def to_image(self, sel: np.ndarray, c: np.ndarray) -> np.ndarray:
+        shp = c.shape
+        c = c.reshape(sel.size, -1, 2)
+        st = c / self.L[sel][:, None, None]
+        s_, t_ = st[..., 0], st[..., 1]
+        basis = np.stack([np.ones_like(s_), s_, t_, s_ * s_, s_ * t_, t_ * t_], -1)  # (n, M, 6)
+        q = np.matmul(basis, self.coef[sel]) + self.pts[sel][:, None, :]
+        return q.reshape(shp)
+
+
+def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=None, iters: int = 12,
+            radius: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Saddle-point refinement of ``pts`` (N, 2) on windows laid out by ``mapper`` (default: the
+    image itself).  Returns ``(points, ok, strength)``; points that fail keep their input value."""
+    n = len(pts)
+    out = pts.astype(np.float64).copy()
+    ok = np.zeros(n, bool)
+    strength = np.zeros(n)
+    if n == 0:
+        return out, ok, strength
+    if mapper is None:
+        mapper = _ImageMap(out)
+    if radius is None:
+        sp = np.nan_to_num(spacing, nan=float(np.nanmedian(spacing)) if np.any(np.isfinite(spacing)) else 10.0)
+        radius = np.clip(np.round(0.28 * sp), 2, 7).astype(int)
+    for R in np.unique(radius):
+        sel = np.nonzero((radius == R) & mapper.good)[0]
+        if sel.size == 0:
+            continue
+        off, wgt = _window(int(R))
+        P = _quadratic_solver(off, wgt)
+        c = mapper.start(sel)
+        done = np.zeros(sel.size, bool)
+        fail = np.zeros(sel.size, bool)
+        det = np.zeros(sel.size)
+        for _ in range(iters):
+            q = mapper.to_image(sel, c[:, None, :] + off[None])
+            val = _sample(smooth, q)
+            bad = ~np.all(np.isfinite(val), 1)
+            coef = np.nan_to_num(val) @ P.T  # (n, 6): a, b, c, d, e, g
+            a_, b_, c_, d_, e_ = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
+            det = 4 * a_ * c_ - b_ * b_
+            with np.errstate(divide="ignore", invalid="ignore"):
+                sx = (-2 * c_ * d_ + b_ * e_) / det
+                sy = (-2 * a_ * e_ + b_ * d_) / det
+            step = np.stack([sx, sy], 1)
+            sn = np.hypot(sx, sy)
+            fail |= bad | ~(det < 0) | ~np.isfinite(sn)
+            # a step beyond the window is not trusted: move half a window that way
+            big = sn > R
+            step[big] *= (R / sn[big])[:, None] * 0.5
+            step[fail | done] = 0
+            c = c + step
+            done |= sn < 1e-3
+            if np.all(done | fail):
+                break
+        final = mapper.to_image(sel, c[:, None, :])[:, 0, :]
+        moved = np.linalg.norm(final - pts[sel], axis=1)
+        good_sel = ~fail & np.all(np.isfinite(final), 1) & (moved < max(2.0, 0.8 * R))
+        out[sel[good_sel]] = final[good_sel]
+        ok[sel] = good_sel
+        strength[sel] = np.where(good_sel, np.sqrt(np.abs(det)), 0.0)
+    return out, ok, strength
+
+
+# --- labelling -----------------------------------------------------------------------------------
+
+_TRANSFORMS = [np.array(m) for m in (
+    [[1, 0], [0, 1]], [[-1, 0], [0, -1]], [[-1, 0], [0, 1]], [[1, 0], [0, -1]],
+    [[0, 1], [1, 0]], [[0, -1], [-1, 0]], [[0, -1], [1, 0]], [[0, 1], [-1, 0]],
+)]
+
+
+@dataclass
+class _Labelling:
+    ids: np.ndarray
+    rule: str
+    margin: float
+    colour_sign: int
+    reason: str = ""
+
+
+def _label(lat: _Lattice, target: CheckerboardTarget, colours: np.ndarray | None) -> _Labelling:
+    """Give lattice points target ids (see the module docstring's rule)."""
+    ex, ey = _axis_vectors(lat)
+    mex = np.nanmean(ex, 0)
+    mey = np.nanmean(ey, 0)
+    ext = lat.ij.max(0) - lat.ij.min(0) + 1
+    cands = []
+    too_small = False
+    for T in _TRANSFORMS:
+        cr = lat.ij @ T.T  # target (col, row) up to an offset
+        cr = cr - cr.min(0)
+        W, H = cr.max(0) + 1
+        if W > target.cols or H > target.rows:
+            continue
+        # image direction of target +col and +row: T maps lattice -> target, inverse = T.T
+        Ti = T.T
+        dc = Ti[0, 0] * mex + Ti[1, 0] * mey
+        dr = Ti[0, 1] * mex + Ti[1, 1] * mey
+        cross = dc[0] * dr[1] - dc[1] * dr[0]
+        if not cross > 0:
+            continue
+        # what lies beyond each border, in target terms
+        seen = {"c-": "unseen", "c+": "unseen", "r-": "unseen", "r+": "unseen"}
+        for name, what in lat.edges.items():
+            vec = np.zeros(2, int)
+            vec[0 if name[0] == "i" else 1] = 1 if name[1] == "+" else -1
+            tv = T @ vec
+            side = ("c" if tv[0] else "r") + ("+" if tv.sum() > 0 else "-")
+            seen[side] = what
+        if (W == target.cols and "more" in (seen["c-"], seen["c+"])) or \
+                (H == target.rows and "more" in (seen["r-"], seen["r+"])):
+            too_small = True
+            continue
+        edge_lo_c, edge_hi_c = seen["c-"] == "edge", seen["c+"] == "edge"
+        edge_lo_r, edge_hi_r = seen["r-"] == "edge", seen["r+"] == "edge"
+        offs_c = _offsets(target.cols, W, edge_lo_c, edge_hi_c)
+        offs_r = _offsets(target.rows, H, edge_lo_r, edge_hi_r)
+        for c0 in offs_c:
+            for r0 in offs_r:
+                cc = cr + [c0, r0]
+                score = 0.0
+                if colours is not None and np.any(colours != 0):
+                    # colour on target's (+c, +r) diagonal = lattice diagonal T^-1 (1, 1)
+                    dlat = Ti @ np.array([1, 1])
+                    same = dlat[0] == dlat[1]
+                    col_t = colours if same else -colours
+                    parity = np.where((cc.sum(1) % 2) == 0, 1, -1)
+                    score = float(np.mean(col_t * parity))
+                cands.append((T, c0, r0, cc, dc, score))
+    if not cands:
+        if too_small:
+            return _Labelling(np.zeros(0, int), "", 0.0, 0,
+                              f"the board goes on beyond the {target.cols} x {target.rows} corners of the "
+                              "target: the target file has fewer corners than the board")
+        if max(ext) > max(target.rows, target.cols) or min(ext) > min(target.rows, target.cols):
+            return _Labelling(np.zeros(0, int), "", 0.0, 0,
+                              f"the board has at least {max(ext)} x {min(ext)} inner corners, more than the "
+                              f"target's {target.cols} x {target.rows}: wrong target file?")
+        return _Labelling(np.zeros(0, int), "", 0.0, 0,
+                          f"the board's edges are seen around {ext[0]} x {ext[1]} corners, but the target has "
+                          f"{target.cols} x {target.rows}: wrong target file?")
+    # colour consistency is a hard check on the lattice (a checkerboard alternates)
+    if colours is not None and np.any(colours != 0):
+        if max(abs(c[5]) for c in cands) < 0.8:
+            return _Labelling(np.zeros(0, int), "", 0.0, 0,
+                              "corner colours do not alternate like a checkerboard")
+        pos = [c for c in cands if c[5] > 0]
+        rule = "colour"
+        if pos:
+            cands = pos
+        else:
+            rule = "colour (inverted print)"
+    else:
+        rule = "geometry"
+    # the offset must be fixed: all candidates must be related by a symmetry of the board that the
+    # image rule resolves (same shape after the transform); several offsets = ambiguous
+    per_T: dict[int, list] = {}
+    for c in cands:
+        per_T.setdefault(id(c[0]), []).append(c)
+    if any(len(v) > 1 for v in per_T.values()):
+        return _Labelling(np.zeros(0, int), "", 0.0, 0,
+                          f"partial board ({ext[0]} x {ext[1]} corners) whose place on the "
+                          f"{target.cols} x {target.rows} target is ambiguous")
+    margins = [c[4][0] / max(np.linalg.norm(c[4]), 1e-12) for c in cands]
+    k = int(np.argmax(margins))
+    best = cands[k]
+    if len(cands) > 1:
+        rule = rule + "+image" if rule != "geometry" else "image"
+        others = sorted(margins, reverse=True)
+        margin = float(others[0] - others[1]) / 2
+    else:
+        margin = 1.0
+    cc = best[3]
+    ids = cc[:, 1] * target.cols + cc[:, 0]
+    return _Labelling(ids.astype(np.int64), rule, margin, int(np.sign(best[5])) if best[5] else 0)
+
+
+def _offsets(n: int, w: int, lo: bool, hi: bool) -> list[int]:
+    if w == n:
+        return [0]
+    if lo and hi:
+        return []  # both edges seen but fewer corners than the target: wrong size
+    if lo:
+        return [0]
+    if hi:
+        return [n - w]
+    return list(range(0, n - w + 1))
+
+
+def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
+    """Two-pass refinement: image-frame saddle fit, then a saddle fit in the board frame
+    (:class:`_LatticeMap`); corners the lattice map cannot serve (too few neighbours) use the
+    camera's undistorted patch when a camera is given, else keep the image-frame result."""
+    spacing = _local_spacing(lat)
+    r1 = np.clip(np.round(0.28 * np.nan_to_num(spacing, nan=10.0)), 2, 7).astype(int)
+    pts, ok, strength = _refine(smooth, lat.pts, spacing, radius=r1)
+    lat1 = _Lattice(lat.ij, pts, lat.method, lat.edges)
+    r2 = np.clip(np.round(0.38 * np.nan_to_num(spacing, nan=10.0)), 2, 9).astype(int)
+    lm = _LatticeMap(lat1)
+    p2, ok2, s2 = _refine(smooth, pts, spacing, lm, radius=r2)
+    use = ok & ok2 & lm.good
+    how = {"board-frame": int(use.sum())}
+    if camera is not None:
+        cm = _CameraMap(camera, pts)
+        cm.good &= ~use
+        p3, ok3, s3 = _refine(smooth, pts, spacing, cm, radius=r2)
+        use3 = ok & ok3 & cm.good
+        p2[use3], s2[use3] = p3[use3], s3[use3]
+        how["camera-patch"] = int(use3.sum())
+        use |= use3
+    pts[use] = p2[use]
+    strength[use] = s2[use]
+    how["image-frame"] = int((ok & ~use).sum())
+    return pts, ok, strength, "saddle fit: " + ", ".join(f"{k} {v}" for k, v in how.items() if v)
+
+
+# --- public API ------------------------------------------------------------------------------------
+
+
+def detect_checkerboard(
+    image: np.ndarray,
+    target: CheckerboardTarget,
+    camera=None,
+    *,
+    partial: bool = True,
+    min_corners: int | None = None,
+) -> Detection | None:
+    """Find, label and refine the inner corners of a checkerboard in one (fisheye) image.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3|4) array
+        Grey or BGR(A) image, 8 or 16 bit or float.
+    target : CheckerboardTarget
+        ``rows x cols`` inner corners; ids are ``row * cols + col`` (see the module docstring for
+        the labelling rule, including the half-turn ambiguity of symmetric boards).
+    camera : CameraModel, optional
+        A (rough) model of the lens.  When given, every corner is refined on a locally undistorted
+        patch about its ray, which removes the bias that curved edges cause under strong
+        distortion.  Its ``image_size`` must match the image.
+    partial : bool
+        Also accept a board that is only partly seen (cut by the image border or the image circle,
+        occluded) where its labels are unambiguous.
+    min_corners : int, optional
+        Fewest corners a partial detection may have (default: ``max(6, n_points // 3)``).
+
+    Returns
+    -------
+    Detection or None
+        ``points`` (N, 2) pixels, ``ids`` (N,), ``quality`` (N,) = saddle strength of the fit;
+        ``info`` holds ``method`` (which detector found the lattice), ``refinement``,
+        ``orientation`` (which rule fixed the labels), ``orientation_margin``, ``partial``,
+        ``n_expected``.  None when no board can be labelled reliably; use
+        :func:`detect_checkerboard_verbose` to learn why.
+
+    Raises
+    ------
+    InputError
+        For an image that is not an image array, or a camera whose image size differs.
+    DetectionError
+        For a target that is not a :class:`CheckerboardTarget`.
+
+    Examples
+    --------
+    >>> import stereo_fisheye as sf
+    >>> from stereo_fisheye.synthetic import classic_camera, render_view
+    >>> import numpy as np
+    >>> cam = classic_camera("equidistant", 180, (320, 240))
+    >>> board = sf.CheckerboardTarget(4, 5, 0.03)
+    >>> img = render_view(cam, board, np.eye(3), np.array([-0.06, -0.045, 0.25]))
+    >>> det = sf.detect_checkerboard(img, board)
+    >>> len(det), det.ids[:3].tolist()
+    (20, [0, 1, 2])
+    """
+    det, _ = detect_checkerboard_verbose(image, target, camera, partial=partial, min_corners=min_corners)
+    return det
+
+
+def detect_checkerboard_verbose(
+    image: np.ndarray,
+    target: CheckerboardTarget,
+    camera=None,
+    *,
+    partial: bool = True,
+    min_corners: int | None = None,
+) -> tuple[Detection | None, dict[str, Any]]:
+    """As :func:`detect_checkerboard`, plus a diagnostics dictionary (``reason`` when it fails)."""
+    import cv2
+
+    if not isinstance(target, CheckerboardTarget):
+        raise DetectionError(f"detect_checkerboard needs a CheckerboardTarget, got {type(target).__name__}")
+    grey, g8 = _prepare(image)
+    h, w = grey.shape
+    if camera is not None:
+        from .camera import CameraModel
+
+        if not isinstance(camera, CameraModel):
+            raise InputError(f"camera must be a CameraModel, got {type(camera).__name__}")
+        if tuple(camera.image_size) != (w, h):
+            raise InputError(f"camera image size {camera.image_size} differs from the image's ({w}, {h})")
+    if min_corners is None:
+        min_corners = max(6, target.n_points // 3)
+    diag: dict[str, Any] = {"n_expected": target.n_points}
+    if float(grey.max() - grey.min()) <= 0:
+        diag["reason"] = "blank image"
+        return None, diag
+    smooth = cv2.GaussianBlur(grey, (0, 0), 1.0)
+    lat = _opencv_lattice(g8, target, slow=False)
+    if lat is None:
+        lat = _own_lattice(smooth, target, camera)
+    if lat is None:
+        lat = _opencv_lattice(g8, target, slow=True)
+    if lat is None:
+        diag["reason"] = "no checkerboard lattice found"
+        return None, diag
+    diag["method"] = lat.method
+    pts, ok, strength, how = _refine_corners(smooth, lat, camera)
+    diag["refinement"] = how
+    lat = _Lattice(lat.ij[ok], pts[ok], lat.method)
+    lat.edges = _board_edges(smooth, lat, _image_circle_mask(smooth))
+    diag["beyond_borders"] = dict(lat.edges)
+    strength = strength[ok]
+    if len(lat.pts) < min_corners or len(lat.pts) < 4:
+        diag["reason"] = f"only {len(lat.pts)} corners survived refinement (need {min_corners})"
+        return None, diag
+    colours = _corner_colours(smooth, lat)
+    lab = _label(lat, target, colours)
+    if lab.reason:
+        diag["reason"] = lab.reason
+        return None, diag
+    if len(lab.ids) < target.n_points and not partial:
+        diag["reason"] = f"partial board ({len(lab.ids)} of {target.n_points} corners) and partial=False"
+        return None, diag
+    diag.update(
+        orientation=lab.rule, orientation_margin=round(float(lab.margin), 4),
+        partial=bool(len(lab.ids) < target.n_points), colour_sign=lab.colour_sign,
+    )
+    order = np.argsort(lab.ids)
+    det = Detection(lat.pts[order], lab.ids[order], (w, h), quality=strength[order], info=diag)
+    return det, diag
+
+
+def _own_lattice(smooth: np.ndarray, target: CheckerboardTarget, camera) -> _Lattice | None:
+    """Our lattice grower: candidates, X test, growth, board edges."""
+    best = None
+    for sigma in (1.5, 2.5):
+        cand, _ = _saddle_candidates(smooth, sigma)
+        if len(cand) < 4:
+            continue
+        # a first refinement makes the ring test sharper
+        cand, okr, _ = _refine(smooth, cand, np.full(len(cand), 12.0), None, iters=6,
+                               radius=np.full(len(cand), max(2, int(round(1.5 * sigma)))))
+        cand = cand[okr]
+        if len(cand) < 4:
+            continue
+        # de-duplicate candidates that converged to the same saddle
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(cand)
+        keep = np.ones(len(cand), bool)
+        for i, j in sorted(tree.query_pairs(1.5)):
+            if keep[i] and keep[j]:
+                keep[j] = False
+        cand = cand[keep]
+        good = np.zeros(len(cand), bool)
+        edges = np.full((len(cand), 4), np.nan)
+        nn = cKDTree(cand).query(cand, k=2)[0][:, 1] if len(cand) > 1 else np.full(len(cand), 10.0)
+        for rad_f in (0.3, 0.45):
+            rad = np.clip(rad_f * nn, 2.5, 12.0)
+            for R in np.unique(np.round(rad)):
+                sel = np.nonzero(~good & (np.round(rad) == R))[0]
+                if sel.size == 0:
+                    continue
+                okk, _, ee = _ring_test(smooth, cand[sel], float(R))
+                good[sel[okk]] = True
+                edges[sel[okk]] = ee[okk]
+        c2 = cand[good]
+        e2 = edges[good]
+        if len(c2) < 4:
+            continue
+        e2 = _line_directions(e2)
+        sp = cKDTree(c2).query(c2, k=2)[0][:, 1]
+        lat = _grow_lattice(c2, e2, sp)
+        if lat is not None and (best is None or len(lat.pts) > len(best.pts)):
+            best = lat
+    if best is None or len(best.pts) < 4:
+        return None
+    return best
+
+
+def _image_circle_mask(smooth: np.ndarray) -> np.ndarray:
+    """Pixels that are not the dark surround of a fisheye image circle (nor a dark border)."""
+    import cv2
+
+    dark = smooth < 0.08 * float(np.percentile(smooth[::4, ::4], 99))
+    # keep only large dark regions touching the border (the area outside the image circle)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=4)
+    h, w = smooth.shape
+    out = np.ones(smooth.shape, bool)
+    for k in range(1, n):
+        x, y, bw, bh, area = stats[k]
+        touches = x == 0 or y == 0 or x + bw == w or y + bh == h
+        if touches and area > 0.002 * h * w:
+            out[lab == k] = False
+    return out
+
+
+def _line_directions(edges: np.ndarray) -> np.ndarray:
+    """From the four transition angles of a corner's ring, the two line angles (rad) in columns
+    0 and 1 (the mean of the two roughly opposite transitions of each line)."""
+    out = np.full_like(edges, np.nan)
+    for k, e in enumerate(edges):
+        e = np.sort(e)
+        # transitions 0 and 2 belong to one line, 1 and 3 to the other
+        a = _mean_angle(e[0], e[2] - np.pi)
+        b = _mean_angle(e[1], e[3] - np.pi)
+        out[k, :2] = [a, b]
+        out[k, 2:] = [a + np.pi, b + np.pi]
+    return out
+
+
+def _mean_angle(a: float, b: float) -> float:
+    return float(np.arctan2(np.sin(a) + np.sin(b), np.cos(a) + np.cos(b)))
+
+
+def align_pair_labels(left: Detection, right: Detection, target: CheckerboardTarget) -> tuple[Detection, bool]:
+    """Make a stereo pair's two detections label the board alike.
+
+    For a board symmetric under a half turn the per-image rule (board +x to the right in the
+    image) can choose different labellings in the two images when the board's rows are nearly
+    vertical.  The cameras of a rig look roughly the same way, so the board's row direction
+    (id 0 -> id cols-1) points roughly the same way in both images; where it points the opposite
+    way the right detection is relabelled by the half turn.
+
+    Returns
+    -------
+    (right_detection, flipped)
+
+    Raises
+    ------
+    InputError
+        If the detections have too few corners to tell the direction.
+    """
+    dl = _row_direction(left, target)
+    dr = _row_direction(right, target)
+    if dl is None or dr is None:
+        raise InputError("align_pair_labels: a detection has no two corners on one board row")
+    if float(dl @ dr) >= 0:
+        return right, False
+    r, c = np.divmod(right.ids, target.cols)
+    new_ids = (target.rows - 1 - r) * target.cols + (target.cols - 1 - c)
+    order = np.argsort(new_ids)
+    info = dict(right.info)
+    info["orientation"] = str(info.get("orientation", "")) + "+pair"
+    flipped = Detection(right.points[order], new_ids[order], right.image_size,
+                        quality=None if right.quality is None else right.quality[order], info=info)
+    return flipped, True
+
+
+def _row_direction(det: Detection, target: CheckerboardTarget) -> np.ndarray | None:
+    r, c = np.divmod(det.ids, target.cols)
+    vecs = []
+    for row in np.unique(r):
+        m = r == row
+        if m.sum() >= 2:
+            cs = c[m]
+            p = det.points[m]
+            i0, i1 = np.argmin(cs), np.argmax(cs)
+            vecs.append((p[i1] - p[i0]) / (cs[i1] - cs[i0]))
+    if not vecs:
+        return None
+    v = np.mean(vecs, 0)
+    return v / max(np.linalg.norm(v), 1e-12)
