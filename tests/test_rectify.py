@@ -545,7 +545,7 @@ def test_bad_points_and_sides_raise(rect_p, rect_ll):
     with pytest.raises(sf.InputError, match="frame"):
         rect_p.points_from_disparity([[1.0, 2.0]], [1.0], frame="right")
     with pytest.raises(sf.InputError, match="perspective"):
-        rect_ll.Q
+        _ = rect_ll.Q
     # NaN input rows give NaN output rows, not errors
     assert np.isnan(rect_p.rectify_points("left", [[np.nan, 1.0]])).all()
 
