@@ -13,21 +13,23 @@ KB_TERMS = list(range(1, models.KB_MAX_TERMS + 1))
 
 
 def _entries():
+    """Every registry entry, with every variant (parameter count) of the variable-size models."""
     out = []
     for name in ALL_MODELS:
-        if name == "kannala_brandt":
-            out += [(name, n) for n in KB_TERMS]
+        variants = models._VARIANTS.get(name)
+        if variants:
+            out += [(name, n) for n in sorted(variants)]
         else:
             out.append((name, None))
     return out
 
 
 ENTRIES = _entries()
-IDS = [f"{n}{'' if k is None else k}" for n, k in ENTRIES]
+IDS = [f"{n}{'' if k is None else f'-{k}p'}" for n, k in ENTRIES]
 
 
-def _model(name, n_terms):
-    return models.get_model(name, n_terms=n_terms) if n_terms else models.get_model(name)
+def _model(name, n_params):
+    return models.get_model(name, n_params=n_params) if n_params else models.get_model(name)
 
 
 def _random_rays(rng, theta_max, n=2000):
