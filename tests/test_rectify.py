@@ -610,3 +610,34 @@ def test_cli_rectify_and_correct(tmp_path, rig, capsys):
     sfio.write_image(small, left[:100, :100])
     rc = main(["rectify", "--rig", str(tmp_path / "rig.json"), str(small), str(tmp_path / "r.png"), "-o", str(out)])
     assert rc == 2 and "image_size" in capsys.readouterr().err
+
+
+def test_collinearity_of_detected_centres_with_a_calibrated_camera():
+    """The paper's figure (0.4157 px on its real data) on the embedded sample set: detected centres,
+    camera calibrated from the same four views.  The calibrated camera straightens the rows as well
+    as the true camera does; what is left is detection noise."""
+    from pathlib import Path
+
+    from stereo_fisheye import io as sfio
+
+    root = Path(__file__).resolve().parents[1] / "data" / "sample"
+    if not (root / "left").is_dir():
+        pytest.skip("the embedded sample data set is not present")
+    target = sf.load_target(root / "target.yaml")
+    images = [sfio.read_image(p, grey=True) for p in sfio.list_images(root / "left")]
+    cal = sf.calibrate_camera(images, target)
+    true_cam = sf.load_rig(root / "true_rig.json").left
+
+    def pooled(cam):
+        ss = dof = 0.0
+        for det in cal.detections:
+            c = sf.collinearity(cam, det, target)
+            n = np.array([np.sum(np.isin(det.ids, ids)) for ids in target.lines()[: target.rows]])
+            ok = np.isfinite(c.row_std)
+            ss += np.sum(c.row_std[ok] ** 2 * (n[ok] - 2))
+            dof += np.sum(n[ok] - 2)
+        return float(np.sqrt(ss / dof))
+
+    got, ideal = pooled(cal.camera), pooled(true_cam)
+    assert got < 0.4157 / 2  # well below the paper's 0.4157 px
+    assert abs(got - ideal) < 0.1 * ideal
