@@ -52,7 +52,6 @@ no file I/O and prints nothing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any, Mapping, NamedTuple, Protocol, Sequence
 
 import numpy as np
@@ -925,28 +924,28 @@ def _energy_poly(xs: list[np.ndarray], n_terms: int) -> np.ndarray:
         terms = [x] + [x * (r2**j)[:, None] for j in range(1, n_terms + 1)]
         terms = [t - t.mean(axis=0) for t in terms]
 
-        def moment(a: int, b: int) -> np.ndarray:
-            # mean over points of (sum_i kappa_i T_i[:, a]) (sum_j kappa_j T_j[:, b]), kappa_0 = 1
-            if n_terms == 1:
-                out = np.zeros(3)
-                for i in range(2):
-                    for j in range(2):
-                        out[i + j] += np.mean(terms[i][:, a] * terms[j][:, b])
-                return out
-            out = np.zeros((3, 3))
-            expo = [(0, 0), (1, 0), (0, 1)]
-            for i in range(3):
-                for j in range(3):
-                    e = (expo[i][0] + expo[j][0], expo[i][1] + expo[j][1])
-                    out[e] += np.mean(terms[i][:, a] * terms[j][:, b])
-            return out
-
-        sxx, syy, sxy = moment(0, 0), moment(1, 1), moment(0, 1)
+        sxx, syy, sxy = (_moment(terms, n_terms, a, b) for a, b in ((0, 0), (1, 1), (0, 1)))
         if n_terms == 1:
             E += np.convolve(sxx, syy) - np.convolve(sxy, sxy)
         else:
             E += _polymul2(sxx, syy) - _polymul2(sxy, sxy)
     return E
+
+
+def _moment(terms: list[np.ndarray], n_terms: int, a: int, b: int) -> np.ndarray:
+    """Mean over points of (sum_i kappa_i T_i[:, a]) (sum_j kappa_j T_j[:, b]), kappa_0 = 1, as a polynomial."""
+    if n_terms == 1:
+        out = np.zeros(3)
+        for i in range(2):
+            for j in range(2):
+                out[i + j] += np.mean(terms[i][:, a] * terms[j][:, b])
+        return out
+    out = np.zeros((3, 3))
+    expo = [(0, 0), (1, 0), (0, 1)]
+    for i in range(3):
+        for j in range(3):
+            out[expo[i][0] + expo[j][0], expo[i][1] + expo[j][1]] += np.mean(terms[i][:, a] * terms[j][:, b])
+    return out
 
 
 def _polymul2(a: np.ndarray, b: np.ndarray) -> np.ndarray:

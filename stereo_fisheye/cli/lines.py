@@ -1,0 +1,65 @@
+"""``stereo-fisheye correct-lines``: target-free correction of one image from its straight lines."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "correct-lines",
+        help="correct radial distortion from the straight lines of one image (no target)",
+        description="Estimate the radial correction C(r) = k0 + k2 r^2 + k4 r^4 about the image centre from "
+        "the dark straight lines of IMAGE (Yang, Chen & Yin 2012: local grey minima below a threshold, "
+        "grouped into lines) and write the corrected image (weighted bilinear interpolation, same size). "
+        "Never overwrites the input; files are written atomically. Exit status 0 on success, 2 on bad "
+        "input (no lines, one line, lines through the centre, centre outside the image).",
+    )
+    p.add_argument("image", metavar="IMAGE", help="distorted image with dark straight lines on a light background")
+    p.add_argument("-o", "--out", required=True, metavar="OUT", help="corrected image (format from the suffix)")
+    p.add_argument("--method", choices=("slope", "gradient", "algebraic"), default="slope",
+                   help="slope: the paper's linear solve (default); gradient: iterative line fit "
+                   "(Devernay & Faugeras); algebraic: Alvarez, Gomez & Sendra")
+    p.add_argument("--json", metavar="PARAMS", help="also write the correction (k, centre, zoom, diagnostics) as JSON")
+    p.add_argument("--n-terms", type=int, default=2, metavar="N",
+                   help="coefficients after k0: 1 = k2, 2 = k2 k4 (the paper's, default), up to 4 (slope, gradient)")
+    p.add_argument("--center", type=float, nargs=2, metavar=("U", "V"),
+                   help="distortion centre in pixels (default: the image centre)")
+    p.add_argument("--threshold", type=float, default=40.0,
+                   help="grey level below which a pixel can be a line sample, 8-bit scale (default 40)")
+    p.add_argument("--samples-per-line", type=int, metavar="N", help="use only N samples per line (the paper: 8)")
+    p.add_argument("--subpixel", action="store_true", help="refine the samples across the line (not in the paper)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .. import io as _io
+    from ..camera import provenance
+    from ..errors import InputError
+    from ..lines import estimate_line_correction
+    from .common import table
+
+    out = _io.check_output(args.out, [args.image])
+    if args.json:
+        _io.check_output(args.json, [args.image])
+        if Path(args.json).resolve() == Path(args.out).resolve():
+            raise InputError("--json and -o name the same file")
+    img = _io.read_image(args.image)
+    corr = estimate_line_correction(
+        img, args.method, center=args.center, n_terms=args.n_terms, threshold=args.threshold,
+        samples_per_line=args.samples_per_line, subpixel=args.subpixel,
+    )
+    corrected = corr.apply(img)
+    _io.write_image(out, corrected)
+    if args.json:
+        d = corr.to_dict()
+        d["provenance"] = provenance(input=str(args.image), output=str(out))
+        _io.write_json(args.json, d)
+    info = corr.info
+    rows = [[corr.method, corr.n_terms, info.get("lines", "-"), info.get("lines_through_center", 0),
+             " ".join(f"{x:.6g}" for x in corr.k), f"{corr.zoom:.6f}"]]
+    print(table(rows, ["method", "n_terms", "lines", "through centre", "k0 k2 k4 ...", "zoom"]))
+    print(f"wrote {out}" + (f" and {args.json}" if args.json else ""))
+    return 0
