@@ -104,8 +104,12 @@ def _fig_predicted_vs_observed(err_mm: np.ndarray, sig_mm: np.ndarray) -> bytes:
         xs = np.array([lo, hi])
         a1.plot(xs, 1.96 * xs, color="#dd8452", lw=1.5, label="95 % interval (1.96 sigma)")
         a1.plot(xs, xs, color="#55a868", lw=1, ls="--", label="1 sigma")
+        from matplotlib.ticker import NullFormatter
+
         a1.set_xscale("log")
         a1.set_yscale("log")
+        a1.xaxis.set_minor_formatter(NullFormatter())
+        a1.yaxis.set_minor_formatter(NullFormatter())
         a1.set_ylim(max(float(np.percentile(e, 0.5)), 1e-7), None)
         a1.legend(fontsize=8)
         # binned: RMS of the observed error in bins of predicted sigma

@@ -274,3 +274,29 @@ def test_max_pairs_subset(rig, poses):
     assert m.distances["error_m"].size == 100 and "collinearity" in m.summary
     m2 = sf.measure_pair(rig, dl, dr, TARGET, pixel_sigma=0.1, max_pairs=100, collinearity=False)
     np.testing.assert_array_equal(m.distances["id_a"], m2.distances["id_a"])  # seeded
+
+
+def test_cli_measure(tmp_path, capsys):
+    from stereo_fisheye.cli import main
+
+    rig = ROOT / "calibration" / "rigs" / "sample_rig.json"
+    target = ROOT / "calibration" / "targets" / "circle_grid_9x7_40mm.yaml"
+    left, right = SAMPLE / "left" / "0001.png", SAMPLE / "right" / "0001.png"
+    ply, js = tmp_path / "out" / "p.ply", tmp_path / "out" / "m.json"
+    rc = main(["measure", "--rig", str(rig), "--target", str(target), str(left), str(right), "--ply", str(ply),
+               "--json", str(js)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "centres measured" in out and "mean |error|" in out and "in 95% interval" in out
+    d = json.loads(js.read_text())
+    assert f"{d['summary']['distances']['mean_abs_mm']:.3f} mm" in out
+    assert ply.read_bytes().startswith(b"ply\nformat binary_little_endian 1.0")
+    # bad input: a clear one-line message naming the file, exit status 2
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"junk")
+    assert main(["measure", "--rig", str(rig), "--target", str(target), str(left), str(bad)]) == 2
+    assert "bad.png" in capsys.readouterr().err
+    assert main(["measure", "--rig", str(rig), "--target", str(target), str(left), str(right), "--json", str(left)]) == 2
+    assert "one of the inputs" in capsys.readouterr().err
+    assert main(["measure", "--rig", str(rig), "--target", str(target), str(left), str(right), "--pixel-sigma", "-1"]) == 2
+    assert "--pixel-sigma" in capsys.readouterr().err
