@@ -1,0 +1,515 @@
+"""Batch measurement on Dask: every pair measured once, results reusable, failures recorded, interruptions
+(SIGINT of the command, SIGKILL of a worker) lose nothing, bad input refused clearly."""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import stereo_fisheye as sf
+from stereo_fisheye import batch as B
+from stereo_fisheye import io as sio
+from stereo_fisheye import synthetic as syn
+from stereo_fisheye.cli import main as cli_main
+from stereo_fisheye.errors import InputError, MeasurementError
+
+distributed = pytest.importorskip("distributed")
+
+TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.012)
+SIZE = (64, 48)
+
+
+# -- a stand-in for measure_pair: reads both images (so corrupt files fail as they would), and its
+# figures are known functions of the pixels -------------------------------------------------------
+
+
+class FakeMeasurement:
+    def __init__(self, d: dict):
+        self._d = d
+
+    def to_dict(self) -> dict:
+        return self._d
+
+    def save_ply(self, path) -> None:
+        pts = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]])
+        body = "\n".join(" ".join(f"{v:.6f}" for v in p) for p in pts)
+        sio.write_text(path, f"ply\nformat ascii 1.0\nelement vertex {len(pts)}\nproperty float x\n"
+                       f"property float y\nproperty float z\nend_header\n{body}\n")
+
+
+def expected_figures(left, right) -> dict:
+    a = sio.read_image(left, grey=True).astype(float)
+    b = sio.read_image(right, grey=True).astype(float)
+    return {"mean_left": float(a.mean()), "mean_right": float(b.mean()),
+            "distances": {"rms_mm": float(abs(a.mean() - b.mean()))}, "n_points": int(a.size)}
+
+
+def fake_measure(rig, left, right, target, delay: float = 0.0):
+    assert isinstance(rig, sf.StereoRig) and isinstance(target, sf.CircleGridTarget)
+    if (Path(left).parent / "EXPLODE").exists():
+        raise RuntimeError("an unexpected bug")
+    if (Path(left).parent / f"CRASH-{Path(left).stem}").exists():
+        os._exit(3)  # the worker process dies
+    a = sio.read_image(left, grey=True)
+    if a.std() < 1:
+        raise MeasurementError(f"{left}: no target in view")
+    if delay:
+        time.sleep(delay)
+    return FakeMeasurement(expected_figures(left, right))
+
+
+def _rig(seed=3):
+    return syn.make_rig("equisolid", 185, SIZE, 0.12, seed=seed)
+
+
+def _pairs(folder: Path, n: int, seed: int = 0, start: int = 0) -> Path:
+    rng = np.random.default_rng(seed)
+    for i in range(start, start + n):
+        for side in ("left", "right"):
+            img = rng.integers(0, 255, size=(SIZE[1], SIZE[0]), dtype=np.uint8)
+            sio.write_image(folder / side / f"{i:04d}.png", img)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def cluster_client():
+    import dask
+
+    # one restart per task before the scheduler gives up on it, so a pair that kills its worker ends fast
+    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+        cluster, cl = B.local_cluster(2)
+    yield cluster, cl
+    cl.close()
+    cluster.close()
+
+
+@pytest.fixture
+def client(cluster_client):
+    return cluster_client[1]
+
+
+def _two_workers(cluster_client):
+    """Make sure both workers run (after tests that killed some)."""
+    cluster, cl = cluster_client
+    cluster.scale(2)
+    cl.wait_for_workers(2, timeout=120)
+    return cl
+
+
+def run(rig, pairs, out, client, **kw):
+    kw.setdefault("measure_fn", fake_measure)
+    return sf.measure_batch(rig, pairs, TARGET, client, out_dir=out, **kw)
+
+
+def _results(out: Path) -> dict[str, dict]:
+    return {f.stem: json.loads(f.read_text()) for f in sorted((out / "pairs").glob("*.json"))}
+
+
+# -- the normal run ------------------------------------------------------------------------------
+
+
+def test_every_pair_measured_once_with_summary_csv_and_report(tmp_path, client):
+    pairs = _pairs(tmp_path / "survey", 6)
+    rig = _rig()
+    seen = []
+    res = run(rig, pairs, tmp_path / "out", client, ply=True, progress=lambda s: seen.append(
+        (s.done, s.failed, s.remaining)))
+    assert res.counts == {"total": 6, "ok": 6, "failed": 0, "measured": 6, "skipped": 0}
+    assert seen[0] == (0, 0, 6) and seen[-1] == (6, 0, 0)
+    got = _results(tmp_path / "out")
+    assert sorted(got) == [f"{i:04d}" for i in range(6)]
+    for pid, rec in got.items():
+        want = expected_figures(pairs / "left" / f"{pid}.png", pairs / "right" / f"{pid}.png")
+        assert rec["status"] == "ok" and rec["measurement"] == want
+        assert rec["rig_fingerprint"] == B.rig_fingerprint(rig)
+        assert rec["inputs"]["left"]["size"] == (pairs / "left" / f"{pid}.png").stat().st_size
+        ply = tmp_path / "out" / rec["outputs"]["ply"]["path"]
+        assert ply.read_text().startswith("ply\n")
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["counts"]["ok"] == 6 and summary["pairing_rule"] == "equal names"
+    assert [r["pair"] for r in summary["pairs"]] == [f"{i:04d}" for i in range(6)]
+    lines = (tmp_path / "out" / "summary.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    assert len(lines) == 7 and "distances.rms_mm" in header and "mean_left" in header
+    row = dict(zip(header, lines[3].split(",")))
+    assert float(row["mean_left"]) == pytest.approx(got["0002"]["measurement"]["mean_left"])
+    html = (tmp_path / "out" / "report.html").read_text()
+    assert "0005" in html and "distances.rms_mm" in html and html.rstrip().endswith("</html>")
+    man = json.loads((tmp_path / "out" / "batch.json").read_text())
+    assert man["rig_fingerprint"] == B.rig_fingerprint(rig) and sf.StereoRig.from_dict(man["rig"]).baseline > 0
+    # no temporary files, no lock left behind
+    assert not list((tmp_path / "out").rglob(".*"))
+
+
+def test_rig_fingerprint_ignores_provenance_but_not_numbers(tmp_path):
+    rig = _rig()
+    sf.save_rig(rig, tmp_path / "a.json", note="first")
+    again = sf.load_rig(tmp_path / "a.json")
+    assert again.meta and B.rig_fingerprint(again) == B.rig_fingerprint(rig)
+    other = sf.StereoRig(rig.left, rig.right, rig.R, rig.t * 1.0001)
+    assert B.rig_fingerprint(other) != B.rig_fingerprint(rig)
+
+
+def test_rerun_reuses_complete_results_and_redoes_stale_ones(tmp_path, client):
+    pairs = _pairs(tmp_path / "survey", 6)
+    out = tmp_path / "out"
+    rig = _rig()
+    run(rig, pairs, out, client, ply=True)
+    before = _results(out)
+    res = run(rig, pairs, out, client, ply=True)
+    assert res.counts["measured"] == 0 and res.counts["skipped"] == 6 and res.counts["ok"] == 6
+    assert _results(out) == before  # not rewritten
+    # a changed image, a lost PLY, a truncated result, a stray temporary from a killed write
+    img = sio.read_image(pairs / "left" / "0001.png")
+    sio.write_image(pairs / "left" / "0001.png", 255 - img)
+    (out / "pairs" / "0002.ply").unlink()
+    p3 = out / "pairs" / "0003.json"
+    p3.write_text(p3.read_text()[:50])
+    (out / "pairs" / ".0004.json.abc.part").write_text("{")
+    res = run(rig, pairs, out, client, ply=True)
+    assert res.counts["measured"] == 3 and res.counts["skipped"] == 3
+    after = _results(out)
+    assert after["0001"]["measurement"] == expected_figures(pairs / "left" / "0001.png", pairs / "right" / "0001.png")
+    assert after["0001"]["measurement"] != before["0001"]["measurement"]
+    for pid in ("0000", "0004", "0005"):
+        assert after[pid] == before[pid]
+    assert (out / "pairs" / "0002.ply").exists() and after["0003"]["status"] == "ok"
+    assert not list(out.rglob(".*.part"))
+    # asking for a PLY that was not made before re-measures; other measurement options too
+    res = run(rig, pairs, tmp_path / "out2", client)
+    assert run(rig, pairs, tmp_path / "out2", client, ply=True).counts["measured"] == 6
+    assert run(rig, pairs, tmp_path / "out2", client, measure_kw={"delay": 0.0}).counts["measured"] == 6
+
+
+def test_failing_pairs_are_recorded_and_do_not_stop_the_batch(tmp_path, client):
+    pairs = _pairs(tmp_path / "survey", 5)
+    (pairs / "left" / "0001.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")  # corrupt
+    sio.write_image(pairs / "left" / "0002.png", np.full((SIZE[1], SIZE[0]), 128, np.uint8))  # no target
+    (pairs / "right" / "0003.png").write_bytes(b"")  # empty
+    out = tmp_path / "out"
+    res = run(_rig(), pairs, out, client)
+    assert res.counts == {"total": 5, "ok": 2, "failed": 3, "measured": 5, "skipped": 0}
+    fails = {r["pair"]: r for r in res.failures}
+    assert sorted(fails) == ["0001", "0002", "0003"]
+    assert fails["0001"]["failure_type"] == "FileFormatError" and "0001.png" in fails["0001"]["reason"]
+    assert fails["0002"]["failure_type"] == "MeasurementError" and "no target" in fails["0002"]["reason"]
+    assert fails["0003"]["failure_type"] == "FileFormatError" and "empty" in fails["0003"]["reason"]
+    assert all(r["failure_kind"] == "input" for r in fails.values())
+    assert "no target in view" in (out / "report.html").read_text()
+    assert "MeasurementError" in (out / "summary.csv").read_text()
+    # their own fault: not retried for unchanged inputs, unless asked
+    assert run(_rig(), pairs, out, client).counts["measured"] == 0
+    assert run(_rig(), pairs, out, client, retry_failed=True).counts["measured"] == 3
+    # an unexpected exception is recorded as "error" and retried by the next run
+    (pairs / "left" / "EXPLODE").write_text("")
+    res = run(_rig(), pairs, tmp_path / "out2", client)
+    assert {r["failure_kind"] for r in res.failures} == {"error"} and res.counts["failed"] == 5
+    assert "RuntimeError" in _results(tmp_path / "out2")["0000"]["failure"]["traceback"]
+    (pairs / "left" / "EXPLODE").unlink()
+    res = run(_rig(), pairs, tmp_path / "out2", client)
+    assert res.counts["measured"] == 5 and res.counts["ok"] == 2
+
+
+def test_a_pair_that_kills_its_worker_is_recorded_as_worker_lost(tmp_path, client):
+    pairs = _pairs(tmp_path / "survey", 3)
+    (pairs / "left" / "CRASH-0001").write_text("")
+    res = run(_rig(), pairs, tmp_path / "out", client)
+    assert res.counts["ok"] == 2
+    (fail,) = res.failures
+    assert fail["pair"] == "0001" and fail["failure_kind"] == "worker-lost" and fail["failure_type"] == "KilledWorker"
+    (pairs / "left" / "CRASH-0001").unlink()
+    res = run(_rig(), pairs, tmp_path / "out", client)  # retried
+    assert res.counts["measured"] == 1 and res.all_ok
+
+
+def test_sigkill_of_a_worker_mid_batch_loses_and_duplicates_nothing(tmp_path, cluster_client):
+    n = 16
+    pairs = _pairs(tmp_path / "survey", n)
+    out = tmp_path / "out"
+    client = _two_workers(cluster_client)
+    box: dict = {}
+
+    def go():
+        try:
+            box["res"] = run(_rig(), pairs, out, client, measure_kw={"delay": 0.15})
+        except BaseException as exc:  # pragma: no cover - reported below
+            box["exc"] = exc
+
+    th = threading.Thread(target=go)
+    th.start()
+    deadline = time.time() + 30
+    while len(list((out / "pairs").glob("*.json"))) < 3 and time.time() < deadline:
+        time.sleep(0.02)
+    victim = sorted(client.run(os.getpid).values())[0]
+    os.kill(victim, signal.SIGKILL)
+    th.join(60)
+    assert not th.is_alive() and "exc" not in box, box.get("exc")
+    # the killed worker's pair was either re-run on another worker or recorded as lost: rerun finishes it
+    res = run(_rig(), pairs, out, client, measure_kw={"delay": 0.15})
+    assert res.counts["ok"] == n and res.counts["total"] == n
+    got = _results(out)
+    assert sorted(got) == [f"{i:04d}" for i in range(n)]  # exactly one result per pair
+    assert all(r["status"] == "ok" for r in got.values())
+    assert not list(out.rglob(".*.part"))
+    assert victim not in client.run(os.getpid).values()
+
+
+_DRIVER = """
+import functools, sys
+sys.path.insert(0, {tests!r})
+import test_batch
+import stereo_fisheye.batch as B
+B.measure_batch = functools.partial(B.measure_batch, measure_fn=test_batch.fake_measure,
+                                    measure_kw={{"delay": 0.15}})
+from stereo_fisheye.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client):
+    n = 20
+    pairs = _pairs(tmp_path / "survey", n)
+    rig = _rig()
+    sf.save_rig(rig, tmp_path / "rig.json")
+    sf.save_target(TARGET, tmp_path / "target.yaml")
+    out = tmp_path / "out"
+    driver = _DRIVER.format(tests=str(Path(__file__).parent))
+    argv = ["--rig", str(tmp_path / "rig.json"), "--target", str(tmp_path / "target.yaml"), "--pairs",
+            str(pairs), "--out", str(out), "--workers", "2"]
+    proc = subprocess.Popen([sys.executable, "-c", driver, "measure-batch", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 45
+        while len(list((out / "pairs").glob("*.json"))) < 4 and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.02)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:  # pragma: no cover
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    first = _results(out)
+    assert 4 <= len(first) < n  # stopped half-way, and what was written is there
+    assert all(r["status"] == "ok" for r in first.values())
+    assert not (out / B.LOCK).exists()
+    # rerun (same measurement, here through the API on another cluster): only the rest is measured
+    res = sf.measure_batch(rig, pairs, TARGET, client, out_dir=out, measure_fn=fake_measure,
+                           measure_kw={"delay": 0.15})
+    assert res.counts["skipped"] == len(first) and res.counts["measured"] == n - len(first)
+    got = _results(out)
+    assert sorted(got) == [f"{i:04d}" for i in range(n)] and all(r["status"] == "ok" for r in got.values())
+    for pid, rec in first.items():
+        assert got[pid] == rec
+    assert not list(out.rglob(".*.part"))
+
+
+# -- the command line -----------------------------------------------------------------------------
+
+
+@pytest.fixture
+def cli_with_fake(monkeypatch, client):
+    monkeypatch.setattr(B, "measure_batch", functools.partial(B.measure_batch, measure_fn=fake_measure,
+                                                              client=client))
+
+
+def test_cli_measures_and_reports(tmp_path, cli_with_fake, capsys):
+    pairs = _pairs(tmp_path / "survey", 3)
+    sio.write_image(pairs / "left" / "0002.png", np.zeros((SIZE[1], SIZE[0]), np.uint8))
+    sf.save_rig(_rig(), tmp_path / "rig.json")
+    sf.save_target(TARGET, tmp_path / "t.yaml")
+    argv = ["measure-batch", "--rig", str(tmp_path / "rig.json"), "--target", str(tmp_path / "t.yaml"),
+            "--pairs", str(pairs), "--out", str(tmp_path / "out"), "--ply", "--quiet"]
+    assert cli_main(argv) == 1  # one pair failed
+    text = capsys.readouterr().out
+    assert "failed: 0002: MeasurementError" in text and "summary.csv" in text
+    assert sorted(_results(tmp_path / "out")) == ["0000", "0001", "0002"]
+    assert cli_main(argv) == 1  # the rerun reuses everything, and still reports the failure
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["pairs", "ok", "failed", "measured", "now", "reused", "workers", "pairs/s"]
+    assert lines[2].split() == ["3", "2", "1", "0", "3", "2", "-"]
+
+
+def test_cli_bad_options(tmp_path, capsys):
+    pairs = _pairs(tmp_path / "survey", 1)
+    sf.save_rig(_rig(), tmp_path / "rig.json")
+    sf.save_target(TARGET, tmp_path / "t.yaml")
+    base = ["measure-batch", "--rig", str(tmp_path / "rig.json"), "--target", str(tmp_path / "t.yaml"),
+            "--pairs", str(pairs), "--out", str(tmp_path / "out")]
+    assert cli_main(base + ["--workers", "0"]) == 2
+    assert "--workers must be at least 1" in capsys.readouterr().err
+    assert cli_main(base + ["--workers", "2", "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    assert "cannot be combined" in capsys.readouterr().err
+
+
+# -- bad input ----------------------------------------------------------------------------------
+
+
+def test_unmatched_names_are_refused_or_listed(tmp_path, client):
+    pairs = _pairs(tmp_path / "survey", 3)
+    sio.write_image(pairs / "left" / "0099.png", np.zeros((4, 4), np.uint8))
+    with pytest.raises(InputError, match=r"3 pairs by equal names; no partner: \['0099\.png'\] \(left\)"):
+        run(_rig(), pairs, tmp_path / "out", client)
+    assert not (tmp_path / "out").exists()
+    res = run(_rig(), pairs, tmp_path / "out", client, allow_unmatched=True)
+    assert res.counts["ok"] == 3 and res.unmatched == {"left": ["0099.png"], "right": []}
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["unmatched"]["left"] == ["0099.png"]
+    assert "0099.png" in (tmp_path / "out" / "report.html").read_text()
+
+
+def test_pairs_folder_and_list_errors(tmp_path, client):
+    (tmp_path / "nope").mkdir()
+    with pytest.raises(sf.FileFormatError, match="left/ and right/"):
+        run(_rig(), tmp_path / "nope", tmp_path / "out", client)
+    with pytest.raises(sf.FileFormatError, match="not a folder"):
+        run(_rig(), tmp_path / "missing", tmp_path / "out", client)
+    with pytest.raises(InputError, match="no pairs"):
+        run(_rig(), [], tmp_path / "out", client)
+    a = tmp_path / "a.png"
+    with pytest.raises(InputError, match="listed twice"):
+        run(_rig(), [(a, a), (a, a)], tmp_path / "out", client)
+    with pytest.raises(InputError, match="sequence of"):
+        run(_rig(), [1, 2], tmp_path / "out", client)
+    with pytest.raises(InputError, match="out_dir is needed"):
+        sf.measure_batch(_rig(), [(a, a)], TARGET, client)
+    with pytest.raises(InputError, match="StereoRig"):
+        run(object(), [(a, a)], tmp_path / "out", client)
+    with pytest.raises(InputError, match="chunk_size"):
+        run(_rig(), [(a, a)], tmp_path / "out", client, chunk_size=0)
+    with pytest.raises(InputError, match="device"):
+        run(_rig(), [(a, a)], tmp_path / "out", client, device="tpu")
+    with pytest.raises(InputError, match="not both"):
+        run(_rig(), [(a, a)], tmp_path / "out", client, scheduler="tcp://127.0.0.1:1")
+    (tmp_path / "file").write_text("")
+    with pytest.raises(InputError, match="not a folder"):
+        run(_rig(), [(a, a)], tmp_path / "file", client)
+
+
+def test_missing_image_on_the_worker_is_a_recorded_failure(tmp_path, client):
+    pairs = _pairs(tmp_path / "survey", 2)
+    res = run(_rig(), [(pairs / "left" / "0000.png", pairs / "right" / "0000.png"),
+                       (pairs / "left" / "0001.png", tmp_path / "gone.png")], tmp_path / "out", client)
+    (fail,) = res.failures
+    assert fail["pair"] == "0001" and "no such image" in fail["reason"]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root reads files without read permission")
+def test_unreadable_file_is_a_recorded_failure(tmp_path, client):  # pragma: no cover - not as root
+    pairs = _pairs(tmp_path / "survey", 2)
+    os.chmod(pairs / "right" / "0001.png", 0)
+    res = run(_rig(), pairs, tmp_path / "out", client)
+    (fail,) = res.failures
+    assert fail["pair"] == "0001" and fail["failure_kind"] == "io"
+
+
+def test_output_folder_of_another_rig_is_refused_unless_forced(tmp_path, client):
+    pairs = _pairs(tmp_path / "survey", 3)
+    out = tmp_path / "out"
+    run(_rig(3), pairs, out, client, ply=True)
+    with pytest.raises(InputError, match="another rig.*--force"):
+        run(_rig(4), pairs, out, client)
+    # the manifest alone is not what is checked: the results say which rig made them
+    (out / "batch.json").unlink()
+    with pytest.raises(InputError, match="another rig"):
+        run(_rig(4), pairs, out, client)
+    res = run(_rig(4), pairs, out, client, force=True)
+    assert res.counts["measured"] == 3
+    fp = B.rig_fingerprint(_rig(4))
+    assert {r["rig_fingerprint"] for r in _results(out).values()} == {fp}
+    assert not list((out / "pairs").glob("*.ply"))  # the other rig's PLYs went with its results
+    (out / "batch.json").write_text("{not json")
+    with pytest.raises(InputError, match="unreadable batch manifest"):
+        run(_rig(4), pairs, out, client)
+
+
+def test_scheduler_that_does_not_answer_fails_in_bounded_time(tmp_path):
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there now
+    t0 = time.monotonic()
+    with pytest.raises(InputError, match=f"no Dask scheduler answered at tcp://127.0.0.1:{port} within 1 s"):
+        B.connect(f"tcp://127.0.0.1:{port}", timeout=1.0)
+    assert time.monotonic() - t0 < 15
+    with pytest.raises(InputError, match="scheduler address"):
+        B.connect("", timeout=1.0)
+    with pytest.raises(InputError, match="timeout"):
+        B.connect("tcp://127.0.0.1:1", timeout=-1)
+
+
+def test_scheduler_address_that_is_not_a_scheduler(tmp_path, capsys):
+    # something answers, but not Dask: it sends garbage and keeps the connection open
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    port = srv.getsockname()[1]
+    stop = threading.Event()
+
+    def serve():
+        srv.settimeout(0.2)
+        conns = []
+        while not stop.is_set():
+            try:
+                c, _ = srv.accept()
+            except OSError:
+                continue
+            c.sendall(b"HTTP/1.0 200 OK\r\n\r\nhello" * 3)
+            conns.append(c)
+        for c in conns:
+            c.close()
+
+    th = threading.Thread(target=serve)
+    th.start()
+    try:
+        pairs = _pairs(tmp_path / "survey", 1)
+        sf.save_rig(_rig(), tmp_path / "rig.json")
+        sf.save_target(TARGET, tmp_path / "t.yaml")
+        t0 = time.monotonic()
+        rc = cli_main(["measure-batch", "--rig", str(tmp_path / "rig.json"), "--target", str(tmp_path / "t.yaml"),
+                       "--pairs", str(pairs), "--out", str(tmp_path / "out"), "--scheduler",
+                       f"tcp://127.0.0.1:{port}", "--scheduler-timeout", "1"])
+        assert time.monotonic() - t0 < 15
+    finally:
+        stop.set()
+        th.join()
+        srv.close()
+    assert rc == 2
+    assert f"no Dask scheduler answered at tcp://127.0.0.1:{port}" in capsys.readouterr().err
+    assert not (tmp_path / "out" / B.LOCK).exists()
+
+
+def test_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, client):
+    pairs = _pairs(tmp_path / "survey", 2)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / B.LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+    with pytest.raises(InputError, match=f"in use by another measure-batch run \\(pid {os.getpid()}"):
+        run(_rig(), pairs, out, client)
+    (out / B.LOCK).write_text(json.dumps({"host": "some-other-host", "pid": 1}))
+    with pytest.raises(InputError, match="some-other-host"):
+        run(_rig(), pairs, out, client)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (out / B.LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))
+    assert run(_rig(), pairs, out, client).all_ok
+    assert not (out / B.LOCK).exists()
+
+
+def test_own_local_cluster_when_no_client_is_given(tmp_path):
+    pairs = _pairs(tmp_path / "survey", 2)
+    res = sf.measure_batch(_rig(), pairs, TARGET, workers=1, measure_fn=fake_measure)
+    assert res.out_dir == pairs / "batch" and res.all_ok and res.workers == 1
+    with pytest.raises(InputError, match="workers"):
+        sf.measure_batch(_rig(), pairs, TARGET, workers=0, measure_fn=fake_measure)
