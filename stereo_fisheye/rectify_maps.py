@@ -39,7 +39,7 @@ DEFAULT_STEP = 16
 DEFAULT_TOL = 1e-3  # px
 _CHUNK = 65536
 MAX_EXACT_FRACTION = 0.05  # refine the node grid while more pixels than this need exact evaluation
-_OUTSIDE = -16.0  # where cv2.remap is sent for invalid pixels: beyond any kernel support -> border value
+_OUTSIDE = -16.0  # where cv2.remap is sent for invalid pixels (then masked); never returned
 
 
 @dataclass
@@ -128,14 +128,16 @@ def _interpolated(out_cam, src_cam, R, s: int, tol: float):
     # cells whose whole 4x4 node support is invalid are invalid (no valid island fits between nodes)
     nan_nodes = ~np.isfinite(nodes[:, 0].reshape(NU.shape))
     dead_cell = sliding_window_view(nan_nodes, (4, 4)).all(axis=(-1, -2)) & ~bad_cell.reshape(ncv, ncu)
-    redo = np.zeros((ncv * s, ncu * s), dtype=bool)
-    if bad_cell.any():
-        redo.reshape(ncv, s, ncu, s)[...] |= bad_cell.reshape(ncv, 1, ncu, 1)
-    err_fraction = float(redo[:h, :w].mean())
-    dead = np.zeros((ncv * s, ncu * s), dtype=bool)
+    err_fraction = float(bad_cell.sum()) * s * s / (w * h)  # (edge cells counted whole)
+    redo = np.isnan(mx)  # x and y are NaN together (one node holds both)
     if dead_cell.any():
+        dead = np.zeros((ncv * s, ncu * s), dtype=bool)
         dead.reshape(ncv, s, ncu, s)[...] |= dead_cell.reshape(ncv, 1, ncu, 1)
-    redo = redo[:h, :w] | ((~np.isfinite(mx) | ~np.isfinite(my)) & ~dead[:h, :w])
+        redo &= ~dead[:h, :w]
+    if bad_cell.any():
+        cells = np.zeros((ncv * s, ncu * s), dtype=bool)
+        cells.reshape(ncv, s, ncu, s)[...] |= bad_cell.reshape(ncv, 1, ncu, 1)
+        redo |= cells[:h, :w]
     return mx, my, redo, max_err, err_fraction
 
 
@@ -201,10 +203,11 @@ def build_map(
     mx = mx.astype(np.float32)
     my = my.astype(np.float32)
     valid = _in_image(mx, my, src_cam.image_size)  # False for NaN
-    if not valid.all():
+    n_valid = int(np.count_nonzero(valid))
+    if n_valid < valid.size:
         mx[~valid] = np.nan
         my[~valid] = np.nan
-    info = MapInfo(s, float(tol), max_err, n_redo / (w * h), float(valid.mean()))
+    info = MapInfo(s, float(tol), max_err, n_redo / (w * h), n_valid / valid.size)
     return mx, my, valid, info
 
 
@@ -242,16 +245,18 @@ def remap(image: np.ndarray, cv_map_x: np.ndarray, cv_map_y: np.ndarray, valid: 
           interpolation: str = "bicubic") -> np.ndarray:
     """Resample ``image`` through prepared maps (:func:`opencv_maps`) with ``cv2.remap``.
 
-    Invalid output pixels are 0 for integer images and NaN for float images.
+    The source image's edge is extended by replication (so a valid pixel next to the edge does not
+    fade to black); invalid output pixels are then set to 0 for integer images, NaN for float images.
     """
     import cv2
 
     flag = check_interpolation(interpolation)
-    out = cv2.remap(image, cv_map_x, cv_map_y, flag, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    out = cv2.remap(image, cv_map_x, cv_map_y, flag, borderMode=cv2.BORDER_REPLICATE)
     if out.ndim == 2 and image.ndim == 3:
         out = out[..., None]
-    if np.issubdtype(out.dtype, np.floating) and not valid.all():
-        out[~valid] = np.nan
+    if not valid.all():
+        fill = np.nan if np.issubdtype(out.dtype, np.floating) else 0
+        np.copyto(out, out.dtype.type(fill), where=~valid if out.ndim == 2 else ~valid[..., None])
     return out
 
 

@@ -3,8 +3,8 @@
 The maps are the ones :func:`stereo_fisheye.rectify_rig` built (the same as the OpenCV path);
 they are moved to the device once and cached, and a whole batch of pairs is resampled with one
 ``kornia.geometry.transform.remap`` (``torch.nn.functional.grid_sample``) call per side.  Bicubic
-interpolation there uses the same kernel as OpenCV's ``INTER_CUBIC`` (Keys, a = -0.75) and zero
-padding like ``BORDER_CONSTANT``, so the two paths agree to interpolation tolerance (OpenCV
+interpolation there uses the same kernel as OpenCV's ``INTER_CUBIC`` (Keys, a = -0.75) and border
+padding like ``BORDER_REPLICATE``, so the two paths agree to interpolation tolerance (OpenCV
 rounds coordinates to 1/32 px and 8-bit weights to fixed point).
 
 torch and kornia are optional: they are imported here only, when this path is used.
@@ -90,6 +90,8 @@ def _from_batch(out, valid, how, torch):
         out = out.masked_fill(~valid, float("nan"))
         if tdtype is not None:
             out = out.to(tdtype)
+    if is_int:
+        out = out.masked_fill(~valid, 0)
     if layout.startswith("t"):
         return out[0, 0] if layout == "t2" else (out[:, 0] if layout == "t3" else out)
     a = out.permute(0, 2, 3, 1).cpu().numpy().astype(ndtype, copy=False)
@@ -125,6 +127,6 @@ def remap_pair(rect, left, right, interpolation: str = "bicubic", device: Any = 
             t, how = _to_batch(img, cam.image_size, f"{side} images", device, torch)
             work = t if t.dtype in (torch.float32, torch.float64) else t.float()
             mx, my, valid = _maps(rect, side, work.device, work.dtype, torch)
-            out = kgt.remap(work, mx, my, mode=MODES[interpolation], padding_mode="zeros", align_corners=True)
+            out = kgt.remap(work, mx, my, mode=MODES[interpolation], padding_mode="border", align_corners=True)
             outs.append(_from_batch(out, valid, how, torch))
     return outs[0], outs[1]
