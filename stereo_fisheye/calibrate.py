@@ -215,6 +215,8 @@ def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", det
         if v is None:
             dets.append(None)
             src.append(None)
+            rejected.append({"view": name, "index": i, "side": side.strip() or None,
+                             "reason": "no detection (None): the target was not found in this view", "ids": None})
             continue
         if isinstance(v, Detection):
             dets.append(v)
@@ -332,7 +334,7 @@ def _check_fix(lens: LensModel, fix) -> tuple[str, ...]:
 class _Opts:
     loss: str = "huber"
     outlier_k: float = 5.0
-    outlier_floor_px: float = 0.1
+    outlier_floor_px: float = 0.25
     view_k: float = 3.0
     min_points: int = 6
     max_rms: float | None = 2.0
@@ -410,15 +412,15 @@ class _Problem:
                 z[m] = norms[m] / max(s, 1e-6)
         return base * core.irls_weights(z, 3.0, self.opts.loss)
 
-    def fit(self, free_intr: list[np.ndarray] | None = None, robust: bool = True, rounds: int = 2,
-            max_iter: int | None = None) -> core.LMInfo:
+    def fit(self, free_intr: list[np.ndarray] | None = None, robust: bool = True, rounds: int = 1,
+            max_iter: int | None = None, ftol: float = 1e-10) -> core.LMInfo:
         if free_intr is not None:
             self.st.free_intr = [f.copy() for f in free_intr]
         self._freeze_empty_poses()
         info = None
         for _ in range(rounds if robust and self.opts.loss != "linear" else 1):
             w = self.weights(robust)
-            self.st, info = core.levenberg_marquardt(self.st, self.obs, w, max_iter or self.opts.max_iter)
+            self.st, info = core.levenberg_marquardt(self.st, self.obs, w, max_iter or self.opts.max_iter, ftol)
         return info  # type: ignore[return-value]
 
     def _freeze_empty_poses(self) -> None:
@@ -489,13 +491,14 @@ class _Problem:
                     changed = True
         return changed
 
-    def refine(self, stages: list[list[np.ndarray]], max_rounds: int = 5) -> None:
-        for free in stages:
-            self.fit(free, robust=True)
+    def refine(self, stages: list[list[np.ndarray]], max_rounds: int = 5, last_rounds: int = 2) -> None:
+        """Staged robust fits, k-sigma rejection rounds, then least squares on the inliers."""
+        for j, free in enumerate(stages):
+            self.fit(free, robust=True, rounds=last_rounds if j == len(stages) - 1 else 1, ftol=1e-7)
         for _ in range(max_rounds):
             if not self.reject():
                 break
-            self.fit(None, robust=True, rounds=1)
+            self.fit(None, robust=True, ftol=1e-7)
         self.fit(None, robust=False)
         # a last check with the least-squares fit
         if self.reject():
@@ -598,7 +601,7 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
             raise InputError(f"initial must be a CameraModel, got {type(initial).__name__}")
         if tuple(initial.image_size) != tuple(views.image_size):
             raise InputError(f"initial camera is for images of {initial.image_size}, the views are {views.image_size}")
-        if initial.lens is lens:
+        if initial.model == lens.name and initial.lens.n_params == lens.n_params:
             params = initial.params.copy()
         elif initial.model in ("kannala_brandt", DECENTERED) or isinstance(initial.lens, RadialModel):
             params = _from_camera(lens, initial)
@@ -615,7 +618,7 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
             if ok.sum() < 3:
                 continue
             prob = _Problem(st, _sub(obs, ok[obs.pose]), [views.names], opts)
-            prob.fit(None, robust=True, rounds=1, max_iter=10)
+            prob.fit(None, robust=True, max_iter=3, ftol=1e-4)
             norms, valid = core.residual_norms(prob.st, prob.obs)
             score = float(np.median(np.where(valid, norms, 1e6)))
             if best is None or score < best[0]:
@@ -636,7 +639,7 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
     prob.active &= ok[obs.pose]
     prob.rejected = rejected
     stages = _stages(lens, fix)
-    prob.fit([stages[0]], robust=True)
+    prob.fit([stages[0]], robust=True, ftol=1e-7)
     prob.reject_mirrored(target)
     prob.refine([[s] for s in stages[1:]])
     _require_views(len(prob.usable_views(0)), views.names, prob.rejected, side)
@@ -696,7 +699,7 @@ def _observed_theta_max(prob: _Problem, c: int) -> float:
     m = prob.active & (prob.obs.cam == c)
     if not m.any():
         return float("nan")
-    p = np.einsum("nij,nj->ni", prob.st.R_pose[prob.obs.pose[m]], prob.obs.X[m]) + prob.st.t_pose[prob.obs.pose[m]]
+    p = (prob.st.R_pose[prob.obs.pose[m]] @ prob.obs.X[m][:, :, None])[:, :, 0] + prob.st.t_pose[prob.obs.pose[m]]
     if c == 1:
         p = p @ prob.st.R_rig.T + prob.st.t_rig
     return float(np.degrees(np.max(np.arctan2(np.hypot(p[:, 0], p[:, 1]), p[:, 2]))))
@@ -730,7 +733,7 @@ def _camera_result(prob: _Problem, c: int, cov_full: np.ndarray, layout: core.La
     rejected = [r for r in prob.rejected if r.get("side") == prob.sides[c]]
     info = {"theta_max_observed_deg": _observed_theta_max(prob, c), "s2": s2, **extra_info}
     # the camera itself, with provenance
-    cam = CameraModel(lens, params, image_size, covariance=cov)
+    cam = CameraModel(get_model(lens.name, n_params=lens.n_params), params, image_size, covariance=cov)
     cal = CameraCalibration(cam, rms, per_view, cov, std, rejected, poses, list(views.names), sigma,
                             list(views.dets), resid, info)
     cam.meta = provenance(calibration={**cal.summary(), "target": target.to_dict(), "model": lens.name})
@@ -746,7 +749,7 @@ def _check_quality(cal: CameraCalibration, opts: _Opts, side: str | None) -> Non
             f"{cal.worst_view()['view'] if cal.per_view else '-'}")
     k0 = cal.camera.params[0]
     rel = cal.param_std[0] / abs(k0) if k0 else np.inf
-    if not rel <= opts.max_focal_rel_std:
+    if opts.max_rms is not None and not rel <= opts.max_focal_rel_std:
         raise CalibrationError(
             f"{who}the focal length is not determined by these views (relative std {rel:.2g}); use more views, "
             "tilted by 20-50 degrees, covering the whole image")
@@ -805,8 +808,9 @@ def calibrate_camera(
     min_points : int
         Fewest points a view must keep.
     max_rms : float or None
-        Pixels; a final rms above it raises :class:`CalibrationError` (None: no limit, e.g. to
-        look at how a wrong model fails).
+        Pixels; a final rms above it, or a focal length determined worse than 2 % (one sigma),
+        raises :class:`CalibrationError`.  None turns these quality gates off (e.g. to look at
+        how a wrong model fails).
     decentering : bool or "auto"
         Use ``kannala_brandt_decentered`` (True), or let cross-validation over the views decide
         ("auto": kept only when it lowers the held-out error by more than 2 %).
@@ -1108,7 +1112,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     w_cam = np.array([1.0 / max(cal_l.sigma, 1e-4) ** 2, 1.0 / max(cal_r.sigma, 1e-4) ** 2])
     prob = _Problem(st, obs, [vl.names, vr.names], opts, w_cam, sides=("left", "right"))
     prob.rejected = [r for r in cal_l.rejected + cal_r.rejected] + rejected
-    prob.refine([free])
+    prob.refine([free], last_rounds=1)
     # per-pair consistency after the joint fit: a pair much worse jointly than alone is split
     split = _inconsistent_pairs(prob, cal_l, cal_r, pose_l, pose_r)
     if split:
@@ -1125,7 +1129,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                                             "camera"})
         prob.st.R_pose[-len(split):] = [prob.st.R_rig.T @ cal_r.poses[i][0] for i in split]
         prob.st.t_pose[-len(split):] = [prob.st.R_rig.T @ (cal_r.poses[i][1] - prob.st.t_rig) for i in split]
-        prob.refine([free])
+        prob.refine([free], last_rounds=1)
     for c, side in ((0, "left"), (1, "right")):
         _require_views(len(prob.usable_views(c)), names, prob.rejected, side)
         _check_observable(prob, c, side)

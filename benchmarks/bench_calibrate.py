@@ -1,0 +1,166 @@
+"""Calibration benchmark: stereo_fisheye.calibrate_rig vs cv2.fisheye.calibrate + stereoCalibrate.
+
+Same detections for both, in one run: the renderer's truth projections plus Gaussian noise (or,
+with ``--render``, rendered images detected by ``sf.detect_circle_grid``), 14 stereo pairs of a
+9 x 7 circle grid, 1280 x 960, three lenses (160 deg stereographic, 185 deg equisolid, 200 deg
+equidistant).  OpenCV gets the best guess a user could give: K from the true focal length in
+pixels and the true principal point, D = 0 (``CALIB_USE_INTRINSIC_GUESS``); we get none.  When
+OpenCV fails on all points, it is tried again on the points less than 90 degrees off axis only
+(which a user could only know from a calibration).
+
+Printed per lens: success, rms, field error (pixel distance between the calibrated and the true
+projection of rays over the whole image up to 85 deg, RMS and max), rig rotation / translation
+error, wall time, and the time ratio ours / OpenCV.
+
+    python benchmarks/bench_calibrate.py [--noise 0.02] [--repeat 3] [--render]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import stereo_fisheye as sf
+from stereo_fisheye import synthetic
+from stereo_fisheye.calibrate import _projection_difference
+from stereo_fisheye.rig import rotation_vector
+
+LENSES = (("stereographic", 160.0), ("equisolid", 185.0), ("equidistant", 200.0))
+TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.01)
+
+
+def detections(rig, n_pairs, noise, seed, render=False, distance=(0.2, 0.55), full=False):
+    """Boards 0.2-0.55 m away, partial boards allowed (>= 60 % in view) so the edges are covered."""
+    ds = synthetic.make_dataset(rig, TARGET, n_pairs, render=render, seed=seed, distance=distance, full=full,
+                                max_theta=None if full else 0.97 * min(rig.left.fov, rig.right.fov) / 2)
+    rng = np.random.default_rng(seed + 1000)
+    L, R = [], []
+    for i in range(n_pairs):
+        for side, out, cam in (("left", L, rig.left), ("right", R, rig.right)):
+            if render:
+                out.append(sf.detect_circle_grid(ds.images[i][0 if side == "left" else 1], TARGET))
+                continue
+            q, vis = ds.true_points(i, side)
+            ids = np.flatnonzero(vis)
+            out.append(sf.Detection(q[ids] + rng.normal(0, noise, (ids.size, 2)), ids, cam.image_size))
+    return ds, L, R
+
+
+def _theta(ds, i, side, rig):
+    R, t = ds.poses[i]
+    p = TARGET.points() @ R.T + t
+    if side == "right":
+        p = rig.to_right(p)
+    return np.degrees(np.arctan2(np.hypot(p[:, 0], p[:, 1]), p[:, 2]))
+
+
+def opencv_rig(rig, ds, L, R, max_theta=None):
+    """cv2.fisheye.calibrate for each camera, then stereoCalibrate with fixed intrinsics."""
+    import cv2
+
+    obj, il, ir, ol, orr, pl, pr = [], [], [], [], [], [], []
+    for i, (dl, dr) in enumerate(zip(L, R)):
+        if dl is None or dr is None:
+            continue
+        keep_l = np.ones(len(dl), bool) if max_theta is None else _theta(ds, i, "left", rig)[dl.ids] < max_theta
+        keep_r = np.ones(len(dr), bool) if max_theta is None else _theta(ds, i, "right", rig)[dr.ids] < max_theta
+        ol.append(TARGET.points()[dl.ids[keep_l]].reshape(-1, 1, 3))
+        pl.append(dl.points[keep_l].reshape(-1, 1, 2))
+        orr.append(TARGET.points()[dr.ids[keep_r]].reshape(-1, 1, 3))
+        pr.append(dr.points[keep_r].reshape(-1, 1, 2))
+        ids, ql, qr = dl.subset(keep_l).common(dr.subset(keep_r))
+        if ids.size >= 6:
+            obj.append(TARGET.points()[ids].reshape(-1, 1, 3))
+            il.append(ql.reshape(-1, 1, 2))
+            ir.append(qr.reshape(-1, 1, 2))
+    size = rig.left.image_size
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+    out = {}
+    for side, cam, o, p in (("left", rig.left, ol, pl), ("right", rig.right, orr, pr)):
+        fx, fy = cam.focal_pixels()
+        K0 = np.array([[fx, 0, cam.param("u0")], [0, fy, cam.param("v0")], [0, 0, 1.0]])  # best possible guess
+        rms, K, D, _, _ = cv2.fisheye.calibrate(o, p, size, K0, np.zeros(4), flags=flags, criteria=crit)
+        out[side] = (rms, K, D)
+    res = cv2.fisheye.stereoCalibrate(obj, il, ir, out["left"][1], out["left"][2], out["right"][1], out["right"][2],
+                                      size, flags=cv2.fisheye.CALIB_FIX_INTRINSIC, criteria=crit)
+    rms_s, R_, t_ = res[0], res[5], res[6]
+    left = sf.CameraModel.from_opencv_fisheye(out["left"][1], out["left"][2], size)
+    right = sf.CameraModel.from_opencv_fisheye(out["right"][1], out["right"][2], size)
+    return {"rms": rms_s, "rms_left": out["left"][0], "left": left, "right": right, "R": R_, "t": np.ravel(t_)}
+
+
+def errors(rig, left, right, R, t):
+    fl = _projection_difference(rig.left, left, 85.0)
+    fr = _projection_difference(rig.right, right, 85.0)
+    dR = float(np.degrees(np.linalg.norm(rotation_vector(np.asarray(R) @ rig.R.T))))
+    dt = float(np.linalg.norm(np.asarray(t) - rig.t) * 1000)
+    return {"field_rms": max(fl["rms"], fr["rms"]), "field_max": max(fl["max"], fr["max"]),
+            "field_invalid": fl["n_invalid"] + fr["n_invalid"], "rot_deg": dR, "t_mm": dt}
+
+
+def timed(fn, repeat):
+    best, out, err = np.inf, None, None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        try:
+            out = fn()
+            err = None
+        except Exception as exc:  # noqa: BLE001 - the benchmark reports failures
+            err = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1][:90]}"
+        best = min(best, time.perf_counter() - t0)
+    return out, err, best
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--noise", type=float, default=0.02, help="detection noise sigma, px (default 0.02)")
+    ap.add_argument("--pairs", type=int, default=14)
+    ap.add_argument("--repeat", type=int, default=3, help="timing repeats (best of)")
+    ap.add_argument("--lens", choices=[k for k, _ in LENSES], help="only this lens")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--render", action="store_true", help="render images and detect (slow)")
+    a = ap.parse_args(argv)
+    print(f"{a.pairs} pairs, {TARGET}, noise {a.noise} px{' (rendered + detected)' if a.render else ''}")
+    print("full: whole board in view (what OpenCV needs); edges: partial boards reaching the image-circle edge")
+    hdr = f"{'lens':<22}{'tool':<9}{'ok':<4}{'rms px':>8}{'field rms':>10}{'field max':>10}{'rot deg':>9}{'t mm':>8}{'time s':>8}"
+    print(hdr)
+    print("-" * len(hdr))
+    ratios = []
+    cases = [(kind, fov, full) for full in (True, False) for kind, fov in LENSES if a.lens in (None, kind)]
+    for kind, fov, full in cases:
+        rig = synthetic.make_rig(kind, fov)
+        ds, L, R = detections(rig, a.pairs, a.noise, a.seed, a.render, full=full)
+        ours, err_o, t_o = timed(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET), a.repeat)
+        cv, err_c, t_c = timed(lambda rig=rig, ds=ds, L=L, R=R: opencv_rig(rig, ds, L, R), a.repeat)
+        note = ""
+        if err_c:
+            cv2_, err_c2, t_c2 = timed(lambda rig=rig, ds=ds, L=L, R=R: opencv_rig(rig, ds, L, R, max_theta=90.0),
+                                       a.repeat)
+            if not err_c2:
+                cv, t_c, note = cv2_, t_c2, " (only after dropping points beyond 90 deg)"
+        name = f"{kind} {fov:g} {'full' if full else 'edges'}"
+        if ours is not None and not err_o:
+            e = errors(rig, ours.rig.left, ours.rig.right, ours.rig.R, ours.rig.t)
+            print(f"{name:<22}{'ours':<9}{'yes':<4}{ours.rms:8.4f}{e['field_rms']:10.4f}{e['field_max']:10.4f}"
+                  f"{e['rot_deg']:9.5f}{e['t_mm']:8.4f}{t_o:8.3f}")
+        else:
+            print(f"{name:<22}{'ours':<9}{'NO':<4}  {err_o}")
+        if cv is not None and not (err_c and not note):
+            e = errors(rig, cv["left"], cv["right"], cv["R"], cv["t"])
+            print(f"{'':<22}{'opencv':<9}{'yes':<4}{cv['rms']:8.4f}{e['field_rms']:10.4f}{e['field_max']:10.4f}"
+                  f"{e['rot_deg']:9.5f}{e['t_mm']:8.4f}{t_c:8.3f}{note}"
+                  f"{'  (' + str(e['field_invalid']) + ' rays it cannot project)' if e['field_invalid'] else ''}")
+            ratios.append(t_o / t_c)
+            print(f"{'':<22}{'ratio':<9}{'':<4}{'':>8}{'':>10}{'':>10}{'':>9}{'':>8}{t_o / t_c:8.2f}  (ours / OpenCV time)")
+        else:
+            print(f"{'':<22}{'opencv':<9}{'NO':<4}  {err_c}   ({t_c:.3f} s)")
+    if ratios:
+        print(f"time ratio ours / OpenCV where OpenCV succeeds: {', '.join(f'{r:.2f}' for r in ratios)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,460 @@
+"""Calibration against ground truth: the renderer's true projections plus noise, and rendered images."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import pytest
+
+import stereo_fisheye as sf
+from stereo_fisheye import calib_core, synthetic
+from stereo_fisheye.calibrate import _projection_difference
+from stereo_fisheye.rig import rodrigues, rotation_vector
+
+TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.01)
+LENSES = [("stereographic", 160.0), ("equisolid", 185.0), ("equidistant", 200.0)]
+NOISE = 0.02  # px, what a good circle-centre detector achieves
+
+
+@lru_cache(maxsize=None)
+def _rig(kind="equisolid", fov=185.0):
+    return synthetic.make_rig(kind, fov)
+
+
+@lru_cache(maxsize=None)
+def _data(kind="equisolid", fov=185.0, n=12, seed=1, full=False):
+    """Board poses 0.2-0.55 m away; partial boards reaching the edge of the image circle."""
+    rig = _rig(kind, fov)
+    return synthetic.make_dataset(rig, TARGET, n, render=False, seed=seed, distance=(0.2, 0.55), full=full,
+                                  max_theta=None if full else 0.97 * fov / 2)
+
+
+def _dets(ds, side="left", noise=NOISE, seed=0, size=None):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(len(ds.poses)):
+        q, vis = ds.true_points(i, side)
+        ids = np.flatnonzero(vis)
+        out.append(sf.Detection(q[ids] + rng.normal(0, noise, (ids.size, 2)), ids, size or (1280, 960)))
+    return out
+
+
+def _rot_err_deg(R1, R2):
+    return float(np.degrees(np.linalg.norm(rotation_vector(R1 @ R2.T))))
+
+
+# -- accuracy against the truth -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind,fov", LENSES)
+def test_calibrate_camera_without_guesses_on_three_lenses(kind, fov):
+    ds = _data(kind, fov)
+    cal = sf.calibrate_camera(_dets(ds), TARGET)
+    truth = _rig(kind, fov).left
+    field = _projection_difference(truth, cal.camera, 85.0)
+    assert field["rms"] <= 0.05 and field["n_invalid"] == 0, field
+    # the fit reaches the noise floor: rms of |e| for isotropic noise is sigma * sqrt(2)
+    assert cal.rms == pytest.approx(NOISE * np.sqrt(2), rel=0.15)
+    assert cal.sigma == pytest.approx(NOISE, rel=0.2)
+    assert cal.rejected == []
+    assert len(cal.per_view) == len(ds.poses) and all(v["n"] >= 6 for v in cal.per_view)
+    # the gauge: mu held at its seed value, only the products with mu are calibrated
+    assert cal.param_std[cal.param_names.index("mu")] == 0.0
+    fx, _ = cal.camera.focal_pixels()
+    assert fx == pytest.approx(truth.focal_pixels()[0], rel=2e-3)
+    # board poses recovered
+    for i, (R, t) in enumerate(ds.poses):
+        Rc, tc = cal.poses[i]
+        assert _rot_err_deg(Rc, R) < 0.05 and np.linalg.norm(tc - t) < 1e-3
+
+
+@pytest.mark.parametrize("kind,fov", LENSES)
+def test_calibrate_rig_meets_the_targets(kind, fov):
+    ds = _data(kind, fov, n=14)
+    rig = _rig(kind, fov)
+    rc = sf.calibrate_rig(_dets(ds, "left", seed=1), _dets(ds, "right", seed=2), TARGET)
+    assert _rot_err_deg(rc.rig.R, rig.R) <= 0.01
+    assert np.linalg.norm(rc.rig.t - rig.t) <= 1e-4  # 0.1 mm
+    for mine, true in ((rc.rig.left, rig.left), (rc.rig.right, rig.right)):
+        assert _projection_difference(true, mine, 85.0)["rms"] <= 0.05
+    assert rc.rms == pytest.approx(NOISE * np.sqrt(2), rel=0.15)
+    # X_right = R X_left + t: a board point seen by both cameras
+    R, t = rc.poses[0]
+    p_left = TARGET.points()[:3] @ R.T + t
+    q_right = rc.rig.right.project(rc.rig.to_right(p_left))
+    q_true, _ = ds.true_points(0, "right")
+    assert np.nanmax(np.abs(q_right - q_true[:3])) < 0.1
+    # the rig's covariance is set and small
+    assert rc.rig.covariance is not None and rc.rig.covariance.shape == (6, 6)
+    assert np.all(rc.rig_std[:3] < np.radians(0.01)) and np.all(rc.rig_std[3:] < 1e-4)
+    assert rc.left.camera.covariance is not None and rc.right.param_std.shape == (rc.right.camera.params.size,)
+    assert rc.rig.meta["calibration"]["n_pairs"] == 14
+
+
+@pytest.mark.slow
+def test_param_std_matches_the_spread_over_20_noise_seeds():
+    ds = _data("equidistant", 200.0, n=8, seed=4)
+    est, std = [], []
+    for s in range(20):
+        cal = sf.calibrate_camera(_dets(ds, noise=0.05, seed=100 + s), TARGET)
+        est.append(cal.camera.params)
+        std.append(cal.param_std)
+    spread = np.std(est, axis=0, ddof=1)
+    reported = np.mean(std, axis=0)
+    free = reported > 0
+    ratio = reported[free] / spread[free]
+    assert np.all((ratio > 1 / 1.5) & (ratio < 1.5)), dict(zip(np.array(cal.param_names)[free], ratio))
+
+
+@pytest.mark.slow
+def test_rig_std_matches_the_spread_over_noise_seeds():
+    """The 6x6 rig covariance, checked against 12 noise seeds (fewer than 20 to keep CI fast)."""
+    ds = _data("equisolid", 185.0, n=8, seed=5, full=True)
+    rig = _rig()
+    est, std = [], []
+    for s in range(12):
+        rc = sf.calibrate_rig(_dets(ds, "left", 0.05, 200 + s), _dets(ds, "right", 0.05, 300 + s), TARGET)
+        est.append(np.r_[rotation_vector(rc.rig.R @ rig.R.T), rc.rig.t])
+        std.append(rc.rig_std)
+    ratio = np.mean(std, axis=0) / np.std(est, axis=0, ddof=1)
+    # with 12 samples the spread itself is uncertain by ~20 %: allow a factor 1.8
+    assert np.all((ratio > 1 / 1.8) & (ratio < 1.8)), ratio
+
+
+# -- the seed and the solver ------------------------------------------------------------------------
+
+
+def test_seed_follows_the_paper():
+    from stereo_fisheye import calib_seed
+
+    lens, p = calib_seed.seed_kannala_brandt((1280, 960), 180.0, 5)
+    assert lens.param_names == ("k1", "k2", "k3", "k4", "k5", "mu", "mv", "u0", "v0")
+    # k1, k2 fitted to r = f theta over 0-75 deg (f = 1): exactly 1 and 0
+    assert p[0] == pytest.approx(1.0, abs=1e-12) and abs(p[1]) < 1e-12 and np.all(p[2:5] == 0)
+    # eq 18 with the image circle inscribed in the shorter side; eq 17 principal point at the centre
+    assert p[5] == pytest.approx(480 / (np.pi / 2)) and p[6] == p[5]
+    assert (p[7], p[8]) == (639.5, 479.5)
+
+
+def test_seed_pose_from_central_points_beyond_90_degrees():
+    """A board seen 95 degrees off axis: the lifted rays are turned to a virtual axis first."""
+    from stereo_fisheye import calib_seed
+
+    cam = synthetic.classic_camera("equidistant", 220.0)
+    th = np.radians(95)
+    d = np.array([np.sin(th), 0, np.cos(th)])
+    R = synthetic._look_rotation(d, 0.3)
+    t = 0.4 * d - R @ TARGET.center()
+    q = cam.project(TARGET.points() @ R.T + t)
+    est = calib_seed.seed_pose(q, TARGET.points(), cam.lens, cam.params)
+    assert est is not None
+    assert _rot_err_deg(est[0], R) < 1.0 and np.linalg.norm(est[1] - t) < 0.01
+
+
+def test_analytic_jacobian_matches_finite_differences():
+    """The chained Jacobian (intrinsics, rig, poses) of the solver vs central differences."""
+    rig = _rig()
+    ds = _data(n=3)
+    lens = rig.left.lens
+    obs = []
+    for i in range(3):
+        for c, side in enumerate(("left", "right")):
+            q, vis = ds.true_points(i, side)
+            ids = np.flatnonzero(vis)[:10]
+            obs.append(calib_core.Observations(np.full(ids.size, c), np.full(ids.size, i), TARGET.points()[ids],
+                                               q[ids], np.full(ids.size, i), ids))
+    obs = calib_core.Observations.concat(obs)
+    free = np.array([True, True, True, False, True])
+    st = calib_core.State([lens, lens], [rig.left.params.copy(), rig.right.params.copy()], [free, free],
+                          np.array([p[0] for p in ds.poses]), np.array([p[1] for p in ds.poses]),
+                          np.ones(3, bool), rig.R.copy(), rig.t.copy(), True)
+    J = calib_core.jacobian_sparse(st, obs).toarray()
+    layout = calib_core.Layout(st)
+    h = 1e-6
+    nc = layout.n_cam
+
+    def res(d):
+        s2 = calib_core.apply_step(st, d[:nc], d[nc:].reshape(-1, 6), layout)
+        return calib_core.evaluate(s2, obs, False)[0].reshape(-1)
+
+    for j in range(layout.n):
+        dx = np.zeros(layout.n)
+        dx[j] = h
+        num = (res(dx) - res(-dx)) / (2 * h)
+        assert np.allclose(J[:, j], num, rtol=1e-5, atol=1e-4 * max(1.0, np.abs(num).max())), j
+
+
+def test_gauge_and_fixed_parameters():
+    ds = _data()
+    cal = sf.calibrate_camera(_dets(ds), TARGET, fix=("u0", "v0"))
+    i_u0 = cal.param_names.index("u0")
+    assert cal.camera.params[i_u0] == 639.5 and cal.param_std[i_u0] == 0.0
+    with pytest.raises(sf.InputError, match="not parameters"):
+        sf.calibrate_camera(_dets(ds), TARGET, fix=("cx",))
+
+
+# -- inputs users give ------------------------------------------------------------------------------
+
+
+def test_partial_boards_missing_views_and_user_names():
+    ds = _data()
+    dets = _dets(ds)
+    dets[2] = None  # the detector found nothing
+    dets[3] = dets[3].subset(np.arange(len(dets[3])) < 30)  # a partial board, matched by id
+    names = [f"img{i:02d}.png" for i in range(len(dets))]
+    cal = sf.calibrate_camera(dets, TARGET, names=names)
+    assert cal.poses[2] is None and cal.poses[3] is not None
+    assert [r["view"] for r in cal.rejected] == ["img02.png"]
+    assert {v["view"] for v in cal.per_view} == set(names) - {"img02.png"}
+    assert _projection_difference(_rig().left, cal.camera, 85.0)["rms"] < 0.06
+
+
+def test_checkerboard_detections_work_the_same_way():
+    board = sf.CheckerboardTarget(6, 9, 0.03)
+    cam = _rig("equidistant", 200.0).left
+    ds = synthetic.make_dataset(cam, board, 10, render=False, seed=2, distance=(0.2, 0.5), full=False,
+                                max_theta=95.0)
+    cal = sf.calibrate_camera(_dets(ds), board)
+    assert _projection_difference(cam, cal.camera, 85.0)["rms"] < 0.05
+    assert cal.camera.meta["calibration"]["target"]["type"] == "checkerboard"
+
+
+def test_pairs_seen_by_one_camera_only_still_help_it():
+    ds = _data(n=14)
+    L, R = _dets(ds, "left", seed=1), _dets(ds, "right", seed=2)
+    for i in range(5):
+        L[i] = None  # only the right camera saw the board in pairs 0-4
+    rc = sf.calibrate_rig(L, R, TARGET)
+    assert rc.per_view[0]["n_left"] == 0 and rc.per_view[0]["n_right"] > 0
+    assert len(rc.right.per_view) == 14 and len(rc.left.per_view) == 9
+    assert rc.poses[0] is not None  # its board pose in the left frame, through the rig
+    assert _rot_err_deg(rc.rig.R, _rig().R) < 0.01
+
+
+def test_pair_inconsistent_with_the_rig_keeps_its_views_apart():
+    """Board moved between the two exposures of pair 3: the pair constraint is dropped, named."""
+    ds = _data(n=12)
+    rig = _rig()
+    L, R = _dets(ds, "left", seed=1), _dets(ds, "right", seed=2)
+    Rb, tb = ds.poses[3]
+    dR = rodrigues(np.radians([2.0, -1.0, 3.0]))
+    Rm, tm = rig.R @ (dR @ Rb), rig.R @ (tb + [0.02, 0.01, 0.0]) + rig.t
+    q, vis = synthetic.true_projections(rig.right, TARGET, Rm, tm)
+    ids = np.flatnonzero(vis)
+    R[3] = sf.Detection(q[ids] + np.random.default_rng(9).normal(0, NOISE, (ids.size, 2)), ids, (1280, 960))
+    rc = sf.calibrate_rig(L, R, TARGET)
+    hit = [r for r in rc.rejected if r["index"] == 3 and r["side"] == "pair"]
+    assert hit and "pair constraint dropped" in hit[0]["reason"]
+    assert rc.per_view[3]["n_right"] > 0  # still calibrates the right camera
+    assert _rot_err_deg(rc.rig.R, rig.R) < 0.01 and np.linalg.norm(rc.rig.t - rig.t) < 1e-4
+
+
+# -- views that do not fit are rejected, named -------------------------------------------------------
+
+
+def test_swapped_labels_and_outliers_are_rejected_with_the_view_named():
+    ds = _data()
+    dets = _dets(ds)
+    d = dets[1]
+    ids = d.ids.copy()
+    ids[[0, 20]] = ids[[20, 0]]  # two labels swapped
+    dets[1] = sf.Detection(d.points, ids, d.image_size)
+    pts = dets[4].points.copy()
+    pts[[5, 6, 7]] += [4.0, -3.0]  # three gross outliers
+    dets[4] = sf.Detection(pts, dets[4].ids, (1280, 960))
+    shuffled = dets[6].ids.copy()
+    np.random.default_rng(0).shuffle(shuffled)  # a view whose labels are nonsense
+    dets[6] = sf.Detection(dets[6].points, shuffled, (1280, 960))
+    cal = sf.calibrate_camera(dets, TARGET)
+    by_view = {}
+    for r in cal.rejected:
+        by_view.setdefault(r["view"], []).append(r)
+    assert set(by_view) == {"view 1", "view 4", "view 6"}
+    assert sorted(by_view["view 1"][0]["ids"]) == sorted(ids[[0, 20]].tolist())
+    assert sorted(by_view["view 4"][0]["ids"]) == sorted(d4 for d4 in dets[4].ids[[5, 6, 7]])
+    assert by_view["view 6"][0]["ids"] is None and "do not fit" in by_view["view 6"][0]["reason"]
+    assert cal.poses[6] is None
+    assert _projection_difference(_rig().left, cal.camera, 85.0)["rms"] < 0.05
+
+
+def test_mirrored_ids_are_rejected():
+    ds = _data()
+    dets = _dets(ds)
+    d = dets[2]
+    r, c = TARGET.row_col(d.ids)
+    mirrored = r * TARGET.cols + (TARGET.cols - 1 - c)  # columns counted from the other side
+    dets[2] = sf.Detection(d.points, mirrored, d.image_size)
+    cal = sf.calibrate_camera(dets, TARGET)
+    assert [r["view"] for r in cal.rejected] == ["view 2"]
+    assert "behind" in cal.rejected[0]["reason"]
+
+
+# -- bad input: a clear error naming the view and the reason ------------------------------------------
+
+
+def test_fewer_than_three_usable_views():
+    dets = _dets(_data())[:2] + [None]
+    with pytest.raises(sf.CalibrationError, match=r"only 2 usable view.*view 2: no target|view 2"):
+        sf.calibrate_camera(dets, TARGET)
+
+
+def test_views_with_too_few_points_are_named():
+    dets = _dets(_data())[:4]
+    dets[1] = dets[1].subset(np.arange(4))
+    dets[3] = dets[3].subset(np.arange(5))
+    with pytest.raises(sf.CalibrationError, match=r"view 1: only 4 points"):
+        sf.calibrate_camera(dets, TARGET)
+
+
+def test_all_views_fronto_parallel():
+    cam = _rig().left
+    dets = []
+    rng = np.random.default_rng(3)
+    for i in range(6):
+        R = rodrigues([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
+        t = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 0.25 + 0.05 * i]) - R @ TARGET.center()
+        q, vis = synthetic.true_projections(cam, TARGET, R, t)
+        ids = np.flatnonzero(vis)
+        dets.append(sf.Detection(q[ids] + rng.normal(0, NOISE, (ids.size, 2)), ids, (1280, 960)))
+    with pytest.raises(sf.CalibrationError, match="fronto-parallel|not determined"):
+        sf.calibrate_camera(dets, TARGET)
+
+
+def test_mismatched_image_sizes():
+    dets = _dets(_data())
+    dets[3] = sf.Detection(dets[3].points, dets[3].ids, (1920, 1080))
+    with pytest.raises(sf.InputError, match=r"different image sizes: view 0 is \(1280, 960\), view 3 is \(1920, 1080\)"):
+        sf.calibrate_camera(dets, TARGET)
+    with pytest.raises(sf.InputError, match=r"view 0: image size \(1280, 960\) differs from image_size"):
+        sf.calibrate_camera(_dets(_data()), TARGET, image_size=(640, 480))
+
+
+def test_wrong_target():
+    dets = _dets(_data())
+    with pytest.raises(sf.InputError, match="wrong target"):
+        sf.calibrate_camera(dets, sf.CircleGridTarget(5, 5, 0.04, 0.01))
+    with pytest.raises(sf.InputError, match="CircleGridTarget or CheckerboardTarget"):
+        sf.calibrate_camera(dets, {"rows": 7})
+    # same number of features, other geometry (9 x 7 read as 7 x 9): nothing fits
+    with pytest.raises(sf.CalibrationError):
+        sf.calibrate_camera(dets, sf.CircleGridTarget(9, 7, 0.04, 0.01))
+
+
+def test_bad_arguments():
+    dets = _dets(_data())
+    with pytest.raises(sf.InputError, match="sequence"):
+        sf.calibrate_camera(dets[0], TARGET)
+    with pytest.raises(sf.InputError, match="expected an image"):
+        sf.calibrate_camera([1, 2, 3], TARGET)
+    with pytest.raises(sf.InputError, match="loss"):
+        sf.calibrate_camera(dets, TARGET, loss="l3")
+    with pytest.raises(sf.ModelError, match="unknown lens model"):
+        sf.calibrate_camera(dets, TARGET, model="fisheye")
+    with pytest.raises(sf.InputError, match="has 12 views but right_views has 11"):
+        sf.calibrate_rig(dets, dets[:11], TARGET)
+    with pytest.raises(sf.InputError, match="fov_guess"):
+        sf.calibrate_camera(dets, TARGET, fov_guess=-3)
+    with pytest.raises(sf.InputError, match="names"):
+        sf.calibrate_camera(dets, TARGET, names=["a"])
+    with pytest.raises(sf.FileFormatError, match="no such image"):
+        sf.calibrate_camera(["/nonexistent/a.png"] * 3, TARGET)
+
+
+# -- models -----------------------------------------------------------------------------------------------
+
+
+def test_classic_projection_fitted_shows_which_the_lens_is():
+    ds = _data("stereographic", 160.0, n=10)
+    dets = _dets(ds)
+    rms = {m: sf.calibrate_camera(dets, TARGET, model=m, max_rms=None).rms
+           for m in ("stereographic", "equidistant", "equisolid")}
+    assert rms["stereographic"] == pytest.approx(NOISE * np.sqrt(2), rel=0.2)
+    assert rms["equidistant"] > 10 * rms["stereographic"] and rms["equisolid"] > 10 * rms["stereographic"]
+    with pytest.raises(sf.CalibrationError, match="do not fit the model"):
+        sf.calibrate_camera(dets, TARGET, model="equisolid", max_rms=0.5)
+
+
+def test_pinhole_brown_fails_on_a_fisheye_lens():
+    """The classic model (eq 3) cannot see 90 degrees and cannot bend enough: why it is not used."""
+    ds = _data("equidistant", 200.0, n=10)
+    dets = _dets(ds)
+    cal = sf.calibrate_camera(dets, TARGET, model="pinhole_brown", max_rms=None)
+    kb = sf.calibrate_camera(dets, TARGET)
+    # the boards (up to 97 degrees off axis) are squeezed in front of a camera that ends below 90
+    assert cal.camera.theta_max < np.radians(90) and cal.rms > 100 * kb.rms
+    assert _projection_difference(_rig("equidistant", 200.0).left, cal.camera, 45.0)["rms"] > 5.0
+    with pytest.raises(sf.CalibrationError, match="do not fit the model"):
+        sf.calibrate_camera(dets, TARGET, model="pinhole_brown")
+
+
+def test_decentering_chosen_by_cross_validation_only_when_present():
+    cam = _rig("equidistant", 200.0).left
+    dec = synthetic.Decentering(p1=6e-4, p2=-4e-4)
+    opts = synthetic.RenderOptions(decentering=dec)
+    ds = synthetic.make_dataset(cam, TARGET, 10, render=False, seed=6, options=opts, distance=(0.2, 0.55),
+                                full=False, max_theta=97.0)
+    cal = sf.calibrate_camera(_dets(ds), TARGET, decentering="auto")
+    assert cal.camera.model == "kannala_brandt_decentered"
+    choice = cal.info["model_choice"]
+    assert choice["kannala_brandt_decentered"] < choice["kannala_brandt"]
+    truth = sf.CameraModel("kannala_brandt_decentered", [cam.params[0], dec.p1, dec.p2, *cam.params[1:]], cam.image_size)
+    assert _projection_difference(truth, cal.camera, 85.0)["rms"] < 0.05
+    # no decentring in the data: the plain model is kept
+    plain = sf.calibrate_camera(_dets(_data("equidistant", 200.0, n=10)), TARGET, decentering="auto")
+    assert plain.camera.model == "kannala_brandt" and plain.info["model_choice"]["chosen"] == "kannala_brandt"
+
+
+# -- provenance and files ---------------------------------------------------------------------------------
+
+
+def test_results_carry_provenance_and_round_trip(tmp_path):
+    ds = _data(n=10)
+    rc = sf.calibrate_rig(_dets(ds, "left"), _dets(ds, "right", seed=3), TARGET)
+    meta = rc.rig.left.meta["calibration"]
+    assert meta["n_views"] == 10 and meta["rms_px"] == pytest.approx(rc.left.rms)
+    assert meta["target"] == TARGET.to_dict() and "mu held fixed" in meta["gauge"]
+    assert len(meta["per_view"]) == 10 and set(meta["param_std"]) == set(rc.left.param_names)
+    assert "command" in rc.rig.meta and "tool" in rc.rig.meta
+    sf.save_rig(rc.rig, tmp_path / "rig.json")
+    back = sf.load_rig(tmp_path / "rig.json")
+    assert np.allclose(back.R, rc.rig.R) and np.allclose(back.covariance, rc.rig.covariance)
+    assert np.allclose(back.left.covariance, rc.rig.left.covariance)
+    assert back.meta["calibration"]["rms_px"] == pytest.approx(rc.rms)
+
+
+def test_split_halves_cross_validation():
+    from stereo_fisheye.calibrate import split_halves
+
+    out = split_halves(_dets(_data(n=12)), TARGET)
+    assert out["difference"]["rms"] < 0.1 and out["difference"]["n"] > 1000
+    assert out["a"].n_views == 6 and out["b"].n_views == 6
+    with pytest.raises(sf.InputError, match="at least 6"):
+        split_halves(_dets(_data())[:4], TARGET)
+
+
+# -- end to end from rendered images ----------------------------------------------------------------------
+
+
+@lru_cache(maxsize=None)
+def _rendered(n=7):
+    cam = synthetic.classic_camera("equisolid", 185.0, (480, 360))
+    target = sf.CircleGridTarget(5, 6, 0.05, 0.015)
+    ds = synthetic.make_dataset(cam, target, n, render=True, seed=3, distance=(0.25, 0.5),
+                                options=synthetic.RenderOptions(supersample=2))
+    return cam, target, ds
+
+
+@pytest.mark.slow
+def test_calibrate_from_rendered_images_with_redetection(tmp_path):
+    from stereo_fisheye import io
+
+    cam, target, ds = _rendered()
+    paths = []
+    for i, img in enumerate(ds.images):
+        paths.append(tmp_path / f"{i:02d}.png")
+        io.write_image(paths[-1], img)
+    cal = sf.calibrate_camera(paths, target)
+    assert cal.names[0] == "00.png"
+    assert cal.info["redetect_rounds"] >= 1  # bias-corrected centres lowered the error
+    assert _projection_difference(cam, cal.camera, 85.0)["rms"] < 0.1
