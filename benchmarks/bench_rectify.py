@@ -37,6 +37,20 @@ def best(fn, repeat: int) -> float:
     return min(ts)
 
 
+def paired(fa, fb, repeat: int) -> tuple[float, float]:
+    """Best times of two functions run alternately, so that both see the same machine load."""
+    fa(), fb()
+    ta, tb = [], []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fa()
+        ta.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        fb()
+        tb.append(time.perf_counter() - t)
+    return min(ta), min(tb)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="1280x960")
@@ -67,9 +81,9 @@ def main() -> None:
     rows = []
 
     # -- map building ---------------------------------------------------------------------------
-    t_cv = best(lambda: cv2.fisheye.initUndistortRectifyMap(K, D, R_cv, P, (w, h), cv2.CV_32FC1), rep)
-    t_fast = best(lambda: rectify_maps.build_map(out, cam, R_cv.T), rep)
-    t_exact = best(lambda: rectify_maps.build_map(out, cam, R_cv.T, exact=True), max(1, rep // 3))
+    cv_map = lambda: cv2.fisheye.initUndistortRectifyMap(K, D, R_cv, P, (w, h), cv2.CV_32FC1)  # noqa: E731
+    t_fast, t_cv = paired(lambda: rectify_maps.build_map(out, cam, R_cv.T), cv_map, rep)
+    t_exact, t_cv2 = paired(lambda: rectify_maps.build_map(out, cam, R_cv.T, exact=True), cv_map, max(1, rep // 3))
     cvx, cvy = cv2.fisheye.initUndistortRectifyMap(K, D, R_cv, P, (w, h), cv2.CV_32FC1)
     mx, my, ok, info = rectify_maps.build_map(out, cam, R_cv.T)
     ex, ey, _, _ = rectify_maps.build_map(out, cam, R_cv.T, exact=True)
@@ -77,18 +91,22 @@ def main() -> None:
     d_ex = float(max(np.max(np.abs(mx - ex)), np.max(np.abs(my - ey))))
     d_excv = float(max(np.max(np.abs(ex - cvx)), np.max(np.abs(ey - cvy))))
     rows.append(("map build (one side)", t_fast, t_cv))
-    rows.append(("map build, exact", t_exact, t_cv))
+    rows.append(("map build, exact", t_exact, t_cv2))
 
     # -- remapping -------------------------------------------------------------------------------
     rng = np.random.default_rng(0)
     img = cv2.GaussianBlur(rng.integers(0, 256, (h, w), dtype=np.uint8), (0, 0), 1.5)
-    t_rcv = best(lambda: cv2.remap(img, cvx, cvy, cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT), rep)
-    t_rsf = best(lambda: rect.remap(img, img), rep) / 2
+    # the same border handling as ours (replicate the source edge)
+    t_rsf, t_rcv = paired(lambda: rect.remap(img, img),
+                          lambda: [cv2.remap(img, cvx, cvy, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+                                   for _ in range(2)], rep)
+    t_rsf, t_rcv = t_rsf / 2, t_rcv / 2
     rows.append(("remap uint8 bicubic (one image)", t_rsf, t_rcv))
 
     # -- whole rig -------------------------------------------------------------------------------
-    t_rig_p = best(lambda: sf.rectify_rig(rig, "perspective", fov=args.fov, size=(w, h)), max(1, rep // 2))
-    rows.append(("rectify_rig perspective (2 maps)", t_rig_p, 2 * t_cv))
+    t_rig_p, t_cv2x = paired(lambda: sf.rectify_rig(rig, "perspective", fov=args.fov, size=(w, h)),
+                             lambda: [cv_map() for _ in range(2)], max(1, rep // 2))
+    rows.append(("rectify_rig perspective (2 maps)", t_rig_p, t_cv2x))
     t_rig_l = best(lambda: sf.rectify_rig(rig, "latlon"), max(1, rep // 2))
     ll = sf.rectify_rig(rig, "latlon")
 
@@ -113,7 +131,6 @@ def main() -> None:
     device = args.device or ("cuda" if torch.cuda.is_available() else "cpu")
     n = args.batch
     lefts = np.stack([img] * n)
-    t_loop = best(lambda: [rect.remap(im, im) for im in lefts], max(1, rep // 2))
     tl = torch.from_numpy(lefts)[:, None].to(device)
 
     def run_torch():
@@ -121,7 +138,7 @@ def main() -> None:
         if device.startswith("cuda"):
             torch.cuda.synchronize()
 
-    t_torch = best(run_torch, max(1, rep // 2))
+    t_torch, t_loop = paired(run_torch, lambda: [rect.remap(im, im) for im in lefts], max(1, rep // 2))
     a_cv, _ = rect.remap(img, img)
     a_t, _ = rect.remap(tl[:1], tl[:1], backend="torch")
     diff = int(np.max(np.abs(a_t[0, 0].cpu().numpy().astype(int) - a_cv.astype(int))))
