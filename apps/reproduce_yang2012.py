@@ -42,7 +42,13 @@ import stereo_fisheye as sf
 from stereo_fisheye import io as sfio
 from stereo_fisheye.cli.common import table
 from stereo_fisheye.lines import extract_lines
-from stereo_fisheye.lines_synth import CORNER_ANGLE_DEG, render_line_grid, sample_lines
+from stereo_fisheye.lines_synth import (
+    CORNER_ANGLE_DEG,
+    YANG2012_COLUMN_ANGLES,
+    YANG2012_TABLES,
+    render_line_grid,
+    sample_lines,
+)
 
 # the paper's rows: (label, method, paper's parameter count, our n_terms)
 ROWS = [
@@ -53,27 +59,9 @@ ROWS = [
     ("slope 4 (paper)", "slope", 4, 2),
     ("slope 6 (ours)", "slope", 6, 3),  # not in the paper: one more term, k6
 ]
-# Table 2 (polynomial) and Table 3 (equidistant): {row: (D, EA, EM) for column A, for column B}
-PAPER = {
-    "polynomial": {
-        "gradient 2": ((1.0894, 0.0572, 0.0796), (7.3141, 0.1302, 0.1788)),
-        "gradient 4": ((0.0190, 0.0047, 0.0060), (0.2177, 0.0043, 0.0095)),
-        "algebraic 2": ((1.1113, 0.0730, 0.0946), (7.5956, 0.0801, 0.1352)),
-        "algebraic 4": ((0.0191, 0.0052, 0.0066), (0.2189, 0.0055, 0.0107)),
-        "slope 4 (paper)": ((0.0193, 0.0019, 0.0031), (0.2245, 0.0020, 0.0029)),
-    },
-    "equidistant": {
-        "gradient 2": ((0.6843, 0.0364, 0.0538), (1.8364, 0.0638, 0.0881)),
-        "gradient 4": ((0.0997, 0.0072, 0.0412), (0.1307, 0.0152, 0.0420)),
-        "algebraic 2": ((0.7627, 0.0246, 0.0670), (1.9312, 0.0449, 0.0680)),
-        "algebraic 4": ((0.0997, 0.0070, 0.0408), (0.1208, 0.0156, 0.0428)),
-        "slope 4 (paper)": ((0.1157, 0.0031, 0.0150), (0.1377, 0.0042, 0.0202)),
-    },
-}
+PAPER = YANG2012_TABLES  # {kind: {row: ((D, EA, EM) of column A, of column B)}}
 TABLE = {"polynomial": "Table 2 (polynomial distortion)", "equidistant": "Table 3 (equidistant fisheye)"}
-# corner incidence angles (degrees) from ``--calibrate`` at 640x480: our 2nd-order gradient EA
-# (8 samples per line) equals the paper's for that column
-CALIBRATED = {("polynomial", "A"): 67.32, ("polynomial", "B"): 78.50, ("equidistant", "A"): 56.76, ("equidistant", "B"): 64.38}
+CALIBRATED = YANG2012_COLUMN_ANGLES  # corner angles of the columns, from --calibrate
 SIZE = (640, 480)
 
 

@@ -453,7 +453,7 @@ def _track_lines(
 
     Each sample with a clear direction (``good``: not at a crossing) picks its best neighbour
     ahead and behind along its own line direction: within ``max_gap`` pixels, lateral offset
-    below 0.8 px + 3 % of the distance, neighbour direction within 25 degrees; the score is the
+    below 1.1 px + 2 % of the distance, neighbour direction within 25 degrees; the score is the
     distance ahead plus 4 times the lateral offset.  Mutual choices are linked into chains
     (pieces of lines), which :func:`_join_pieces` then joins across crossings and long gaps.
     """
@@ -478,7 +478,7 @@ def _track_lines(
     choice = np.full((m, 2), -1, dtype=np.int64)  # best neighbour ahead (+t) and behind (-t)
     for side, sgn in ((0, 1.0), (1, -1.0)):
         ff = sgn * f
-        ok = base_ok & (ff > 0.5) & (lat <= 0.8 + 0.03 * ff)
+        ok = base_ok & (ff > 0.5) & (lat <= 1.1 + 0.02 * ff)
         score = np.where(ok, ff + 4.0 * lat, np.inf)
         j = np.argmin(score, axis=1)
         has = np.isfinite(score[np.arange(m), j])
@@ -525,7 +525,7 @@ def _track_lines(
                 seen[cur] = True
                 chain.append(cur)
             pieces.append(gi[np.array(chain)])
-    lines = _join_pieces(P, pieces)
+    lines = _merge_overlapping(P, _join_pieces(P, pieces))
     out = []
     for ln in lines:
         if ln.size < min_points or np.hypot(*(P[ln[-1]] - P[ln[0]])) < min_length:
@@ -533,6 +533,52 @@ def _track_lines(
         if _smooth_rms(P[ln]) > 0.5:  # not one smooth curve: two lines mixed up where they crowd
             continue
         out.append(ln)
+    return out
+
+
+def _merge_overlapping(P: np.ndarray, lines: list[np.ndarray], dist: float = 1.5) -> list[np.ndarray]:
+    """Merge lines that run along the same curve (parallel staircases of one thick dark line).
+
+    Two lines are merged when most (60 %) of the samples of the shorter lie within ``dist``
+    pixels of the other; the merged samples are re-ordered along the line.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(lines) < 2:
+        return lines
+    lo = np.array([P[ln].min(axis=0) for ln in lines]) - dist
+    hi = np.array([P[ln].max(axis=0) for ln in lines]) + dist
+    trees = [cKDTree(P[ln]) for ln in lines]
+    root = list(range(len(lines)))
+
+    def find(i):
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = root[i]
+        return i
+
+    for i in range(len(lines)):
+        overlap = np.all((lo <= hi[i]) & (hi >= lo[i]), axis=1)
+        for j in np.nonzero(overlap)[0]:
+            if j <= i:
+                continue
+            a, b = (i, j) if len(lines[i]) <= len(lines[j]) else (j, i)
+            d, _ = trees[b].query(P[lines[a]], distance_upper_bound=dist)
+            if np.mean(np.isfinite(d)) >= 0.6:
+                root[find(a)] = find(b)
+    groups: dict[int, list[np.ndarray]] = {}
+    for i, ln in enumerate(lines):
+        groups.setdefault(find(i), []).append(ln)
+    out = []
+    for members in groups.values():
+        if len(members) == 1:
+            out.append(members[0])
+            continue
+        idx = np.unique(np.concatenate(members))
+        pts = P[idx]
+        m = pts.mean(axis=0)
+        _, _, vt = np.linalg.svd(pts - m, full_matrices=False)
+        out.append(idx[np.argsort((pts - m) @ vt[0], kind="stable")])
     return out
 
 
@@ -703,8 +749,7 @@ def extract_lines(
     if not minima.any():
         return []
     tdir_img, coh = _structure_tensor(g)
-    my, mx = np.nonzero(minima)
-    P = np.stack([mx, my], -1).astype(np.float64)
+    my, mx, P = _collapse_plateaus(g, minima, tdir_img)
     tdir = tdir_img[my, mx]
     good = coh[my, mx] >= coherence
     groups = _track_lines(P, tdir, good, max_gap, min_points, min_length)
@@ -713,6 +758,38 @@ def extract_lines(
     lines = [P[idx] for idx in groups]
     lines.sort(key=lambda p: (-len(p), float(p[0, 1]), float(p[0, 0])))
     return lines
+
+
+def _collapse_plateaus(g: np.ndarray, minima: np.ndarray, tdir: np.ndarray, max_run: int = 5):
+    """One sample per flat run of tied minima across a line (saturated or thick lines).
+
+    A minimum whose neighbour across the line (one pixel along the normal) is a minimum of the
+    same grey level belongs to a flat run; the run is replaced by its midpoint, kept at the run's
+    first pixel.  Returns the kept pixels (rows, columns) and the sample positions (N, 2).
+    """
+    h, w = g.shape
+    my, mx = np.nonzero(minima)
+    n = np.stack([-tdir[my, mx, 1], tdir[my, mx, 0]], -1)
+    # orient the normal to the positive half-plane, so that every run has one first pixel
+    flip = (n[:, 1] < 0) | ((n[:, 1] == 0) & (n[:, 0] < 0))
+    n[flip] = -n[flip]
+    step = np.rint(n).astype(np.intp)
+    val = g[my, mx]
+
+    def tied(k: int) -> np.ndarray:
+        yy, xx = my + k * step[:, 1], mx + k * step[:, 0]
+        inside = (yy >= 0) & (yy < h) & (xx >= 0) & (xx < w)
+        yy, xx = np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)
+        return inside & minima[yy, xx] & (g[yy, xx] == val)
+
+    first = ~tied(-1)  # no tied minimum behind: this pixel starts its run
+    length = np.ones(my.size)
+    going = np.ones(my.size, dtype=bool)
+    for k in range(1, max_run):
+        going &= tied(k)
+        length += going
+    P = np.stack([mx, my], -1).astype(np.float64) + (0.5 * (length - 1))[:, None] * step
+    return my[first], mx[first], P[first]
 
 
 def _order_along(p: np.ndarray) -> np.ndarray:
