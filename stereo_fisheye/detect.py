@@ -32,6 +32,7 @@ from .detect_blobs import (
     _sample,
     ellipse_params,
     find_blobs,
+    merge_blobs,
     normalise_image,
     refine_ellipses,
     sqrtm_2x2,
@@ -155,17 +156,29 @@ def _assign_ids(g, ab, centres, A, levels, target: CircleGridTarget):
     return best[1], len(feasible)
 
 
-def _detect(g: np.ndarray, target: CircleGridTarget, camera: CameraModel | None, info: dict) -> Detection | None:
+def _detect(grey: np.ndarray, g: np.ndarray, target: CircleGridTarget, camera: CameraModel | None,
+            info: dict) -> Detection | None:
     h, w = g.shape
     ratio = target.pitch / target.radius
-    window = int(np.clip(min(w, h) / min(target.rows, target.cols), 15, min(w, h) // 2))
+    # local-mean window larger than the largest circles (solid blobs); if that does not label every
+    # circle, a second pass with a small window is added (it separates tiny, foreshortened circles
+    # that the large window merges), duplicates dropped
+    windows = (int(np.clip(min(w, h) / min(target.rows, target.cols), 15, min(w, h) // 2)),
+               int(np.clip(min(w, h) / 40, 11, 41)))
     max_area = 3.0 * w * h / target.n_points
-    blobs = find_blobs(g, window, max_area)
+    lo, hi = info["level_low"], info["level_high"]
+    blobs = find_blobs(grey, lo, hi, windows[0], max_area)
+    lat = label_lattice(blobs, ratio, target.n_points, min_points=MIN_POINTS) if len(blobs) >= MIN_POINTS else None
+    if lat is None or lat.index.size < target.n_points:
+        more = merge_blobs([blobs, find_blobs(grey, lo, hi, windows[1], max_area)])
+        if len(more) > len(blobs):
+            lat2 = label_lattice(more, ratio, target.n_points, min_points=MIN_POINTS)
+            if lat2 is not None and (lat is None or lat2.index.size > lat.index.size):
+                blobs, lat = more, lat2
     info["n_candidates"] = len(blobs)
     if len(blobs) < MIN_POINTS:
         info["reason"] = "too few circle-like blobs"
         return None
-    lat = label_lattice(blobs, ratio, target.n_points, min_points=MIN_POINTS)
     if lat is None:
         info["reason"] = "no consistent grid among the blobs"
         return None
@@ -301,7 +314,7 @@ def detect_circle_grid_explain(image, target: CircleGridTarget, camera: CameraMo
     info = {} if info is None else info
     info.setdefault("method", METHOD)
     target = _check_target(target)
-    g, ninfo = normalise_image(image)
+    grey, g, ninfo = normalise_image(image)
     info.update(ninfo)
     h, w = np.asarray(image).shape[:2]
     camera = _check_camera(camera, (h, w))
@@ -309,7 +322,7 @@ def detect_circle_grid_explain(image, target: CircleGridTarget, camera: CameraMo
     if g is None:
         info["reason"] = "the image has no contrast (blank, all black or all white)"
         return None
-    return _detect(g, target, camera, info)
+    return _detect(grey, g, target, camera, info)
 
 
 # -- symmetric relabelling and stereo pairs -------------------------------------------------------------
@@ -422,7 +435,7 @@ def draw_detection(image, detection: Detection | None, target: CircleGridTarget 
     """
     import cv2
 
-    g, _ = normalise_image(image)
+    _, g, _ = normalise_image(image)
     h, w = np.asarray(image).shape[:2]
     base = np.zeros((h, w), np.uint8) if g is None else np.clip(g * 200 + 30, 0, 255).astype(np.uint8)
     if detection is None or len(detection) == 0:

@@ -18,12 +18,13 @@ MIN_AREA = 6  # pixels; smaller blobs cannot give a trustworthy centre
 N_RAYS = 64  # edge samples per circle
 
 
-def normalise_image(image) -> tuple[np.ndarray | None, dict]:
-    """Grey float32 image scaled so that the robust dark/bright levels are ~0 and ~1.
+def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """``(grey, g, info)``: the grey image (input dtype) and a float32 copy scaled so that the
+    robust dark/bright levels (0.5 and 99.5 percentiles, in ``info``) are 0 and 1.
 
     Accepts (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA arrays of uint8, uint16, float32 or
-    float64 (finite).  Returns ``(None, info)`` for an image without usable contrast (all black,
-    all white, constant).
+    float64 (finite; float64 becomes float32).  ``g`` is None for an image without usable contrast
+    (all black, all white, constant).
 
     Raises
     ------
@@ -54,6 +55,8 @@ def normalise_image(image) -> tuple[np.ndarray | None, dict]:
             img = cv2.cvtColor(np.ascontiguousarray(src), code)
     elif img.ndim != 2:
         raise InputError(f"image must have shape (H, W), (H, W, 3) or (H, W, 4); got {img.shape}")
+    if img.dtype == np.float64:
+        img = img.astype(np.float32)
     h, w = img.shape
     if h < 16 or w < 16:
         raise InputError(f"image of {w} x {h} pixels is too small to hold a circle grid (at least 16 x 16)")
@@ -67,9 +70,10 @@ def normalise_image(image) -> tuple[np.ndarray | None, dict]:
     info = {"level_low": float(lo), "level_high": float(hi), "dtype": str(img.dtype)}
     # a grid needs contrast: at least ~3 % of the full scale (8 grey levels of an 8-bit image)
     if not np.isfinite(hi - lo) or (hi - lo) < 0.03 * full:
-        return None, info
-    g = (g - lo) * np.float32(1.0 / (hi - lo))
-    return g, info
+        return img, None, info
+    g -= np.float32(lo)
+    g *= np.float32(1.0 / (hi - lo))
+    return np.ascontiguousarray(img), g, info
 
 
 @dataclass
@@ -87,42 +91,61 @@ class Blobs:
         return Blobs(self.centres[idx], self.cov[idx], self.area[idx])
 
 
-def find_blobs(g: np.ndarray, window: int, max_area: float, offset: float = 0.06) -> Blobs:
-    """Dark, filled, roughly elliptical blobs of a normalised image.
+def find_blobs(grey: np.ndarray, lo: float, hi: float, window: int, max_area: float, offset: float = 0.06) -> Blobs:
+    """Dark, filled, roughly elliptical blobs of a grey image whose robust levels are ``lo, hi``.
 
-    A pixel is dark where the lightly smoothed image is below the local mean over a ``window``
-    square less ``offset``.  Connected components that touch the image border (cut circles),
-    are too small or too large, or do not fill their moment ellipse are dropped.
+    A pixel is dark where the 3 x 3 smoothed image is below the local mean over a ``window``
+    square less ``offset * (hi - lo)``.  Outer boundaries of the dark regions (any nesting
+    level) are traced; regions that touch the image border (cut circles), are too small or too
+    large, or do not fill their moment ellipse are dropped.  Holes are filled (a noise speck inside
+    a circle does not matter).
     """
     import cv2
 
-    h, w = g.shape
-    gs = cv2.blur(g, (3, 3))
+    h, w = grey.shape
+    gs = cv2.blur(grey, (3, 3))
     win = int(window) | 1
     mean = cv2.boxFilter(gs, -1, (win, win), borderType=cv2.BORDER_REFLECT)
-    mask = (gs < mean - offset).astype(np.uint8)
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    x, y, bw, bh, area = (stats[:, i] for i in range(5))
-    ok = (area >= MIN_AREA) & (area <= max_area) & (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h)
-    ok[0] = False
-    # a filled ellipse's bounding box is at most ~ 4/pi ... (1/ratio) times its area: drop rags
-    ok &= (bw * bh) < 6.0 * area + 20
-    keep = np.flatnonzero(ok)
+    off = offset * (hi - lo)
+    if grey.dtype == np.float32:
+        mask = ((gs < mean - np.float32(off)) * 255).astype(np.uint8)
+    else:
+        thr = cv2.subtract(mean, np.full_like(mean, max(1, int(round(off)))))
+        mask = cv2.compare(gs, thr, cv2.CMP_LT)
+    contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    empty = Blobs(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0))
+    if hier is None or len(contours) == 0:
+        return empty
+    outer = np.flatnonzero(hier[0][:, 3] < 0)
+    rects = np.array([cv2.boundingRect(contours[i]) for i in outer], dtype=np.int64).reshape(-1, 4)
+    x, y, bw, bh = rects.T
+    ok = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (bw * bh >= MIN_AREA) & (bw * bh <= 2 * max_area)
+    keep = outer[ok]
+    rects = rects[ok]
     if keep.size > 3 * MAX_CANDIDATES:  # clutter or noise: keep the largest, bounded work
-        keep = keep[np.argsort(-area[keep], kind="stable")[: 3 * MAX_CANDIDATES]]
+        sel = np.argsort(-(rects[:, 2] * rects[:, 3]), kind="stable")[: 3 * MAX_CANDIDATES]
+        keep, rects = keep[sel], rects[sel]
     m = keep.size
     cen = np.zeros((m, 2))
     cov = np.zeros((m, 2, 2))
-    for r, lab in enumerate(keep):
-        x0, y0, ww, hh = int(x[lab]), int(y[lab]), int(bw[lab]), int(bh[lab])
-        roi = (labels[y0:y0 + hh, x0:x0 + ww] == lab).astype(np.uint8)
+    area = np.zeros(m)
+    for r, (ci, (x0, y0, ww, hh)) in enumerate(zip(keep, rects)):
+        roi = np.zeros((hh, ww), np.uint8)
+        cv2.drawContours(roi, [contours[ci]], 0, 1, -1, offset=(-int(x0), -int(y0)))
         mo = cv2.moments(roi, binaryImage=True)
         m00 = mo["m00"]
+        if m00 <= 0:
+            continue
+        area[r] = m00
         cen[r] = (x0 + mo["m10"] / m00, y0 + mo["m01"] / m00)
         cov[r, 0, 0] = mo["mu20"] / m00 + 1.0 / 12
         cov[r, 1, 1] = mo["mu02"] / m00 + 1.0 / 12
         cov[r, 0, 1] = cov[r, 1, 0] = mo["mu11"] / m00
-    s0 = area[keep].astype(np.float64)
+    bw, bh = rects[:, 2], rects[:, 3]
+    # a filled ellipse's bounding box is at most ~ 4/pi ... (1/ratio) times its area: drop rags
+    ok = (area >= MIN_AREA) & (area <= max_area) & ((bw * bh) < 6.0 * area + 20)
+    cen, cov, area = cen[ok], cov[ok], area[ok]
+    s0 = area
     cxx, cyy, cxy = cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1]
     det = cxx * cyy - cxy * cxy
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -136,6 +159,27 @@ def find_blobs(g: np.ndarray, window: int, max_area: float, offset: float = 0.06
         order = np.argsort(np.abs(np.log(fill[good])))[:MAX_CANDIDATES]
         blobs = blobs.subset(np.sort(order))
     return blobs
+
+
+def merge_blobs(sets: list[Blobs]) -> Blobs:
+    """Union of blob sets, dropping blobs that overlap a blob of an earlier set."""
+    from scipy.spatial import cKDTree
+
+    out = sets[0]
+    for b in sets[1:]:
+        if len(b) == 0:
+            continue
+        if len(out) == 0:
+            out = b
+            continue
+        d, j = cKDTree(out.centres).query(b.centres)
+        reach = 0.9 * (np.sqrt(b.area / np.pi) + np.sqrt(out.area[j] / np.pi))
+        new = d > np.maximum(reach, 1.5)
+        out = Blobs(np.concatenate([out.centres, b.centres[new]]), np.concatenate([out.cov, b.cov[new]]),
+                    np.concatenate([out.area, b.area[new]]))
+    if len(out) > MAX_CANDIDATES:
+        out = out.subset(np.arange(MAX_CANDIDATES))
+    return out
 
 
 def sqrtm_2x2(M: np.ndarray) -> np.ndarray:
@@ -164,25 +208,32 @@ def inv_2x2(M: np.ndarray) -> np.ndarray:
 # -- sub-pixel edges and ellipse fits ------------------------------------------------------------------
 
 
-def _sample(g: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """Bicubic samples of ``g`` at pixel positions ``pts`` (..., 2); border values replicate."""
+def _remap(g: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """``cv2.remap`` (bicubic, border replicated) of float32 maps of any number of rows."""
     import cv2
 
+    rows = 30000  # OpenCV's limit is 32767 rows per map
+    if mx.shape[0] <= rows:
+        return cv2.remap(g, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    return np.concatenate([cv2.remap(g, mx[i:i + rows], my[i:i + rows], cv2.INTER_CUBIC,
+                                     borderMode=cv2.BORDER_REPLICATE) for i in range(0, mx.shape[0], rows)])
+
+
+def _sample(g: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bicubic samples of ``g`` at pixel positions ``pts`` (..., 2); border values replicate."""
     shp = pts.shape[:-1]
     flat = pts.reshape(-1, 2).astype(np.float32)
     n = flat.shape[0]
-    cols = 1024
+    cols = 256
     rows = -(-n // cols)
     pad = np.zeros((rows * cols, 2), np.float32)
     pad[:n] = flat
-    mx = pad[:, 0].reshape(rows, cols)
-    my = pad[:, 1].reshape(rows, cols)
-    out = cv2.remap(g, mx, my, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(-1)[:n].reshape(shp).astype(np.float64)
+    out = _remap(g, np.ascontiguousarray(pad[:, 0]).reshape(rows, cols), np.ascontiguousarray(pad[:, 1]).reshape(rows, cols))
+    return out.reshape(-1)[:n].reshape(shp)
 
 
 def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
-                half_width: float = 3.5, step: float = 0.25):
+                half_width: float = 2.5, step: float = 0.25):
     """Sub-pixel edge points of dark ellipses on rays through their centres.
 
     Parameters
@@ -200,36 +251,40 @@ def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int =
     ok : (n, K) bool, whether the ray gave an edge point
     levels : (n, 2) dark and bright levels
     """
+    n = centres.shape[0]
     t = np.arange(n_rays) * (2 * np.pi / n_rays)
-    unit = np.stack([np.cos(t), np.sin(t)], -1)  # (K, 2)
-    dirs = np.einsum("nij,kj->nki", A, unit)  # (n, K, 2) centre -> approximate edge
-    rad = np.linalg.norm(dirs, axis=-1)  # (n, K) pixels
+    unit = np.stack([np.cos(t), np.sin(t)], 0)  # (2, K)
+    dirs = np.matmul(A, unit).transpose(0, 2, 1)  # (n, K, 2) centre -> approximate edge
+    rad = np.hypot(dirs[..., 0], dirs[..., 1])  # (n, K) pixels
     u = dirs / rad[..., None]
     offs = np.arange(-half_width, half_width + 1e-9, step)  # (S,)
+    S = offs.size
     dist = np.maximum(rad[..., None] + offs, 0.15 * rad[..., None])  # (n, K, S) distance from centre
-    pts = centres[:, None, None, :] + u[:, :, None, :] * dist[..., None]
-    prof = _sample(g, pts)  # (n, K, S)
+    px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * n_rays, S)
+    py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * n_rays, S)
+    prof = _remap(g, px, py)  # (n K, S)
     inner = _sample(g, centres[:, None, :] + 0.35 * dirs)  # (n, K)
     dark = np.median(inner, axis=1)
-    bright = np.median(prof.max(axis=2), axis=1)
-    level = 0.5 * (dark + bright)
-    above = prof >= level[:, None, None]
-    first = np.argmax(above, axis=2)  # first sample at or above the level
-    ok = above.any(axis=2) & (first > 0) & ((bright - dark) > 0.15)[:, None]
-    # the profile must stay dark before the crossing (no bright speck inside) -- approximately:
-    i1 = np.clip(first, 1, offs.size - 1)
-    i0 = i1 - 1
-    p0 = np.take_along_axis(prof, i0[..., None], 2)[..., 0]
-    p1 = np.take_along_axis(prof, i1[..., None], 2)[..., 0]
-    d0 = np.take_along_axis(dist, i0[..., None], 2)[..., 0]
-    d1 = np.take_along_axis(dist, i1[..., None], 2)[..., 0]
+    bright = np.median(prof.max(axis=1).reshape(n, n_rays), axis=1)
+    level = (0.5 * (dark + bright)).astype(np.float32)
+    lev = np.repeat(level, n_rays)
+    above = prof >= lev[:, None]
+    first = np.argmax(above, axis=1)  # first sample at or above the level
+    ok = above[np.arange(n * n_rays), first] & (first > 0) & (first < S - 1)
+    ok &= np.repeat((bright - dark) > 0.15, n_rays)
+    i1 = np.clip(first, 1, S - 1)
+    flat = prof.reshape(-1)
+    base = np.arange(n * n_rays) * S
+    p0 = flat[base + i1 - 1].astype(np.float64)
+    p1 = flat[base + i1].astype(np.float64)
+    dflat = dist.reshape(-1)
+    d0, d1 = dflat[base + i1 - 1], dflat[base + i1]
     with np.errstate(invalid="ignore", divide="ignore"):
-        f = (level[:, None] - p0) / (p1 - p0)
+        f = (lev - p0) / (p1 - p0)
     f = np.clip(np.nan_to_num(f, nan=0.5), 0, 1)
-    de = d0 + f * (d1 - d0)
-    ok &= first < offs.size - 1  # a crossing at the last sample is not bracketed by the search
+    de = (d0 + f * (d1 - d0)).reshape(n, n_rays)
     edge = centres[:, None, :] + u * de[..., None]
-    return edge, ok, np.stack([dark, bright], -1)
+    return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
 
 
 def fit_conics(pts: np.ndarray, w: np.ndarray):
@@ -295,7 +350,7 @@ def ellipse_params(centre: np.ndarray, A: np.ndarray) -> np.ndarray:
     return np.stack([centre[:, 0], centre[:, 1], np.sqrt(l1), np.sqrt(l2), ang], -1)
 
 
-def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iterations: int = 2):
+def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iterations: int = 1):
     """Sub-pixel ellipses fitted to edge points, with outlier rays dropped.
 
     Returns ``(centre (n, 2), A (n, 2, 2), edge points (n, K, 2), weights (n, K), rms (n,),
@@ -305,7 +360,7 @@ def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iteration
     ok_all = np.ones(c.shape[0], bool)
     pts = w = levels = None
     for it in range(iterations):
-        pts, ok, levels = edge_points(g, c, Ac, half_width=3.5 if it == 0 else 2.0)
+        pts, ok, levels = edge_points(g, c, Ac, half_width=2.5 if it == 0 else 2.0)
         w = ok.astype(np.float64)
         for _ in range(2):
             cn, An, _, okf = fit_conics(pts, w)

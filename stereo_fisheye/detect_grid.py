@@ -220,20 +220,22 @@ def check_smoothness(centres: np.ndarray, ab: np.ndarray, tol: float = 0.5) -> n
     """Mask of points whose position fits the rows and columns through their neighbours.
 
     A point is rejected if the second difference along a or b (``p[k+1] - 2 p[k] + p[k-1]``)
-    exceeds ``tol`` times the local step length.
+    exceeds ``tol`` times the local step length ``|p[k+1] - p[k-1]| / 2``.
     """
-    lut = {tuple(x): i for i, x in enumerate(ab.tolist())}
+    lo = ab.min(0) - 1
+    dims = ab.max(0) - lo + 2
+    grid = np.full((dims[0], dims[1]), -1, np.int64)
+    a, b = ab[:, 0] - lo[0], ab[:, 1] - lo[1]
+    grid[a, b] = np.arange(len(ab))
     ok = np.ones(len(ab), bool)
-    for i, (a, b) in enumerate(ab.tolist()):
-        for da, db in ((1, 0), (0, 1)):
-            j0 = lut.get((a - da, b - db))
-            j1 = lut.get((a + da, b + db))
-            if j0 is None or j1 is None:
-                continue
-            step = 0.5 * np.linalg.norm(centres[j1] - centres[j0])
-            sec = np.linalg.norm(centres[j1] - 2 * centres[i] + centres[j0])
-            if sec > tol * step:
-                ok[i] = False
+    for da, db in ((1, 0), (0, 1)):
+        j0 = grid[a - da, b - db]
+        j1 = grid[a + da, b + db]
+        both = (j0 >= 0) & (j1 >= 0)
+        p0, p1 = centres[j0[both]], centres[j1[both]]
+        step = 0.5 * np.linalg.norm(p1 - p0, axis=1)
+        sec = np.linalg.norm(p1 - 2 * centres[both] + p0, axis=1)
+        ok[np.flatnonzero(both)[sec > tol * step]] = False
     return ok
 
 
