@@ -466,4 +466,4 @@ def _as_array(a, last: int, what: str, nan_ok: bool) -> np.ndarray:
 
 
 # further registry entries live in their own module
-from . import models_extra  # noqa: E402,F401
+from . import models_extra, rectify_latlon  # noqa: E402,F401

@@ -236,3 +236,24 @@ def test_image_io(tmp_path):
         io.read_image(tmp_path / "empty.png")
     with pytest.raises(sf.InputError, match="one of the inputs"):
         io.check_output(tmp_path / "a.png", [tmp_path / "a.png"])
+
+
+def test_every_registered_model_loads_in_a_fresh_process(tmp_path):
+    """A saved camera of any model (e.g. a rectified lat-lon view) loads without importing its module first."""
+    import subprocess
+    import sys
+
+    from stereo_fisheye import models
+
+    for name in models.list_models():
+        m = models.get_model(name)
+        cam = sf.CameraModel(name, m.example_params(), (1280, 960))
+        sf.save_camera(cam, tmp_path / f"{name}.json")
+    code = (
+        "import sys, stereo_fisheye as sf\n"
+        "for p in sys.argv[1:]:\n"
+        "    sf.load_camera(p)\n"
+    )
+    files = [str(p) for p in sorted(tmp_path.glob("*.json"))]
+    r = subprocess.run([sys.executable, "-c", code, *files], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
