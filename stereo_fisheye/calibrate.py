@@ -195,9 +195,8 @@ def _check_target(target) -> PlanarTarget:
     return target
 
 
-def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", detector=None,
-             progress=None) -> _Views:
-    """Turn images / paths / Detections into Detections, validated against the target."""
+def _load(views, names, side: str = ""):
+    """Images read (grey) or Detections taken as they are: ``(items, names, sources)``."""
     from . import io as _io
 
     if isinstance(views, (str, os.PathLike, np.ndarray, Detection)) or not isinstance(views, Iterable):
@@ -205,24 +204,14 @@ def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", det
     views = list(views)
     if names is not None and len(names) != len(views):
         raise InputError(f"{side}names: {len(names)} names for {len(views)} views")
-    dets, nm, src, rejected = [], [], [], []
-    it: Iterable = enumerate(views)
-    if progress is not None:
-        it = progress(it)
-    for i, v in it:
+    items, nm, src = [], [], []
+    for i, v in enumerate(views):
         name = _view_name(v, i, names)
         nm.append(name)
-        if v is None:
-            dets.append(None)
-            src.append(None)
-            rejected.append({"view": name, "index": i, "side": side.strip() or None,
-                             "reason": "no detection (None): the target was not found in this view", "ids": None})
-            continue
-        if isinstance(v, Detection):
-            dets.append(v)
-            src.append(None)
-            continue
-        if isinstance(v, (str, os.PathLike)):
+        img = None
+        if v is None or isinstance(v, Detection):
+            pass
+        elif isinstance(v, (str, os.PathLike)):
             img = _io.read_image(v, grey=True)
         elif isinstance(v, np.ndarray):
             if v.ndim not in (2, 3) or v.size == 0:
@@ -230,13 +219,24 @@ def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", det
             img = _io.to_grey(v)
         else:
             raise InputError(f"{side}{name}: expected an image (array or path) or a Detection, got {type(v).__name__}")
-        det = _detect(img, target, None, detector)
-        dets.append(det)
+        items.append(v if img is None else None)
         src.append(img)
-        if det is None:
-            rejected.append({"view": name, "index": i, "side": side.strip() or None,
-                             "reason": "no target detected in the image", "ids": None})
-    sizes = {}
+    return items, nm, src
+
+
+def _missing(dets, names, sources, side: str) -> list[dict]:
+    out = []
+    for i, d in enumerate(dets):
+        if d is None:
+            why = ("no target detected in the image" if sources[i] is not None
+                   else "no detection (None): the target was not found in this view")
+            out.append({"view": names[i], "index": i, "side": side.strip() or None, "reason": why, "ids": None})
+    return out
+
+
+def _validate(dets, nm, src, target: PlanarTarget, image_size, side: str = "") -> _Views:
+    """Image sizes agree (and with ``image_size``), ids within the target; None views listed."""
+    sizes: dict = {}
     for i, d in enumerate(dets):
         if d is not None:
             sizes.setdefault(tuple(d.image_size), i)
@@ -252,7 +252,7 @@ def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", det
         (s0, i0), (s1, i1) = list(sizes.items())[:2]
         raise InputError(f"{side}views have different image sizes: {nm[i0]} is {s0}, {nm[i1]} is {s1}")
     elif not sizes:
-        raise CalibrationError(f"{side}no view has a detection (of {len(views)} views); nothing to calibrate")
+        raise CalibrationError(f"{side}no view has a detection (of {len(dets)} views); nothing to calibrate")
     else:
         isz = next(iter(sizes))
     for i, d in enumerate(dets):
@@ -262,7 +262,44 @@ def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", det
             raise InputError(
                 f"{side}{nm[i]}: feature ids go up to {int(d.ids.max())} but the target {target!r} has "
                 f"{target.n_points} features: wrong target (rows x cols)?")
-    return _Views(dets, nm, src, rejected, isz)
+    return _Views(list(dets), list(nm), list(src), _missing(dets, nm, src, side), isz)
+
+
+def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", detector=None,
+             progress=None) -> _Views:
+    """Turn images / paths / Detections into Detections, validated against the target."""
+    items, nm, src = _load(views, names, side)
+    it: Iterable = range(len(items))
+    if progress is not None and any(x is not None for x in src):
+        it = progress(it)
+    dets = [items[i] if src[i] is None else _detect(src[i], target, None, detector) for i in it]
+    return _validate(dets, nm, src, target, image_size, side)
+
+
+def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoRig | None, progress=None):
+    """Detections of both sides; a circle grid seen in both images is labelled consistently."""
+    from .targets import CircleGridTarget
+
+    dl, dr = [], []
+    it: Iterable = range(len(items_l))
+    if progress is not None and any(x is not None for x in src_l + src_r):
+        it = progress(it)
+    for i in it:
+        a = items_l[i] if src_l[i] is None else None
+        b = items_r[i] if src_r[i] is None else None
+        if src_l[i] is not None and src_r[i] is not None and detector is None \
+                and isinstance(target, CircleGridTarget):
+            from .detect import detect_circle_grid_pair
+
+            a, b = detect_circle_grid_pair(src_l[i], src_r[i], target, rig)
+        else:
+            if src_l[i] is not None:
+                a = _detect(src_l[i], target, rig.left if rig is not None else None, detector)
+            if src_r[i] is not None:
+                b = _detect(src_r[i], target, rig.right if rig is not None else None, detector)
+        dl.append(a)
+        dr.append(b)
+    return dl, dr
 
 
 def _detect(img, target, camera, detector):
@@ -874,13 +911,8 @@ def _redetect_loop(cal: CameraCalibration, vw: _Views, target, lens, fix, opts, 
                 dets.append(vw.dets[i])
                 continue
             dets.append(_detect(src, target, cal.camera, detector))
-        vw2 = _Views(dets, vw.names, vw.sources, [r for r in vw.rejected if "no target" not in r["reason"]],
-                     vw.image_size)
-        for i, d in enumerate(dets):
-            if d is None and vw.sources[i] is not None:
-                vw2.rejected.append({"view": vw.names[i], "index": i, "side": side,
-                                     "reason": "no target detected in the image", "ids": None})
         try:
+            vw2 = _validate(dets, vw.names, vw.sources, target, vw.image_size, side + " " if side else "")
             mono = _calibrate_mono(vw2, target, lens, fix, cal.camera, None, opts, side)
             new = _finish_mono(mono, target, opts, side)
         except CalibrationError:
@@ -1048,15 +1080,35 @@ def calibrate_rig(
         sizes = [tuple(image_size[0]), tuple(image_size[1])]
     lens = _lens_for(model, n_terms)
     fix = _check_fix(lens, fix)
-    vl = _prepare(left_views, target, sizes[0], names, "left ", detector, progress)
-    vr = _prepare(right_views, target, sizes[1], names, "right ", detector, progress)
-    cal_l = _finish_mono(_calibrate_mono(vl, target, lens, fix, None, fov_guess, opts, "left"), target, opts, "left")
-    cal_r = _finish_mono(_calibrate_mono(vr, target, lens, fix, None, fov_guess, opts, "right"), target, opts, "right")
-    if redetect and any(s is not None for s in vl.sources + vr.sources):
-        cal_l = _redetect_loop(cal_l, vl, target, lens, fix, opts, detector, "left")
-        cal_r = _redetect_loop(cal_r, vr, target, lens, fix, opts, detector, "right")
-        vl = cal_l.info["_mono"].views
-        vr = cal_r.info["_mono"].views
+    items_l, names_l, src_l = _load(left_views, names, "left ")
+    items_r, names_r, src_r = _load(right_views, names, "right ")
+    dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, None, progress)
+    vl = _validate(dl, names_l, src_l, target, sizes[0], "left ")
+    vr = _validate(dr, names_r, src_r, target, sizes[1], "right ")
+    rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None)
+    rounds = 0
+    if redetect and any(s is not None for s in src_l + src_r):
+        for _ in range(2):
+            dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rc.rig)
+            try:
+                vl2 = _validate(dl, names_l, src_l, target, sizes[0], "left ")
+                vr2 = _validate(dr, names_r, src_r, target, sizes[1], "right ")
+                new = _rig_pipeline(vl2, vr2, target, lens, fix, None, opts, (rc.rig.left, rc.rig.right))
+            except CalibrationError:
+                break
+            if not new.rms < rc.rms:
+                break
+            rc, rounds = new, rounds + 1
+    rc.info["redetect_rounds"] = rounds
+    rc.rig.meta["calibration"]["redetect_rounds"] = rounds
+    return rc
+
+
+def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _Opts, initial) -> RigCalibration:
+    """Each camera alone, then the joint adjustment."""
+    il, ir = initial if initial is not None else (None, None)
+    cal_l = _finish_mono(_calibrate_mono(vl, target, lens, fix, il, fov_guess, opts, "left"), target, opts, "left")
+    cal_r = _finish_mono(_calibrate_mono(vr, target, lens, fix, ir, fov_guess, opts, "right"), target, opts, "right")
     return _joint(cal_l, cal_r, vl, vr, target, lens, fix, opts)
 
 
@@ -1066,6 +1118,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     if not rel:
         raise CalibrationError("no pair has the board detected in both cameras: the rig transform is unobservable")
     R_rig, t_rig, bad = _robust_rig(rel)
+    relabelled = _resolve_symmetry(bad, cal_r, target, R_rig, t_rig, rel)
     rejected: list[dict] = []
     names = vl.names
     for i, (da, dt) in bad.items():
@@ -1075,6 +1128,10 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                                    "board differently); its views still calibrate each camera"})
     mono_l, mono_r = cal_l.info["_mono"], cal_r.info["_mono"]
     pl, pr = mono_l.prob, mono_r.prob
+    for i, perm in relabelled.items():  # the right view's labels turned to agree with the left
+        m = pr.obs.view == i
+        pr.obs.ids[m] = perm[pr.obs.ids[m]]
+        pr.obs.X[m] = target.points()[pr.obs.ids[m]]
     # board poses in the left frame: one per pair, two for a split pair
     n = len(names)
     pose_l: dict[int, int] = {}
@@ -1169,8 +1226,62 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
         cal.info.pop("_mono", None)
     if opts.max_rms is not None and not rms <= opts.max_rms:
         raise CalibrationError(f"the rig does not fit (rms {rms:.3g} px > max_rms={opts.max_rms:g} px)")
-    return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.rejected, poses, list(names),
-                          {"s2": s2, "rig_rotvec": rotation_vector(prob.st.R_rig)})
+    info = {"s2": s2, "rig_rotvec": rotation_vector(prob.st.R_rig),
+            "relabelled_right": {names[i]: "turned by a symmetry of the grid to agree with the left labels"
+                                 for i in relabelled}}
+    if relabelled:
+        rig.meta["calibration"]["relabelled_right"] = info["relabelled_right"]
+    return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.rejected, poses, list(names), info)
+
+
+def _symmetry_perms(target: PlanarTarget) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Non-identity rotational symmetries of the grid: ``(perm, M (3x3), m (3,))`` with
+    ``X[perm[j]] = M @ X[j] + m`` (a turn of the board about its normal)."""
+    from .detect import grid_symmetries
+
+    X = target.points()
+    out = []
+    for perm in grid_symmetries(target)[1:]:
+        A, B = X[:, :2] - X[:, :2].mean(0), X[perm, :2] - X[perm, :2].mean(0)
+        u, _, vt = np.linalg.svd(B.T @ A)
+        M2 = u @ vt
+        M = np.eye(3)
+        M[:2, :2] = M2
+        m = X[perm].mean(0) - M @ X.mean(0)
+        out.append((np.asarray(perm), M, m))
+    return out
+
+
+def _resolve_symmetry(bad: dict, cal_r: CameraCalibration, target: PlanarTarget, R_rig, t_rig, rel,
+                      rot_tol_deg: float = 0.5, t_tol: float = 0.005) -> dict[int, np.ndarray]:
+    """Pairs whose right labels are a symmetry of the left ones: relabel instead of splitting them.
+
+    A symmetric grid can be labelled two (square: four) ways; users' own detectors need not agree
+    between the two images.  The right pose under each relabelling is checked against the rig.
+    """
+    out: dict[int, np.ndarray] = {}
+    if not bad:
+        return out
+    syms = _symmetry_perms(target)
+    for i in list(bad):
+        Rr, tr = cal_r.poses[i]
+        Rl_t = rel[i]
+        # left pose from the relative pose: R_rel = Rr Rl^T  ->  Rl = R_rel^T Rr
+        Rl = Rl_t[0].T @ Rr
+        tl = Rl_t[0].T @ (tr - Rl_t[1])
+        for perm, M, m in syms:
+            # relabelled: R' X[perm[j]] + t' = Rr X[j] + tr  with  X[perm[j]] = M X[j] + m
+            R2 = Rr @ M.T
+            t2 = tr - R2 @ m
+            R_rel = R2 @ Rl.T
+            t_rel = t2 - R_rel @ tl
+            da = np.degrees(np.linalg.norm(rotation_vector(R_rel @ R_rig.T)))
+            if da <= rot_tol_deg and np.linalg.norm(t_rel - t_rig) <= t_tol:
+                out[i] = perm
+                cal_r.poses[i] = (R2, t2)
+                del bad[i]
+                break
+    return out
 
 
 def _inconsistent_pairs(prob: _Problem, cal_l, cal_r, pose_l, pose_r, ratio_max: float = 2.5) -> dict[int, float]:

@@ -250,6 +250,21 @@ def test_pair_inconsistent_with_the_rig_keeps_its_views_apart():
     assert _rot_err_deg(rc.rig.R, rig.R) < 0.01 and np.linalg.norm(rc.rig.t - rig.t) < 1e-4
 
 
+def test_right_labels_turned_by_the_grid_symmetry_are_matched_to_the_left():
+    """A user's detector labelled the right image of pair 2 from the other corner (180 degrees)."""
+    from stereo_fisheye.detect import grid_symmetries
+
+    ds = _data(n=10)
+    L, R = _dets(ds, "left", seed=1), _dets(ds, "right", seed=2)
+    perm = grid_symmetries(TARGET)[1]
+    R[2] = sf.Detection(R[2].points, perm[R[2].ids], R[2].image_size)
+    rc = sf.calibrate_rig(L, R, TARGET)
+    assert list(rc.info["relabelled_right"]) == ["view 2"]
+    assert not [r for r in rc.rejected if r["side"] == "pair"]
+    assert rc.per_view[2]["rms_right"] < 0.1
+    assert _rot_err_deg(rc.rig.R, _rig().R) < 0.01
+
+
 # -- views that do not fit are rejected, named -------------------------------------------------------
 
 
@@ -436,25 +451,91 @@ def test_split_halves_cross_validation():
 # -- end to end from rendered images ----------------------------------------------------------------------
 
 
-@lru_cache(maxsize=None)
-def _rendered(n=7):
-    cam = synthetic.classic_camera("equisolid", 185.0, (480, 360))
+@pytest.fixture(scope="module")
+def rendered_rig_dir(tmp_path_factory):
+    """Six rendered stereo pairs, 400 x 300, written as left/NNNN.png and right/NNNN.png."""
+    d = tmp_path_factory.mktemp("rigcal")
+    rig = synthetic.make_rig("equidistant", 200.0, image_size=(400, 300))
     target = sf.CircleGridTarget(5, 6, 0.05, 0.015)
-    ds = synthetic.make_dataset(cam, target, n, render=True, seed=3, distance=(0.25, 0.5),
-                                options=synthetic.RenderOptions(supersample=2))
-    return cam, target, ds
+    sf.save_target(target, d / "target.yaml")
+    synthetic.make_dataset(rig, target, 6, out_dir=d, seed=4, distance=(0.25, 0.5),
+                           options=synthetic.RenderOptions(supersample=2))
+    return d, rig, target
 
 
 @pytest.mark.slow
-def test_calibrate_from_rendered_images_with_redetection(tmp_path):
+def test_calibrate_from_rendered_images_with_redetection(rendered_rig_dir):
+    d, rig, target = rendered_rig_dir
+    paths = sorted((d / "left").glob("*.png"))
+    cal = sf.calibrate_camera(paths, target)
+    once = sf.calibrate_camera(paths, target, redetect=False)
+    assert cal.names[0] == "0000.png"
+    # detection again with the calibrated camera is kept only when it lowers the error
+    assert cal.info["redetect_rounds"] in (0, 1, 2) and cal.rms <= once.rms
+    assert (cal.info["redetect_rounds"] == 0) == (cal.rms == once.rms)
+    # six small views: a weak calibration, still well under a pixel over the whole field
+    assert _projection_difference(rig.left, cal.camera, 85.0)["rms"] < 0.4
+
+
+# -- command line -------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_cli_calibrate_and_calibrate_rig(rendered_rig_dir, capsys):
+    from stereo_fisheye.cli import main
+
+    d, rig, _ = rendered_rig_dir
+    out = d / "camera.json"
+    rc = main(["calibrate", "--images", str(d / "left"), "--target", str(d / "target.yaml"), "-o", str(out)])
+    text = capsys.readouterr().out
+    assert rc == 0 and out.is_file()
+    assert "rms" in text and "worst views" in text and "parameter" in text and "fixed (gauge)" in text
+    cam = sf.load_camera(out)
+    assert cam.covariance is not None and cam.meta["calibration"]["n_views"] == 6
+    assert _projection_difference(rig.left, cam, 85.0)["rms"] < 0.4
+    out_rig = d / "rig.json"
+    rc = main(["calibrate-rig", "--left", str(d / "left"), "--right", str(d / "right"),
+               "--target", str(d / "target.yaml"), "-o", str(out_rig)])
+    text = capsys.readouterr().out
+    assert rc == 0 and "X_right = R X_left + t" in text and "baseline" in text
+    back = sf.load_rig(out_rig)
+    # six small pairs: a weak rig, but its error is within what its covariance says
+    err = np.r_[rotation_vector(back.R @ rig.R.T), back.t - rig.t]
+    std = np.sqrt(np.diag(back.covariance))
+    assert np.all(np.abs(err) < 4 * std), (err, std)
+    assert _rot_err_deg(back.R, rig.R) < 0.2 and np.linalg.norm(back.t - rig.t) < 2e-3
+
+
+def test_cli_refuses_to_write_over_an_input_and_bad_target(tmp_path, capsys):
+    from stereo_fisheye.cli import main
+
+    (tmp_path / "imgs").mkdir()
+    img = tmp_path / "imgs" / "a.png"
     from stereo_fisheye import io
 
-    cam, target, ds = _rendered()
-    paths = []
-    for i, img in enumerate(ds.images):
-        paths.append(tmp_path / f"{i:02d}.png")
-        io.write_image(paths[-1], img)
-    cal = sf.calibrate_camera(paths, target)
-    assert cal.names[0] == "00.png"
-    assert cal.info["redetect_rounds"] >= 1  # bias-corrected centres lowered the error
-    assert _projection_difference(cam, cal.camera, 85.0)["rms"] < 0.1
+    io.write_image(img, np.zeros((20, 20), np.uint8))
+    sf.save_target(TARGET, tmp_path / "t.yaml")
+    rc = main(["calibrate", "--images", str(tmp_path / "imgs"), "--target", str(tmp_path / "t.yaml"), "-o", str(img)])
+    assert rc == 2 and "refusing to overwrite an input" in capsys.readouterr().err
+    (tmp_path / "bad.yaml").write_text("type: hexagons\n")
+    rc = main(["calibrate", "--images", str(tmp_path / "imgs"), "--target", str(tmp_path / "bad.yaml"),
+               "-o", str(tmp_path / "c.json")])
+    assert rc == 2 and "unknown target type" in capsys.readouterr().err
+
+
+def test_cli_calibrate_from_a_detections_file_with_split_halves(tmp_path, capsys):
+    from stereo_fisheye import io
+    from stereo_fisheye.cli import main
+
+    dets = _dets(_data(n=12))
+    io.write_json(tmp_path / "dets.json", {"format": "stereo-fisheye/detections", "version": 1,
+                                           "images": [{"image": f"im{i}.png", "detection": d.to_dict()}
+                                                      for i, d in enumerate(dets)]})
+    sf.save_target(TARGET, tmp_path / "t.yaml")
+    rc = main(["calibrate", "--detections", str(tmp_path / "dets.json"), "--target", str(tmp_path / "t.yaml"),
+               "-o", str(tmp_path / "cam.json"), "--split-halves"])
+    text = capsys.readouterr().out
+    assert rc == 0 and "split halves" in text and "im0.png" not in text.split("worst views")[0]
+    cam = sf.load_camera(tmp_path / "cam.json")
+    assert cam.meta["calibration"]["split_halves"]["rms"] < 0.1
+    assert _projection_difference(_rig().left, cam, 85.0)["rms"] < 0.05

@@ -1,0 +1,199 @@
+"""``stereo-fisheye calibrate`` and ``calibrate-rig``: calibrate a camera or a stereo rig from target views."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from .common import progress, table
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--target", required=True, help="target file (YAML/JSON: circle_grid or checkerboard)")
+    p.add_argument("-o", "--output", required=True, help="output JSON file (written atomically, never over an input)")
+    p.add_argument("--model", default="kannala_brandt",
+                   help="lens model: kannala_brandt (default), kannala_brandt_decentered, stereographic, "
+                        "equidistant, equisolid, orthographic, perspective, pinhole_brown")
+    p.add_argument("--n-terms", type=int, default=5, help="polynomial terms of kannala_brandt, 1-5 (default 5)")
+    p.add_argument("--fix", default="", help="comma-separated parameters to hold at their seed (mu always is)")
+    p.add_argument("--fov-guess", type=float, action="append", metavar="DEG",
+                   help="field-of-view guess(es) for the seed (default: 100, 130, 160, 190, 220 tried)")
+    p.add_argument("--loss", default="huber", choices=("huber", "cauchy", "soft_l1", "linear"),
+                   help="robust loss of the staged fits (default huber)")
+    p.add_argument("--outlier-k", type=float, default=5.0, help="reject points beyond k robust sigmas (default 5)")
+    p.add_argument("--max-rms", type=float, default=2.0,
+                   help="fail when the final rms exceeds this many pixels (default 2; 0 = no limit)")
+    p.add_argument("--no-redetect", action="store_true",
+                   help="do not detect again with the calibrated camera (bias-corrected centres)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="calibrate one fisheye camera from images of a planar target",
+        description="Calibrate one camera (Zhao 2019 §4.2-4.4): automatic seed from the image size and field-of-view "
+        "guesses, sparse Levenberg-Marquardt over intrinsics and board poses, outlier rejection, detection again "
+        "with the calibrated camera.  Prints the rms, the worst views and every parameter with its standard "
+        "deviation; writes the camera (with covariance and provenance) as JSON.",
+    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--images", help="folder of images of the target")
+    src.add_argument("--detections", help="detections JSON (from `stereo-fisheye detect --json`), instead of images")
+    _common(p)
+    p.add_argument("--decentering", default="off", choices=("off", "on", "auto"),
+                   help="decentring terms p1, p2: off (default), on, or auto (kept only when cross-validation "
+                        "over the views says they help)")
+    p.add_argument("--split-halves", action="store_true",
+                   help="also calibrate the even and the odd views apart and report how far the two cameras "
+                        "project apart (cross-validation, px)")
+    p.set_defaults(func=run_calibrate)
+
+    r = sub.add_parser(
+        "calibrate-rig",
+        help="calibrate a stereo rig (both cameras and X_right = R X_left + t) from image pairs",
+        description="Calibrate a stereo pair: each camera alone, then one joint adjustment over both cameras' "
+        "intrinsics, the rig transform and every board pose (left frame).  Left and right images are paired by "
+        "file name (see stereo_fisheye.pairs).  Writes the rig (both cameras, R, t, covariances, provenance).",
+    )
+    r.add_argument("--left", required=True, help="folder of left images")
+    r.add_argument("--right", required=True, help="folder of right images")
+    _common(r)
+    r.set_defaults(func=run_calibrate_rig)
+
+
+def _fix(text: str) -> tuple[str, ...]:
+    return tuple(x.strip() for x in text.split(",") if x.strip())
+
+
+def _options(args) -> dict:
+    return {
+        "model": args.model, "n_terms": args.n_terms, "fix": _fix(args.fix), "fov_guess": args.fov_guess,
+        "loss": args.loss, "outlier_k": args.outlier_k, "max_rms": args.max_rms if args.max_rms > 0 else None,
+        "redetect": not args.no_redetect,
+    }
+
+
+def _bar(total: int, desc: str):
+    return lambda it: progress(it, total=total, desc=desc)
+
+
+def _param_rows(cal) -> list[list[str]]:
+    rows = []
+    for n, v, s in zip(cal.param_names, cal.camera.params, cal.param_std):
+        rows.append([n, f"{v:.8g}", "fixed (gauge)" if n == "mu" else ("fixed" if s == 0 else f"{s:.3g}")])
+    return rows
+
+
+def _print_camera(cal, title: str = "") -> None:
+    if title:
+        print(f"== {title}")
+    worst = sorted(cal.per_view, key=lambda v: -v["rms"])[:5]
+    fx, fy = cal.camera.focal_pixels()
+    print(f"model {cal.camera.model}: rms {cal.rms:.4f} px over {sum(v['n'] for v in cal.per_view)} points in "
+          f"{cal.n_views} views, noise sigma {cal.sigma:.4f} px, focal {fx:.2f} x {fy:.2f} px/rad, "
+          f"observed up to {cal.info.get('theta_max_observed_deg', float('nan')):.1f} deg")
+    print(table([[v["view"], v["n"], f"{v['rms']:.4f}", f"{v['max']:.4f}"] for v in worst],
+                ["worst views", "points", "rms px", "max px"]))
+    print(table(_param_rows(cal), ["parameter", "value", "std"]))
+    _print_rejected(cal.rejected)
+
+
+def _print_rejected(rejected) -> None:
+    if not rejected:
+        return
+    print(f"rejected ({len(rejected)}):")
+    for r in rejected:
+        side = f"{r['side']} " if r.get("side") else ""
+        what = "whole view" if r.get("ids") is None else f"ids {r['ids']}"
+        print(f"  {side}{r['view']}: {what}: {r['reason']}")
+
+
+def _load_detections(path: Path):
+    from .. import io
+    from ..detection import Detection
+    from ..errors import FileFormatError
+
+    d = io.read_json(path, "detections file")
+    if not isinstance(d, dict) or d.get("format") != "stereo-fisheye/detections" or not isinstance(d.get("images"), list):
+        raise FileFormatError(f"{path}: not a detections file (stereo-fisheye detect --json)")
+    views, names = [], []
+    for k, item in enumerate(d["images"]):
+        try:
+            det = item.get("detection")
+            views.append(None if det is None else Detection.from_dict(det))
+            names.append(Path(str(item.get("image", f"view {k}"))).name)
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            raise FileFormatError(f"{path}: image entry {k} is malformed ({exc})") from exc
+    return views, names
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    from .. import io
+    from ..calibrate import calibrate_camera, split_halves
+    from ..camera import save_camera
+    from ..errors import InputError
+    from ..targets import load_target
+
+    target = load_target(args.target)
+    if args.images:
+        views = io.list_images(args.images)
+        if not views:
+            raise InputError(f"{args.images}: no images (png, jpg, tif, bmp, ...)")
+        names = [p.name for p in views]
+        inputs = [*views, Path(args.target)]
+    else:
+        views, names = _load_detections(Path(args.detections))
+        inputs = [Path(args.detections), Path(args.target)]
+    out = io.check_output(args.output, inputs)
+    opts = _options(args)
+    opts["decentering"] = {"off": False, "on": True, "auto": "auto"}[args.decentering]
+    cal = calibrate_camera(views, target, names=names, progress=_bar(len(views), "detect"), **opts)
+    _print_camera(cal)
+    extra = {}
+    if args.split_halves:
+        sh = split_halves(views, target, names=names, **opts)
+        d = sh["difference"]
+        print(f"split halves (even / odd views, {sh['a'].n_views} + {sh['b'].n_views}): the two cameras project "
+              f"{d['rms']:.4f} px apart (rms; max {d['max']:.4f}, 95 % {d['p95']:.4f}) over rays up to "
+              f"{d['theta_max_deg']:.1f} deg")
+        extra = {"split_halves": {k: v for k, v in d.items()}}
+        cal.camera.meta["calibration"].update(extra)
+    save_camera(cal.camera, out)
+    print(f"wrote {out}")
+    return 0
+
+
+def run_calibrate_rig(args: argparse.Namespace) -> int:
+    from .. import io
+    from ..calibrate import calibrate_rig
+    from ..pairs import pair_files
+    from ..rig import rotation_vector, save_rig
+    from ..targets import load_target
+
+    target = load_target(args.target)
+    pairing = pair_files(args.left, args.right)
+    if pairing.unmatched_left or pairing.unmatched_right:
+        print(f"pairing: {pairing.describe()}", file=sys.stderr)
+    left = [p for p, _ in pairing.pairs]
+    right = [q for _, q in pairing.pairs]
+    out = io.check_output(args.output, [*left, *right, Path(args.target)])
+    rc = calibrate_rig(left, right, target, names=[p.name for p in left], progress=_bar(len(left), "detect pairs"),
+                       **_options(args))
+    _print_camera(rc.left, "left camera")
+    _print_camera(rc.right, "right camera")
+    std = rc.rig_std
+    ang = np.degrees(rotation_vector(rc.rig.R))
+    print("== rig: X_right = R X_left + t")
+    print(table([
+        ["rotation vector (deg)", ", ".join(f"{a:.4f}" for a in ang), ", ".join(f"{s:.2g}" for s in np.degrees(std[:3]))],
+        ["t (mm)", ", ".join(f"{x * 1000:.3f}" for x in rc.rig.t), ", ".join(f"{s * 1000:.2g}" for s in std[3:])],
+        ["baseline (mm)", f"{rc.rig.baseline * 1000:.3f}", ""],
+    ], ["", "value", "std"]))
+    print(f"rms {rc.rms:.4f} px over both cameras, {len(rc.per_view)} pairs ({pairing.describe()})")
+    _print_rejected([r for r in rc.rejected if r.get("side") == "pair"])
+    save_rig(rc.rig, out)
+    print(f"wrote {out}")
+    return 0
