@@ -185,12 +185,10 @@ def _opencv_lattice(g8: np.ndarray, target: CheckerboardTarget, slow: bool) -> _
     import cv2
 
     size = (target.cols, target.rows)
-    tries = [
-        ("opencv-classic", lambda: cv2.findChessboardCorners(
-            g8, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)),
-        ("opencv-classic-fq", lambda: cv2.findChessboardCorners(
-            g8, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FILTER_QUADS)),
-    ]
+    tries = []
+    if not slow:
+        tries.append(("opencv-classic", lambda: cv2.findChessboardCorners(
+            g8, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH)))
     if slow:
         tries.append(("opencv-sb", lambda: cv2.findChessboardCornersSB(
             g8, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE)))
@@ -252,7 +250,7 @@ def _ring_test(smooth: np.ndarray, pts: np.ndarray, radius: float) -> tuple[np.n
     ok &= contrast > 12.0
     # opposite sectors alike: value at angle a close to value at a + pi
     opp = np.abs(val - np.roll(val, n_a // 2, axis=1)).mean(1)
-    ok &= opp < 0.35 * contrast
+    ok &= opp < 0.12 * contrast
     edges = np.full((len(pts), 4), np.nan)
     for k in np.nonzero(ok)[0]:
         idx = np.nonzero(trans[k])[0]
@@ -264,105 +262,152 @@ def _ring_test(smooth: np.ndarray, pts: np.ndarray, radius: float) -> tuple[np.n
     return ok, contrast, edges
 
 
-def _grow_lattice(pts: np.ndarray, edges: np.ndarray, spacing_hint: np.ndarray) -> _Lattice | None:
-    """Grow the largest lattice through candidate corners (pixels ``pts``)."""
+def _grow_lattice(pts: np.ndarray, lines: np.ndarray, score: np.ndarray, max_points: int = 1000,
+                  n_seeds: int = 30) -> _Lattice | None:
+    """Grow the largest lattice through candidate corners.
+
+    ``pts`` (N, 2) candidate pixels, ``lines`` (N, 4) the angles of the two edge lines through
+    each (and their opposites), ``score`` (N,) seed preference.  A seed takes as neighbours the
+    nearest candidates along its four edge directions; the lattice then grows row by row, each new
+    corner predicted from the two or three before it (so it bends with the lens) and accepted
+    within 30 % of a step of the prediction.
+    """
     from scipy.spatial import cKDTree
 
     n = len(pts)
-    if n < 4:
+    if n < 5:
         return None
     tree = cKDTree(pts)
-    # for each candidate the 4 lattice directions are along its edge lines; the nearest candidate
-    # in a cone around each direction is a neighbour
-    best: _Lattice | None = None
-    used_seeds = 0
-    order = np.argsort(-spacing_hint)  # arbitrary but deterministic
-    assigned_any = np.zeros(n, bool)
-
-    def find_near(q: np.ndarray, tol: float, exclude: set) -> int:
-        dd, ii = tree.query(q, k=3)
-        for d, i in zip(np.atleast_1d(dd), np.atleast_1d(ii)):
-            if np.isfinite(d) and d <= tol and int(i) not in exclude:
-                return int(i)
-        return -1
-
-    for seed in order:
-        if assigned_any[seed] or used_seeds > 30:
+    k_nb = min(16, n)
+    best: dict | None = None
+    in_lattice = np.zeros(n, bool)
+    tried = 0
+    for seed in np.argsort(-score):
+        if tried >= n_seeds:
+            break
+        if in_lattice[seed] or not np.all(np.isfinite(lines[seed])):
             continue
-        used_seeds += 1
-        e = edges[seed]
-        if not np.all(np.isfinite(e)):
-            continue
-        # the two line directions through the corner
-        dirs = np.stack([np.cos(e), np.sin(e)], -1)
-        d1, d2 = dirs[0], dirs[1]
-        step = spacing_hint[seed]
-        # neighbours along +-d1, +-d2
+        tried += 1
+        dd, ii = tree.query(pts[seed], k=k_nb)
         nb = {}
-        for key, d in (((1, 0), d1), ((-1, 0), -d1), ((0, 1), d2), ((0, -1), -d2)):
-            # search the candidate closest to the ray p + s d within a cone
-            dd, ii = tree.query(pts[seed], k=min(12, n))
+        for key, ang in (((1, 0), lines[seed, 0]), ((-1, 0), lines[seed, 2]),
+                         ((0, 1), lines[seed, 1]), ((0, -1), lines[seed, 3])):
+            d = np.array([np.cos(ang), np.sin(ang)])
             bestk, bests = -1, np.inf
             for i in ii[1:]:
                 v = pts[i] - pts[seed]
-                along = v @ d
-                if along <= 0:
+                along = float(v @ d)
+                if along <= 1.5:
                     continue
                 perp = abs(v[0] * d[1] - v[1] * d[0])
-                if perp < 0.3 * along and along < 3 * step and along < bests:
+                if perp < 0.3 * along and along < bests:
                     bestk, bests = int(i), along
-            nb[key] = bestk
-        if min(nb.values()) < 0:
+            nb[key] = (bestk, bests)
+        if min(v[0] for v in nb.values()) < 0:
+            continue
+        # opposite neighbours at similar distances (a lattice, not clutter)
+        r1 = nb[(1, 0)][1] / nb[(-1, 0)][1]
+        r2 = nb[(0, 1)][1] / nb[(0, -1)][1]
+        if not (0.5 < r1 < 2 and 0.5 < r2 < 2):
             continue
         grid: dict[tuple[int, int], int] = {(0, 0): int(seed)}
-        for key, i in nb.items():
+        for key, (i, _) in nb.items():
             grid[key] = i
         if len(set(grid.values())) != 5:
             continue
-        # grow: repeatedly predict neighbours of the border from two collinear predecessors
-        changed = True
-        while changed:
-            changed = False
-            taken = set(grid.values())
-            for (a, b), k in list(grid.items()):
+        taken = set(grid.values())
+        frontier = list(grid.keys())
+        while frontier and len(grid) < max_points:
+            new_frontier = []
+            for (a, b) in frontier:
+                k = grid[(a, b)]
                 for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
                     t = (a + da, b + db)
                     if t in grid:
                         continue
                     prev = grid.get((a - da, b - db))
                     if prev is not None:
-                        pred = 2 * pts[k] - pts[prev]
-                        tol = 0.3 * np.linalg.norm(pts[k] - pts[prev])
-                        # second-order prediction where three points are known
+                        step = pts[k] - pts[prev]
+                        pred = pts[k] + step
                         prev2 = grid.get((a - 2 * da, b - 2 * db))
                         if prev2 is not None:
                             pred = 3 * pts[k] - 3 * pts[prev] + pts[prev2]
                     else:
-                        # predict from a perpendicular neighbour's step (parallelogram)
-                        side = None
+                        # parallelogram from a side neighbour's step in the same direction
+                        pred = None
                         for sa, sb in ((db, da), (-db, -da)):
-                            s1 = grid.get((a + sa, b + sb))
-                            s2 = grid.get((a + sa + da, b + sb + db))
+                            s1, s2 = grid.get((a + sa, b + sb)), grid.get((a + sa + da, b + sb + db))
                             if s1 is not None and s2 is not None:
-                                side = (s1, s2)
+                                step = pts[s2] - pts[s1]
+                                pred = pts[k] + step
                                 break
-                        if side is None:
+                        if pred is None:
                             continue
-                        pred = pts[k] + pts[side[1]] - pts[side[0]]
-                        tol = 0.3 * np.linalg.norm(pts[side[1]] - pts[side[0]])
-                    i = find_near(pred, tol, taken)
-                    if i >= 0:
-                        grid[t] = i
-                        taken.add(i)
-                        changed = True
-        if len(grid) < 4:
-            continue
-        assigned = np.array(list(grid.values()))
-        assigned_any[assigned] = True
-        if best is None or len(grid) > len(best.pts):
-            ij = np.array(list(grid.keys()))
-            best = _Lattice(ij - ij.min(0), pts[assigned], "lattice")
-    return best
+                    tol = 0.3 * float(np.linalg.norm(step))
+                    dd2, ii2 = tree.query(pred, k=min(3, n))
+                    for d2, i2 in zip(np.atleast_1d(dd2), np.atleast_1d(ii2)):
+                        if d2 <= tol and int(i2) not in taken and _along_a_line(lines[i2], pts[i2] - pts[k]):
+                            grid[t] = int(i2)
+                            taken.add(int(i2))
+                            new_frontier.append(t)
+                            break
+            frontier = new_frontier
+        in_lattice[list(taken)] = True
+        if best is None or len(grid) > len(best):
+            best = grid
+    if best is None:
+        return None
+    best = _prune_spurs(best)
+    if len(best) < 5:
+        return None
+    ij = np.array(list(best.keys()))
+    return _Lattice(ij - ij.min(0), pts[np.array(list(best.values()))], "lattice")
+
+
+def _along_a_line(lines: np.ndarray, step: np.ndarray, tol_deg: float = 20.0) -> bool:
+    """Whether ``step`` runs along one of a corner's two edge lines (angles mod pi)."""
+    a = np.arctan2(step[1], step[0])
+    d = np.abs((lines[:2] - a + np.pi / 2) % np.pi - np.pi / 2)
+    return bool(np.min(d) < np.radians(tol_deg))
+
+
+def _prune_spurs(grid: dict) -> dict:
+    """Drop lattice points with fewer than two lattice neighbours (chains grown into clutter)."""
+    grid = dict(grid)
+    while True:
+        drop = [k for k in grid if sum(((k[0] + a, k[1] + b) in grid) for a, b in ((1, 0), (-1, 0), (0, 1), (0, -1))) < 2]
+        if not drop:
+            return grid
+        for k in drop:
+            del grid[k]
+
+
+def _trim_to_target(lat: _Lattice, target: CheckerboardTarget) -> _Lattice:
+    """Remove sparse border lines of a grown lattice until it fits the target (either way round);
+    a line is sparse when it holds at most 60 % of the points of the fullest parallel line.  A
+    lattice that cannot be trimmed so is returned as it is (the labelling then reports it)."""
+    ij = lat.ij.copy()
+    keep = np.ones(len(ij), bool)
+    big, small = max(target.rows, target.cols), min(target.rows, target.cols)
+    while keep.sum() >= 4:
+        sub = ij[keep]
+        ext = sub.max(0) - sub.min(0) + 1
+        if max(ext) <= big and min(ext) <= small:
+            break
+        options = []
+        for ax in (0, 1):
+            counts = np.bincount(sub[:, ax] - sub[:, ax].min())
+            for end, cnt in ((sub[:, ax].min(), counts[0]), (sub[:, ax].max(), counts[-1])):
+                if cnt <= 0.6 * counts.max():
+                    options.append((cnt, ax, end))
+        if not options:
+            break
+        cnt, ax, end = min(options)
+        keep &= ~(ij[:, ax] == end)
+    if keep.all():
+        return lat
+    sub = ij[keep]
+    return _Lattice(sub - sub.min(0), lat.pts[keep], lat.method, {})
 
 
 def _board_edges(smooth: np.ndarray, lat: _Lattice, valid_mask: np.ndarray | None) -> dict:
@@ -651,7 +696,7 @@ def _label(lat: _Lattice, target: CheckerboardTarget, colours: np.ndarray | None
         if too_small:
             return _Labelling(np.zeros(0, int), "", 0.0, 0,
                               f"the board goes on beyond the {target.cols} x {target.rows} corners of the "
-                              "target: the target file has fewer corners than the board")
+                              "target: wrong target file? (it has fewer corners than the board)")
         if max(ext) > max(target.rows, target.cols) or min(ext) > min(target.rows, target.cols):
             return _Labelling(np.zeros(0, int), "", 0.0, 0,
                               f"the board has at least {max(ext)} x {min(ext)} inner corners, more than the "
@@ -705,6 +750,77 @@ def _offsets(n: int, w: int, lo: bool, hi: bool) -> list[int]:
     if hi:
         return [n - w]
     return list(range(0, n - w + 1))
+
+
+def _complete_lattice(smooth: np.ndarray, lat: "_Lattice", max_extent: int, rounds: int = 12) -> "_Lattice":
+    """Look for corners the lattice lacks: holes inside it and the next row beyond each border.
+
+    Each missing cell is predicted from a local fit to its lattice neighbours (quadratic where
+    enough neighbours surround it, else affine), refined there and kept when it converges close
+    to the prediction and shows a clean X junction.  Growth stops at ``max_extent`` corners in
+    either direction (enough to notice a board larger than the target)."""
+    ij, pts = lat.ij.copy(), lat.pts.copy()
+    for _ in range(rounds):
+        key = {tuple(v): k for k, v in enumerate(ij.tolist())}
+        lo, hi = ij.min(0), ij.max(0)
+        cand_cells = set()
+        for a, b in key:
+            for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                c = (a + da, b + db)
+                if c in key:
+                    continue
+                span = np.maximum(hi, c) - np.minimum(lo, c) + 1
+                if max(span) > max_extent:
+                    continue
+                cand_cells.add(c)
+        preds, cells, steps = [], [], []
+        for a, b in sorted(cand_cells):
+            rows, tgt = [], []
+            for da in range(-2, 3):
+                for db in range(-2, 3):
+                    m = key.get((a + da, b + db))
+                    if m is not None:
+                        rows.append([1.0, da, db, da * da, da * db, db * db])
+                        tgt.append(pts[m])
+            if len(rows) < 4:
+                continue
+            A, B = np.array(rows), np.array(tgt)
+            ncol = 6 if len(rows) >= 9 and np.linalg.matrix_rank(A) == 6 else 3
+            if np.linalg.matrix_rank(A[:, :ncol]) < ncol:
+                continue
+            coef = np.linalg.lstsq(A[:, :ncol], B, rcond=None)[0]
+            step = float(np.sqrt(abs(np.linalg.det(coef[1:3]))))
+            if not step > 2:
+                continue
+            preds.append(coef[0])
+            steps.append(step)
+            cells.append((a, b))
+        if not preds:
+            break
+        preds, steps = np.array(preds), np.array(steps)
+        rad = np.clip(np.round(0.28 * steps), 2, 7).astype(int)
+        p, ok, _ = _refine(smooth, preds, steps, radius=rad)
+        ok &= np.linalg.norm(p - preds, axis=1) < 0.3 * steps
+        # not on top of a corner we have already
+        if np.any(ok):
+            from scipy.spatial import cKDTree
+
+            d, _ = cKDTree(pts).query(p)
+            ok &= d > 0.5 * steps
+        if np.any(ok):
+            ring_ok = np.zeros(len(p), bool)
+            rr = np.clip(0.3 * steps, 2.5, 12.0)
+            for R in np.unique(np.round(rr[ok])):
+                sel = np.nonzero(ok & (np.round(rr) == R))[0]
+                ring_ok[sel] = _ring_test(smooth, p[sel], float(R))[0]
+            ok &= ring_ok
+        if not np.any(ok):
+            break
+        ij = np.concatenate([ij, np.array([c for c, k in zip(cells, ok) if k])])
+        pts = np.concatenate([pts, p[ok]])
+    if len(pts) == len(lat.pts):
+        return lat
+    return _Lattice(ij - ij.min(0), pts, lat.method, {})
 
 
 def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
@@ -828,8 +944,10 @@ def detect_checkerboard_verbose(
     lat = _opencv_lattice(g8, target, slow=False)
     if lat is None:
         lat = _own_lattice(smooth, target, camera)
-    if lat is None:
-        lat = _opencv_lattice(g8, target, slow=True)
+        if lat is None or len(lat.pts) < target.n_points:
+            sb = _opencv_lattice(g8, target, slow=True)
+            if sb is not None:
+                lat = sb
     if lat is None:
         diag["reason"] = "no checkerboard lattice found"
         return None, diag
@@ -837,9 +955,17 @@ def detect_checkerboard_verbose(
     pts, ok, strength, how = _refine_corners(smooth, lat, camera)
     diag["refinement"] = how
     lat = _Lattice(lat.ij[ok], pts[ok], lat.method)
+    strength = strength[ok]
+    n_before = len(lat.pts)
+    lat = _complete_lattice(smooth, lat, max(target.rows, target.cols) + 1)
+    if len(lat.pts) > n_before:
+        # refine the recovered corners like the others (they have neighbours now)
+        pts2, ok2, strength2, diag["refinement"] = _refine_corners(smooth, lat, camera)
+        lat = _Lattice(lat.ij[ok2], pts2[ok2], lat.method)
+        strength = strength2[ok2]
+        diag["recovered_corners"] = int(len(lat.pts) - n_before)
     lat.edges = _board_edges(smooth, lat, _image_circle_mask(smooth))
     diag["beyond_borders"] = dict(lat.edges)
-    strength = strength[ok]
     if len(lat.pts) < min_corners or len(lat.pts) < 4:
         diag["reason"] = f"only {len(lat.pts)} corners survived refinement (need {min_corners})"
         return None, diag
@@ -860,52 +986,45 @@ def detect_checkerboard_verbose(
     return det, diag
 
 
-def _own_lattice(smooth: np.ndarray, target: CheckerboardTarget, camera) -> _Lattice | None:
-    """Our lattice grower: candidates, X test, growth, board edges."""
-    best = None
-    for sigma in (1.5, 2.5):
-        cand, _ = _saddle_candidates(smooth, sigma)
-        if len(cand) < 4:
-            continue
-        # a first refinement makes the ring test sharper
-        cand, okr, _ = _refine(smooth, cand, np.full(len(cand), 12.0), None, iters=6,
-                               radius=np.full(len(cand), max(2, int(round(1.5 * sigma)))))
-        cand = cand[okr]
-        if len(cand) < 4:
-            continue
-        # de-duplicate candidates that converged to the same saddle
-        from scipy.spatial import cKDTree
+def _own_lattice(smooth: np.ndarray, target: CheckerboardTarget, camera=None) -> _Lattice | None:
+    """Our lattice grower: saddle candidates at three scales, the X test, growth from seeds."""
+    from scipy.spatial import cKDTree
 
-        tree = cKDTree(cand)
-        keep = np.ones(len(cand), bool)
-        for i, j in sorted(tree.query_pairs(1.5)):
-            if keep[i] and keep[j]:
-                keep[j] = False
-        cand = cand[keep]
-        good = np.zeros(len(cand), bool)
-        edges = np.full((len(cand), 4), np.nan)
-        nn = cKDTree(cand).query(cand, k=2)[0][:, 1] if len(cand) > 1 else np.full(len(cand), 10.0)
-        for rad_f in (0.3, 0.45):
-            rad = np.clip(rad_f * nn, 2.5, 12.0)
-            for R in np.unique(np.round(rad)):
-                sel = np.nonzero(~good & (np.round(rad) == R))[0]
-                if sel.size == 0:
-                    continue
-                okk, _, ee = _ring_test(smooth, cand[sel], float(R))
-                good[sel[okk]] = True
-                edges[sel[okk]] = ee[okk]
-        c2 = cand[good]
-        e2 = edges[good]
-        if len(c2) < 4:
+    found = []
+    for sigma in (1.2, 2.0, 3.0):
+        cand, _ = _saddle_candidates(smooth, sigma, max_n=1500)
+        if len(cand) == 0:
             continue
-        e2 = _line_directions(e2)
-        sp = cKDTree(c2).query(c2, k=2)[0][:, 1]
-        lat = _grow_lattice(c2, e2, sp)
-        if lat is not None and (best is None or len(lat.pts) > len(best.pts)):
-            best = lat
-    if best is None or len(best.pts) < 4:
+        r = max(2, int(round(1.5 * sigma)))
+        cand, okr, _ = _refine(smooth, cand, np.full(len(cand), 12.0), iters=8, radius=np.full(len(cand), r))
+        found.append(cand[okr])
+    if not found:
         return None
-    return best
+    cand = np.concatenate(found)
+    if len(cand) < 4:
+        return None
+    # de-duplicate candidates that converged to the same saddle
+    keep = np.ones(len(cand), bool)
+    for i, j in sorted(cKDTree(cand).query_pairs(1.5)):
+        if keep[i] and keep[j]:
+            keep[j] = False
+    cand = cand[keep]
+    good = np.zeros(len(cand), bool)
+    edges = np.full((len(cand), 4), np.nan)
+    contrast = np.zeros(len(cand))
+    for R in (8.0, 5.0, 3.0):  # the largest ring that shows a clean X wins
+        sel = np.nonzero(~good)[0]
+        if sel.size == 0:
+            break
+        okk, con, ee = _ring_test(smooth, cand[sel], R)
+        good[sel[okk]] = True
+        edges[sel[okk]] = ee[okk]
+        contrast[sel[okk]] = con[okk]
+    if good.sum() < 4:
+        return None
+    c2, e2, con2 = cand[good], _line_directions(edges[good]), contrast[good]
+    lat = _grow_lattice(c2, e2, con2, max_points=target.n_points * 4)
+    return None if lat is None else _trim_to_target(lat, target)
 
 
 def _image_circle_mask(smooth: np.ndarray) -> np.ndarray:

@@ -1,0 +1,267 @@
+"""detect_checkerboard: labels, sub-pixel accuracy against rendered truth, partial boards, bad input."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+import stereo_fisheye as sf
+from stereo_fisheye.checkerboard import align_pair_labels, detect_checkerboard_verbose
+from stereo_fisheye.detection import Detection, detect
+from stereo_fisheye.rig import rodrigues
+from stereo_fisheye.synthetic import RenderOptions, render_view, true_projections
+
+SIZE = (400, 280)
+FAST = RenderOptions(supersample=2)
+
+
+@pytest.fixture(scope="module")
+def cam():
+    # a strong fisheye (equidistant, 200 degrees) whose image circle is cut by both image sides
+    return sf.CameraModel("equidistant", [1.0, 150.0, 150.0, 199.5, 139.5], SIZE, fov=200)
+
+
+def _half_turn(ids, target):
+    r, c = np.divmod(np.asarray(ids), target.cols)
+    return (target.rows - 1 - r) * target.cols + (target.cols - 1 - c)
+
+
+def _pose_facing(target, dist, yaw_deg=0.0, roll_deg=0.0, tilt_deg=0.0, offset=(0.0, 0.0)):
+    """Board centre at ``offset`` (m, in x/y) and ``dist`` ahead, turned by roll about the axis."""
+    R = rodrigues(np.radians([tilt_deg, yaw_deg, 0.0])) @ rodrigues(np.radians([0.0, 0.0, roll_deg]))
+    t = np.array([offset[0], offset[1], dist]) - R @ target.center()
+    return R, t
+
+
+class Scene:
+    def __init__(self, cam, target, R, t, seed=0, options=FAST):
+        self.target, self.R, self.t = target, R, t
+        self.image = render_view(cam, target, R, t, options, seed=seed)
+        self.q, self.visible = true_projections(cam, target, R, t, margin_px=4)
+
+
+def _errors(det, q, target):
+    """Pixel errors of a detection against the truth, under the labelling it chose (the truth's or
+    the board's half turn), and which one it was."""
+    e = det.points - q[det.ids]
+    if np.all(np.isfinite(e)) and np.abs(e).max() < 2:
+        return e, "same"
+    return det.points - q[_half_turn(det.ids, target)], "half-turn"
+
+
+BOARD = sf.CheckerboardTarget(5, 7, 0.025)  # rows + cols even: symmetric under a half turn
+ODD = sf.CheckerboardTarget(4, 5, 0.025)  # rows + cols odd
+
+
+@pytest.fixture(scope="module")
+def random_scenes(cam):
+    """Three tilted boards well off the axis, where the lens bends the board's lines."""
+    specs = [dict(dist=0.14, yaw_deg=35, roll_deg=20, offset=(0.1, 0.02)),
+             dict(dist=0.13, tilt_deg=-35, roll_deg=-25, offset=(-0.04, 0.05)),
+             dict(dist=0.15, yaw_deg=-40, roll_deg=160, offset=(-0.12, -0.03))]
+    return [Scene(cam, BOARD, *_pose_facing(BOARD, sp.pop("dist"), **sp), seed=k, options=RenderOptions())
+            for k, sp in enumerate(specs)]
+
+
+@pytest.fixture(scope="module")
+def rolled(cam):
+    """The symmetric board rolled by 12, 167 and -97 degrees (edges off the pixel axes: the
+    renderer's 2 x 2 supersampling would bias axis-aligned edges)."""
+    return {roll: Scene(cam, BOARD, *_pose_facing(BOARD, 0.22, roll_deg=roll), seed=2)
+            for roll in (12.0, 167.0, -97.0)}
+
+
+def test_full_board_accuracy_beats_opencv_subpix(random_scenes):
+    ours, theirs = [], []
+    for k, sc in enumerate(random_scenes):
+        det = sf.detect_checkerboard(sc.image, BOARD)
+        assert det is not None and len(det) >= BOARD.n_points - 1
+        e, _ = _errors(det, sc.q, BOARD)
+        assert np.abs(e).max() < 0.2
+        ours.append(e)
+        # OpenCV's own sub-pixel refinement from (perturbed) true positions
+        start = sc.q[det.ids] + np.random.default_rng(k).uniform(-0.5, 0.5, (len(det), 2))
+        c = cv2.cornerSubPix(sc.image, start.astype(np.float32).reshape(-1, 1, 2), (5, 5), (-1, -1),
+                             (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)).reshape(-1, 2)
+        theirs.append(c - sc.q[det.ids])
+    rms = np.sqrt(np.mean(np.concatenate(ours) ** 2) * 2)
+    rms_cv = np.sqrt(np.mean(np.concatenate(theirs) ** 2) * 2)
+    assert rms < 0.03
+    assert rms < 0.6 * rms_cv
+
+
+def test_camera_patch_refinement_matches_truth(cam, random_scenes):
+    sc = random_scenes[0]
+    det = sf.detect_checkerboard(sc.image, BOARD, camera=cam)
+    assert det is not None
+    e, _ = _errors(det, sc.q, BOARD)
+    assert np.sqrt(np.mean(e**2) * 2) < 0.03
+    assert "saddle fit" in det.info["refinement"]
+
+
+def test_undistorted_patches_remove_curvature_bias(cam, random_scenes):
+    """The saddle fit on a camera-undistorted patch and on the board-frame patch beat the same
+    fit on the raw image, where the lens bends the edges inside the window."""
+    from stereo_fisheye import checkerboard as cb
+
+    err = {"image": [], "camera": [], "board": []}
+    for k, sc in enumerate(random_scenes):
+        smooth = cv2.GaussianBlur(sc.image.astype(np.float32), (0, 0), 1.0)
+        start = sc.q + np.random.default_rng(k).uniform(-0.4, 0.4, sc.q.shape)
+        r, c = np.divmod(np.arange(BOARD.n_points), BOARD.cols)
+        lat = cb._Lattice(np.stack([c, r], 1), start, "truth")
+        keep = sc.visible
+        lat = cb._Lattice(lat.ij[keep], lat.pts[keep], "truth")
+        sp = cb._local_spacing(lat)
+        rad = np.clip(np.round(0.38 * sp), 2, 9).astype(int)
+        p0, ok0, _ = cb._refine(smooth, lat.pts, sp, radius=np.clip(np.round(0.28 * sp), 2, 7).astype(int))
+        lat0 = cb._Lattice(lat.ij, p0, "truth")
+        for name, mapper in (("image", None), ("camera", cb._CameraMap(cam, p0)), ("board", cb._LatticeMap(lat0))):
+            p, ok, _ = cb._refine(smooth, p0, sp, mapper, radius=rad)
+            assert ok.mean() > 0.9
+            err[name].append((p - sc.q[keep])[ok])
+    rms = {k: np.sqrt(np.mean(np.concatenate(v) ** 2) * 2) for k, v in err.items()}
+    assert rms["camera"] < 0.85 * rms["image"]
+    assert rms["board"] < 0.85 * rms["image"]
+
+
+@pytest.mark.parametrize("roll", [12.0, 167.0, -97.0])
+def test_symmetric_board_half_turn_rule(rolled, roll):
+    """Boards with rows + cols even (like 8 x 6) look the same after a half turn: the image rule
+    picks the labelling whose +x axis points right in the image."""
+    sc = rolled[roll]
+    det = sf.detect_checkerboard(sc.image, BOARD)
+    assert det is not None and len(det) == BOARD.n_points
+    e, which = _errors(det, sc.q, BOARD)
+    assert np.abs(e).max() < 0.2
+    # the board's +x axis in the truth points right for |roll| < 90, left otherwise
+    assert which == ("same" if abs(roll) < 90 else "half-turn")
+    row0 = det.lookup([0, BOARD.cols - 1])
+    assert row0[1, 0] > row0[0, 0]  # id 0 -> id cols-1 runs rightwards
+    assert "image" in det.info["orientation"]
+
+
+@pytest.mark.parametrize("roll", [187.0, 97.0])
+def test_asymmetric_board_colour_fixes_labels(cam, roll):
+    """With rows + cols odd the dark corner square fixes id 0 whatever the roll: labels = truth."""
+    sc = Scene(cam, ODD, *_pose_facing(ODD, 0.2, roll_deg=roll), seed=3)
+    det = sf.detect_checkerboard(sc.image, ODD)
+    assert det is not None and len(det) == ODD.n_points
+    e, which = _errors(det, sc.q, ODD)
+    assert which == "same" and np.abs(e).max() < 0.2
+    assert det.info["orientation"] == "colour"
+
+
+def test_mirror_labelling_never_produced(random_scenes, rolled):
+    # a board seen from the front: the labelling turns clockwise from +x to +y in the image
+    for sc in list(random_scenes) + list(rolled.values()):
+        det = sf.detect_checkerboard(sc.image, BOARD)
+        p = det.lookup([0, 1, BOARD.cols])
+        dx, dy = p[1] - p[0], p[2] - p[0]
+        assert dx[0] * dy[1] - dx[1] * dy[0] > 0
+
+
+def test_partial_board_cut_by_image_border(cam):
+    # board shifted and turned so that its left columns fall off the image
+    sc = Scene(cam, BOARD, *_pose_facing(BOARD, 0.14, offset=(-0.4, 0.0), yaw_deg=-50), seed=4)
+    assert 12 < sc.visible.sum() < BOARD.n_points
+    det, info = detect_checkerboard_verbose(sc.image, BOARD)
+    assert det is not None, info
+    assert info["partial"] is True
+    e, _ = _errors(det, sc.q, BOARD)
+    assert np.all(np.isfinite(e)) and np.abs(e).max() < 0.25
+    assert len(det) >= 0.8 * sc.visible.sum()
+
+
+def test_partial_board_with_ambiguous_place_is_refused(cam):
+    """Only the middle of a long board is seen, both ends hidden: its place on the board is unknown."""
+    long = sf.CheckerboardTarget(3, 14, 0.025)
+    sc = Scene(cam, long, *_pose_facing(long, 0.08), seed=5)
+    img = sc.image.copy()
+    # hide all but columns 4..9 (6 x 3 = 18 corners, more than min_corners)
+    u = sc.q.reshape(3, 14, 2)[1, :, 0]
+    img[:, : int((u[3] + u[4]) / 2)] = 0
+    img[:, int((u[9] + u[10]) / 2):] = 0
+    det, info = detect_checkerboard_verbose(img, long)
+    assert det is None
+    assert "ambiguous" in info["reason"]
+    # with the right end in view the place is fixed
+    img2 = sc.image.copy()
+    img2[:, : int((u[3] + u[4]) / 2)] = 0
+    det2, info2 = detect_checkerboard_verbose(img2, long)
+    assert det2 is not None, info2
+    e, _ = _errors(det2, sc.q, long)
+    assert np.abs(e).max() < 0.25
+
+
+def test_wrong_target_size_is_rejected(random_scenes):
+    img = random_scenes[0].image
+    # the target file claims fewer corners than the board has ...
+    det, info = detect_checkerboard_verbose(img, sf.CheckerboardTarget(4, 6, 0.025))
+    assert det is None and "wrong target file" in info["reason"]
+    # ... or more
+    det, info = detect_checkerboard_verbose(img, sf.CheckerboardTarget(6, 8, 0.025))
+    assert det is None and "wrong target file" in info["reason"]
+
+
+def test_colour_and_16_bit_images(rolled):
+    img = rolled[12.0].image
+    ref = sf.detect_checkerboard(img, BOARD)
+    bgr = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    d3 = sf.detect_checkerboard(bgr, BOARD)
+    d16 = sf.detect_checkerboard(img.astype(np.uint16) * 257, BOARD)
+    for d in (d3, d16):
+        assert d is not None and np.array_equal(d.ids, ref.ids)
+        assert np.abs(d.points - ref.points).max() < 0.02
+
+
+def test_no_board_returns_none():
+    board = sf.CheckerboardTarget(4, 6, 0.03)
+    rng = np.random.default_rng(0)
+    assert sf.detect_checkerboard(np.zeros((120, 160), np.uint8), board) is None
+    noise = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.uint8), (0, 0), 2)
+    det, info = detect_checkerboard_verbose(noise, board)
+    assert det is None and info["reason"]
+
+
+def test_bad_input_raises(cam):
+    board = BOARD
+    img = np.zeros((SIZE[1], SIZE[0]), np.uint8)
+    with pytest.raises(sf.DetectionError):
+        sf.detect_checkerboard(img, sf.CircleGridTarget(4, 5, 0.03, 0.01))
+    with pytest.raises(sf.InputError, match="NumPy array"):
+        sf.detect_checkerboard(img.tolist(), board)
+    with pytest.raises(sf.InputError, match="shape"):
+        sf.detect_checkerboard(np.zeros((10, 20, 20, 2), np.uint8), board)
+    with pytest.raises(sf.InputError, match="too small"):
+        sf.detect_checkerboard(np.zeros((8, 8), np.uint8), board)
+    with pytest.raises(sf.InputError, match="grey-level"):
+        sf.detect_checkerboard(np.zeros((50, 50), bool), board)
+    with pytest.raises(sf.InputError, match="non-finite"):
+        sf.detect_checkerboard(np.full((50, 50), np.nan), board)
+    with pytest.raises(sf.InputError, match="image size"):
+        sf.detect_checkerboard(np.zeros((100, 100), np.uint8), board, camera=cam)
+    with pytest.raises(sf.InputError, match="CameraModel"):
+        sf.detect_checkerboard(img, board, camera="cam.json")
+
+
+def test_detect_dispatches_checkerboards(rolled):
+    d = detect(rolled[12.0].image, BOARD)
+    assert isinstance(d, Detection) and len(d) == BOARD.n_points
+
+
+def test_align_pair_labels_flips_disagreeing_right(rolled):
+    left = sf.detect_checkerboard(rolled[12.0].image, BOARD)
+    # the same view labelled the other way round, as the image rule might do near the vertical
+    ids = _half_turn(left.ids, BOARD)
+    order = np.argsort(ids)
+    right = Detection(left.points[order], ids[order], left.image_size, info=dict(left.info))
+    fixed, flipped = align_pair_labels(left, right, BOARD)
+    assert flipped
+    assert np.array_equal(fixed.ids, left.ids) and np.allclose(fixed.points, left.points)
+    same, flipped2 = align_pair_labels(left, left, BOARD)
+    assert not flipped2 and same is left
+    lonely = Detection(left.points[:1], left.ids[:1], left.image_size)
+    with pytest.raises(sf.InputError, match="two corners"):
+        align_pair_labels(left, lonely, BOARD)
