@@ -118,9 +118,24 @@ def rig_fingerprint(rig) -> str:
     return _digest(_strip_meta(rig.to_dict()))
 
 
+def _describe(v: Any) -> Any:
+    """A JSON-friendly stand-in for an option value (functions by their qualified name)."""
+    if callable(v):
+        return f"{getattr(v, '__module__', '?')}.{getattr(v, '__qualname__', type(v).__name__)}"
+    if isinstance(v, Mapping):
+        return {str(k): _describe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_describe(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if v is None or isinstance(v, (str, int, float, bool, np.generic)):
+        return v
+    return repr(v)
+
+
 def _settings_fingerprint(target, measure_kw: Mapping, measure_fn: Callable | None) -> str:
-    fn = None if measure_fn is None else f"{getattr(measure_fn, '__module__', '?')}.{getattr(measure_fn, '__qualname__', repr(measure_fn))}"
-    return _digest({"target": target.to_dict(), "measure_kw": dict(measure_kw), "measure_fn": fn})
+    return _digest({"target": target.to_dict(), "measure_kw": _describe(dict(measure_kw)),
+                    "measure_fn": None if measure_fn is None else _describe(measure_fn)})
 
 
 def file_signature(path: str | os.PathLike) -> dict | None:
@@ -221,13 +236,14 @@ class _Job:
     device: str
     rectify_backend: str | None
     rectify_kw: dict
+    rectify_fp: str
     measure_kw: dict
     measure_fn: Callable | None
     made_by: str
 
 
 _WORKER_INPUTS: dict[str, tuple[Any, Any]] = {}  # plugin key -> (rig, target), per worker process
-_RECTIFIERS: dict[tuple, Any] = {}  # (plugin key, backend, device) -> RectifiedRig, per worker process
+_RECTIFIERS: dict[str, Any] = {}  # plugin key -> RectifiedRig, per worker process
 
 
 def _worker_plugin_class():
@@ -253,8 +269,7 @@ def _worker_plugin_class():
             from stereo_fisheye import batch
 
             batch._WORKER_INPUTS.pop(self.key, None)
-            for k in [k for k in batch._RECTIFIERS if k[0] == self.key]:
-                batch._RECTIFIERS.pop(k, None)
+            batch._RECTIFIERS.pop(self.key, None)
 
     return BatchInputs
 
@@ -263,6 +278,7 @@ def _paths(job: _Job, pair_id: str) -> dict[str, Path]:
     out = Path(job.out_dir)
     return {
         "json": out / RESULTS / f"{pair_id}.json",
+        "measurement": out / RESULTS / f"{pair_id}.measurement.json",
         "ply": out / RESULTS / f"{pair_id}.ply",
         "rectified_left": out / RECTIFIED / "left" / f"{pair_id}.png",
         "rectified_right": out / RECTIFIED / "right" / f"{pair_id}.png",
@@ -270,7 +286,7 @@ def _paths(job: _Job, pair_id: str) -> dict[str, Path]:
 
 
 def _wanted_outputs(job: _Job) -> list[str]:
-    return (["ply"] if job.ply else []) + (["rectified_left", "rectified_right"] if job.rectified else [])
+    return ["measurement"] + (["ply"] if job.ply else []) + (["rectified_left", "rectified_right"] if job.rectified else [])
 
 
 def _failure(exc: BaseException) -> dict:
@@ -287,20 +303,11 @@ def _failure(exc: BaseException) -> dict:
     return d
 
 
-def _measurement_dict(m: Any) -> dict:
-    d = m.to_dict() if hasattr(m, "to_dict") else m
-    if not isinstance(d, Mapping):
-        raise TypeError(f"the measurement function returned {type(m).__name__}, which has no to_dict()")
-    return json.loads(_io.to_json(d))  # plain JSON types (fails here, not half-way through a write)
-
-
-def _measurement_failure(m: Any, d: Mapping) -> str | None:
-    """The reason a returned measurement reports failure, if it does (``ok`` false / ``failure``)."""
-    ok = getattr(m, "ok", d.get("ok", True))
-    if isinstance(ok, (bool, np.bool_)) and not ok:
-        reason = getattr(m, "failure", None) or d.get("failure") or d.get("reason") or "measurement not ok"
-        return str(reason)
-    return None
+def _figures(d: Mapping) -> dict:
+    """The scalar figures of a measurement's dictionary: its ``summary`` block (all of it when there
+    is none), nested keys joined by dots (``distances.mean_abs_mm``)."""
+    src = d.get("summary") if isinstance(d.get("summary"), Mapping) else d
+    return json.loads(_io.to_json(_flatten(src)))
 
 
 def _new_record(task: PairTask, job: _Job) -> dict:
@@ -328,23 +335,22 @@ def _finish_record(rec: dict, job: _Job, t0: float) -> dict:
 
 
 def _measure_one(task: PairTask, rig, target, job: _Job, fn: Callable) -> tuple[dict, float]:
-    """Measure one pair and write its PLY; the record is not written yet."""
+    """Measure one pair, write its measurement file (and PLY); the record itself is not written yet."""
     t0 = time.perf_counter()
     rec = _new_record(task, job)
     paths = _paths(job, task.pair_id)
     try:
         m = fn(rig, task.left, task.right, target, **job.measure_kw)
-        d = _measurement_dict(m)
-        why = _measurement_failure(m, d)
-        if why is not None:
-            rec.update(status="failed", failure={"kind": "input", "type": "MeasurementFailed", "message": why},
-                       measurement=d)
-        else:
-            if job.ply:
-                paths["ply"].parent.mkdir(parents=True, exist_ok=True)
-                m.save_ply(paths["ply"])
-                rec["outputs"]["ply"] = _output_signature(job, paths["ply"])
-            rec.update(status="ok", measurement=d)
+        d = m.to_dict() if hasattr(m, "to_dict") else m
+        if not isinstance(d, Mapping):
+            raise TypeError(f"the measurement function returned {type(m).__name__}, which has no to_dict()")
+        figures = _figures(d)
+        _io.write_text(paths["measurement"], _io.to_json(d) + "\n")
+        rec["outputs"]["measurement"] = _output_signature(job, paths["measurement"])
+        if job.ply:
+            m.save_ply(paths["ply"])
+            rec["outputs"]["ply"] = _output_signature(job, paths["ply"])
+        rec.update(status="ok", figures=figures)
     except Exception as exc:  # every failure of one pair is recorded; none stops the batch
         rec.update(status="failed", failure=_failure(exc))
     return rec, t0
@@ -379,59 +385,62 @@ def _run_chunk(chunk: Sequence[PairTask], job: _Job) -> list[dict]:
     return rows
 
 
-def _rectifier(rig, job: _Job, backend: str | None, device: str):
-    key = (job.key, backend, device)
-    if key not in _RECTIFIERS:
+def _rectifier(rig, job: _Job):
+    """The worker's RectifiedRig for this batch (maps built once per worker process)."""
+    if job.key not in _RECTIFIERS:
         from .rectify import rectify_rig
 
-        kw = dict(job.rectify_kw)
-        if backend is not None:
-            kw["backend"] = backend
-        if backend == "torch":
-            kw["device"] = device
-        _RECTIFIERS[key] = rectify_rig(rig, **kw)
-    return _RECTIFIERS[key]
+        _RECTIFIERS[job.key] = rectify_rig(rig, **job.rectify_kw)
+    return _RECTIFIERS[job.key]
 
 
 def _rectify_chunk(chunk: Sequence[PairTask], records: list[dict], rig, job: _Job) -> None:
-    """Write the rectified images of the measured pairs of a chunk (in one call on a GPU)."""
-    backend = job.rectify_backend or ("torch" if job.device.startswith("cuda") else None)
+    """Write the rectified images of the measured pairs of a chunk — the torch path resamples all
+    of them in one call (equal-sized images are stacked), the OpenCV path pair by pair."""
+    backend = job.rectify_backend or ("torch" if job.device.startswith("cuda") else "opencv")
+    device = None if job.device == "auto" else job.device
     todo = [(t, r) for t, r in zip(chunk, records) if r["status"] == "ok"]
     if not todo:
         return
+
+    def fail(rec: dict, exc: BaseException) -> None:
+        rec.update(status="failed", failure=_failure(exc))
+        rec["failure"]["message"] = f"rectification: {rec['failure']['message']}"
+        rec.pop("figures", None)
+
     try:
-        rect = _rectifier(rig, job, backend, job.device)
+        rect = _rectifier(rig, job)
     except Exception as exc:
         for _, rec in todo:
-            rec.update(status="failed", failure=_failure(exc))
-            rec["failure"]["message"] = f"rectification: {rec['failure']['message']}"
+            fail(rec, exc)
         return
     pending = []
     for task, rec in todo:
         try:
             pending.append((task, rec, _io.read_image(task.left), _io.read_image(task.right)))
         except Exception as exc:
-            rec.update(status="failed", failure=_failure(exc))
+            fail(rec, exc)
     if not pending:
         return
+    lefts, rights = [p[2] for p in pending], [p[3] for p in pending]
     try:
-        if backend == "torch" and len(pending) > 1:
-            outs = _remap_batch(rect, [p[2] for p in pending], [p[3] for p in pending], job.device)
+        if backend == "torch" and len(pending) > 1 and len({a.shape for a in lefts + rights}) == 1:
+            out_l, out_r = rect.remap(np.stack(lefts), np.stack(rights), backend="torch", device=device)
+            outs = list(zip(out_l, out_r))
         else:
-            outs = [tuple(rect.remap(p[2], p[3])) for p in pending]
+            outs = [rect.remap(a, b, backend=backend, device=device) for a, b in zip(lefts, rights)]
     except Exception as exc:
         for _, rec, _, _ in pending:
-            rec.update(status="failed", failure=_failure(exc))
-            rec["failure"]["message"] = f"rectification: {rec['failure']['message']}"
+            fail(rec, exc)
         return
     for (task, rec, _, _), (left, right) in zip(pending, outs):
         paths = _paths(job, task.pair_id)
         try:
             for side, img in (("rectified_left", left), ("rectified_right", right)):
                 _io.write_image(paths[side], _as_image(img))
-                rec["outputs"][side] = _output_signature(job, paths[side])
+                rec["outputs"][side] = dict(_output_signature(job, paths[side]), settings=job.rectify_fp)
         except Exception as exc:
-            rec.update(status="failed", failure=_failure(exc))
+            fail(rec, exc)
 
 
 def _as_image(img) -> np.ndarray:
@@ -442,14 +451,6 @@ def _as_image(img) -> np.ndarray:
             if img.shape[-1] == 1:
                 img = img[..., 0]
     return np.asarray(img)
-
-
-def _remap_batch(rect, lefts: list[np.ndarray], rights: list[np.ndarray], device: str):
-    """Rectify several pairs in one call of the torch path: stacks equal-shaped images."""
-    if len({a.shape for a in lefts} | {b.shape for b in rights}) != 1:
-        return [tuple(rect.remap(a, b)) for a, b in zip(lefts, rights)]
-    out_l, out_r = rect.remap(np.stack(lefts), np.stack(rights))
-    return [(_as_image(out_l[i]), _as_image(out_r[i])) for i in range(len(lefts))]
 
 
 # -- reading results back -----------------------------------------------------------------------
@@ -491,7 +492,7 @@ def _reusable(rec: dict | None, task: PairTask, job: _Job, retry_failed: bool) -
     if status == "failed":
         f = rec.get("failure")
         return not retry_failed and isinstance(f, Mapping) and f.get("kind") in FINAL_FAILURES
-    if status != "ok" or not isinstance(rec.get("measurement"), Mapping):
+    if status != "ok" or not isinstance(rec.get("figures"), Mapping):
         return False
     outputs = rec.get("outputs")
     if not isinstance(outputs, Mapping):
@@ -500,6 +501,8 @@ def _reusable(rec: dict | None, task: PairTask, job: _Job, retry_failed: bool) -
         o = outputs.get(name)
         if not isinstance(o, Mapping):
             return False
+        if name.startswith("rectified") and o.get("settings") != job.rectify_fp:
+            return False  # made with other rectification options
         p = Path(job.out_dir) / str(o.get("path", ""))
         try:
             if p.stat().st_size != o.get("size"):
@@ -527,7 +530,7 @@ def _flatten(d: Mapping, prefix: str = "", depth: int = 0, out: dict | None = No
 
 def summary_row(rec: Mapping) -> dict:
     """One line of the batch summary from a pair result: pair, status, reason, inputs, time and the
-    measurement's scalar figures (nested keys joined by dots, e.g. ``distances.rms_mm``)."""
+    measurement's scalar figures (nested keys joined by dots, e.g. ``distances.mean_abs_mm``)."""
     inputs = rec.get("inputs") or {}
     f = rec.get("failure") or {}
     row = {
@@ -540,9 +543,9 @@ def summary_row(rec: Mapping) -> dict:
         "right": (inputs.get("right") or {}).get("name"),
         "elapsed_s": rec.get("elapsed_s"),
     }
-    m = rec.get("measurement")
-    if isinstance(m, Mapping):
-        for k, v in _flatten(m).items():
+    figures = rec.get("figures")
+    if isinstance(figures, Mapping):
+        for k, v in figures.items():
             if k not in row:
                 row[k] = v
     return row
@@ -923,9 +926,11 @@ def measure_batch(
         at the end.
     out_dir : output folder (default: ``<pairs folder>/batch``); see the module docstring for its layout
     ply : also write each pair's point cloud (``Measurement.save_ply``)
-    rectified : also write each pair's rectified images (``rectify_rig``; ``rectify_kw`` are its options)
+    rectified : also write each pair's rectified images (:func:`stereo_fisheye.rectify_rig`, built once
+        per worker; ``rectify_kw`` are its options, e.g. ``{"kind": "latlon"}``)
     device : ``"auto"`` (a GPU if every worker has one, else the CPU), ``"cpu"``, ``"cuda"`` or
         ``"cuda:N"`` — where the rectified images are made
+    rectify_backend : ``None`` (torch on a GPU, OpenCV on the CPU), ``"opencv"`` or ``"torch"``
     force : replace results of another rig in ``out_dir`` instead of refusing
     retry_failed : measure again the pairs whose earlier failure was their own (corrupt, no target)
     allow_unmatched : measure the pairs found even if some files have no partner
@@ -977,6 +982,11 @@ def measure_batch(
         raise InputError("measure_fn must be callable")
     if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
         raise InputError(f"chunk_size must be a whole number >= 1, got {chunk_size!r}")
+    if rectify_backend not in (None, "opencv", "torch"):
+        raise InputError(f"rectify_backend must be None, 'opencv' or 'torch', got {rectify_backend!r}")
+    if rectify_kw is not None and not isinstance(rectify_kw, Mapping):
+        raise InputError("rectify_kw must be a mapping of rectify_rig options")
+    rectify_kw = dict(rectify_kw or {})
     if client is not None and scheduler is not None:
         raise InputError("give either a client or a scheduler address, not both")
     tasks, pairing = collect_pairs(pairs, allow_unmatched=allow_unmatched)
@@ -1015,12 +1025,14 @@ def measure_batch(
         key = f"stereo-fisheye-batch-{rig_fp[:12]}-{uuid.uuid4().hex[:8]}"
         job = _Job(key=key, out_dir=str(out.resolve()), rig_fp=rig_fp, settings_fp=settings_fp, ply=bool(ply),
                    rectified=bool(rectified), device=dev, rectify_backend=rectify_backend,
-                   rectify_kw=dict(rectify_kw or {}), measure_kw=measure_kw, measure_fn=measure_fn, made_by=made)
+                   rectify_kw=rectify_kw, rectify_fp=_digest({"kw": _describe(rectify_kw), "backend": rectify_backend}),
+                   measure_kw=measure_kw, measure_fn=measure_fn, made_by=made)
         manifest = {
             "format": BATCH_FORMAT, "version": FORMAT_VERSION, "rig_fingerprint": rig_fp,
             "settings_fingerprint": settings_fp, "rig": rig.to_dict(), "target": target.to_dict(),
-            "settings": {"ply": job.ply, "rectified": job.rectified, "device": dev, "measure_kw": measure_kw,
-                         "rectify_kw": job.rectify_kw},
+            "settings": {"ply": job.ply, "rectified": job.rectified, "device": dev,
+                         "measure_kw": _describe(measure_kw), "measure_fn": _describe(measure_fn),
+                         "rectify_kw": _describe(job.rectify_kw), "rectify_backend": rectify_backend},
             "made_by": made, "started": _now(),
         }
         _io.write_json(out / MANIFEST, manifest)

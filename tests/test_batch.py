@@ -86,8 +86,9 @@ def _pairs(folder: Path, n: int, seed: int = 0, start: int = 0) -> Path:
 def cluster_client():
     import dask
 
-    # one restart per task before the scheduler gives up on it, so a pair that kills its worker ends fast
-    with dask.config.set({"distributed.scheduler.allowed-failures": 1}):
+    # the scheduler gives up on a task at the first death of its worker, so that a pair that kills its
+    # worker ends fast (and the batch's own retry of lost pairs is what brings the others through)
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         cluster, cl = B.local_cluster(2)
     yield cluster, cl
     cl.close()
@@ -113,7 +114,13 @@ def run(rig, pairs, out, client, **kw):
 
 
 def _results(out: Path) -> dict[str, dict]:
-    return {f.stem: json.loads(f.read_text()) for f in sorted((out / "pairs").glob("*.json"))}
+    """The pair records of an output folder (not the measurement files beside them)."""
+    return {f.stem: json.loads(f.read_text()) for f in sorted((out / "pairs").glob("*.json"))
+            if not f.name.endswith(".measurement.json")}
+
+
+def _measurement(out: Path, pid: str) -> dict:
+    return json.loads((out / "pairs" / f"{pid}.measurement.json").read_text())
 
 
 # -- the normal run ------------------------------------------------------------------------------
@@ -131,7 +138,9 @@ def test_every_pair_measured_once_with_summary_csv_and_report(tmp_path, client):
     assert sorted(got) == [f"{i:04d}" for i in range(6)]
     for pid, rec in got.items():
         want = expected_figures(pairs / "left" / f"{pid}.png", pairs / "right" / f"{pid}.png")
-        assert rec["status"] == "ok" and rec["measurement"] == want
+        assert rec["status"] == "ok" and _measurement(tmp_path / "out", pid) == want
+        assert rec["figures"] == {"mean_left": want["mean_left"], "mean_right": want["mean_right"],
+                                  "distances.rms_mm": want["distances"]["rms_mm"], "n_points": want["n_points"]}
         assert rec["rig_fingerprint"] == B.rig_fingerprint(rig)
         assert rec["inputs"]["left"]["size"] == (pairs / "left" / f"{pid}.png").stat().st_size
         ply = tmp_path / "out" / rec["outputs"]["ply"]["path"]
@@ -143,7 +152,7 @@ def test_every_pair_measured_once_with_summary_csv_and_report(tmp_path, client):
     header = lines[0].split(",")
     assert len(lines) == 7 and "distances.rms_mm" in header and "mean_left" in header
     row = dict(zip(header, lines[3].split(",")))
-    assert float(row["mean_left"]) == pytest.approx(got["0002"]["measurement"]["mean_left"])
+    assert float(row["mean_left"]) == pytest.approx(got["0002"]["figures"]["mean_left"])
     html = (tmp_path / "out" / "report.html").read_text()
     assert "0005" in html and "distances.rms_mm" in html and html.rstrip().endswith("</html>")
     man = json.loads((tmp_path / "out" / "batch.json").read_text())
@@ -177,14 +186,16 @@ def test_rerun_reuses_complete_results_and_redoes_stale_ones(tmp_path, client):
     p3 = out / "pairs" / "0003.json"
     p3.write_text(p3.read_text()[:50])
     (out / "pairs" / ".0004.json.abc.part").write_text("{")
+    (out / "pairs" / "0005.measurement.json").unlink()
     res = run(rig, pairs, out, client, ply=True)
-    assert res.counts["measured"] == 3 and res.counts["skipped"] == 3
+    assert res.counts["measured"] == 4 and res.counts["skipped"] == 2
     after = _results(out)
-    assert after["0001"]["measurement"] == expected_figures(pairs / "left" / "0001.png", pairs / "right" / "0001.png")
-    assert after["0001"]["measurement"] != before["0001"]["measurement"]
-    for pid in ("0000", "0004", "0005"):
+    assert _measurement(out, "0001") == expected_figures(pairs / "left" / "0001.png", pairs / "right" / "0001.png")
+    assert after["0001"]["figures"] != before["0001"]["figures"]
+    for pid in ("0000", "0004"):
         assert after[pid] == before[pid]
     assert (out / "pairs" / "0002.ply").exists() and after["0003"]["status"] == "ok"
+    assert _measurement(out, "0005") == expected_figures(pairs / "left" / "0005.png", pairs / "right" / "0005.png")
     assert not list(out.rglob(".*.part"))
     # asking for a PLY that was not made before re-measures; other measurement options too
     res = run(rig, pairs, tmp_path / "out2", client)
@@ -265,34 +276,112 @@ def test_sigkill_of_a_worker_mid_batch_loses_and_duplicates_nothing(tmp_path, cl
     assert victim not in client.run(os.getpid).values()
 
 
-_DRIVER = """
-import functools, sys
-sys.path.insert(0, {tests!r})
-import test_batch
-import stereo_fisheye.batch as B
-B.measure_batch = functools.partial(B.measure_batch, measure_fn=test_batch.fake_measure,
-                                    measure_kw={{"delay": 0.15}})
-from stereo_fisheye.cli import main
-sys.exit(main(sys.argv[1:]))
-"""
+SAMPLE = Path(__file__).resolve().parent.parent / "data" / "sample"
 
 
-def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client):
-    n = 20
-    pairs = _pairs(tmp_path / "survey", n)
-    rig = _rig()
-    sf.save_rig(rig, tmp_path / "rig.json")
-    sf.save_target(TARGET, tmp_path / "target.yaml")
+def _sample_copies(folder: Path, copies: int) -> Path:
+    """The embedded sample pairs (800x600, 185 deg equisolid rig) copied ``copies`` times."""
+    import shutil
+
+    k = 0
+    for _ in range(copies):
+        for i in range(4):
+            for side in ("left", "right"):
+                (folder / side).mkdir(parents=True, exist_ok=True)
+                shutil.copy(SAMPLE / side / f"{i:04d}.png", folder / side / f"{k:04d}.png")
+            k += 1
+    return folder
+
+
+@pytest.fixture(scope="module")
+def sample_rig():
+    return sf.load_rig(SAMPLE / "true_rig.json")
+
+
+def test_real_measure_pair_in_the_batch_equals_calling_it_directly(tmp_path, client, sample_rig):
+    target = sf.load_target(SAMPLE / "target.yaml")
+    blank = tmp_path / "blank.png"
+    sio.write_image(blank, np.full((600, 800), 200, np.uint8))
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes((SAMPLE / "right" / "0003.png").read_bytes()[:3000])  # truncated
+    pairs = [(SAMPLE / "left" / "0000.png", SAMPLE / "right" / "0000.png"),
+             (SAMPLE / "left" / "0001.png", SAMPLE / "right" / "0001.png"),
+             (blank, SAMPLE / "right" / "0002.png"),
+             (SAMPLE / "left" / "0003.png", corrupt)]
+    res = sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "out", ply=True)
+    assert res.counts == {"total": 4, "ok": 2, "failed": 2, "measured": 4, "skipped": 0}
+    fails = {r["pair"]: r for r in res.failures}
+    assert fails["blank"]["failure_type"] == "MeasurementError" and "not in view" in fails["blank"]["reason"]
+    assert fails["0003"]["failure_type"] == "FileFormatError" and "corrupt.png" in fails["0003"]["reason"]
+    for pid in ("0000", "0001"):
+        m = sf.measure_pair(sample_rig, str(SAMPLE / "left" / f"{pid}.png"), str(SAMPLE / "right" / f"{pid}.png"),
+                            target)
+        want = B._figures(m.to_dict())
+        row = next(r for r in res.rows if r["pair"] == pid)
+        for k, v in want.items():
+            assert row[k] == (pytest.approx(v, rel=1e-9, abs=1e-12) if isinstance(v, float) else v), k
+        assert row["distances.mean_abs_mm"] < 0.5  # the true rig measures the board to a fraction of a mm
+        stored = _measurement(tmp_path / "out", pid)
+        assert stored["format"] == "stereo-fisheye/measurement"
+        assert np.allclose(stored["points"]["xyz_m"], m.points, rtol=0, atol=1e-12)
+        ply = (tmp_path / "out" / "pairs" / f"{pid}.ply").read_bytes()
+        assert ply.startswith(b"ply") and f"element vertex {len(m)}".encode() in ply
+
+
+def test_rectified_images_are_the_rigs_rectification(tmp_path, client, sample_rig):
+    target = sf.load_target(SAMPLE / "target.yaml")
+    pairs = [(SAMPLE / "left" / f"{i:04d}.png", SAMPLE / "right" / f"{i:04d}.png") for i in (0, 1)]
+    kw = {"measure_fn": fake_measure, "device": "cpu", "rectified": True}
+    res = sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "cv", **kw)
+    assert res.all_ok
+    rect = sf.rectify_rig(sample_rig)
+    for pid, (lp, rp) in zip(("0000", "0001"), pairs):
+        a, b = rect.remap(sio.read_image(lp), sio.read_image(rp))
+        assert np.array_equal(sio.read_image(tmp_path / "cv" / "rectified" / "left" / f"{pid}.png"), a)
+        assert np.array_equal(sio.read_image(tmp_path / "cv" / "rectified" / "right" / f"{pid}.png"), b)
+    # other rectification options make the rectified images stale, not the measurements
+    assert sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "cv", **kw).counts["skipped"] == 2
+    res = sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "cv", rectify_kw={"fov": 90.0}, **kw)
+    assert res.counts["measured"] == 2
+    assert sio.read_image(tmp_path / "cv" / "rectified" / "left" / "0000.png").shape != a.shape
+    kw.pop("device")
+    with pytest.raises(InputError, match="no CUDA device"):
+        sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "gpu", device="cuda", **kw)
+    with pytest.raises(InputError, match="rectify_backend"):
+        sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "x", rectify_backend="vulkan", **kw)
+
+
+@pytest.mark.slow  # imports torch in the workers
+def test_batched_torch_rectification_agrees_with_opencv(tmp_path, client, sample_rig):
+    pytest.importorskip("kornia")
+    target = sf.load_target(SAMPLE / "target.yaml")
+    pairs = [(SAMPLE / "left" / f"{i:04d}.png", SAMPLE / "right" / f"{i:04d}.png") for i in (0, 1)]
+    # both pairs in one task, resampled in one call of the torch path, as on a GPU (here on the CPU)
+    res = sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "torch", rectify_backend="torch",
+                           chunk_size=2, measure_fn=fake_measure, device="cpu", rectified=True)
+    assert res.all_ok
+    rect = sf.rectify_rig(sample_rig)
+    for pid, (lp, rp) in zip(("0000", "0001"), pairs):
+        for side, cv in zip(("left", "right"), rect.remap(sio.read_image(lp), sio.read_image(rp))):
+            th = sio.read_image(tmp_path / "torch" / "rectified" / side / f"{pid}.png").astype(int)
+            ok = rect.valid[side]
+            assert cv.shape == th.shape and np.abs(cv.astype(int) - th)[ok].max() <= 1  # interpolation tolerance
+            assert np.abs(cv.astype(int) - th)[ok].mean() < 0.1
+
+
+def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client, sample_rig):
+    n = 8
+    pairs = _sample_copies(tmp_path / "survey", n // 4)
     out = tmp_path / "out"
-    driver = _DRIVER.format(tests=str(Path(__file__).parent))
-    argv = ["--rig", str(tmp_path / "rig.json"), "--target", str(tmp_path / "target.yaml"), "--pairs",
-            str(pairs), "--out", str(out), "--workers", "2"]
-    proc = subprocess.Popen([sys.executable, "-c", driver, "measure-batch", *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    argv = ["measure-batch", "--rig", str(SAMPLE / "true_rig.json"), "--target", str(SAMPLE / "target.yaml"),
+            "--pairs", str(pairs), "--out", str(out), "--workers", "1"]
+    code = "import sys; from stereo_fisheye.cli import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen([sys.executable, "-c", code, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
     try:
-        deadline = time.time() + 45
-        while len(list((out / "pairs").glob("*.json"))) < 4 and time.time() < deadline and proc.poll() is None:
-            time.sleep(0.02)
+        deadline = time.time() + 60
+        while len(_results(out)) < 2 and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.01)
         assert proc.poll() is None, proc.communicate()
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=30)
@@ -300,20 +389,20 @@ def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client):
         if proc.poll() is None:  # pragma: no cover
             proc.kill()
     assert proc.returncode == 130, err
-    assert "interrupted" in err
+    assert "measure-batch: interrupted" in err
     first = _results(out)
-    assert 4 <= len(first) < n  # stopped half-way, and what was written is there
+    assert 2 <= len(first) < n  # stopped half-way, and what was written is there
     assert all(r["status"] == "ok" for r in first.values())
     assert not (out / B.LOCK).exists()
-    # rerun (same measurement, here through the API on another cluster): only the rest is measured
-    res = sf.measure_batch(rig, pairs, TARGET, client, out_dir=out, measure_fn=fake_measure,
-                           measure_kw={"delay": 0.15})
+    # rerun (here through the API on another cluster): only the rest is measured
+    res = sf.measure_batch(sample_rig, pairs, sf.load_target(SAMPLE / "target.yaml"), client, out_dir=out)
     assert res.counts["skipped"] == len(first) and res.counts["measured"] == n - len(first)
     got = _results(out)
     assert sorted(got) == [f"{i:04d}" for i in range(n)] and all(r["status"] == "ok" for r in got.values())
     for pid, rec in first.items():
         assert got[pid] == rec
     assert not list(out.rglob(".*.part"))
+    assert len(list((out / "pairs").glob("*.measurement.json"))) == n
 
 
 # -- the command line -----------------------------------------------------------------------------
@@ -507,9 +596,13 @@ def test_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, client):
     assert not (out / B.LOCK).exists()
 
 
-def test_own_local_cluster_when_no_client_is_given(tmp_path):
+def test_default_output_folder_and_worker_count(tmp_path, client):
     pairs = _pairs(tmp_path / "survey", 2)
-    res = sf.measure_batch(_rig(), pairs, TARGET, workers=1, measure_fn=fake_measure)
-    assert res.out_dir == pairs / "batch" and res.all_ok and res.workers == 1
-    with pytest.raises(InputError, match="workers"):
-        sf.measure_batch(_rig(), pairs, TARGET, workers=0, measure_fn=fake_measure)
+    res = sf.measure_batch(_rig(), pairs, TARGET, client, measure_fn=fake_measure)
+    assert res.out_dir == pairs / "batch" and res.all_ok and res.workers == sum(client.nthreads().values())
+    assert sorted(_results(pairs / "batch")) == ["0000", "0001"]
+    for bad in (0, 2.5, True):
+        with pytest.raises(InputError, match="workers must be a whole number"):
+            sf.measure_batch(_rig(), pairs, TARGET, workers=bad, measure_fn=fake_measure)
+    assert not (pairs / "batch" / B.LOCK).exists()
+    assert B.default_workers() >= 1
