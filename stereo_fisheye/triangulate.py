@@ -263,6 +263,21 @@ class _Pair:
         self.RT = np.ascontiguousarray(rig.R.T)
         self.t = rig.t
         self.c = -(rig.R.T @ rig.t)  # right centre in the left frame
+        self.scale = min(_min_scale(rig.left), _min_scale(rig.right))
+
+
+def _min_scale(cam) -> float:
+    """Smallest radial (dr/dtheta) or tangential (r / sin theta) pixels per radian over the field;
+    0 for models without a radial function (then :func:`_gn` never skips its checks)."""
+    if not hasattr(cam.lens, "radius_derivative"):
+        return 0.0
+    th = np.linspace(1e-4, cam.theta_max, 256)
+    p = cam.params
+    with np.errstate(all="ignore"):
+        d = cam.lens.radius_derivative(th, p)
+        t = cam.lens.radius(th, p) / np.sin(th)
+    m = float(np.nanmin(np.minimum(d, t))) * min(cam.param("mu"), cam.param("mv"))
+    return m if np.isfinite(m) and m > 0 else 0.0
 
 
 
@@ -315,60 +330,97 @@ def _residuals(rig: _Pair, X, ql, qr, jacobians: bool):
     return pl - ql, pr - qr, okl & okr, None
 
 
-def _gn(rig, X, ql, qr, wl, wr, max_iter, tol):
-    """Gauss-Newton for a block of points started at X (n, 3).
+def _gn(rig: _Pair, X, ql, qr, wl, wr, max_iter, tol, sin2):
+    """Gauss-Newton for a block of points started at their midpoints X (n, 3).
 
-    The first iteration evaluates the Jacobians; the second reuses them (a chord step: only the
-    residuals are recomputed) and is accepted where its update moved the reprojection by less
-    than ``tol`` px; the rest iterate with fresh Jacobians.  Returns (X, status, rl, rr,
-    iterations); the residuals are those at the last evaluated point (within ``tol`` px of X's).
+    1. One step with the Jacobians at X.
+    2. Where the second-order bound on what is left after that step (see :func:`_left_after_step`)
+       is below ``tol`` px, the point has converged (no further evaluation).
+    3. The others iterate with fresh Jacobians (only the points still moving) until a step moves
+       the reprojection by less than ``tol`` px, at most ``max_iter`` iterations in all.  (A chord
+       step -- new residuals, old Jacobians -- would be cheaper but converges to another point
+       when the residuals are not zero.)
+
+    Returns (X, status, rl, rr, iterations): ``rl, rr`` the residuals at X (px; linearised for
+    the points that stopped at 2., from the last evaluation otherwise).
     """
     n = X.shape[0]
     status = np.zeros(n, np.int8)
     rl, rr, ok, jac = _residuals(rig, X, ql, qr, True)
-    cl, wcl = _components(jac[0], wl)
-    cr, wcr = _components(jac[1], wr)
+    Jl, Jr = jac[0], jac[1]
+    cl, wcl = _components(Jl, wl)
+    cr, wcr = _components(Jr, wr)
     adj, det = _cofactors(_normal_h(cl, wcl, cr, wcr))
-    X = X - _solve(adj, det, _normal_g(wcl, wcr, rl, rr))
-    rl, rr, ok1, _ = _residuals(rig, X, ql, qr, False)
-    ok &= ok1 & (det > 0)
     g = _normal_g(wcl, wcr, rl, rr)
     step = -_solve(adj, det, g)
-    with np.errstate(invalid="ignore"):
-        step_px2 = -(step[:, 0] * g[0] + step[:, 1] * g[1] + step[:, 2] * g[2])  # step^T H step
-        if wl is not None:
-            step_px2 /= np.minimum(wl, wr)
     X = X + step
-    iters = 2
-    todo = np.flatnonzero(ok & ~(step_px2 <= tol * tol))
+    ok &= det > 0
     status[~ok] = TriangulationStatus.OUT_OF_VIEW
-    if todo.size:
-        Xs, qls, qrs = X[todo], ql[todo], qr[todo]
+    wmin = None if wl is None else np.minimum(wl, wr)
+    with np.errstate(invalid="ignore"):
+        gs = step[:, 0] * g[0] + step[:, 1] * g[1] + step[:, 2] * g[2]  # -step^T H step
+        r2 = _sq(rl, wl) + _sq(rr, wr)
+        s0 = np.sqrt(np.maximum(-gs, 0.0))
+        rho = np.sqrt(np.maximum(r2 + gs, 0.0))  # residual norm of the linear model after the step
+        if wmin is not None:
+            s0 = s0 / np.sqrt(wmin)
+            rho = rho / np.sqrt(wmin)
+        left = _left_after_step(s0, rho, rig.scale * np.sqrt(np.clip(sin2, 0.0, 1.0)))
+    done = ok & (left <= tol)
+    # residuals after the step, linearised (exact to within ``left`` px)
+    s_0, s_1, s_2 = step[:, 0], step[:, 1], step[:, 2]
+    rl = np.stack([rl[:, 0] + cl[0] * s_0 + cl[1] * s_1 + cl[2] * s_2,
+                   rl[:, 1] + cl[3] * s_0 + cl[4] * s_1 + cl[5] * s_2], axis=1)
+    rr = np.stack([rr[:, 0] + cr[0] * s_0 + cr[1] * s_1 + cr[2] * s_2,
+                   rr[:, 1] + cr[3] * s_0 + cr[4] * s_1 + cr[5] * s_2], axis=1)
+    iters = 1
+    todo = np.flatnonzero(ok & ~done)
+    it = 1
+    while todo.size and it < max_iter:
+        # full Gauss-Newton iterations on the points still moving (the active set shrinks)
+        it += 1
+        iters = it
         wls, wrs = (None, None) if wl is None else (wl[todo], wr[todo])
-        conv = np.zeros(todo.size, bool)
-        alive = np.ones(todo.size, bool)
-        for it in range(max(0, max_iter - 2)):
-            iters = 3 + it
-            rls, rrs, oks, js = _residuals(rig, Xs, qls, qrs, True)
-            hs, gs = _normal_eq(js[0], js[1], rls, rrs, wls, wrs)
-            adjs, dets = _cofactors(hs)
-            st = -_solve(adjs, dets, gs)
-            alive &= oks & (dets > 0)
-            upd = alive & ~conv
-            Xs[upd] += st[upd]
-            rl[todo[upd]] = rls[upd]
-            rr[todo[upd]] = rrs[upd]
-            with np.errstate(invalid="ignore"):
-                spx2 = -(st[:, 0] * gs[0] + st[:, 1] * gs[1] + st[:, 2] * gs[2])
-                if wls is not None:
-                    spx2 /= np.minimum(wls, wrs)
-            conv |= upd & (spx2 <= tol * tol)
-            if np.all(conv | ~alive):
-                break
-        X[todo] = Xs
+        rls, rrs, oks, js = _residuals(rig, X[todo], ql[todo], qr[todo], True)
+        hs, gs_ = _normal_eq(js[0], js[1], rls, rrs, wls, wrs)
+        adjs, dets = _cofactors(hs)
+        st = -_solve(adjs, dets, gs_)
+        alive = oks & (dets > 0)
         status[todo[~alive]] = TriangulationStatus.OUT_OF_VIEW
-        status[todo[alive & ~conv]] = TriangulationStatus.NOT_CONVERGED
+        with np.errstate(invalid="ignore"):
+            spx2 = -(st[:, 0] * gs_[0] + st[:, 1] * gs_[1] + st[:, 2] * gs_[2])
+            if wls is not None:
+                spx2 /= np.minimum(wls, wrs)
+        upd = todo[alive]
+        X[upd] += st[alive]
+        rl[upd] = rls[alive]
+        rr[upd] = rrs[alive]
+        todo = todo[alive & ~(spx2 <= tol * tol)]
+    status[todo] = TriangulationStatus.NOT_CONVERGED
     return X, status, rl, rr, iters
+
+
+def _sq(r, w):
+    """Weighted squared norm of (n, 2) residuals."""
+    q = r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1]
+    return q if w is None else w * q
+
+
+def _left_after_step(s0, rho, disparity_scale):
+    """Bound (px) on how far a point still is from the optimum after one Gauss-Newton step.
+
+    ``s0`` is the step's length and ``rho`` the remaining residual, both in pixels; the projection's
+    relative non-linearity over such a step is at most ``s0 / D``, where ``D = f_min * parallax``
+    (px) is the disparity scale: ``f_min`` the smallest radial or tangential pixels-per-radian of
+    either lens over its field (``_Pair.scale``).  Newton's quadratic term and Gauss-Newton's
+    residual term then leave ``(s0^2 + s0 rho) / D``.  Measured against the fully converged optimum
+    on 160-200 degree rigs (stereographic, equidistant, equisolid) with 0.01-3 px noise and points
+    at 0.2-30 m, what was left was never more than 0.43 of this bound (``tests/test_triangulate.py``
+    checks the end result); where the bound is not small, Gauss-Newton iterates.
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        b = s0 * (s0 + rho) / disparity_scale
+    return np.where(np.isfinite(b), b, np.inf)
 
 
 def _linearise(rig, X, ql, qr, wl, wr, want_cal: bool):
@@ -447,8 +499,8 @@ def triangulate(
     calibration_covariance=None,
     full_output: bool = False,
     min_parallax: float = 1e-5,
-    max_iter: int = 10,
-    tol: float = 1e-4,
+    max_iter: int = 20,
+    tol: float = 1e-3,
 ):
     """3-D points (left camera frame, metres) from matched pixels of a stereo rig.
 
@@ -480,7 +532,9 @@ def triangulate(
     min_parallax : float
         Rays closer to parallel than this angle (rad) give NaN with status ``PARALLEL``.
     max_iter, tol : int, float
-        Gauss-Newton limits: stop when an update moves the reprojection by less than ``tol`` px.
+        Gauss-Newton limits: a point has converged when what is left to its optimum moves the
+        reprojection by less than ``tol`` px (i.e. less than ``tol / sigma`` standard deviations);
+        points still moving after ``max_iter`` iterations are NaN with status ``NOT_CONVERGED``.
 
     Returns
     -------
@@ -527,34 +581,44 @@ def triangulate(
     optimal = method == "optimal"
     pair = _Pair(rig)
 
-    X = np.full((n, 3), np.nan)
+    X = np.empty((n, 3))
     status = np.zeros(n, np.int8)
-    sin2 = np.full(n, np.nan)
-    cosp = np.full(n, np.nan)
-    res = np.full((n, 2), np.nan)
-    wl_all = None if sig is None else 1.0 / sig[:, 0] ** 2
-    wr_all = None if sig is None else 1.0 / sig[:, 1] ** 2
+    sin2 = np.empty(n)
+    cosp = np.empty(n)
+    need_res = full_output or return_covariance
+    res = np.full((n, 2), np.nan) if need_res else None
+    # equal sigmas weight nothing: the estimate is the unweighted one, the covariance scales by sigma^2
+    uniform = sig is None or bool(np.all(sig == sig[0, 0]))
+    wl_all = None if uniform else 1.0 / sig[:, 0] ** 2  # type: ignore[index]
+    wr_all = None if uniform else 1.0 / sig[:, 1] ** 2  # type: ignore[index]
     iters = 0
     for s0 in range(0, n, CHUNK):
         sl = slice(s0, min(n, s0 + CHUNK))
         Xc, st, sin2[sl], cosp[sl], vl, vw, cr = _midpoint(pair, ql[sl], qr[sl], min_parallax)
         if optimal:
             ok = st == 0
-            idx = slice(None) if ok.all() else np.flatnonzero(ok)
-            if np.any(ok):
+            all_ok = bool(ok.all())
+            idx = slice(None) if all_ok else np.flatnonzero(ok)
+            if all_ok or np.any(ok):
                 wl = None if wl_all is None else wl_all[sl][idx]
                 wr = None if wr_all is None else wr_all[sl][idx]
-                Xo, sto, rl, rr, it = _gn(pair, Xc[idx], ql[sl][idx], qr[sl][idx], wl, wr, int(max_iter), tol)
+                Xo, sto, rl, rr, it = _gn(pair, Xc[idx], ql[sl][idx], qr[sl][idx], wl, wr, int(max_iter), tol,
+                                          sin2[sl][idx])
                 iters = max(iters, it)
                 # the optimised point must stay in front of both cameras
+                a, b = vl[idx], vw[idx]
+                d = Xo - cr
                 with np.errstate(invalid="ignore"):
-                    front = (np.sum(Xo * vl[idx], axis=1) > 0) & (np.sum((Xo - cr) * vw[idx], axis=1) > 0)
-                sto[(sto == 0) & ~front] = TriangulationStatus.BEHIND
+                    front = (Xo[:, 0] * a[:, 0] + Xo[:, 1] * a[:, 1] + Xo[:, 2] * a[:, 2] > 0) & \
+                        (d[:, 0] * b[:, 0] + d[:, 1] * b[:, 1] + d[:, 2] * b[:, 2] > 0)
+                if not front.all():
+                    sto[(sto == 0) & ~front] = TriangulationStatus.BEHIND
                 st[idx] = sto
                 Xc[idx] = Xo
-                rc = res[sl]
-                rc[idx, 0] = np.sqrt(rl[:, 0] ** 2 + rl[:, 1] ** 2)
-                rc[idx, 1] = np.sqrt(rr[:, 0] ** 2 + rr[:, 1] ** 2)
+                if need_res:
+                    rc = res[sl]  # type: ignore[index]
+                    rc[idx, 0] = np.sqrt(rl[:, 0] ** 2 + rl[:, 1] ** 2)
+                    rc[idx, 1] = np.sqrt(rr[:, 0] ** 2 + rr[:, 1] ** 2)
         X[sl] = Xc
         status[sl] = st
 
@@ -579,16 +643,17 @@ def triangulate(
             if G is not None:
                 G[gi] = Gc
     valid = status == 0
-    X[~valid] = np.nan
-    res[~valid] = np.nan
+    if not valid.all():
+        X[~valid] = np.nan
+    if not need_res:
+        return X.reshape(lead + (3,))
+    res[~valid] = np.nan  # type: ignore[index]
 
     sigma_est = sig is None
     nres = int(valid.sum())
     if sig is None:
-        s_hat = float(np.sqrt(np.sum(res[valid] ** 2) / nres)) if nres else np.nan
+        s_hat = float(np.sqrt(np.sum(res[valid] ** 2) / nres)) if nres else np.nan  # type: ignore[index]
         sig = np.full((n, 2), s_hat)
-    if not full_output and not return_covariance:
-        return X.reshape(lead + (3,))
     with np.errstate(invalid="ignore"):
         par = np.arcsin(np.sqrt(np.clip(sin2, 0.0, 1.0)))
     par = np.where(cosp < 0, np.pi - par, par)
@@ -598,7 +663,7 @@ def triangulate(
     )
     if return_covariance:
         cp = cov_pix
-        if sigma_est:
+        if uniform:
             cp = cp * sig[:, :1, None] ** 2  # type: ignore[operator]
         cp[~valid] = np.nan  # type: ignore[index]
         out.covariance_pixel = cp

@@ -77,7 +77,7 @@ def test_optimal_minimises_reprojection_error(rig):
     rng = np.random.default_rng(2)
     ql = ql + rng.normal(0, 0.5, ql.shape)
     qr = qr + rng.normal(0, 0.5, qr.shape)
-    Xo = triangulate(rig, ql, qr, method="optimal")
+    Xo = triangulate(rig, ql, qr, method="optimal", tol=1e-4)
     Xm = triangulate(rig, ql, qr, method="midpoint")
     ok = np.isfinite(Xo).all(1)
     assert ok.sum() >= 495 and np.array_equal(ok, np.isfinite(Xm).all(1))  # a noisy pixel may leave the image circle
@@ -95,6 +95,30 @@ def test_optimal_minimises_reprojection_error(rig):
     step = -np.linalg.solve(np.swapaxes(J, 1, 2) @ J, np.einsum("nki,nk->ni", J, r0)[:, :, None])[:, :, 0]
     moved = np.linalg.norm(np.einsum("nki,ni->nk", J, step), axis=1)
     assert moved.max() < 1e-3, moved.max()
+
+
+@pytest.mark.parametrize("kind,fov", [("equisolid", 185), ("stereographic", 160), ("equidistant", 200)])
+def test_converged_to_within_tol(kind, fov):
+    """Points accepted after the first step (by the second-order bound) or later are within ``tol``
+    px of the fully converged optimum, at any noise level, near and far."""
+    r = syn.make_rig(kind, fov, seed=2)
+    X, ql, qr = _scene(r, n=3000, seed=15, rmin=0.2, rmax=20.0)
+    rng = np.random.default_rng(16)
+    for noise in (0.01, 0.3, 2.0):
+        a, b = ql + rng.normal(0, noise, ql.shape), qr + rng.normal(0, noise, qr.shape)
+        for tol in (1e-3, 1e-4):
+            Y = triangulate(r, a, b, tol=tol)
+            Z = triangulate(r, a, b, tol=1e-10, max_iter=60)
+            ok = np.isfinite(Y).all(1) & np.isfinite(Z).all(1)
+            # 2 px of noise on points up to 20 m away turns some rays round (flagged BEHIND)
+            assert ok.mean() > (0.99 if noise < 1 else 0.8)
+            dl = np.linalg.norm(r.left.project(Y[ok]) - r.left.project(Z[ok]), axis=1)
+            dr = np.linalg.norm(r.right.project(r.to_right(Y[ok])) - r.right.project(r.to_right(Z[ok])), axis=1)
+            assert np.sqrt(dl**2 + dr**2).max() <= tol, (noise, tol)
+    # too few iterations allowed: the points still moving are flagged, not returned half-way
+    tr = triangulate(r, a, b, max_iter=2, tol=1e-8, full_output=True)
+    nc = tr.status == Status.NOT_CONVERGED
+    assert nc.sum() > 10 and np.isnan(tr.points[nc]).all()
 
 
 def test_full_output_fields(rig):
