@@ -132,3 +132,92 @@ def seed_pose(q: np.ndarray, X: np.ndarray, lens: LensModel, params: np.ndarray,
         R, t = pose_from_homography(H)
         return Rv.T @ R, Rv.T @ t
     return None
+
+
+def _rotations_to_axis(m: np.ndarray) -> np.ndarray:
+    """Rotations (V, 3, 3) taking unit vectors m (V, 3) to +z (vectorised :func:`_rotation_to_axis`)."""
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(m, z)
+    s = np.linalg.norm(v, axis=1)
+    c = m[:, 2]
+    k = v / np.where(s > 1e-12, s, 1.0)[:, None]
+    K = np.zeros((m.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    ang = np.arctan2(s, c)[:, None, None]
+    R = np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * (K @ K)
+    R[(s <= 1e-12) & (c < 0)] = np.diag([1.0, -1.0, -1.0])
+    return R
+
+
+def seed_poses(qs: list[np.ndarray], Xs: list[np.ndarray], lens: LensModel, params: np.ndarray,
+               n_central: int = N_CENTRAL) -> list:
+    """:func:`seed_pose` for many views at once (one unprojection, batched DLT and decomposition).
+
+    Views with fewer than ``n_central`` points, or whose central points are degenerate, go through
+    :func:`seed_pose` one by one.  Returns ``(R, t)`` or None per view.
+    """
+    out: list = [None] * len(qs)
+    pp = params[-2:]
+    batch = [i for i, q in enumerate(qs) if q.shape[0] >= n_central]
+    single = [i for i, q in enumerate(qs) if q.shape[0] < n_central]
+    if batch:
+        sel_q = np.stack([qs[i][np.argsort(np.hypot(*(qs[i] - pp).T))[:n_central]] for i in batch])
+        sel_X = np.stack([Xs[i][np.argsort(np.hypot(*(qs[i] - pp).T))[:n_central]] for i in batch])
+        V = len(batch)
+        v, ok = lens.unproject(sel_q.reshape(-1, 2), params)
+        v = v.reshape(V, n_central, 3)
+        ok = ok.reshape(V, n_central).all(axis=1)
+        m = np.nanmean(v, axis=1)
+        nm = np.linalg.norm(m, axis=1)
+        ok &= np.isfinite(nm) & (nm > 1e-6)
+        Rv = _rotations_to_axis(np.where(ok[:, None], m / np.where(ok, nm, 1.0)[:, None], [0.0, 0.0, 1.0]))
+        w = np.einsum("vij,vnj->vni", Rv, np.where(ok[:, None, None], v, [0.0, 0.0, 1.0]))
+        ok &= np.all(w[:, :, 2] > 0.05, axis=1)
+        xy = w[:, :, :2] / w[:, :, 2:]
+        src = sel_X[:, :, :2]
+        # Hartley normalisation per view
+        cs, cd = src.mean(1, keepdims=True), xy.mean(1, keepdims=True)
+        ss = np.sqrt(2) / np.maximum(np.sqrt(np.mean(np.sum((src - cs) ** 2, -1), 1)), 1e-300)[:, None, None]
+        sd = np.sqrt(2) / np.maximum(np.sqrt(np.mean(np.sum((xy - cd) ** 2, -1), 1)), 1e-300)[:, None, None]
+        a, b = (src - cs) * ss, (xy - cd) * sd
+        M = np.zeros((V, 2 * n_central, 9))
+        M[:, 0::2, 0:2] = a
+        M[:, 0::2, 2] = 1
+        M[:, 0::2, 6:8] = -b[:, :, :1] * a
+        M[:, 0::2, 8] = -b[:, :, 0]
+        M[:, 1::2, 3:5] = a
+        M[:, 1::2, 5] = 1
+        M[:, 1::2, 6:8] = -b[:, :, 1:] * a
+        M[:, 1::2, 8] = -b[:, :, 1]
+        _, sv, vt = np.linalg.svd(M, full_matrices=False)
+        ok &= sv[:, 7] > 1e-9 * sv[:, 0]
+        Hn = vt[:, -1].reshape(V, 3, 3)
+
+        def T(c, s):
+            t = np.zeros((V, 3, 3))
+            t[:, 0, 0] = t[:, 1, 1] = s[:, 0, 0]
+            t[:, 0, 2], t[:, 1, 2] = -s[:, 0, 0] * c[:, 0, 0], -s[:, 0, 0] * c[:, 0, 1]
+            t[:, 2, 2] = 1
+            return t
+
+        H = np.linalg.inv(T(cd, sd)) @ Hn @ T(cs, ss)
+        h1, h2, h3 = H[:, :, 0], H[:, :, 1], H[:, :, 2]
+        lam = 2.0 / (np.linalg.norm(h1, axis=1) + np.linalg.norm(h2, axis=1))
+        lam = np.where(h3[:, 2] * lam < 0, -lam, lam)
+        r1, r2 = lam[:, None] * h1, lam[:, None] * h2
+        Mr = np.stack([r1, r2, np.cross(r1, r2)], axis=2)
+        u, _, wt = np.linalg.svd(Mr)
+        R = u @ wt
+        t = lam[:, None] * h3
+        Rc = np.swapaxes(Rv, 1, 2) @ R
+        tc = np.einsum("vji,vj->vi", Rv, t)
+        ok &= np.all(np.isfinite(Rc), axis=(1, 2)) & (np.linalg.det(R) > 0)
+        for j, i in enumerate(batch):
+            if ok[j]:
+                out[i] = (Rc[j], tc[j])
+            else:
+                single.append(i)
+    for i in single:
+        out[i] = seed_pose(qs[i], Xs[i], lens, params, n_central)
+    return out

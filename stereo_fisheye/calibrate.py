@@ -531,7 +531,9 @@ class _Problem:
     def refine(self, stages: list[list[np.ndarray]], max_rounds: int = 5, last_rounds: int = 2) -> None:
         """Staged robust fits, k-sigma rejection rounds, then least squares on the inliers."""
         for j, free in enumerate(stages):
-            self.fit(free, robust=True, rounds=last_rounds if j == len(stages) - 1 else 1, ftol=1e-7)
+            last = j == len(stages) - 1
+            # the early stages only warm up the last one: a few steps are enough
+            self.fit(free, robust=True, rounds=last_rounds if last else 1, ftol=1e-7, max_iter=None if last else 8)
         for _ in range(max_rounds):
             if not self.reject():
                 break
@@ -592,11 +594,10 @@ def _seed_state(lens: LensModel, params: np.ndarray, obs: core.Observations, n_p
     R = np.tile(np.eye(3), (n_poses, 1, 1))
     t = np.tile([0.0, 0.0, 1.0], (n_poses, 1))
     ok = np.zeros(n_poses, dtype=bool)
-    for b in range(n_poses):
-        m = obs.pose == b
-        if m.sum() < 4:
-            continue
-        p = seed.seed_pose(obs.q[m], obs.X[m], pose_seed_lens, pose_seed_params)
+    views = [b for b in range(n_poses) if (obs.pose == b).sum() >= 4]
+    ms = [obs.pose == b for b in views]
+    for b, p in zip(views, seed.seed_poses([obs.q[m] for m in ms], [obs.X[m] for m in ms],
+                                           pose_seed_lens, pose_seed_params)):
         if p is not None:
             R[b], t[b] = p
             ok[b] = True
@@ -676,7 +677,7 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
     prob.active &= ok[obs.pose]
     prob.rejected = rejected
     stages = _stages(lens, fix)
-    prob.fit([stages[0]], robust=True, ftol=1e-7)
+    prob.fit([stages[0]], robust=True, ftol=1e-7, max_iter=8)
     prob.reject_mirrored(target)
     prob.refine([[s] for s in stages[1:]])
     _require_views(len(prob.usable_views(0)), views.names, prob.rejected, side)
