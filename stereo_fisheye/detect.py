@@ -45,7 +45,7 @@ from .targets import CircleGridTarget
 
 METHOD = "stereo_fisheye.detect/1"
 MIN_POINTS = 6  # fewer labelled circles are not worth returning
-CLOSED_LEVEL = 0.75  # fraction of the dark-to-bright range a board-edge test needs everywhere
+MAX_EDGE_RMS = 0.15  # pixels: edge points farther from their ellipse mean a partly hidden circle
 
 
 def _check_target(target) -> CircleGridTarget:
@@ -81,37 +81,72 @@ def _check_fits(target: CircleGridTarget, w: int, h: int) -> None:
         )
 
 
-def _side_closed(g, centres, A, levels, cr, axis: int, sign: int, margin: float) -> bool:
+def _side_closed(g, centres, levels, cr, axis: int, sign: int, r_over_p: float) -> bool:
     """Whether the board visibly ends beyond the outermost line of the lattice on one side.
 
-    For every circle of the outermost line (along ``axis``, on side ``sign``) that has an inner
-    neighbour, the next grid position is extrapolated; there the image must be inside the picture
-    and uniformly board-bright over a disc the size of the circle.  At least one position must be
-    tested and all tested positions must pass.
+    Looks outwards from every circle of the outermost line (along ``axis``, on side ``sign``) that
+    has an inner neighbour, along the grid step, in units of the local pitch ``s`` (0 = the
+    circle, 1 = where the next circle would be).  The board ends there when, for every such
+    circle: the gap just beyond it (s = 0.45 .. 0.55) is board-bright; the profile then either
+    stays board-bright up to s = 2.2 (a wide margin, no circle) or drops to a level that stays
+    below board-bright for longer than a circle is wide (the board's edge, not a circle); and the
+    edge lies at the same s for all (a straight edge, not the round rim of an occluder).  Rays that
+    leave the picture or meet the picture's black level (outside the image circle) give no
+    evidence.  At least three circles must give evidence.
     """
     h, w = g.shape
     key = {tuple(x): i for i, x in enumerate(cr.tolist())}
     ext = cr[:, axis].max() if sign > 0 else cr[:, axis].min()
     step = np.zeros(2, int)
     step[axis] = sign
-    tested = 0
-    ang = np.linspace(0, 2 * np.pi, 12, endpoint=False)
-    unit = np.stack([np.cos(ang), np.sin(ang)], -1)
+    rows, steps = [], []
     for i in np.flatnonzero(cr[:, axis] == ext):
         j = key.get(tuple(cr[i] - step))
         if j is None:
             continue
-        pred = 2 * centres[i] - centres[j]
-        rad = float(np.linalg.norm(A[i], 2))
-        if not (margin + rad <= pred[0] <= w - 1 - margin - rad and margin + rad <= pred[1] <= h - 1 - margin - rad):
-            continue  # beyond the picture: no evidence either way
-        pts = np.concatenate([pred[None], pred + 0.5 * unit @ A[i].T, pred + 1.0 * unit @ A[i].T])
-        vals = _sample(g, pts)
-        dark, bright = levels[i]
-        if np.min(vals) < dark + CLOSED_LEVEL * (bright - dark):
-            return False
-        tested += 1
-    return tested > 0
+        v = centres[i] - centres[j]
+        j2 = key.get(tuple(cr[i] - 2 * step))
+        if j2 is not None:  # the next step grows or shrinks as the last two did (follows the lens)
+            v = v + (v - (centres[j] - centres[j2]))
+        rows.append(i)
+        steps.append(v)
+    if len(rows) < 3:
+        return False
+    ii = np.array(rows)
+    v = np.array(steps)  # one pitch outwards (pixels)
+    perp = np.stack([-v[:, 1], v[:, 0]], -1) * (0.3 * r_over_p)
+    s = np.arange(0.45, 2.2 + 1e-9, 0.05)
+    base = centres[ii][:, None, :] + s[None, :, None] * v[:, None, :]  # (m, S, 2)
+    pts = np.stack([base - perp[:, None, :], base, base + perp[:, None, :]], 0)
+    inside = np.all((pts[..., 0] >= 2) & (pts[..., 0] <= w - 3) & (pts[..., 1] >= 2) & (pts[..., 1] <= h - 3), axis=(0, 2))
+    raw = _sample(g, pts).mean(0)  # (m, S), the mean of three parallel rays
+    dark, bright = levels[ii, 0], levels[ii, 1]
+    val = (raw - dark[:, None]) / np.maximum(bright - dark, 1e-6)[:, None]
+    gap = (s >= 0.449) & (s <= 0.551)
+    width = 2 * r_over_p + 0.15  # longer than a circle is wide, in pitch units
+    edges = []
+    for k in range(len(ii)):
+        if not inside[k]:
+            continue
+        if np.any(val[k, gap] < 0.75):
+            return False  # not board-bright next to the outermost circle: occluded or odd
+        low = np.flatnonzero(val[k] < 0.6)
+        if low.size == 0:
+            edges.append(np.inf)  # bright all the way: a wide margin and no circle
+            continue
+        k0 = low[0]
+        after = (s >= s[k0]) & (s <= s[k0] + width)
+        if s[k0] + width > s[-1] + 1e-9 or np.any(val[k, after] >= 0.6):
+            return False  # a dip that ends again: a circle (or something small) is there
+        if np.any(raw[k, after] < 0.03):
+            continue  # the picture's black level: the rim of the image circle, no evidence
+        edges.append(float(s[k0]))
+    if len(edges) < 3:
+        return False
+    e = np.array(edges)
+    if np.isinf(e).any():
+        return bool(np.isinf(e).all())
+    return bool(e.max() - e.min() <= 0.25)
 
 
 def _assign_ids(g, ab, centres, A, levels, target: CircleGridTarget):
@@ -120,7 +155,6 @@ def _assign_ids(g, ab, centres, A, levels, target: CircleGridTarget):
     Returns ``(colrow (m, 2), rule)``.
     """
     dims = (target.cols, target.rows)
-    margin = 2.0
     feasible = []
     for k, M in enumerate(ROTATIONS):
         cr = ab @ M.T
@@ -134,8 +168,8 @@ def _assign_ids(g, ab, centres, A, levels, target: CircleGridTarget):
             if ext[axis] == dims[axis]:
                 off[axis] = -lo[axis]
                 continue
-            low = _side_closed(g, centres, A, levels, cr, axis, -1, margin)
-            high = _side_closed(g, centres, A, levels, cr, axis, +1, margin)
+            low = _side_closed(g, centres, levels, cr, axis, -1, target.radius / target.pitch)
+            high = _side_closed(g, centres, levels, cr, axis, +1, target.radius / target.pitch)
             if low and not high:
                 off[axis] = -lo[axis]
             elif high and not low:
@@ -190,6 +224,8 @@ def _detect(grey: np.ndarray, g: np.ndarray, target: CircleGridTarget, camera: C
     # the sub-pixel centre must stay close to the blob's: otherwise the edges were not this circle's
     minor = ellipse_params(c, A)[:, 3]
     ok &= np.linalg.norm(c - blobs.centres[idx], axis=1) < 0.25 * minor + 0.5
+    # edges that do not fit an ellipse: a circle partly hidden (occluder, glare) -- its centre is off
+    ok &= rms < max(MAX_EDGE_RMS, 4.0 * float(np.median(rms[ok])) if ok.any() else MAX_EDGE_RMS)
     c, A, edges, wts, rms, levels, ab = c[ok], A[ok], edges[ok], wts[ok], rms[ok], levels[ok], ab[ok]
     if len(c) < MIN_POINTS:
         info["reason"] = "too few circles with clean edges"
