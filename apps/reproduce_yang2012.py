@@ -123,12 +123,7 @@ def why(kind, row, metric, ours, paper, floor, all_samples, calibrated) -> str |
         return f"{row} D {ours[0]:.4f} > paper {paper[0]:.4f} (see the note on D)"
     fl = floor[i] if not isinstance(floor, str) else np.nan
     if np.isfinite(fl) and fl >= 0.8 * paper[i]:
-        return (
-            f"{row} {metric} {ours[i]:.4f} > paper {paper[i]:.4f}: the same method on exact noise-free line points "
-            f"still gives {fl:.4f} -- the bias of this correction polynomial on this lens at this strength "
-            + (" (a 4th-order polynomial cannot follow tan(theta)/theta of an equidistant fisheye)" if kind == "equidistant" else "")
-            + ", so the paper's number implies a milder lens or another metric definition, not better sampling"
-        )
+        return f"{row} {metric} {ours[i]:.4f} > paper {paper[i]:.4f}: model bias (exact-point floor {fl:.4f}, see below)"
     alln = all_samples[i] if not isinstance(all_samples, str) else np.nan
     extra = f"; with all samples instead of 8 ours is {alln:.4f}" if np.isfinite(alln) else ""
     return (
@@ -200,6 +195,14 @@ def print_table(kind, cols):
         print("numbers above the paper's, and why:")
         for n in notes:
             print("  - " + n)
+        if any("model bias" in n for n in notes):
+            print(
+                "  - model bias: the same method run on exact, noise-free points of the true lines (the floor) is "
+                "no better, so the gap is the bias of the correction polynomial on this lens at this strength"
+                + (" (a 4th-order polynomial cannot follow tan(theta)/theta of an equidistant fisheye)" if kind == "equidistant" else "")
+                + ", not the sampling; the paper's smaller number implies a milder lens or another metric "
+                "definition (the paper publishes neither)"
+            )
         if any(" D " in n for n in notes):
             print(
                 "  - note on D: the paper does not define D; ours is the mean over the true lines of the RMS distance "

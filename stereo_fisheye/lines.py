@@ -40,10 +40,15 @@ The number of coefficients: ``n_terms = 1`` estimates ``k2`` (the paper's "2" ro
 the 4th-order polynomial of eq 2, the paper's own method), ``n_terms = 3, 4`` add ``k6, k8`` (slope
 and gradient methods only).
 
-Lines can be given as point lists or found in an image: the samples are the paper's *local grey
-minima* (darkest of their 8-neighbourhood and darker than ``threshold`` = 40 on an 8-bit scale),
-grouped into lines by following the dark pixels of each line (split where lines cross, joined
-again across the crossings).
+Lines can be given as point lists or found in an image (:func:`extract_lines`): the samples are
+the paper's *local grey minima* (darkest of their 8-neighbourhood and darker than ``threshold`` =
+40 on an 8-bit scale), linked into pieces along their local direction (structure tensor), the
+pieces joined across crossings and gaps where one smooth curve fits both, and anything that is
+not one smooth curve dropped.
+
+The paper's metrics D, EA and EM are computed against a known truth by
+:func:`line_correction_metrics` (definitions in its docstring); ``apps/reproduce_yang2012.py``
+reproduces the paper's Tables 2 and 3 with them.
 
 Conventions: pixels ``(u, v)`` with the centre of the top-left pixel at (0, 0) (see
 :mod:`stereo_fisheye`); radii and coefficients are in pixels of the input image.  This module does
@@ -838,7 +843,7 @@ def _as_lines(lines) -> list[np.ndarray]:
 def _line_offset_from_center(p: np.ndarray, c: np.ndarray) -> tuple[float, float]:
     """Distance (px) of the centre from the total-least-squares line of ``p``, and its extent."""
     m = p.mean(axis=0)
-    _, sv, vt = np.linalg.svd(p - m, full_matrices=False)
+    _, _, vt = np.linalg.svd(p - m, full_matrices=False)
     n = vt[-1]
     return abs(float((c - m) @ n)), float(np.ptp((p - m) @ vt[0]))
 
@@ -967,7 +972,7 @@ def _tls_residuals(u: np.ndarray) -> np.ndarray:
     return c @ n
 
 
-def _fit_gradient(xs: list[np.ndarray], n_terms: int, monotonic_r: float):
+def _fit_gradient(xs: list[np.ndarray], n_terms: int):
     from scipy.optimize import least_squares
 
     def fun(kappa):
@@ -1310,7 +1315,7 @@ def estimate_line_correction(
     else:
         xs_s = [_select_samples(x, samples_per_line) for x in xs]
         if method == "gradient":
-            kappa, info = _fit_gradient(xs_s, n_terms, rho_max)
+            kappa, info = _fit_gradient(xs_s, n_terms)
         else:
             kappa, info = _fit_algebraic(xs_s, n_terms, rho_max)
     tk = np.concatenate([[1.0], kappa / R ** (2.0 * np.arange(1, n_terms + 1))])
@@ -1365,13 +1370,17 @@ def line_correction_metrics(
         corrected points to their line.  0 for a perfect correction.
     ``EA``, ``EM`` (dimensionless)
         The relative correction error of every pixel ``p`` of the distorted image (pixel
-        centres, every ``stride``-th row and column, the centre pixel excluded),
-        ``e(p) = |tC(r) - C_true(r)| / C_true(r)`` where ``tC = C / k0`` is the estimated
-        correction with the zoom removed and ``C_true = r_u / r_d`` the true one, both equal to 1
-        at the centre; i.e. the relative error of the corrected radius ``r_u``.  ``EA`` is the
-        mean and ``EM`` the maximum of ``e`` over the pixels where the truth is defined.  When the
-        correction's centre differs from the truth's, ``e`` is the distance between the two
-        corrected positions over the true corrected radius.
+        centres, every ``stride``-th row and column, pixels within 1 px of the centre excluded),
+        ``e(p) = |s tC(r) - C_true(r)| / C_true(r)``, where ``tC = C / k0`` is the estimated
+        correction with the zoom removed and ``C_true = r_u / r_d`` the true one: the relative
+        error of the corrected radius ``r_u``.  ``EA`` is the mean and ``EM`` the maximum of ``e``
+        over the pixels where the truth is defined.  With ``scale="center"`` (default) ``s = 1``:
+        both models are normalised to 1 at the centre (``tC(0) = C_true(0) = 1``), the gauge every
+        estimator here fixes (``k0 = 1``); this reproduces the ratio EM / EA of the paper's
+        2nd-order rows.  With ``scale="best"``, ``s`` minimises the mean error (a line-based
+        estimate is only defined up to scale), so the numbers measure the shape of the correction
+        alone.  When the correction's centre differs from the truth's, ``e`` is the distance
+        between the two corrected positions over the true corrected radius.
 
     Parameters
     ----------
@@ -1380,6 +1389,8 @@ def line_correction_metrics(
         For example :class:`stereo_fisheye.lines_synth.LineGridTruth`.
     stride : int
         Pixel subsampling for EA/EM (1 = every pixel).
+    scale : {"center", "best"}
+        The scale gauge of EA/EM (above).
 
     Returns
     -------
@@ -1389,7 +1400,7 @@ def line_correction_metrics(
     Raises
     ------
     InputError
-        If the truth has no lines, no valid pixel, or another image size.
+        If the truth has no lines, no valid pixel, another image size, or the arguments are bad.
     """
     if not isinstance(correction, LineCorrection):
         raise InputError(f"correction must be a LineCorrection, got {type(correction).__name__}")

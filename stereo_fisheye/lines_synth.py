@@ -65,9 +65,9 @@ YANG2012_TABLES = {
 # recomputes them by bisection.
 YANG2012_COLUMN_ANGLES = {
     ("polynomial", "A"): 67.32,
-    ("polynomial", "B"): 78.50,
+    ("polynomial", "B"): 78.39,
     ("equidistant", "A"): 56.76,
-    ("equidistant", "B"): 64.38,
+    ("equidistant", "B"): 64.07,
 }
 
 
