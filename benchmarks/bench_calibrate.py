@@ -5,8 +5,9 @@ with ``--render``, rendered images detected by ``sf.detect_circle_grid``), 14 st
 9 x 7 circle grid, 1280 x 960, three lenses (160 deg stereographic, 185 deg equisolid, 200 deg
 equidistant).  OpenCV gets the best guess a user could give: K from the true focal length in
 pixels and the true principal point, D = 0 (``CALIB_USE_INTRINSIC_GUESS``); we get none.  When
-OpenCV fails on all points, it is tried again on the points less than 90 degrees off axis only
-(which a user could only know from a calibration).
+OpenCV fails, it is tried again with D fitted to the lens's nominal projection (what a user could do
+from a datasheet), then also on the points less than 90 degrees off axis only (which a user could
+only know from a calibration).
 
 Printed per lens: success, rms, field error (pixel distance between the calibrated and the true
 projection of rays over the whole image up to 85 deg, RMS and max), rig rotation / translation
@@ -56,7 +57,21 @@ def _theta(ds, i, side, rig):
     return np.degrees(np.arctan2(np.hypot(p[:, 0], p[:, 1]), p[:, 2]))
 
 
-def opencv_rig(rig, ds, L, R, max_theta=None):
+def _opencv_guess(cam, fit_d: bool):
+    """K (and D) a user could give: the nominal focal length and principal point; with ``fit_d`` the
+    fisheye polynomial fitted to the lens's nominal projection (datasheet) below 89 degrees."""
+    fx, fy = cam.focal_pixels()
+    K = np.array([[fx, 0, cam.param("u0")], [0, fy, cam.param("v0")], [0, 0, 1.0]])
+    if not fit_d:
+        return K, np.zeros(4)
+    th = np.linspace(1e-3, min(cam.theta_max, np.radians(89)), 200)
+    r = cam.lens.radius(th, cam.params) / cam.lens.radius_derivative(np.zeros(1), cam.params)[0]
+    A = np.stack([th ** (2 * i + 3) for i in range(4)], 1)
+    D = np.linalg.lstsq(A, r - th, rcond=None)[0]
+    return K, D
+
+
+def opencv_rig(rig, ds, L, R, max_theta=None, fit_d=False):
     """cv2.fisheye.calibrate for each camera, then stereoCalibrate with fixed intrinsics."""
     import cv2
 
@@ -80,9 +95,8 @@ def opencv_rig(rig, ds, L, R, max_theta=None):
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
     out = {}
     for side, cam, o, p in (("left", rig.left, ol, pl), ("right", rig.right, orr, pr)):
-        fx, fy = cam.focal_pixels()
-        K0 = np.array([[fx, 0, cam.param("u0")], [0, fy, cam.param("v0")], [0, 0, 1.0]])  # best possible guess
-        rms, K, D, _, _ = cv2.fisheye.calibrate(o, p, size, K0, np.zeros(4), flags=flags, criteria=crit)
+        K0, D0 = _opencv_guess(cam, fit_d)
+        rms, K, D, _, _ = cv2.fisheye.calibrate(o, p, size, K0, D0, flags=flags, criteria=crit)
         out[side] = (rms, K, D)
     res = cv2.fisheye.stereoCalibrate(obj, il, ir, out["left"][1], out["left"][2], out["right"][1], out["right"][2],
                                       size, flags=cv2.fisheye.CALIB_FIX_INTRINSIC, criteria=crit)
@@ -136,11 +150,14 @@ def main(argv=None) -> int:
         ours, err_o, t_o = timed(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET), a.repeat)
         cv, err_c, t_c = timed(lambda rig=rig, ds=ds, L=L, R=R: opencv_rig(rig, ds, L, R), a.repeat)
         note = ""
-        if err_c:
-            cv2_, err_c2, t_c2 = timed(lambda rig=rig, ds=ds, L=L, R=R: opencv_rig(rig, ds, L, R, max_theta=90.0),
+        for kw, why in (({"fit_d": True}, " (needed D fitted to the nominal lens)"),
+                        ({"fit_d": True, "max_theta": 90.0}, " (needed D fitted and points beyond 90 deg dropped)")):
+            if not err_c:
+                break
+            cv2_, err_c2, t_c2 = timed(lambda rig=rig, ds=ds, L=L, R=R, kw=kw: opencv_rig(rig, ds, L, R, **kw),
                                        a.repeat)
             if not err_c2:
-                cv, t_c, note = cv2_, t_c2, " (only after dropping points beyond 90 deg)"
+                cv, t_c, note, err_c = cv2_, t_c2, why, None
         name = f"{kind} {fov:g} {'full' if full else 'edges'}"
         if ours is not None and not err_o:
             e = errors(rig, ours.rig.left, ours.rig.right, ours.rig.R, ours.rig.t)
@@ -148,7 +165,7 @@ def main(argv=None) -> int:
                   f"{e['rot_deg']:9.5f}{e['t_mm']:8.4f}{t_o:8.3f}")
         else:
             print(f"{name:<22}{'ours':<9}{'NO':<4}  {err_o}")
-        if cv is not None and not (err_c and not note):
+        if cv is not None and not err_c:
             e = errors(rig, cv["left"], cv["right"], cv["R"], cv["t"])
             print(f"{'':<22}{'opencv':<9}{'yes':<4}{cv['rms']:8.4f}{e['field_rms']:10.4f}{e['field_max']:10.4f}"
                   f"{e['rot_deg']:9.5f}{e['t_mm']:8.4f}{t_c:8.3f}{note}"

@@ -1358,4 +1358,33 @@ def split_halves(views: Sequence, target: PlanarTarget, **kw: Any) -> dict:
     return {"a": a, "b": b, "difference": diff}
 
 
-__all__ = ["calibrate_camera", "calibrate_rig", "CameraCalibration", "RigCalibration", "split_halves"]
+def fit_projections(views: Sequence, target: PlanarTarget,
+                    models: Sequence[str] = ("perspective", "stereographic", "equidistant", "equisolid",
+                                             "orthographic", "pinhole_brown", "kannala_brandt"),
+                    **kw: Any) -> list[dict]:
+    """Calibrate the same views with each model: which classic projection the lens resembles.
+
+    Returns one dict per model, best first: ``model``, ``rms`` (px), ``n_points``, ``n_rejected``
+    (views and points dropped), ``camera`` — or ``error`` when the model cannot be fitted at all.
+    The quality gates are off (``max_rms=None``) so that failing models show how badly they fail.
+    Images are detected once and the Detections reused.  Keyword arguments go to
+    :func:`calibrate_camera`.
+    """
+    target = _check_target(target)
+    kw = {**kw, "max_rms": None}
+    vw = _prepare(views, target, kw.pop("image_size", None), kw.get("names"), detector=kw.pop("detector", None))
+    kw.setdefault("names", vw.names)
+    kw["redetect"] = False
+    out = []
+    for m in models:
+        try:
+            cal = calibrate_camera(vw.dets, target, model=m, **kw)
+            out.append({"model": m, "rms": cal.rms, "n_points": int(sum(v["n"] for v in cal.per_view)),
+                        "n_rejected": len(cal.rejected) - len(vw.rejected), "camera": cal.camera})
+        except (CalibrationError, ModelError) as exc:
+            out.append({"model": m, "rms": float("inf"), "error": str(exc)})
+    return sorted(out, key=lambda d: d["rms"])
+
+
+__all__ = ["calibrate_camera", "calibrate_rig", "CameraCalibration", "RigCalibration", "split_halves",
+           "fit_projections"]

@@ -390,6 +390,18 @@ def test_classic_projection_fitted_shows_which_the_lens_is():
         sf.calibrate_camera(dets, TARGET, model="equisolid", max_rms=0.5)
 
 
+def test_fit_projections_ranks_the_true_projection_first():
+    from stereo_fisheye.calibrate import fit_projections
+
+    ds = _data("equisolid", 185.0, n=8)
+    fits = fit_projections(_dets(ds), TARGET, models=("stereographic", "equisolid", "equidistant", "perspective"))
+    assert [f["model"] for f in fits][0] == "equisolid"
+    assert fits[0]["rms"] == pytest.approx(NOISE * np.sqrt(2), rel=0.2)
+    assert fits[1]["rms"] > 10 * fits[0]["rms"]
+    persp = next(f for f in fits if f["model"] == "perspective")
+    assert persp["rms"] > 1.0 or "error" in persp
+
+
 def test_pinhole_brown_fails_on_a_fisheye_lens():
     """The classic model (eq 3) cannot see 90 degrees and cannot bend enough: why it is not used."""
     ds = _data("equidistant", 200.0, n=10)
@@ -533,9 +545,12 @@ def test_cli_calibrate_from_a_detections_file_with_split_halves(tmp_path, capsys
                                                       for i, d in enumerate(dets)]})
     sf.save_target(TARGET, tmp_path / "t.yaml")
     rc = main(["calibrate", "--detections", str(tmp_path / "dets.json"), "--target", str(tmp_path / "t.yaml"),
-               "-o", str(tmp_path / "cam.json"), "--split-halves"])
+               "-o", str(tmp_path / "cam.json"), "--split-halves", "--compare-models"])
     text = capsys.readouterr().out
-    assert rc == 0 and "split halves" in text and "im0.png" not in text.split("worst views")[0]
+    assert rc == 0 and "split halves" in text and "pinhole_brown" in text and "im0.png" not in text.split("worst views")[0]
     cam = sf.load_camera(tmp_path / "cam.json")
     assert cam.meta["calibration"]["split_halves"]["rms"] < 0.1
+    # the data are an equisolid lens: it and the general polynomial fit best, pinhole + Brown worst
+    ranked = [f["model"] for f in cam.meta["calibration"]["model_comparison"]]
+    assert set(ranked[:2]) == {"kannala_brandt", "equisolid"}
     assert _projection_difference(_rig().left, cam, 85.0)["rms"] < 0.05

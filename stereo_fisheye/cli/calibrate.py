@@ -46,6 +46,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--decentering", default="off", choices=("off", "on", "auto"),
                    help="decentring terms p1, p2: off (default), on, or auto (kept only when cross-validation "
                         "over the views says they help)")
+    p.add_argument("--compare-models", action="store_true",
+                   help="also fit the five classic projections and pinhole + Brown to the same views and "
+                        "print their rms: which projection the lens resembles, and why the classic model fails")
     p.add_argument("--split-halves", action="store_true",
                    help="also calibrate the even and the odd views apart and report how far the two cameras "
                         "project apart (cross-validation, px)")
@@ -132,7 +135,7 @@ def _load_detections(path: Path):
 
 def run_calibrate(args: argparse.Namespace) -> int:
     from .. import io
-    from ..calibrate import calibrate_camera, split_halves
+    from ..calibrate import calibrate_camera, fit_projections, split_halves
     from ..camera import save_camera
     from ..errors import InputError
     from ..targets import load_target
@@ -161,6 +164,14 @@ def run_calibrate(args: argparse.Namespace) -> int:
               f"{d['theta_max_deg']:.1f} deg")
         extra = {"split_halves": {k: v for k, v in d.items()}}
         cal.camera.meta["calibration"].update(extra)
+    if args.compare_models:
+        fits = fit_projections(cal.detections, target, names=names, fov_guess=args.fov_guess, loss=args.loss,
+                               outlier_k=args.outlier_k)
+        print(table([[f["model"], f"{f['rms']:.4f}" if np.isfinite(f["rms"]) else "-",
+                      f.get("n_points", "-"), f.get("n_rejected", "-"), f.get("error", "")[:60]] for f in fits],
+                    ["model", "rms px", "points", "rejected", "note"]))
+        cal.camera.meta["calibration"]["model_comparison"] = [
+            {k: v for k, v in f.items() if k != "camera"} for f in fits]
     save_camera(cal.camera, out)
     print(f"wrote {out}")
     return 0
