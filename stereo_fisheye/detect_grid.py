@@ -11,6 +11,7 @@ label) removes the blobs involved, and the grid is relabelled.  Pure maths; no f
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass
 
@@ -112,39 +113,47 @@ def _cross_score(nbrs, angs, dists):
     return best
 
 
-def grow_lattice(adj, allowed: np.ndarray, seed: int, ref: float):
-    """Breadth-first lattice labelling from ``seed`` whose +a direction has angle ``ref``."""
+def grow_lattice(nbrs: list, allowed: np.ndarray, seed: int, ref: float):
+    """Breadth-first lattice labelling from ``seed`` whose +a direction has angle ``ref``.
+
+    ``nbrs[v]`` lists ``(neighbour, angle)`` pairs of blob ``v`` (angles in its normalised frame).
+
+    Returns ``(index, ab, bad)``: the labelled blobs, their lattice coordinates and the blobs
+    involved in a conflict (reached with two labels, or two blobs for one label).
+    """
+    half_pi = math.pi / 2
+    two_pi = 2 * math.pi
+    ok = allowed.tolist()
     label: dict[int, tuple[int, int]] = {seed: (0, 0)}
     owner: dict[tuple[int, int], int] = {(0, 0): seed}
     refs = {seed: ref}
     bad: set[int] = set()
     q = deque([seed])
+    steps = [tuple(x) for x in STEPS.tolist()]
     while q:
         v = q.popleft()
-        nb, an, _ = adj[v]
-        sel = allowed[nb]
-        nb, an = nb[sel], an[sel]
-        if nb.size == 0:
-            continue
         r = refs[v]
-        rel = _wrap(an - r)
-        m = np.round(rel / (np.pi / 2)).astype(int)
-        dev = rel - m * np.pi / 2
-        hit = np.abs(dev) < ANGLE_TOL
-        if not hit.any():
+        hits = []  # (slot, deviation, neighbour, angle)
+        for w, a in nbrs[v]:
+            if not ok[w]:
+                continue
+            rel = (a - r + math.pi) % two_pi - math.pi
+            m = round(rel / half_pi)
+            dev = rel - m * half_pi
+            if abs(dev) < ANGLE_TOL:
+                hits.append((m % 4, dev, w, a))
+        if not hits:
             continue
         # local refinement of the reference angle from all neighbours that fit
-        r = float(r + np.arctan2(np.sin(dev[hit]).mean(), np.cos(dev[hit]).mean()))
+        r = r + math.atan2(sum(math.sin(h[1]) for h in hits), sum(math.cos(h[1]) for h in hits))
         refs[v] = r
-        # two neighbours in one direction: ambiguous, skip that direction
-        slots = np.mod(m, 4)
         la, lb = label[v]
-        for s in range(4):
-            cand = nb[hit & (slots == s)]
-            if cand.size != 1:
+        for slot in range(4):
+            cand = [h for h in hits if h[0] == slot]
+            if len(cand) != 1:  # none, or two neighbours in one direction: ambiguous, skip it
                 continue
-            w = int(cand[0])
-            lab = (la + int(STEPS[s, 0]), lb + int(STEPS[s, 1]))
+            _, _, w, a = cand[0]
+            lab = (la + steps[slot][0], lb + steps[slot][1])
             if w in label:
                 if label[w] != lab:
                     bad.update((v, w))
@@ -155,7 +164,7 @@ def grow_lattice(adj, allowed: np.ndarray, seed: int, ref: float):
             label[w] = lab
             owner[lab] = w
             # +a direction at w: from the actual step v -> w (follows curved rows)
-            refs[w] = float(an[hit & (slots == s)][0] - s * np.pi / 2)
+            refs[w] = a - slot * half_pi
             q.append(w)
     idx = np.array(sorted(label), dtype=np.int64)
     ab = np.array([label[int(k)] for k in idx], dtype=np.int64).reshape(-1, 2)
@@ -173,6 +182,7 @@ def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int =
     allowed = np.ones(n, bool)
     degree = np.bincount(ii, minlength=n)
     adj = _adjacency(n, ii, jj, aa, dd)
+    nbrs = [list(zip(a[0].tolist(), a[1].tolist())) for a in adj]
     # seeds: blobs with a full cross of neighbours, nearest the middle of the well-connected blobs
     # first (scores computed lazily: most images need one seed)
     cand = np.flatnonzero(degree >= 4)
@@ -197,7 +207,7 @@ def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int =
         tried += 1
         allowed_s = allowed.copy()
         for _round in range(4):
-            idx, ab, bad = grow_lattice(adj, allowed_s, int(seed), float(refs[seed]))
+            idx, ab, bad = grow_lattice(nbrs, allowed_s, int(seed), float(refs[seed]))
             if not bad:
                 break
             allowed_s[list(bad)] = False

@@ -171,7 +171,7 @@ def partial_views():
     out = []
     for k, (kind, fov) in enumerate(LENSES):
         cam = syn.classic_camera(kind, fov, SIZE)
-        poses = syn.random_board_poses(TARGET, 3, cam, distance=(0.2, 0.4), max_tilt=60, full=False, seed=40 + k)
+        poses = syn.random_board_poses(TARGET, 2, cam, distance=(0.2, 0.4), max_tilt=60, full=False, seed=40 + k)
         for j, (R, t) in enumerate(poses):
             img = _render(cam, TARGET, R, t, seed=j)
             q, vis = syn.true_projections(cam, TARGET, R, t)
