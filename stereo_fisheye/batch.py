@@ -5,8 +5,10 @@ list of pairs) on a ``dask.distributed`` cluster — a local one sized to the ma
 existing one by address — and writes into an output folder::
 
     OUT/batch.json            the manifest: rig (and its fingerprint), target, settings, last run
-    OUT/pairs/<id>.json       one result per pair: the measurement, or why it failed, plus the
-                              fingerprints and input-file signatures that make it reusable
+    OUT/pairs/<id>.json       one result per pair: the measurement's figures and 3-D points, or why
+                              it failed, plus the fingerprints and input-file signatures that make it
+                              reusable
+    OUT/pairs/<id>.measurement.json   the whole measurement (``full=True``)
     OUT/pairs/<id>.ply        the pair's point cloud (``ply=True``)
     OUT/rectified/{left,right}/<id>.png   the rectified pair (``rectified=True``)
     OUT/summary.json, OUT/summary.csv, OUT/report.html   over the whole batch
@@ -232,6 +234,7 @@ class _Job:
     rig_fp: str
     settings_fp: str
     ply: bool
+    full: bool
     rectified: bool
     device: str
     rectify_backend: str | None
@@ -286,7 +289,7 @@ def _paths(job: _Job, pair_id: str) -> dict[str, Path]:
 
 
 def _wanted_outputs(job: _Job) -> list[str]:
-    return ["measurement"] + (["ply"] if job.ply else []) + (["rectified_left", "rectified_right"] if job.rectified else [])
+    return (["measurement"] if job.full else []) + (["ply"] if job.ply else []) + (["rectified_left", "rectified_right"] if job.rectified else [])
 
 
 def _failure(exc: BaseException) -> dict:
@@ -325,8 +328,9 @@ def _new_record(task: PairTask, job: _Job) -> dict:
     }
 
 
-def _finish_record(rec: dict, job: _Job, t0: float) -> dict:
-    rec["elapsed_s"] = round(time.perf_counter() - t0, 6)
+def _finish_record(rec: dict, job: _Job, t0: tuple[float, float]) -> dict:
+    rec["elapsed_s"] = round(time.perf_counter() - t0[0], 6)
+    rec["cpu_s"] = round(time.process_time() - t0[1], 6)  # of the whole worker process
     rec["finished"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
     rec["host"] = socket.gethostname()
     rec["pid"] = os.getpid()
@@ -334,9 +338,17 @@ def _finish_record(rec: dict, job: _Job, t0: float) -> dict:
     return rec
 
 
-def _measure_one(task: PairTask, rig, target, job: _Job, fn: Callable) -> tuple[dict, float]:
-    """Measure one pair, write its measurement file (and PLY); the record itself is not written yet."""
-    t0 = time.perf_counter()
+def _points(d: Mapping) -> dict | None:
+    """The 3-D points of a measurement's dictionary (ids, xyz_m, std_m), if it has them."""
+    p = d.get("points")
+    if isinstance(p, Mapping) and all(k in p for k in ("ids", "xyz_m")):
+        return {k: p[k] for k in ("ids", "xyz_m", "std_m") if k in p}
+    return None
+
+
+def _measure_one(task: PairTask, rig, target, job: _Job, fn: Callable) -> tuple[dict, tuple[float, float]]:
+    """Measure one pair, write its full measurement file and PLY if asked; the record is not written yet."""
+    t0 = (time.perf_counter(), time.process_time())
     rec = _new_record(task, job)
     paths = _paths(job, task.pair_id)
     try:
@@ -344,14 +356,20 @@ def _measure_one(task: PairTask, rig, target, job: _Job, fn: Callable) -> tuple[
         d = m.to_dict() if hasattr(m, "to_dict") else m
         if not isinstance(d, Mapping):
             raise TypeError(f"the measurement function returned {type(m).__name__}, which has no to_dict()")
-        figures = _figures(d)
-        _io.write_text(paths["measurement"], _io.to_json(d) + "\n")
-        rec["outputs"]["measurement"] = _output_signature(job, paths["measurement"])
+        rec["figures"] = _figures(d)
+        pts = _points(d)
+        if pts is not None:
+            rec["points"] = pts
+        if job.full:
+            _io.write_text(paths["measurement"], _io.to_json(d) + "\n")
+            rec["outputs"]["measurement"] = _output_signature(job, paths["measurement"])
         if job.ply:
             m.save_ply(paths["ply"])
             rec["outputs"]["ply"] = _output_signature(job, paths["ply"])
-        rec.update(status="ok", figures=figures)
+        rec["status"] = "ok"
     except Exception as exc:  # every failure of one pair is recorded; none stops the batch
+        rec.pop("figures", None)
+        rec.pop("points", None)
         rec.update(status="failed", failure=_failure(exc))
     return rec, t0
 
@@ -407,6 +425,7 @@ def _rectify_chunk(chunk: Sequence[PairTask], records: list[dict], rig, job: _Jo
         rec.update(status="failed", failure=_failure(exc))
         rec["failure"]["message"] = f"rectification: {rec['failure']['message']}"
         rec.pop("figures", None)
+        rec.pop("points", None)
 
     try:
         rect = _rectifier(rig, job)
@@ -898,6 +917,7 @@ def measure_batch(
     scheduler: str | None = None,
     workers: int | None = None,
     ply: bool = False,
+    full: bool = False,
     rectified: bool = False,
     device: str = "auto",
     force: bool = False,
@@ -926,6 +946,9 @@ def measure_batch(
         at the end.
     out_dir : output folder (default: ``<pairs folder>/batch``); see the module docstring for its layout
     ply : also write each pair's point cloud (``Measurement.save_ply``)
+    full : also write each pair's whole measurement (``Measurement.to_dict``: covariances, every
+        distance, every line) as ``<id>.measurement.json``; the result file itself always holds the
+        summary figures and the 3-D points
     rectified : also write each pair's rectified images (:func:`stereo_fisheye.rectify_rig`, built once
         per worker; ``rectify_kw`` are its options, e.g. ``{"kind": "latlon"}``)
     device : ``"auto"`` (a GPU if every worker has one, else the CPU), ``"cpu"``, ``"cuda"`` or
@@ -1023,14 +1046,14 @@ def measure_batch(
                 own_client = client
         dev = _check_device(client, device) if rectified else _device_name(device)
         key = f"stereo-fisheye-batch-{rig_fp[:12]}-{uuid.uuid4().hex[:8]}"
-        job = _Job(key=key, out_dir=str(out.resolve()), rig_fp=rig_fp, settings_fp=settings_fp, ply=bool(ply),
+        job = _Job(key=key, out_dir=str(out.resolve()), rig_fp=rig_fp, settings_fp=settings_fp, ply=bool(ply), full=bool(full),
                    rectified=bool(rectified), device=dev, rectify_backend=rectify_backend,
                    rectify_kw=rectify_kw, rectify_fp=_digest({"kw": _describe(rectify_kw), "backend": rectify_backend}),
                    measure_kw=measure_kw, measure_fn=measure_fn, made_by=made)
         manifest = {
             "format": BATCH_FORMAT, "version": FORMAT_VERSION, "rig_fingerprint": rig_fp,
             "settings_fingerprint": settings_fp, "rig": rig.to_dict(), "target": target.to_dict(),
-            "settings": {"ply": job.ply, "rectified": job.rectified, "device": dev,
+            "settings": {"ply": job.ply, "full": job.full, "rectified": job.rectified, "device": dev,
                          "measure_kw": _describe(measure_kw), "measure_fn": _describe(measure_fn),
                          "rectify_kw": _describe(job.rectify_kw), "rectify_backend": rectify_backend},
             "made_by": made, "started": _now(),
@@ -1184,12 +1207,12 @@ def _record_lost(task: PairTask, job: _Job, exc: BaseException) -> dict:
     old = read_result(_paths(job, task.pair_id)["json"])
     if old is not None and old.get("run") == job.key:
         return summary_row(old)
-    t0 = time.perf_counter()
+    t0 = (time.perf_counter(), time.process_time())
     rec = _new_record(task, job)
     name = type(exc).__name__
     kind = "worker-lost" if _worker_lost(exc) else "error"
     rec.update(status="failed", failure={"kind": kind, "type": name, "message": str(exc)[:500] or name})
     _finish_record(rec, job, t0)
-    rec["elapsed_s"] = None
+    rec["elapsed_s"] = rec["cpu_s"] = None
     _io.write_json(_paths(job, task.pair_id)["json"], rec)
     return summary_row(rec)

@@ -130,7 +130,7 @@ def test_every_pair_measured_once_with_summary_csv_and_report(tmp_path, client):
     pairs = _pairs(tmp_path / "survey", 6)
     rig = _rig()
     seen = []
-    res = run(rig, pairs, tmp_path / "out", client, ply=True, progress=lambda s: seen.append(
+    res = run(rig, pairs, tmp_path / "out", client, ply=True, full=True, progress=lambda s: seen.append(
         (s.done, s.failed, s.remaining)))
     assert res.counts == {"total": 6, "ok": 6, "failed": 0, "measured": 6, "skipped": 0}
     assert seen[0] == (0, 0, 6) and seen[-1] == (6, 0, 0)
@@ -174,9 +174,9 @@ def test_rerun_reuses_complete_results_and_redoes_stale_ones(tmp_path, client):
     pairs = _pairs(tmp_path / "survey", 6)
     out = tmp_path / "out"
     rig = _rig()
-    run(rig, pairs, out, client, ply=True)
+    run(rig, pairs, out, client, ply=True, full=True)
     before = _results(out)
-    res = run(rig, pairs, out, client, ply=True)
+    res = run(rig, pairs, out, client, ply=True, full=True)
     assert res.counts["measured"] == 0 and res.counts["skipped"] == 6 and res.counts["ok"] == 6
     assert _results(out) == before  # not rewritten
     # a changed image, a lost PLY, a truncated result, a stray temporary from a killed write
@@ -187,7 +187,7 @@ def test_rerun_reuses_complete_results_and_redoes_stale_ones(tmp_path, client):
     p3.write_text(p3.read_text()[:50])
     (out / "pairs" / ".0004.json.abc.part").write_text("{")
     (out / "pairs" / "0005.measurement.json").unlink()
-    res = run(rig, pairs, out, client, ply=True)
+    res = run(rig, pairs, out, client, ply=True, full=True)
     assert res.counts["measured"] == 4 and res.counts["skipped"] == 2
     after = _results(out)
     assert _measurement(out, "0001") == expected_figures(pairs / "left" / "0001.png", pairs / "right" / "0001.png")
@@ -308,7 +308,7 @@ def test_real_measure_pair_in_the_batch_equals_calling_it_directly(tmp_path, cli
              (SAMPLE / "left" / "0001.png", SAMPLE / "right" / "0001.png"),
              (blank, SAMPLE / "right" / "0002.png"),
              (SAMPLE / "left" / "0003.png", corrupt)]
-    res = sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "out", ply=True)
+    res = sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "out", ply=True, full=True)
     assert res.counts == {"total": 4, "ok": 2, "failed": 2, "measured": 4, "skipped": 0}
     fails = {r["pair"]: r for r in res.failures}
     assert fails["blank"]["failure_type"] == "MeasurementError" and "not in view" in fails["blank"]["reason"]
@@ -324,6 +324,9 @@ def test_real_measure_pair_in_the_batch_equals_calling_it_directly(tmp_path, cli
         stored = _measurement(tmp_path / "out", pid)
         assert stored["format"] == "stereo-fisheye/measurement"
         assert np.allclose(stored["points"]["xyz_m"], m.points, rtol=0, atol=1e-12)
+        pts = _results(tmp_path / "out")[pid]["points"]
+        assert pts["ids"] == m.ids.tolist() and np.allclose(pts["xyz_m"], m.points, rtol=0, atol=1e-12)
+        assert np.allclose(pts["std_m"], m.point_std(), rtol=1e-9)
         ply = (tmp_path / "out" / "pairs" / f"{pid}.ply").read_bytes()
         assert ply.startswith(b"ply") and f"element vertex {len(m)}".encode() in ply
 
@@ -402,7 +405,7 @@ def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client, 
     for pid, rec in first.items():
         assert got[pid] == rec
     assert not list(out.rglob(".*.part"))
-    assert len(list((out / "pairs").glob("*.measurement.json"))) == n
+    assert all(len(r["points"]["ids"]) == r["figures"]["n_points"] for r in got.values())
 
 
 # -- the command line -----------------------------------------------------------------------------

@@ -28,6 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scheduler-timeout", type=float, default=10.0, metavar="S",
                    help="seconds to wait for --scheduler to answer (default 10)")
     p.add_argument("--ply", action="store_true", help="also write each pair's point cloud (OUT/pairs/<id>.ply)")
+    p.add_argument("--full", action="store_true",
+                   help="also write each pair's whole measurement (covariances, every distance and line) as "
+                   "OUT/pairs/<id>.measurement.json; the result file holds the figures and 3-D points anyway")
     p.add_argument("--rectified", action="store_true",
                    help="also write each pair's rectified images (OUT/rectified/left|right/<id>.png)")
     p.add_argument("--device", default="auto",
@@ -62,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         res = _batch.measure_batch(
             args.rig, args.pairs, args.target, out_dir=args.out, scheduler=args.scheduler,
-            workers=args.workers, ply=args.ply, rectified=args.rectified, device=args.device, force=args.force,
+            workers=args.workers, ply=args.ply, full=args.full, rectified=args.rectified, device=args.device, force=args.force,
             retry_failed=args.retry_failed, allow_unmatched=args.skip_unmatched,
             scheduler_timeout=args.scheduler_timeout, progress=on_progress,
             made_by=f"stereo-fisheye measure-batch ({' '.join(sys.argv[1:])})" if sys.argv else None,
