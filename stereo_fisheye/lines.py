@@ -928,7 +928,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> float:
     return float(a[0] * b[1] - a[1] * b[0])
 
 
-def _fit_slope(xs: list[np.ndarray], n_terms: int, tol: float, pairs_per_line: int | None):
+def _fit_slope(xs: list[np.ndarray], n_terms: int, tol: float, pairs_per_line: int | None, tol_px: float):
     rows, rhs, used, npairs = [], [], 0, 0
     for x in xs:
         out = _slope_rows(x, tol, n_terms, pairs_per_line)
@@ -941,7 +941,7 @@ def _fit_slope(xs: list[np.ndarray], n_terms: int, tol: float, pairs_per_line: i
     if used < 2:
         raise InputError(
             f"slope method: only {used} line(s) have point pairs at equal distance from the centre "
-            f"(radii within {tol:.3g} of each other on both sides of the point nearest the centre); "
+            f"(radii within {tol_px:.3g} px of each other on both sides of the point nearest the centre); "
             "at least 2 lines must extend on both sides of their closest approach to the centre"
         )
     A = np.concatenate(rows)
@@ -1196,6 +1196,7 @@ def estimate_line_correction(
     samples_per_line: int | None = None,
     subpixel: bool = False,
     center_tolerance: float = 2.0,
+    reject_outliers: bool = True,
 ) -> LineCorrection:
     """Estimate the radial correction ``C(r) = k0 + k2 r^2 + k4 r^4 ...`` from straight lines.
 
@@ -1229,12 +1230,19 @@ def estimate_line_correction(
     center_tolerance : float
         A line whose straight-line fit passes within this many pixels of the centre carries no
         information about radial distortion and is left out.
+    reject_outliers : bool
+        After the fit, lines whose corrected samples stay farther than max(1 px, 3 x the median)
+        (RMS) from a straight line are taken for curves that are not straight in the scene, left
+        out and the fit repeated (up to 3 rounds; not in the paper, whose images hold only lines).
 
     Returns
     -------
     LineCorrection
-        ``k = Z * tk`` with ``tk0 = 1``; ``info`` records the lines used, the pairs/iterations and
-        the residuals.
+        ``k = Z * tk`` with ``tk0 = 1``; ``info`` records the lines used and rejected, the
+        pairs/iterations, the median straightness of the lines before and after the correction
+        (``line_rms_before_px``, ``line_rms_after_px``; RMS over length ``line_bow_before``,
+        ``line_bow_after``) and a ``warning`` when the correction is not one-to-one over the image
+        or does not make the lines straighter.
 
     Raises
     ------
@@ -1307,26 +1315,66 @@ def estimate_line_correction(
         )
     xs = [(p - c) / R for p in informative]
     rho_max = float(np.hypot(max(c[0] + 0.5, size[0] - 0.5 - c[0]), max(c[1] + 0.5, size[1] - 0.5 - c[1]))) / R
-    if method == "slope":
-        if samples_per_line is None:
-            kappa, info = _fit_slope(xs, n_terms, pair_tolerance / R, None)
-        else:
-            kappa, info = _fit_slope(xs, n_terms, pair_tolerance / R, int(samples_per_line) // 2)
-    else:
-        xs_s = [_select_samples(x, samples_per_line) for x in xs]
+    def fit(xs_fit: list[np.ndarray]):
+        if method == "slope":
+            ppl = None if samples_per_line is None else int(samples_per_line) // 2
+            return _fit_slope(xs_fit, n_terms, pair_tolerance / R, ppl, pair_tolerance)
+        xs_s = [_select_samples(x, samples_per_line) for x in xs_fit]
         if method == "gradient":
-            kappa, info = _fit_gradient(xs_s, n_terms)
-        else:
-            kappa, info = _fit_algebraic(xs_s, n_terms, rho_max)
+            return _fit_gradient(xs_s, n_terms)
+        return _fit_algebraic(xs_s, n_terms, rho_max)
+
+    def line_rms(kappa: np.ndarray) -> np.ndarray:  # px, after the temporary correction
+        return np.array([np.sqrt(np.mean(_tls_residuals(_corrected(x, kappa)) ** 2)) * R for x in xs])
+
+    def bow(kappa: np.ndarray) -> float:  # median RMS / length: straightness free of the scale
+        out = []
+        for x in xs:
+            u = _corrected(x, kappa)
+            length = float(np.hypot(*(u.max(axis=0) - u.min(axis=0))))
+            out.append(np.sqrt(np.mean(_tls_residuals(u) ** 2)) / max(length, 1e-12))
+        return float(np.median(out))
+
+    rms_before = line_rms(np.zeros(n_terms))
+    keep = np.ones(len(xs), dtype=bool)
+    kappa, info = fit(xs)
+    rejected = 0
+    if reject_outliers:
+        # lines that stay far from straight after the correction are not straight in the scene
+        # (edges of curved things in a real image): drop them and fit again
+        for _ in range(3):
+            rms = line_rms(kappa)
+            bad = keep & (rms > max(1.0, 3.0 * float(np.median(rms[keep]))))
+            if not bad.any() or (keep & ~bad).sum() < 2:
+                break
+            keep &= ~bad
+            kappa, info = fit([x for x, k in zip(xs, keep) if k])
+        rejected = int((~keep).sum())
+    rms_after = line_rms(kappa)
     tk = np.concatenate([[1.0], kappa / R ** (2.0 * np.arange(1, n_terms + 1))])
+    warnings = []
     if not _model_ok(kappa, rho_max):
-        info["warning"] = "the estimated correction is not one-to-one over the whole image"
+        warnings.append("the estimated correction is not one-to-one over the whole image")
+    bow_before, bow_after = bow(np.zeros(n_terms)), bow(kappa)
+    if bow_after > 0.98 * bow_before:
+        warnings.append(
+            "the correction does not make the lines straighter (median RMS / length "
+            f"{bow_before:.3g} before, {bow_after:.3g} after): the image may hold no straight lines, "
+            "or the distortion centre is wrong"
+        )
+    if warnings:
+        info["warning"] = "; ".join(warnings)
     zoom = _zoom_factor(tk, c, size)
     info.update(
         {
             "source": source,
             "lines": len(lines),
             "lines_through_center": through,
+            "lines_rejected": rejected,
+            "line_rms_before_px": float(np.median(rms_before[keep])),
+            "line_rms_after_px": float(np.median(rms_after[keep])),
+            "line_bow_before": bow_before,
+            "line_bow_after": bow_after,
             "samples": int(sum(len(p) for p in informative)),
             "normalised_k": [float(x) for x in kappa],
             "normalising_radius_px": R,

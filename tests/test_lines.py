@@ -288,6 +288,27 @@ def test_more_terms_follow_the_equidistant_fisheye(small_medium):
     assert ea[0] > ea[1] > ea[2] > ea[3] and ea[3] < 5e-4
 
 
+def test_curves_that_are_not_lines_are_rejected(small_medium):
+    _, truth = small_medium["polynomial"]
+    lines = sample_lines(truth, step=2.0)
+    t = np.linspace(0.3, 2.4, 60)[:, None]
+    arc = np.array([160.0, 120.0]) + 70.0 * np.hstack([np.cos(t), np.sin(t)]) * [1.0, 0.8]  # an ellipse arc
+    good = sf.estimate_line_correction(lines, "gradient", image_size=SMALL)
+    mixed = sf.estimate_line_correction(lines + [arc], "gradient", image_size=SMALL)
+    assert mixed.info["lines_rejected"] == 1
+    np.testing.assert_allclose(mixed.k, good.k, rtol=1e-6)
+    plain = sf.estimate_line_correction(lines + [arc], "gradient", image_size=SMALL, reject_outliers=False)
+    assert abs(plain.k[1] / good.k[1] - 1) > 0.01
+
+
+def test_warning_when_the_correction_does_not_straighten(small_medium):
+    # concentric circles about the centre are "straightened" by no radial correction
+    t = np.linspace(0.2, 2.8, 80)[:, None]
+    circles = [np.array([159.5, 119.5]) + r * np.hstack([np.cos(t), np.sin(t)]) for r in (40.0, 70.0, 100.0)]
+    c = sf.estimate_line_correction(circles, "gradient", image_size=SMALL, reject_outliers=False)
+    assert "straighter" in c.info["warning"]
+
+
 def test_noisy_points_slope_and_gradient_agree(small_medium):
     _, truth = small_medium["polynomial"]
     lines = sample_lines(truth, step=3.0, noise=0.2, seed=5)
@@ -331,6 +352,10 @@ def test_slope_method_meets_the_paper_on_the_polynomial_lens(paper_poly_a):
     _, pea, pem = PAPER["polynomial"]["slope 4 (paper)"][0]
     m = _metrics(lines, truth, "slope", 2)
     assert m.EA <= pea and m.EM <= pem  # paper: 0.0019 / 0.0031
+    c = sf.estimate_line_correction(lines, "slope", image_size=truth.image_size, samples_per_line=8)
+    # every grid line is straight in the scene: none rejected, all much straighter after
+    assert c.info["lines_rejected"] == 0 and "warning" not in c.info
+    assert c.info["line_rms_after_px"] < 0.2 * c.info["line_rms_before_px"]
     assert m.D <= 0.5
     for method, row in (("gradient", "gradient 4"), ("algebraic", "algebraic 4")):
         mm = _metrics(lines, truth, method, 2)
@@ -425,7 +450,7 @@ def test_lines_on_one_side_of_their_closest_point_give_no_pairs():
     c = np.array([159.5, 119.5])
     x = np.arange(0, 120, 3.0)
     half = [c + np.stack([x + 5, 40 + 0.001 * x**2], -1), c + np.stack([-x - 5, -50 - 0.001 * x**2], -1)]
-    with pytest.raises(sf.InputError, match="equal distance"):
+    with pytest.raises(sf.InputError, match="equal distance.*0.3 px"):
         sf.estimate_line_correction(half, "slope", image_size=SMALL)
 
 

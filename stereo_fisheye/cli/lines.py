@@ -61,5 +61,9 @@ def run(args: argparse.Namespace) -> int:
     rows = [[corr.method, corr.n_terms, info.get("lines", "-"), info.get("lines_through_center", 0),
              " ".join(f"{x:.6g}" for x in corr.k), f"{corr.zoom:.6f}"]]
     print(table(rows, ["method", "n_terms", "lines", "through centre", "k0 k2 k4 ...", "zoom"]))
+    if info.get("warning"):
+        import sys
+
+        print(f"stereo-fisheye correct-lines: warning: {info['warning']}", file=sys.stderr)
     print(f"wrote {out}" + (f" and {args.json}" if args.json else ""))
     return 0
