@@ -13,7 +13,7 @@ Printed per lens: success, rms, field error (pixel distance between the calibrat
 projection of rays over the whole image up to 85 deg, RMS and max), rig rotation / translation
 error, wall time, and the time ratio ours / OpenCV.
 
-    python benchmarks/bench_calibrate.py [--noise 0.02] [--repeat 3] [--render]
+    python benchmarks/bench_calibrate.py [--noise 0.02] [--repeat 3] [--render] [--seeds 20]
 """
 
 from __future__ import annotations
@@ -32,11 +32,11 @@ LENSES = (("stereographic", 160.0), ("equisolid", 185.0), ("equidistant", 200.0)
 TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.01)
 
 
-def detections(rig, n_pairs, noise, seed, render=False, distance=(0.2, 0.55), full=False):
+def detections(rig, n_pairs, noise, seed, render=False, distance=(0.2, 0.55), full=False, noise_seed=None):
     """Boards 0.2-0.55 m away, partial boards allowed (>= 60 % in view) so the edges are covered."""
     ds = synthetic.make_dataset(rig, TARGET, n_pairs, render=render, seed=seed, distance=distance, full=full,
                                 max_theta=None if full else 0.97 * min(rig.left.fov, rig.right.fov) / 2)
-    rng = np.random.default_rng(seed + 1000)
+    rng = np.random.default_rng(seed + 1000 if noise_seed is None else noise_seed)
     L, R = [], []
     for i in range(n_pairs):
         for side, out, cam in (("left", L, rig.left), ("right", R, rig.right)):
@@ -128,6 +128,30 @@ def timed(fn, repeat):
     return out, err, best
 
 
+def covariance_check(n_seeds: int, noise: float, pairs: int, seed: int) -> None:
+    """Reported param_std / rig std against the spread of the estimates over noise seeds."""
+    print(f"\nreported std / spread over {n_seeds} noise seeds (noise {noise} px, edges data; 1 = consistent)")
+    for kind, fov in LENSES:
+        rig = synthetic.make_rig(kind, fov)
+        est, std, rest, rstd = [], [], [], []
+        for k in range(n_seeds):
+            _, L, R = detections(rig, pairs, noise, seed, full=False, noise_seed=seed + 5000 + k)
+            rc = sf.calibrate_rig(L, R, TARGET)
+            est.append(np.r_[rc.left.camera.params, rc.right.camera.params])
+            std.append(np.r_[rc.left.param_std, rc.right.param_std])
+            rest.append(np.r_[rotation_vector(rc.rig.R @ rig.R.T), rc.rig.t])
+            rstd.append(rc.rig_std)
+        names = [f"L.{n}" for n in rc.left.param_names] + [f"R.{n}" for n in rc.right.param_names]
+        spread = np.std(est, 0, ddof=1)
+        held = spread <= 1e-9 * np.abs(np.mean(est, 0))  # the gauge mu: the same in every run
+        ratio = np.mean(std, 0) / np.where(held, np.nan, spread)
+        rr = np.mean(rstd, 0) / np.std(rest, 0, ddof=1)
+        cells = [f"{n}={r:.2f}" for n, r in zip(names, ratio) if np.isfinite(r)]
+        cells += [f"rig.{n}={r:.2f}" for n, r in zip(("rx", "ry", "rz", "tx", "ty", "tz"), rr)]
+        allr = np.r_[ratio[np.isfinite(ratio)], rr]
+        print(f"{kind} {fov:g}: range {allr.min():.2f}..{allr.max():.2f}  " + " ".join(cells))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--noise", type=float, default=0.02, help="detection noise sigma, px (default 0.02)")
@@ -136,6 +160,7 @@ def main(argv=None) -> int:
     ap.add_argument("--lens", choices=[k for k, _ in LENSES], help="only this lens")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--render", action="store_true", help="render images and detect (slow)")
+    ap.add_argument("--seeds", type=int, default=0, help="also check param_std against N noise seeds (e.g. 20)")
     a = ap.parse_args(argv)
     print(f"{a.pairs} pairs, {TARGET}, noise {a.noise} px{' (rendered + detected)' if a.render else ''}")
     print("full: whole board in view (what OpenCV needs); edges: partial boards reaching the image-circle edge")
@@ -176,6 +201,8 @@ def main(argv=None) -> int:
             print(f"{'':<22}{'opencv':<9}{'NO':<4}  {err_c}   ({t_c:.3f} s)")
     if ratios:
         print(f"time ratio ours / OpenCV where OpenCV succeeds: {', '.join(f'{r:.2f}' for r in ratios)}")
+    if a.seeds:
+        covariance_check(a.seeds, a.noise, a.pairs, a.seed)
     return 0
 
 

@@ -27,11 +27,16 @@ Example
 -------
 >>> import numpy as np, stereo_fisheye as sf
 >>> from stereo_fisheye import synthetic
->>> rig = synthetic.make_rig("equisolid", 185.0)
+>>> cam = synthetic.classic_camera("equisolid", 185.0)          # the truth
 >>> target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
->>> ds = synthetic.make_dataset(rig.left, target, 8, render=False, seed=1)
->>> views = [sf.Detection(*_truth_points(ds, i), rig.left.image_size) for i in range(8)]  # doctest: +SKIP
->>> cal = sf.calibrate_camera(views, target)  # doctest: +SKIP
+>>> ds = synthetic.make_dataset(cam, target, 8, render=False, seed=1)
+>>> views = []
+>>> for i in range(8):
+...     q, vis = ds.true_points(i)
+...     views.append(sf.Detection(q[vis], np.flatnonzero(vis), cam.image_size))
+>>> cal = sf.calibrate_camera(views, target)                      # no guess needed
+>>> bool(cal.rms < 1e-3), cal.camera.model, len(cal.per_view)
+(True, 'kannala_brandt', 8)
 """
 
 from __future__ import annotations
