@@ -1,0 +1,116 @@
+"""compare_cameras: projection difference over the image, fitted rotation, uncertainty consistency."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import stereo_fisheye as sf
+from stereo_fisheye.compare import _fit_rotation
+from stereo_fisheye.rig import rodrigues
+
+SIZE = (640, 400)
+
+
+@pytest.fixture(scope="module")
+def cam():
+    return sf.CameraModel("kannala_brandt", [1.0, -0.03, 0.002, -0.0002, 0.00001, 210.0, 211.0, 319.6, 199.2], SIZE)
+
+
+def test_identical_cameras_differ_by_nothing(cam):
+    c = sf.compare_cameras(cam, cam)
+    assert c.max < 1e-9 and c.rotation_deg < 1e-9
+    assert c.difference.shape == (c.v.size, c.u.size)
+    assert c.within_uncertainty() is None  # no covariances
+
+
+def test_principal_point_shift_without_and_with_rotation(cam):
+    b = cam.with_params(cam.params + np.r_[0, 0, 0, 0, 0, 0, 0, 0.5, 0])
+    c = sf.compare_cameras(cam, b, fit_rotation=False)
+    assert c.max == pytest.approx(0.5, abs=1e-9) and c.median == pytest.approx(0.5, abs=1e-9)
+    assert not c.fit_rotation and c.rotation_deg == 0
+    # a small rotation of the frame takes up most of a principal-point shift
+    c2 = sf.compare_cameras(cam, b)
+    assert c2.rms < 0.5 * c.rms and c2.rotation_deg > 0.05
+
+
+def test_rotation_fit_recovers_a_known_rotation(cam):
+    R0 = rodrigues(np.radians([0.3, -0.5, 0.2]))
+    rng = np.random.default_rng(0)
+    q = rng.uniform([0, 0], SIZE, (300, 2))
+    rays = cam.unproject(q)
+    qb = cam.project(rays @ R0.T)  # B sees the ray R0 v where A saw v
+    R = _fit_rotation(cam, rays, qb)
+    assert np.abs(R - R0).max() < 1e-9
+
+
+def test_theta_limit_and_step(cam):
+    c = sf.compare_cameras(cam, cam, theta_max_deg=40, step_px=10)
+    assert c.theta_max_deg == pytest.approx(40)
+    assert c.u[1] - c.u[0] == 10
+    full = sf.compare_cameras(cam, cam, step_px=10)
+    assert c.n < full.n
+
+
+def _with_cov(cam, cov):
+    return cam.with_params(cam.params, covariance=cov)
+
+
+def test_uncertainty_consistency_is_calibrated(cam):
+    """Parameter differences drawn from the two stated covariances give chi-square(2) differences
+    (mean 2, 95 % within the bound); differences three times larger do not pass."""
+    P = cam.params.size
+    rng = np.random.default_rng(5)
+    A = rng.normal(size=(P, P))
+    S = A @ A.T
+    scale = np.r_[1e-3, 3e-4, 1e-4, 2e-5, 5e-6, 0.0, 0.05, 0.08, 0.08]  # mu is the gauge: fixed
+    cov = S * np.outer(scale, scale) / P
+    a = _with_cov(cam, cov)
+    L = np.linalg.cholesky(2 * cov + 1e-30 * np.eye(P))
+    means, fracs, big = [], [], []
+    for _ in range(40):
+        delta = L @ rng.normal(size=P)
+        delta[5] = 0.0
+        b = _with_cov(cam.with_params(cam.params + delta), cov)
+        c = sf.compare_cameras(a, b, fit_rotation=False, step_px=20, theta_max_deg=80)
+        means.append(c.consistency["mean_chi2"])
+        fracs.append(c.consistency["frac_within_95"])
+        b3 = _with_cov(cam.with_params(cam.params + 3 * delta), cov)
+        big.append(sf.compare_cameras(a, b3, fit_rotation=False, step_px=20, theta_max_deg=80).within_uncertainty())
+    assert 1.5 < np.mean(means) < 2.5
+    assert 0.9 < np.mean(fracs) < 0.99
+    assert np.mean(big) < 0.5
+    assert c.sigma is not None and np.nanmedian(c.sigma) == pytest.approx(c.consistency["median_sigma_px"])
+
+
+def test_figure_png(cam):
+    cov = np.diag(np.r_[1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 0, 0.01, 0.01, 0.01])
+    b = cam.with_params(cam.params + np.r_[0, 0, 0, 0, 0, 0, 0.3, 0, 0], covariance=cov)
+    c = sf.compare_cameras(_with_cov(cam, cov), b)
+    png = c.png("test")
+    assert png[:4] == b"\x89PNG" and len(png) > 5000
+    s = c.summary()
+    assert set(s) >= {"rms_px", "p95_px", "max_px", "consistency", "rotation_deg"}
+
+
+def test_other_models_compare(cam):
+    from stereo_fisheye.synthetic import classic_camera
+
+    eq = classic_camera("equisolid", 190.0, SIZE)
+    c = sf.compare_cameras(eq, cam, fit_rotation=False)
+    assert c.max > 1 and np.isfinite(c.rms)
+
+
+def test_bad_input(cam):
+    other = sf.CameraModel("equidistant", [1.0, 200.0, 200.0, 399.5, 299.5], (800, 600))
+    with pytest.raises(sf.InputError, match="image sizes"):
+        sf.compare_cameras(cam, other)
+    with pytest.raises(sf.InputError, match="CameraModel"):
+        sf.compare_cameras(cam, "b.json")
+    with pytest.raises(sf.InputError, match="step_px"):
+        sf.compare_cameras(cam, cam, step_px=0)
+    with pytest.raises(sf.InputError, match="theta_max_deg"):
+        sf.compare_cameras(cam, cam, theta_max_deg=-3)
+    tiny = sf.CameraModel("equidistant", [1.0, 200.0, 200.0, 5000.0, 5000.0], SIZE, fov=10)
+    with pytest.raises(sf.InputError, match="no grid point"):
+        sf.compare_cameras(tiny, tiny)
