@@ -1196,7 +1196,7 @@ def estimate_line_correction(
     samples_per_line: int | None = None,
     subpixel: bool = False,
     center_tolerance: float = 2.0,
-    reject_outliers: bool = True,
+    reject_outliers: bool = False,
 ) -> LineCorrection:
     """Estimate the radial correction ``C(r) = k0 + k2 r^2 + k4 r^4 ...`` from straight lines.
 
@@ -1233,7 +1233,9 @@ def estimate_line_correction(
     reject_outliers : bool
         After the fit, lines whose corrected samples stay farther than max(1 px, 3 x the median)
         (RMS) from a straight line are taken for curves that are not straight in the scene, left
-        out and the fit repeated (up to 3 rounds; not in the paper, whose images hold only lines).
+        out and the fit repeated (up to 3 rounds).  Off by default: not in the paper, whose images
+        hold only lines, and wrong for a model too short for the lens (n_terms = 1 on a strong
+        fisheye), whose outer lines stay bent for lack of terms, not because they are curves.
 
     Returns
     -------

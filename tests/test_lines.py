@@ -294,10 +294,10 @@ def test_curves_that_are_not_lines_are_rejected(small_medium):
     t = np.linspace(0.3, 2.4, 60)[:, None]
     arc = np.array([160.0, 120.0]) + 70.0 * np.hstack([np.cos(t), np.sin(t)]) * [1.0, 0.8]  # an ellipse arc
     good = sf.estimate_line_correction(lines, "gradient", image_size=SMALL)
-    mixed = sf.estimate_line_correction(lines + [arc], "gradient", image_size=SMALL)
+    mixed = sf.estimate_line_correction(lines + [arc], "gradient", image_size=SMALL, reject_outliers=True)
     assert mixed.info["lines_rejected"] == 1
     np.testing.assert_allclose(mixed.k, good.k, rtol=1e-6)
-    plain = sf.estimate_line_correction(lines + [arc], "gradient", image_size=SMALL, reject_outliers=False)
+    plain = sf.estimate_line_correction(lines + [arc], "gradient", image_size=SMALL)  # default: the paper's, no rejection
     assert abs(plain.k[1] / good.k[1] - 1) > 0.01
 
 
@@ -305,7 +305,7 @@ def test_warning_when_the_correction_does_not_straighten(small_medium):
     # concentric circles about the centre are "straightened" by no radial correction
     t = np.linspace(0.2, 2.8, 80)[:, None]
     circles = [np.array([159.5, 119.5]) + r * np.hstack([np.cos(t), np.sin(t)]) for r in (40.0, 70.0, 100.0)]
-    c = sf.estimate_line_correction(circles, "gradient", image_size=SMALL, reject_outliers=False)
+    c = sf.estimate_line_correction(circles, "gradient", image_size=SMALL)
     assert "straighter" in c.info["warning"]
 
 
@@ -352,7 +352,7 @@ def test_slope_method_meets_the_paper_on_the_polynomial_lens(paper_poly_a):
     _, pea, pem = PAPER["polynomial"]["slope 4 (paper)"][0]
     m = _metrics(lines, truth, "slope", 2)
     assert m.EA <= pea and m.EM <= pem  # paper: 0.0019 / 0.0031
-    c = sf.estimate_line_correction(lines, "slope", image_size=truth.image_size, samples_per_line=8)
+    c = sf.estimate_line_correction(lines, "slope", image_size=truth.image_size, samples_per_line=8, reject_outliers=True)
     # every grid line is straight in the scene: none rejected, all much straighter after
     assert c.info["lines_rejected"] == 0 and "warning" not in c.info
     assert c.info["line_rms_after_px"] < 0.2 * c.info["line_rms_before_px"]
@@ -541,7 +541,7 @@ def test_cli_correct_lines(tmp_path, small_medium):
     sfio.write_image(src, img)
     out = tmp_path / "out.png"
     js = tmp_path / "params.json"
-    assert main(["correct-lines", str(src), "-o", str(out), "--method", "gradient", "--json", str(js)]) == 0
+    assert main(["correct-lines", str(src), "-o", str(out), "--method", "gradient", "--json", str(js), "--reject-outliers"]) == 0
     corrected = sfio.read_image(out)
     assert corrected.shape == img.shape and corrected.dtype == np.uint8
     d = json.loads(js.read_text())

@@ -29,6 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="grey level below which a pixel can be a line sample, 8-bit scale (default 40)")
     p.add_argument("--samples-per-line", type=int, metavar="N", help="use only N samples per line (the paper: 8)")
     p.add_argument("--subpixel", action="store_true", help="refine the samples across the line (not in the paper)")
+    p.add_argument("--reject-outliers", action="store_true",
+                   help="drop curves that stay bent after the fit and fit again (not in the paper)")
     p.set_defaults(func=run)
 
 
@@ -49,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     img = _io.read_image(args.image)
     corr = estimate_line_correction(
         img, args.method, center=args.center, n_terms=args.n_terms, threshold=args.threshold,
-        samples_per_line=args.samples_per_line, subpixel=args.subpixel,
+        samples_per_line=args.samples_per_line, subpixel=args.subpixel, reject_outliers=args.reject_outliers,
     )
     corrected = corr.apply(img)
     _io.write_image(out, corrected)
@@ -59,8 +61,8 @@ def run(args: argparse.Namespace) -> int:
         _io.write_json(args.json, d)
     info = corr.info
     rows = [[corr.method, corr.n_terms, info.get("lines", "-"), info.get("lines_through_center", 0),
-             " ".join(f"{x:.6g}" for x in corr.k), f"{corr.zoom:.6f}"]]
-    print(table(rows, ["method", "n_terms", "lines", "through centre", "k0 k2 k4 ...", "zoom"]))
+             info.get("lines_rejected", 0), " ".join(f"{x:.6g}" for x in corr.k), f"{corr.zoom:.6f}"]]
+    print(table(rows, ["method", "n_terms", "lines", "through centre", "rejected", "k0 k2 k4 ...", "zoom"]))
     if info.get("warning"):
         import sys
 
