@@ -479,7 +479,53 @@ def default_detector(left, right, target: PlanarTarget, rig: StereoRig):
         return detect_circle_grid_pair(left, right, target, rig=rig)
     from .detection import detect
 
-    return detect(left, target, camera=rig.left), detect(right, target, camera=rig.right)
+    dl, dr = detect(left, target, camera=rig.left), detect(right, target, camera=rig.right)
+    if dl is not None and dr is not None:
+        try:
+            from .checkerboard import align_pair_labels
+
+            dr, _ = align_pair_labels(dl, dr, target)
+        except (ImportError, InputError):
+            pass  # measure_pair's epipolar check still matches the labels
+    return dl, dr
+
+
+def match_labels(rig: StereoRig, dl: Detection, dr: Detection, target: PlanarTarget) -> tuple[Detection, dict]:
+    """Relabel the right detection by the grid symmetry that agrees with the rig's epipolar geometry.
+
+    A grid that looks the same turned by 180 degrees (90 for square grids) can be labelled
+    differently in the two images.  Each symmetric relabelling of the right detection is
+    triangulated against the left one; the labelling whose median reprojection residual is
+    smallest wins if it is clearly (4x) better than the given one.  Returns the (possibly
+    relabelled) right detection and what was found.
+    """
+    from .detect import grid_symmetries
+
+    scores = []
+    for perm in grid_symmetries(target):
+        ids_r = perm[dr.ids]
+        common = np.intersect1d(dl.ids, ids_r)
+        if common.size < 3:
+            scores.append(np.inf)
+            continue
+        order = np.argsort(ids_r)
+        pos = np.searchsorted(ids_r[order], common)
+        qr = dr.points[order][pos]
+        tri = triangulate(rig, dl.lookup(common), qr, method="midpoint", full_output=True)
+        r = np.hypot(tri.reprojection_error[:, 0], tri.reprojection_error[:, 1])
+        r = np.where(tri.valid, r, np.inf)
+        scores.append(float(np.median(r)))
+    k = int(np.argmin(scores)) if scores else 0
+    info = {"median_residual_px": scores, "right_relabelled": False}
+    if k != 0 and np.isfinite(scores[k]) and not (scores[0] <= 4 * scores[k]):
+        perm = grid_symmetries(target)[k]
+        new = perm[dr.ids]
+        order = np.argsort(new)
+        dr = Detection(dr.points[order], new[order], dr.image_size,
+                       quality=None if dr.quality is None else dr.quality[order],
+                       ellipses=None if dr.ellipses is None else dr.ellipses[order], info=dr.info)
+        info["right_relabelled"] = True
+    return dr, info
 
 
 def _collinearity(rig: StereoRig, dets: tuple, target: PlanarTarget, cov: dict) -> dict:
@@ -588,6 +634,7 @@ def measure_pair(
     reject_outliers: bool = True,
     max_pairs: int = MAX_PAIRS,
     collinearity: bool = True,
+    check_labels: bool = True,
     names: tuple[str, str] | None = None,
 ) -> Measurement:
     """Measure a known target with a calibrated rig from one image pair.
@@ -622,6 +669,9 @@ def measure_pair(
         Most centre pairs used for the distance check (a seeded random subset beyond).
     collinearity : bool
         Also run the paper's image-space collinearity check on both images.
+    check_labels : bool
+        Make sure both sides label a symmetric grid alike (:func:`match_labels`: the relabelling
+        that fits the rig's epipolar geometry), whatever the detector did.
     names : (str, str), optional
         How to call the two images in messages (default: their paths, or "left image" /
         "right image").
@@ -689,6 +739,9 @@ def measure_pair(
             raise InputError(f"{nm}: the detector returned {type(d_).__name__}, not a Detection")
         if d_.ids.size and d_.ids.max() >= target.n_points:
             raise MeasurementError(f"{nm}: detected ids up to {d_.ids.max()} but the target has {target.n_points} features")
+    label_info: dict = {}
+    if check_labels:
+        dr, label_info = match_labels(rig, dl, dr, target)
     ids, ql, qr = dl.common(dr)
     if ids.size < min_common:
         raise MeasurementError(
@@ -779,7 +832,8 @@ def measure_pair(
     }
     info = {"method": method, "detection": how, "rig": {"baseline_m": rig.baseline, "left_model": rig.left.model,
                                                         "right_model": rig.right.model, "meta": rig.meta},
-            "status": tri.status_counts(), "left_info": _jsonable(dl.info), "right_info": _jsonable(dr.info)}
+            "status": tri.status_counts(), "labels": label_info, "left_info": _jsonable(dl.info),
+            "right_info": _jsonable(dr.info)}
     return Measurement(
         target=target, ids=ids_m, points=X, covariance=tri.covariance[index],  # type: ignore[index]
         pixels_left=ql[index], pixels_right=qr[index], reprojection_error=rep, point_error=point_error,

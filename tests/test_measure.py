@@ -300,3 +300,18 @@ def test_cli_measure(tmp_path, capsys):
     assert "one of the inputs" in capsys.readouterr().err
     assert main(["measure", "--rig", str(rig), "--target", str(target), str(left), str(right), "--pixel-sigma", "-1"]) == 2
     assert "--pixel-sigma" in capsys.readouterr().err
+
+
+def test_right_labels_turned_by_the_grid_symmetry_are_matched(rig, poses):
+    dl, dr = _dets(rig, *poses[4])
+    r, c = np.divmod(dr.ids, TARGET.cols)
+    turned = (TARGET.rows - 1 - r) * TARGET.cols + (TARGET.cols - 1 - c)
+    o = np.argsort(turned)
+    bad = sf.Detection(dr.points[o], turned[o], dr.image_size)
+    m = sf.measure_pair(rig, dl, bad, TARGET, pixel_sigma=0.05)
+    assert m.info["labels"]["right_relabelled"] and np.abs(m.distances["error_m"]).max() < 1e-9
+    m0 = sf.measure_pair(rig, dl, dr, TARGET, pixel_sigma=0.05)
+    assert not m0.info["labels"]["right_relabelled"]
+    # without the check the turned labels pair wrong centres: errors of centimetres and more
+    m1 = sf.measure_pair(rig, dl, bad, TARGET, pixel_sigma=0.05, check_labels=False, reject_outliers=False)
+    assert np.abs(m1.distances["error_m"]).max() > 0.01
