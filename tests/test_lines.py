@@ -558,3 +558,59 @@ def test_cli_correct_lines(tmp_path, small_medium):
     assert main(["correct-lines", str(blank), "-o", str(tmp_path / "x.png")]) == 2
     assert not (tmp_path / "x.png").exists()
     assert main(["correct-lines", str(src), "-o", str(out), "--json", str(out)]) == 2
+
+
+@pytest.mark.parametrize("size", [(0, 10), (10.5, 20), (1, 1), "ab", (200000, 10)])
+def test_bad_image_size(size):
+    with pytest.raises(sf.InputError, match="image_size"):
+        L.LineCorrection([1.0], image_size=size)
+
+
+@pytest.mark.parametrize("center", [(1.0, 2.0, 3.0), ("a", "b"), (np.nan, 2.0)])
+def test_bad_centre(center):
+    with pytest.raises(sf.InputError, match="center"):
+        L.LineCorrection([1.0], center=center, image_size=(64, 48))
+
+
+def test_from_dict_needs_a_mapping():
+    with pytest.raises(sf.InputError, match="mapping"):
+        L.LineCorrection.from_dict([1.0, 2.0])
+
+
+def test_symmetric_lines_cannot_fix_many_coefficients():
+    # two lines mirrored about the centre give the same equations twice: rank 2 < 3 unknowns
+    c = np.array([159.5, 119.5])
+    x = np.arange(-140.0, 140.5, 4.0)
+    top = c + np.stack([x, -60 + 2e-3 * x**2], -1)
+    bottom = c + np.stack([x, 60 - 2e-3 * x**2], -1)
+    with pytest.raises(sf.InputError, match="rank"):
+        sf.estimate_line_correction([top, bottom], "slope", n_terms=3, image_size=SMALL)
+
+
+def test_metrics_need_truth_lines_and_pixels():
+    class Fake:
+        center = np.array([159.5, 119.5])
+        image_size = SMALL
+        lines: list = []
+
+        def correction_factor(self, r):
+            return np.full_like(np.asarray(r, float), np.nan)
+
+    c = L.LineCorrection([1.0], image_size=SMALL)
+    with pytest.raises(sf.InputError, match="no lines"):
+        sf.line_correction_metrics(c, Fake())
+    f = Fake()
+    f.lines = [np.array([[10.0, 10.0], [20.0, 11.0], [30.0, 12.5]])]
+    with pytest.raises(sf.InputError, match="no pixel"):
+        sf.line_correction_metrics(c, f)
+    far = L.LineCorrection([1.0, -1e-4], image_size=SMALL)  # folds back at 58 px
+    f.lines = [np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])]
+    with pytest.raises(sf.InputError, match="survives"):
+        sf.line_correction_metrics(far, f)
+
+
+def test_render_rejects_bad_drawing_arguments():
+    with pytest.raises(sf.InputError, match="orientations"):
+        render_line_grid("polynomial", "mild", SMALL, orientations="diagonal")
+    with pytest.raises(sf.InputError, match="line_width"):
+        render_line_grid("polynomial", "mild", SMALL, line_width=0.0)
