@@ -158,17 +158,19 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", type=int, default=14)
     ap.add_argument("--repeat", type=int, default=3, help="timing repeats (best of)")
     ap.add_argument("--lens", choices=[k for k, _ in LENSES], help="only this lens")
+    ap.add_argument("--cases", choices=("both", "full", "edges"), default="both", help="which board sets")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--render", action="store_true", help="render images and detect (slow)")
     ap.add_argument("--seeds", type=int, default=0, help="also check param_std against N noise seeds (e.g. 20)")
     a = ap.parse_args(argv)
     print(f"{a.pairs} pairs, {TARGET}, noise {a.noise} px{' (rendered + detected)' if a.render else ''}")
     print("full: whole board in view (what OpenCV needs); edges: partial boards reaching the image-circle edge")
-    hdr = f"{'lens':<22}{'tool':<9}{'ok':<4}{'rms px':>8}{'field rms':>10}{'field max':>10}{'rot deg':>9}{'t mm':>8}{'time s':>8}"
+    hdr = f"{'lens':<24}{'tool':<9}{'ok':<4}{'rms px':>8}{'field rms':>10}{'field max':>10}{'rot deg':>9}{'t mm':>8}{'time s':>8}"
     print(hdr)
     print("-" * len(hdr))
     ratios = []
-    cases = [(kind, fov, full) for full in (True, False) for kind, fov in LENSES if a.lens in (None, kind)]
+    fulls = {"both": (True, False), "full": (True,), "edges": (False,)}[a.cases]
+    cases = [(kind, fov, full) for full in fulls for kind, fov in LENSES if a.lens in (None, kind)]
     for kind, fov, full in cases:
         rig = synthetic.make_rig(kind, fov)
         ds, L, R = detections(rig, a.pairs, a.noise, a.seed, a.render, full=full)
@@ -186,19 +188,19 @@ def main(argv=None) -> int:
         name = f"{kind} {fov:g} {'full' if full else 'edges'}"
         if ours is not None and not err_o:
             e = errors(rig, ours.rig.left, ours.rig.right, ours.rig.R, ours.rig.t)
-            print(f"{name:<22}{'ours':<9}{'yes':<4}{ours.rms:8.4f}{e['field_rms']:10.4f}{e['field_max']:10.4f}"
+            print(f"{name:<24}{'ours':<9}{'yes':<4}{ours.rms:8.4f}{e['field_rms']:10.4f}{e['field_max']:10.4f}"
                   f"{e['rot_deg']:9.5f}{e['t_mm']:8.4f}{t_o:8.3f}")
         else:
-            print(f"{name:<22}{'ours':<9}{'NO':<4}  {err_o}")
+            print(f"{name:<24}{'ours':<9}{'NO':<4}  {err_o}")
         if cv is not None and not err_c:
             e = errors(rig, cv["left"], cv["right"], cv["R"], cv["t"])
-            print(f"{'':<22}{'opencv':<9}{'yes':<4}{cv['rms']:8.4f}{e['field_rms']:10.4f}{e['field_max']:10.4f}"
+            print(f"{'':<24}{'opencv':<9}{'yes':<4}{cv['rms']:8.4f}{e['field_rms']:10.4f}{e['field_max']:10.4f}"
                   f"{e['rot_deg']:9.5f}{e['t_mm']:8.4f}{t_c:8.3f}{note}"
                   f"{'  (' + str(e['field_invalid']) + ' rays it cannot project)' if e['field_invalid'] else ''}")
             ratios.append(t_o / t_c)
-            print(f"{'':<22}{'ratio':<9}{'':<4}{'':>8}{'':>10}{'':>10}{'':>9}{'':>8}{t_o / t_c:8.2f}  (ours / OpenCV time)")
+            print(f"{'':<24}{'ratio':<9}{'':<4}{'':>8}{'':>10}{'':>10}{'':>9}{'':>8}{t_o / t_c:8.2f}  (ours / OpenCV time)")
         else:
-            print(f"{'':<22}{'opencv':<9}{'NO':<4}  {err_c}   ({t_c:.3f} s)")
+            print(f"{'':<24}{'opencv':<9}{'NO':<4}  {err_c}   ({t_c:.3f} s)")
     if ratios:
         print(f"time ratio ours / OpenCV where OpenCV succeeds: {', '.join(f'{r:.2f}' for r in ratios)}")
     if a.seeds:
