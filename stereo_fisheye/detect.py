@@ -37,7 +37,7 @@ from .detect_blobs import (
     refine_ellipses,
     sqrtm_2x2,
 )
-from .detect_grid import ROTATIONS, check_smoothness, grid_direction, label_lattice
+from .detect_grid import ROTATIONS, cell_support, check_smoothness, grid_direction, label_lattice
 from .detection import Detection
 from .errors import DetectionError, InputError
 from .rig import StereoRig
@@ -217,8 +217,12 @@ def _detect(grey: np.ndarray, g: np.ndarray, target: CircleGridTarget, camera: C
         info["reason"] = "no consistent grid among the blobs"
         return None
     cen0 = blobs.centres[lat.index]
-    smooth = check_smoothness(cen0, lat.ab)
-    idx, ab = lat.index[smooth], lat.ab[smooth]
+    good = check_smoothness(cen0, lat.ab)
+    good &= cell_support(cen0, lat.ab)
+    idx, ab = lat.index[good], lat.ab[good]
+    if idx.size < MIN_POINTS:
+        info["reason"] = "no consistent grid among the blobs"
+        return None
     A0 = 2.0 * sqrtm_2x2(blobs.cov[idx])
     c, A, edges, wts, rms, levels, ok = refine_ellipses(g, blobs.centres[idx], A0)
     # the sub-pixel centre must stay close to the blob's: otherwise the edges were not this circle's
@@ -273,57 +277,70 @@ def detect_circle_grid(image, target: CircleGridTarget, camera: CameraModel | No
 
     Parameters
     ----------
-    image : (H, W) or (H, W, 3|4) array, uint8, uint16 or float
-        Grey, BGR or BGRA.  Dark circles on a bright board.
+    image : (H, W) or (H, W, 1|3|4) array, uint8, uint16, float32 or float64
+        Grey, BGR or BGRA; dark circles on a bright board.  Levels are taken from the image's own
+        robust dark and bright levels, so 12-bit data in a 16-bit array or floats in any range work.
     target : CircleGridTarget
         Rows, columns, pitch and radius (metres) of the grid.
     camera : CameraModel, optional
         The camera that took the image (its ``image_size`` must match).  With it every centre is
         **bias-corrected**: the image of the circle's true centre, from a fit of the circle in
-        space through ``camera.unproject``/``camera.project``.  Without it the centres are the
-        centres of the fitted ellipses, which are *not* the images of the circle centres: on the
-        project's renderer (160-200 degree lenses, 1280 x 960, boards at 0.3-0.8 m tilted up to
-        60 degrees, 9 x 7 grid of 12 mm circles) that bias has an RMS of 0.08 px and reaches
-        0.5 px (more for larger circles near the edge of the image circle).  A roughly right camera
-        (e.g. a first calibration) removes most of it.
+        space through ``camera.unproject`` / ``camera.project`` (:mod:`stereo_fisheye.detect_bias`).
+        Without it the centres are the centres of the fitted ellipses, which are *not* the images
+        of the circle centres.  How large that bias is, measured on the project's renderer (9 x 7
+        grid of 12 mm circles, 40 mm pitch, 160-200 degree lenses, 1280 x 960, boards at
+        0.3-0.8 m tilted up to 60 degrees; ``benchmarks/bench_detect.py``): RMS 0.08 px, up to
+        0.25 px; it grows with the size of the imaged circle -- a board at 0.15-0.2 m near the rim
+        of a 200-degree lens at 640 x 480 shows 0.36 px RMS and 0.6 px max (twice that at
+        1280 x 960).  With the true camera the error is 0.02 px RMS, 0.1 px max.  A roughly right
+        camera (a first calibration) removes most of the bias; iterate detection and calibration.
 
     Returns
     -------
     Detection or None
-        ``points`` (N, 2) pixel centres (the centre of the top-left pixel is (0, 0)), ``ids``
+        ``points`` (N, 2) pixel centres (the centre of the top-left pixel is (0, 0)); ``ids``
         (N,) ``row * cols + col``, sorted; ``ellipses`` (N, 5) the fitted ellipses (cx, cy, a, b,
         angle_deg) -- their centres are the uncorrected centres; ``quality`` (N,) in (0, 1],
-        ``1 / (1 + edge_rms / 0.05 px)``; ``info`` with ``bias_corrected``, the number of
-        candidates, ``board_in_cam`` (with a camera), timing.  ``None`` when no grid can be labelled
-        with certainty; ``detection.info`` is then not available, so the reason is given by
-        :func:`detect_circle_grid_explain`.
+        ``1 / (1 + edge_rms / 0.05 px)``; ``info``: ``bias_corrected``, ``n_candidates``,
+        ``label_options`` (labellings the symmetry allowed), ``board_in_cam`` (R, t of the board,
+        with a camera), ``edge_rms_px_median``, ``time_s``.  ``None`` when no grid can be labelled
+        with certainty; :func:`detect_circle_grid_explain` also says why.
 
     Labelling rules
     ---------------
     * Only whole circles are used: blobs touching the image border or merged with the dark
-      outside of the image circle are never labelled.
+      outside of the image circle are never labelled, nor are circles whose edge points do not fit
+      an ellipse (partly hidden by an occluder).  Circles must be at least ~3 px across their
+      shortest axis and ~2 px apart to be found.  At most 4000 blobs are examined per image, and
+      the work per image is bounded by the pixel count (noise and clutter give ``None``).
+    * Every labelled circle belongs to a 2 x 2 cell of neighbours that closes (a parallelogram to
+      within 30 % of its side): chance alignments of blobs are not a grid.
     * The board must be seen from its printed side (the normal case), which fixes the
       handedness: columns run along board x, rows along board y.
-    * The labels need the extent of the grid.  If every row and column of the grid has at least one
-      detected circle, the offsets follow.  If a side of the grid is missing (cut by the image edge
-      or occluded), the detector looks beyond the outermost detected line on both sides: where the
-      next grid positions are inside the picture and plain board-bright, the board ends there; the
-      labels are accepted only if exactly one side of each short direction ends that way.
-      Otherwise ``None`` -- a wrong label is far worse than a missing one.  (An occluder as bright
-      and plain as the board, placed exactly beyond the outermost visible line, could fool this.)
+    * The offsets of the labels need the grid's extent.  If every row and every column of the
+      target has a detected circle, they follow.  If some rows or columns are missing (cut by the
+      image border or by the image circle, or hidden), the detector looks outwards beyond the
+      outermost detected line on both sides: the board ends on a side when next to every outermost
+      circle the board is bright and then stops at a straight edge (the same distance for all, at
+      least three of them) or stays plain bright, with no circle where the next would be.  The
+      labels are accepted only if exactly one side of each short direction ends that way and the
+      rows cannot be mistaken for columns.  Otherwise ``None`` -- a wrong label is far worse than a
+      missing one.  (What could still fool it: an occluder with a straight edge parallel to the
+      outermost line that hides whole rows, or one as plain and bright as the board.)
     * **Symmetry rule**: a symmetric grid looks the same turned by 180 degrees (and by 90 degrees
       when rows == cols).  Of the labellings the symmetry allows, the detector takes the one whose
-      columns run most nearly towards +u (rightwards in the image): id 0 is at the left end of the
-      rows.  Boards whose rows are near vertical in one image may flip between images; use
-      :func:`detect_circle_grid_pair` for stereo pairs.
+      columns run most nearly towards +u (rightwards in the image): id 0 is at the left end of a
+      row.  For a board whose rows are near vertical the choice can differ between two images;
+      :func:`detect_circle_grid_pair` makes the two images of a stereo pair agree.
 
     Raises
     ------
     InputError
         Image not a 2-D grey or 3-D colour array, empty, unsupported dtype, non-finite values,
-        smaller than 16 x 16; target not a CircleGridTarget; camera of another image size.
+        smaller than 16 x 16; target not a CircleGridTarget; camera not a CameraModel or of
+        another image size.
     DetectionError
-        The target cannot fit the image at a measurable circle size.
+        The target cannot fit the image with circles large enough to measure.
 
     Examples
     --------
@@ -331,10 +348,10 @@ def detect_circle_grid(image, target: CircleGridTarget, camera: CameraModel | No
     >>> from stereo_fisheye import synthetic as S
     >>> target = sf.CircleGridTarget(7, 9, 0.04, 0.012)
     >>> cam = S.classic_camera("equisolid", 185, (640, 480))
-    >>> R, t = S.random_board_poses(target, 1, cam, seed=1)[0]
+    >>> R, t = S.random_board_poses(target, 1, cam, distance=(0.25, 0.4), seed=1)[0]
     >>> det = sf.detect_circle_grid(S.render_view(cam, target, R, t), target, camera=cam)
-    >>> len(det)
-    63
+    >>> len(det), det.info["bias_corrected"]
+    (63, True)
     """
     t0 = time.perf_counter()
     info: dict = {"method": METHOD}

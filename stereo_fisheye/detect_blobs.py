@@ -14,6 +14,7 @@ import numpy as np
 from .errors import InputError
 
 MAX_CANDIDATES = 4000  # blobs kept for grid search; more is clutter (bounded work per image)
+CONTOUR_PIXELS = 30_000  # mask boundary pixels above which blobs are found by component labelling
 MIN_AREA = 6  # pixels; smaller blobs cannot give a trustworthy centre
 N_RAYS = 64  # edge samples per circle
 
@@ -91,6 +92,72 @@ class Blobs:
         return Blobs(self.centres[idx], self.cov[idx], self.area[idx])
 
 
+def _contour_moments(mask: np.ndarray, max_area: float):
+    """Pixel moments of the filled outer contours of a mask (holes filled)."""
+    import cv2
+
+    h, w = mask.shape
+    contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if hier is None or len(contours) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros((0, 4), np.int64)
+    outer = np.flatnonzero(hier[0][:, 3] < 0)
+    rects = np.array([cv2.boundingRect(contours[i]) for i in outer], dtype=np.int64).reshape(-1, 4)
+    x, y, bw, bh = rects.T
+    ok = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (bw * bh >= MIN_AREA) & (bw * bh <= 2 * max_area)
+    keep = outer[ok]
+    rects = rects[ok]
+    if keep.size > 3 * MAX_CANDIDATES:  # clutter: keep the largest, bounded work
+        sel = np.argsort(-(rects[:, 2] * rects[:, 3]), kind="stable")[: 3 * MAX_CANDIDATES]
+        keep, rects = keep[sel], rects[sel]
+    m = keep.size
+    cen = np.zeros((m, 2))
+    cov = np.zeros((m, 2, 2))
+    area = np.zeros(m)
+    for r, (ci, (x0, y0, ww, hh)) in enumerate(zip(keep, rects)):
+        roi = np.zeros((hh, ww), np.uint8)
+        cv2.drawContours(roi, [contours[ci]], 0, 1, -1, offset=(-int(x0), -int(y0)))
+        mo = cv2.moments(roi, binaryImage=True)
+        m00 = mo["m00"]
+        if m00 <= 0:
+            continue
+        area[r] = m00
+        cen[r] = (x0 + mo["m10"] / m00, y0 + mo["m01"] / m00)
+        cov[r, 0, 0] = mo["mu20"] / m00 + 1.0 / 12
+        cov[r, 1, 1] = mo["mu02"] / m00 + 1.0 / 12
+        cov[r, 0, 1] = cov[r, 1, 0] = mo["mu11"] / m00
+    return cen, cov, area, rects
+
+
+def _component_moments(mask: np.ndarray, max_area: float):
+    """Pixel moments of the 8-connected components of a mask (vectorised; holes not filled)."""
+    import cv2
+
+    h, w = mask.shape
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    x, y, bw, bh, ar = (stats[:, i].astype(np.int64) for i in range(5))
+    ok = (ar >= MIN_AREA) & (ar <= max_area) & (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h)
+    ok[0] = False
+    keep = np.flatnonzero(ok)
+    if keep.size > 3 * MAX_CANDIDATES:
+        keep = keep[np.argsort(-ar[keep], kind="stable")[: 3 * MAX_CANDIDATES]]
+    m = keep.size
+    lut = np.full(n, -1, np.int64)
+    lut[keep] = np.arange(m)
+    ys, xs = np.nonzero(mask)
+    k = lut[labels[ys, xs]]
+    sel = k >= 0
+    k, xs, ys = k[sel], xs[sel].astype(np.float64), ys[sel].astype(np.float64)
+    s0 = np.bincount(k, minlength=m).astype(np.float64)
+    s0s = np.maximum(s0, 1)
+    cx, cy = np.bincount(k, xs, m) / s0s, np.bincount(k, ys, m) / s0s
+    dx, dy = xs - cx[k], ys - cy[k]
+    cov = np.zeros((m, 2, 2))
+    cov[:, 0, 0] = np.bincount(k, dx * dx, m) / s0s + 1.0 / 12
+    cov[:, 1, 1] = np.bincount(k, dy * dy, m) / s0s + 1.0 / 12
+    cov[:, 0, 1] = cov[:, 1, 0] = np.bincount(k, dx * dy, m) / s0s
+    return np.stack([cx, cy], -1), cov, s0, np.stack([x[keep], y[keep], bw[keep], bh[keep]], -1)
+
+
 def find_blobs(grey: np.ndarray, lo: float, hi: float, window: int, max_area: float, offset: float = 0.06) -> Blobs:
     """Dark, filled, roughly elliptical blobs of a grey image whose robust levels are ``lo, hi``.
 
@@ -112,35 +179,16 @@ def find_blobs(grey: np.ndarray, lo: float, hi: float, window: int, max_area: fl
     else:
         thr = cv2.subtract(mean, np.full_like(mean, max(1, int(round(off)))))
         mask = cv2.compare(gs, thr, cv2.CMP_LT)
-    contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     empty = Blobs(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0))
-    if hier is None or len(contours) == 0:
+    # tracing contours costs time in proportion to their length: for noise or clutter (a long
+    # total boundary) label connected components instead, whose cost is bounded by the pixels
+    boundary = cv2.countNonZero(cv2.subtract(mask, cv2.erode(mask, np.ones((3, 3), np.uint8))))
+    if boundary > CONTOUR_PIXELS:
+        cen, cov, area, rects = _component_moments(mask, max_area)
+    else:
+        cen, cov, area, rects = _contour_moments(mask, max_area)
+    if area.size == 0:
         return empty
-    outer = np.flatnonzero(hier[0][:, 3] < 0)
-    rects = np.array([cv2.boundingRect(contours[i]) for i in outer], dtype=np.int64).reshape(-1, 4)
-    x, y, bw, bh = rects.T
-    ok = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (bw * bh >= MIN_AREA) & (bw * bh <= 2 * max_area)
-    keep = outer[ok]
-    rects = rects[ok]
-    if keep.size > 3 * MAX_CANDIDATES:  # clutter or noise: keep the largest, bounded work
-        sel = np.argsort(-(rects[:, 2] * rects[:, 3]), kind="stable")[: 3 * MAX_CANDIDATES]
-        keep, rects = keep[sel], rects[sel]
-    m = keep.size
-    cen = np.zeros((m, 2))
-    cov = np.zeros((m, 2, 2))
-    area = np.zeros(m)
-    for r, (ci, (x0, y0, ww, hh)) in enumerate(zip(keep, rects)):
-        roi = np.zeros((hh, ww), np.uint8)
-        cv2.drawContours(roi, [contours[ci]], 0, 1, -1, offset=(-int(x0), -int(y0)))
-        mo = cv2.moments(roi, binaryImage=True)
-        m00 = mo["m00"]
-        if m00 <= 0:
-            continue
-        area[r] = m00
-        cen[r] = (x0 + mo["m10"] / m00, y0 + mo["m01"] / m00)
-        cov[r, 0, 0] = mo["mu20"] / m00 + 1.0 / 12
-        cov[r, 1, 1] = mo["mu02"] / m00 + 1.0 / 12
-        cov[r, 0, 1] = cov[r, 1, 0] = mo["mu11"] / m00
     bw, bh = rects[:, 2], rects[:, 3]
     # a filled ellipse's bounding box is at most ~ 4/pi ... (1/ratio) times its area: drop rags
     ok = (area >= MIN_AREA) & (area <= max_area) & ((bw * bh) < 6.0 * area + 20)

@@ -249,6 +249,33 @@ def check_smoothness(centres: np.ndarray, ab: np.ndarray, tol: float = 0.5) -> n
     return ok
 
 
+def cell_support(centres: np.ndarray, ab: np.ndarray, tol: float = 0.3) -> np.ndarray:
+    """Mask of points that are a corner of at least one good 2 x 2 cell of the lattice.
+
+    A cell is good when its four centres form a parallelogram to within ``tol`` of its mean side
+    (``|p00 + p11 - p10 - p01|``; real cells, even tilted 60 degrees at the rim of a fisheye
+    image, stay below 0.2).  A chance chain of blobs rarely closes cells; a grid always does.
+    """
+    lo = ab.min(0)
+    dims = ab.max(0) - lo + 2
+    grid = np.full((dims[0], dims[1]), -1, np.int64)
+    a, b = ab[:, 0] - lo[0], ab[:, 1] - lo[1]
+    grid[a, b] = np.arange(len(ab))
+    j00 = grid[a, b]
+    j10, j01, j11 = grid[a + 1, b], grid[a, b + 1], grid[a + 1, b + 1]
+    full = (j10 >= 0) & (j01 >= 0) & (j11 >= 0)
+    ok = np.zeros(len(ab), bool)
+    if not full.any():
+        return ok
+    c00, c10, c01, c11 = (centres[j[full]] for j in (j00, j10, j01, j11))
+    side = 0.25 * (np.linalg.norm(c10 - c00, axis=1) + np.linalg.norm(c01 - c00, axis=1)
+                   + np.linalg.norm(c11 - c10, axis=1) + np.linalg.norm(c11 - c01, axis=1))
+    good = np.linalg.norm(c00 + c11 - c10 - c01, axis=1) < tol * side
+    for j in (j00, j10, j01, j11):
+        ok[j[full][good]] = True
+    return ok
+
+
 ROTATIONS = (np.array([[1, 0], [0, 1]]), np.array([[0, 1], [-1, 0]]),
              np.array([[-1, 0], [0, -1]]), np.array([[0, -1], [1, 0]]))  # (col, row) = M @ (a, b)
 
