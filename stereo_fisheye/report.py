@@ -166,7 +166,12 @@ def _fig_projections(rig: StereoRig) -> bytes:
     fig = _figure(9.0, 4.2)
     a1, a2 = fig.subplots(1, 2)
     styles = dict(zip(CLASSIC, ["#c44e52", "#8172b2", "#55a868", "#dd8452", "#937860"]))
+    observed = []
     for side, cam in (("left", rig.left), ("right", rig.right)):
+        cal = cam.meta.get("calibration") if isinstance(cam.meta, dict) else None
+        obs = cal.get("theta_max_observed_deg") if isinstance(cal, dict) else None
+        if isinstance(obs, (int, float)) and np.isfinite(obs):
+            observed.append(float(obs))
         th = np.linspace(0, cam.theta_max, 300)
         r = cam.lens.radius(th, cam.params) * cam.param("mu")  # type: ignore[attr-defined]
         f = cam.focal_pixels()[0]
@@ -184,6 +189,11 @@ def _fig_projections(rig: StereoRig) -> bytes:
                     cr = _UNIT_R[name](th) / th - 1
                 cr[0] = 0.0
                 a2.plot(np.degrees(th), 100 * cr, color=styles[name], lw=1, label=name)
+    if observed:
+        lim = min(observed)
+        for ax in (a1, a2):
+            ax.axvspan(lim, np.degrees(max(rig.left.theta_max, rig.right.theta_max)), color="#999999", alpha=0.15,
+                       lw=0, label=f"beyond the calibration data ({lim:.0f} deg)" if ax is a1 else None)
     a1.set_ylim(0, 1.6 * float(np.nanmax(r)))
     a1.set_xlabel("incidence angle theta (deg)")
     a1.set_ylabel("r(theta) (px)")
