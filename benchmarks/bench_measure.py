@@ -108,6 +108,15 @@ def opencv(rig, cal_truth, meas_truth, noise, rng):
             obj_s.append(TARGET.points()[both].reshape(-1, 1, 3))
             s_l.append(ql[both].reshape(-1, 1, 2))
             s_r.append(qr[both].reshape(-1, 1, 2))
+    # OpenCV 5.1's fisheye.stereoCalibrate fails ("total number of matrix elements is not
+    # divisible ...") unless every view has the same number of points: keep the views with at least
+    # 20 common points and a seeded random subset of the same size of each
+    keep = [k for k in range(len(obj_s)) if len(obj_s[k]) >= 20]
+    n_min = min(len(obj_s[k]) for k in keep)
+    sub = [np.sort(rng.choice(len(obj_s[k]), n_min, replace=False)) for k in keep]
+    obj_s = [obj_s[k][s] for k, s in zip(keep, sub)]
+    s_l = [s_l[k][s] for k, s in zip(keep, sub)]
+    s_r = [s_r[k][s] for k, s in zip(keep, sub)]
     size = rig.left.image_size
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
@@ -175,24 +184,27 @@ def main(argv=None) -> int:
     t_cal = time.perf_counter() - t0
     print(f"calibrated from images in {t_cal:.0f} s: rms {cal.rms:.4f} px, baseline {1e3 * cal.rig.baseline:.3f} mm "
           f"(true {1e3 * rig.baseline:.3f})")
+    hdr = f"{'pipeline':<50}{'distances':>10}{'mean mm':>9}{'p95 mm':>9}{'max mm':>9}{'mean %':>9}{'in 95%':>8}"
+    print(hdr)
+    print("-" * len(hdr))
     rows = []
+
+    def row(name, st, fl):
+        rows.append(st)
+        cov = f"{st['cov']:7.1f}%" if "cov" in st else f"{'-':>8}"
+        print(f"{name:<50}{st['n']:>10}{st['mean']:9.4f}{st['p95']:9.4f}{st['max']:9.3f}{st['pct']:9.4f}{cov}"
+              + (f"   ({len(fl)} pairs failed: {fl})" if fl else ""), flush=True)
+
     t0 = time.perf_counter()
     e, d, s, fails = measure_all(cal.rig, meas_truth, meas_imgs)
     t_meas = time.perf_counter() - t0
-    rows.append(("ours: images, rig calibrated from images", stats(e, d, s), fails))
+    row("ours: images, rig calibrated from images", stats(e, d, s), fails)
     e, d, s, fails2 = measure_all(rig, meas_truth, meas_imgs)
-    rows.append(("ours: images, true rig", stats(e, d, s), fails2))
+    row("ours: images, true rig", stats(e, d, s), fails2)
     rng = np.random.default_rng(a.seed)
     e, d = opencv(rig, cal_truth, meas_truth, a.noise, rng)
-    rows.append((f"OpenCV: perfect centres + {a.noise} px, pts < 89 deg", stats(e, d), []))
-    hdr = f"{'pipeline':<48}{'distances':>10}{'mean mm':>9}{'p95 mm':>9}{'max mm':>9}{'mean %':>9}{'in 95%':>8}"
-    print(hdr)
-    print("-" * len(hdr))
-    for name, st, fl in rows:
-        cov = f"{st['cov']:7.1f}%" if "cov" in st else f"{'-':>8}"
-        print(f"{name:<48}{st['n']:>10}{st['mean']:9.4f}{st['p95']:9.4f}{st['max']:9.3f}{st['pct']:9.4f}{cov}"
-              + (f"   ({len(fl)} pairs failed: {fl})" if fl else ""))
-    ours, cv = rows[0][1], rows[2][1]
+    row(f"OpenCV: perfect centres + {a.noise} px (pts < 89 deg)", stats(e, d), [])
+    ours, cv = rows[0], rows[2]
     print(f"targets: mean <= {GOAL['mean']} mm: {'ok' if ours['mean'] <= GOAL['mean'] else 'MISSED'}; "
           f"p95 <= {GOAL['p95']} mm: {'ok' if ours['p95'] <= GOAL['p95'] else 'MISSED'}; "
           f"coverage in 90-98 %: {'ok' if 90 <= ours.get('cov', 0) <= 98 else 'MISSED'}")
