@@ -2,22 +2,29 @@
 
 Pipeline (METHODS.md section 2, with no operator):
 
-1. **Candidates.**  The image is turned grey and scaled to its robust dark/bright levels; dark
-   blobs below a local mean are kept if they fill their moment ellipse, do not touch the image
-   border (cut circles are never used) and are neither tiny nor huge.
-2. **Labels.**  Each blob's ellipse gives the local foreshortening of the board, so in the frame
-   where a blob is a unit circle its grid neighbours lie at ``pitch / radius`` in four directions
-   at right angles.  Labels grow from a seed one step at a time, so rows may curve as strongly as a
-   fisheye bends them; any conflict removes the blobs involved.  The lattice is mapped onto the
-   target's rows and columns; see :func:`detect_circle_grid` for the rules that make the labels
-   unambiguous (or make the detector return ``None``).
+1. **Candidates** (:mod:`stereo_fisheye.detect_blobs`).  The image is turned grey and its robust
+   dark/bright levels found; dark blobs below a local mean are kept if they fill their moment
+   ellipse and do not touch the image border (cut circles are never used).  A second pass with a
+   small window runs when the first does not label every circle (it separates tiny, strongly
+   foreshortened circles).
+2. **Labels** (:mod:`stereo_fisheye.detect_grid`).  Each blob's ellipse gives the local
+   foreshortening of the board, so in the frame where a blob is a unit circle its grid neighbours
+   lie at ``pitch / radius`` in four directions at right angles.  Labels grow from a seed one step
+   at a time, so rows may curve as strongly as a fisheye bends them; any conflict removes the
+   blobs involved; every labelled circle must belong to a closed 2 x 2 cell.  The lattice is then
+   mapped onto the target's rows and columns, with the board's visible edge as evidence for
+   partial boards (see :func:`detect_circle_grid` for the rules, and when it returns ``None``).
 3. **Sub-pixel centres.**  Edge points where the grey profile on 64 rays across each circle's
    rim crosses the mid level between the circle's dark and the board's bright level (bicubic
-   samples), fitted by a conic, with outlier rays dropped.
+   samples), fitted by a conic, outlier rays dropped; circles whose edges do not fit an ellipse
+   (partly hidden) are dropped.
 4. **Bias correction** (with ``camera=``): the circle of the target's radius in the board plane
    that best explains the edge rays (``camera.unproject``) is found in space and its centre
    projected with ``camera.project`` -- the image of the circle's true centre
    (:mod:`stereo_fisheye.detect_bias`).
+
+Stereo pairs: :func:`detect_circle_grid_pair` labels both images so that one id is one physical
+circle.  Overlays for checking by eye: :func:`draw_detection`.
 """
 
 from __future__ import annotations
@@ -68,7 +75,10 @@ def _check_camera(camera, shape: tuple[int, int], what: str = "camera") -> Camer
 
 def _min_pitch_px(target: CircleGridTarget) -> float:
     """Smallest image pitch (pixels) at which circles are still big enough to be found."""
-    return 2.0 * np.sqrt(9 / np.pi) * target.pitch / target.radius / 2.0 * 1.0 + 1.0
+    from .detect_blobs import MIN_AREA
+
+    diameter = 2.0 * np.sqrt(MIN_AREA / np.pi)  # the smallest blob that is kept
+    return diameter * target.pitch / (2.0 * target.radius)
 
 
 def _check_fits(target: CircleGridTarget, w: int, h: int) -> None:

@@ -403,3 +403,15 @@ def test_cli_detect_bad_target_and_output_over_input(tmp_path, full_views):
     assert cli_main(["detect", str(tmp_path / "a.png"), "--target", str(tmp_path / "t.yaml"),
                      "--json", str(tmp_path / "a.png")]) == 2
     assert cli_main(["detect", str(tmp_path / "missing.png"), "--target", str(tmp_path / "t.yaml")]) == 2
+
+
+def test_draw_detection_marks_every_circle(full_views):
+    cam, img, q = full_views[0]
+    det = sf.detect_circle_grid(img, TARGET, camera=cam)
+    ov = D.draw_detection(img, det, TARGET)
+    assert ov.dtype == np.uint8 and ov.ndim == 3
+    # red centre crosses are drawn at every circle (in the enlarged board region)
+    red = (ov[..., 2] > 200) & (ov[..., 1] < 80) & (ov[..., 0] < 80)
+    assert red.sum() > 63 * 4
+    none = D.draw_detection(img, None)
+    assert none.shape[:2] == img.shape[:2]
