@@ -221,3 +221,35 @@ def seed_poses(qs: list[np.ndarray], Xs: list[np.ndarray], lens: LensModel, para
     for i in single:
         out[i] = seed_pose(qs[i], Xs[i], lens, params, n_central)
     return out
+
+
+def pose_candidates(q: np.ndarray, X: np.ndarray, lens: LensModel, params: np.ndarray,
+                    board_centre: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Alternative seeds for a view whose first seed fits badly (a robust decomposition).
+
+    The homography of a small, tilted patch leaves the sign of the tilt nearly undetermined (the
+    planar pose ambiguity).  Candidates: the ~9-centre seed and the all-points seed, each with its
+    twin whose board normal is mirrored about the line of sight to the board centre.
+    """
+    out = []
+    for n in (N_CENTRAL, q.shape[0]):
+        p = seed_pose(q, X, lens, params, n_central=n)
+        if p is None:
+            continue
+        R, t = p
+        out.append((R, t))
+        c = R @ board_centre + t
+        d = c / max(np.linalg.norm(c), 1e-300)
+        nrm = R[:, 2]
+        n2 = 2 * (nrm @ d) * d - nrm  # the normal mirrored about the line of sight
+        axis = np.cross(nrm, n2)
+        s = np.linalg.norm(axis)
+        if s < 1e-9:
+            continue
+        ang = np.arctan2(s, nrm @ n2)
+        k = axis / s
+        K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        Q = np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * (K @ K)
+        R2 = Q @ R
+        out.append((R2, c - R2 @ board_centre))  # turned about the board centre
+    return out

@@ -427,7 +427,9 @@ class _Problem:
                  cam_weight: np.ndarray | None = None, sides: tuple[str | None, ...] = (None,)):
         self.st = st
         self.obs = obs
-        self.active = np.ones(obs.n, dtype=bool)
+        self.base = np.ones(obs.n, dtype=bool)  # observations of views still in
+        self.active = np.ones(obs.n, dtype=bool)  # ... that are not outliers of the current fit
+        self.point_rejected: list[dict] = []  # outlier points, judged anew each round
         self.names = names  # names[cam][view]
         self.opts = opts
         self.cam_weight = np.ones(st.n_cams) if cam_weight is None else np.asarray(cam_weight, float)
@@ -480,25 +482,39 @@ class _Problem:
             out[int(img)] = (int(s.sum()), float(np.sqrt(np.mean(e * e))), float(e.max()))
         return out
 
+    def exclude(self, mask: np.ndarray) -> None:
+        """Take observations out for good (whole views)."""
+        self.base &= ~mask
+        self.active &= ~mask
+
+    @property
+    def all_rejected(self) -> list[dict]:
+        return self.rejected + self.point_rejected
+
     def reject(self) -> bool:
-        """One round of k-sigma rejection of points, then of images; True when anything changed."""
+        """k-sigma rejection against the current fit; True when the set of inliers changed.
+
+        Points are judged anew each round among all points of the views still in (a point
+        rejected while a bad view inflated sigma comes back); a view with more than a quarter of
+        its points out, too few left, or an rms far above the others is taken out for good.
+        """
         o = self.opts
         norms, valid = core.residual_norms(self.st, self.obs)
-        changed = False
+        cand = self.base
         thr = np.zeros(self.st.n_cams)
         for c in range(self.st.n_cams):
-            m = self.active & valid & (self.obs.cam == c)
+            m = cand & valid & (self.obs.cam == c)
             s = core.robust_sigma(norms[m]) if m.any() else 0.0
             thr[c] = max(o.outlier_k * s, o.outlier_floor_px)
-        bad_pt = self.active & (~valid | (norms > thr[self.obs.cam]))
-        for img in np.unique(self.image[self.active]):
-            m = self.active & (self.image == img)
+        bad_pt = cand & (~valid | (norms > thr[self.obs.cam]))
+        entries = []
+        for img in np.unique(self.image[cand]):
+            m = cand & (self.image == img)
             n = int(m.sum())
             b = bad_pt & m
             nb = int(b.sum())
             if nb == 0:
                 continue
-            changed = True
             n_inv = int((b & ~valid).sum())
             if nb > 0.25 * n or n - nb < o.min_points:
                 med = float(np.nanmedian(np.where(m & valid, norms, np.nan))) if (m & valid).any() else float("nan")
@@ -506,7 +522,7 @@ class _Problem:
                     img, f"{nb} of {n} points do not fit (median error {med:.3g} px, threshold "
                     f"{thr[img % 2]:.3g} px{f'; {n_inv} beyond the model valid range' if n_inv else ''}): "
                     "swapped or mislabelled ids, a wrong target or a bad detection"))
-                self.active[m] = False
+                self.base[m] = False
             else:
                 parts = []
                 if nb - n_inv:
@@ -515,9 +531,11 @@ class _Problem:
                                      f"{x:.3g}" for x in np.sort(norms[b & valid])[::-1][:5]) + " px")
                 if n_inv:
                     parts.append(f"{n_inv} beyond the valid range of the model")
-                self.rejected.append(self._entry(img, f"{nb} outlier points: " + "; ".join(parts),
-                                                 self.obs.ids[b]))
-                self.active[b] = False
+                entries.append(self._entry(img, f"{nb} outlier points: " + "; ".join(parts), self.obs.ids[b]))
+        new_active = self.base & ~bad_pt
+        changed = bool(np.any(new_active != self.active))
+        self.active = new_active
+        self.point_rejected = entries
         stats = self.image_stats()
         for c in range(self.st.n_cams):
             imgs = [k for k in stats if k % 2 == c]
@@ -529,7 +547,8 @@ class _Problem:
                 if rms > o.view_k * med and rms > max(3 * o.outlier_floor_px, thr[c] / o.outlier_k * 2):
                     self.rejected.append(self._entry(
                         k, f"fits much worse than the other views (rms {rms:.3g} px vs median {med:.3g} px)"))
-                    self.active[self.image == k] = False
+                    self.exclude(self.image == k)
+                    self.point_rejected = [e for e in self.point_rejected if 2 * e["index"] + c != k]
                     changed = True
         return changed
 
@@ -567,7 +586,7 @@ class _Problem:
                 if not front:
                     self.rejected.append(self._entry(
                         img, "the board is seen from behind (mirrored row/column order of the ids?)"))
-                    self.active[self.image == img] = False
+                    self.exclude(self.image == img)
 
     def _pose_in_cam(self, b: int, c: int) -> tuple[np.ndarray, np.ndarray]:
         R, t = self.st.R_pose[b], self.st.t_pose[b]
@@ -679,14 +698,55 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
             rejected.append({"view": views.names[i], "index": i, "side": side,
                              "reason": "no pose: the central points are collinear or do not unproject", "ids": None})
     prob = _Problem(st, obs, [views.names], opts, sides=(side,))
-    prob.active &= ok[obs.pose]
+    prob.exclude(~ok[obs.pose])
     prob.rejected = rejected
     stages = _stages(lens, fix)
     prob.fit([stages[0]], robust=True, ftol=1e-7, max_iter=8)
+    if _reseed_outlier_views(prob, target):
+        prob.fit([stages[0]], robust=True, ftol=1e-7, max_iter=8)
     prob.reject_mirrored(target)
     prob.refine([[s] for s in stages[1:]])
     _require_views(len(prob.usable_views(0)), views.names, prob.rejected, side)
     return _Mono(prob, lens, views.image_size, views, pose_of_view, seed_fov)
+
+
+def _reseed_outlier_views(prob: "_Problem", target: PlanarTarget, ratio: float = 3.0, floor_px: float = 1.0) -> bool:
+    """Views that fit far worse than the others after the pose-only stage get other pose seeds.
+
+    Each candidate of :func:`calib_seed.pose_candidates` (lifted through the current camera) is
+    refined alone (pose only) and the one with the smallest median error is kept.
+    """
+    norms, valid = core.residual_norms(prob.st, prob.obs)
+    m = prob.active & valid
+    views = np.unique(prob.obs.pose[m])
+    if views.size < 3:
+        return False
+    med = {int(b): float(np.median(norms[m & (prob.obs.pose == b)])) for b in views}
+    overall = float(np.median(list(med.values())))
+    lens, params = prob.st.lenses[0], prob.st.intr[0]
+    changed = False
+    for b, e in med.items():
+        if not (e > ratio * overall and e > floor_px):
+            continue
+        sel = prob.active & (prob.obs.pose == b) & (prob.obs.cam == 0)
+        if sel.sum() < 4:
+            continue
+        o = _sub(prob.obs, sel)
+        o.pose = np.zeros(o.n, dtype=np.int64)
+        best = (e, None)
+        for R, t in [(prob.st.R_pose[b], prob.st.t_pose[b])] + seed.pose_candidates(
+                o.q, o.X, lens, params, target.center()):
+            st1 = core.State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)], R[None].copy(),
+                             t[None].copy(), np.ones(1, dtype=bool))
+            st1, _ = core.levenberg_marquardt(st1, o, None, 15, 1e-8)
+            n1, v1 = core.residual_norms(st1, o)
+            score = float(np.median(np.where(v1, n1, np.inf)))
+            if score < best[0]:
+                best = (score, (st1.R_pose[0], st1.t_pose[0]))
+        if best[1] is not None:
+            prob.st.R_pose[b], prob.st.t_pose[b] = best[1]
+            changed = True
+    return changed
 
 
 def _from_camera(lens: LensModel, cam: CameraModel) -> np.ndarray:
@@ -773,7 +833,7 @@ def _camera_result(prob: _Problem, c: int, cov_full: np.ndarray, layout: core.La
         poses[v] = prob._pose_in_cam(vp[v], c)
         resid[v] = (prob.obs.ids[s].copy(), e_all[s].copy())
     sigma = core.robust_sigma(norms[m]) if m.any() else float("nan")
-    rejected = [r for r in prob.rejected if r.get("side") == prob.sides[c]]
+    rejected = [r for r in prob.all_rejected if r.get("side") == prob.sides[c]]
     info = {"theta_max_observed_deg": _observed_theta_max(prob, c), "s2": s2, **extra_info}
     # the camera itself, with provenance
     cam = CameraModel(get_model(lens.name, n_params=lens.n_params), params, image_size, covariance=cov)
@@ -1162,7 +1222,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
         raise CalibrationError("no usable pair")
 
     def side_obs(prob: _Problem, cam: int, pose_of: dict[int, int]):
-        m = prob.active & np.isin(prob.obs.view, list(pose_of))
+        m = prob.base & np.isin(prob.obs.view, list(pose_of))  # outlier points are judged again
         o = _sub(prob.obs, m)
         o.cam = np.full(o.n, cam, dtype=np.int64)
         o.pose = np.array([pose_of[int(v)] for v in o.view], dtype=np.int64)
@@ -1174,7 +1234,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                     np.array(Rs), np.array(ts), np.ones(len(Rs), dtype=bool), R_rig, t_rig, True)
     w_cam = np.array([1.0 / max(cal_l.sigma, 1e-4) ** 2, 1.0 / max(cal_r.sigma, 1e-4) ** 2])
     prob = _Problem(st, obs, [vl.names, vr.names], opts, w_cam, sides=("left", "right"))
-    prob.rejected = [r for r in cal_l.rejected + cal_r.rejected] + rejected
+    prob.rejected = [r for r in cal_l.rejected + cal_r.rejected if r.get("ids") is None] + rejected
     prob.refine([free], last_rounds=1)
     # per-pair consistency after the joint fit: a pair much worse jointly than alone is split
     split = _inconsistent_pairs(prob, cal_l, cal_r, pose_l, pose_r)
@@ -1222,7 +1282,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                 b = int(prob.obs.pose[(prob.obs.view == i) & (prob.obs.cam == 1)][0])
             poses[i] = (prob.st.R_pose[b].copy(), prob.st.t_pose[b].copy())
     summary = {"rms_px": rms, "rms_left_px": left.rms, "rms_right_px": right.rms, "n_pairs": len(per_view),
-               "per_view": per_view, "rejected": prob.rejected, "target": target.to_dict(), "model": lens.name,
+               "per_view": per_view, "rejected": prob.all_rejected, "target": target.to_dict(), "model": lens.name,
                "rig_std": {"rotation_deg": np.degrees(np.sqrt(np.diag(cov_rig)[:3])).tolist(),
                            "translation_mm": (1000 * np.sqrt(np.diag(cov_rig)[3:])).tolist()},
                "gauge": f"{GAUGE} held fixed in both cameras"}
@@ -1237,7 +1297,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                                  for i in relabelled}}
     if relabelled:
         rig.meta["calibration"]["relabelled_right"] = info["relabelled_right"]
-    return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.rejected, poses, list(names), info)
+    return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.all_rejected, poses, list(names), info)
 
 
 def _symmetry_perms(target: PlanarTarget) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:

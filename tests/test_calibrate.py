@@ -152,6 +152,18 @@ def test_seed_pose_from_central_points_beyond_90_degrees():
     assert _rot_err_deg(est[0], R) < 1.0 and np.linalg.norm(est[1] - t) < 0.01
 
 
+def test_a_view_with_a_wrong_dlt_seed_is_reseeded_not_rejected():
+    """Board 52 deg off axis, tilted 50 deg: its 9-centre homography gives a pose ~100 deg wrong
+    (the planar tilt ambiguity).  Other seeds are tried; nothing is rejected, no point is lost."""
+    cam = synthetic.classic_camera("equisolid", 140.0)
+    ds = synthetic.make_dataset(cam, TARGET, 12, render=False, seed=2, distance=(0.2, 0.55), full=False,
+                                max_theta=0.97 * 70)
+    cal = sf.calibrate_camera(_dets(ds), TARGET)
+    assert cal.rejected == []
+    assert _rot_err_deg(cal.poses[9][0], ds.poses[9][0]) < 0.1
+    assert _projection_difference(cam, cal.camera, 85.0)["rms"] < 0.05
+
+
 def test_analytic_jacobian_matches_finite_differences():
     """The chained Jacobian (intrinsics, rig, poses) of the solver vs central differences."""
     rig = _rig()
