@@ -27,13 +27,18 @@ How it stays correct at scale
   Failures caused by the pair itself (a corrupt file, no target in view: the package's typed errors)
   are final for unchanged inputs; other failures (an unexpected exception, a lost worker, an
   operating-system error) are retried by the next run, as are all failures with ``retry_failed``.
-* **A failing pair never stops the batch**; it is recorded with its reason.
+* **A failing pair never stops the batch**; it is recorded with its reason. Pairs whose worker died
+  (``KilledWorker``) are tried once more at the end, one at a time — so a pair that crashes its
+  worker is recorded as ``worker-lost`` without taking the pairs queued beside it along.
 * **Memory bounded.** Tasks carry file paths, never pixels: the workers read the images. The rig and
   target travel once, in a worker plugin that every worker — also one started later to replace a
   lost one — receives once. At most a few tasks per worker are in flight at a time, and the client
   keeps only one small summary row per pair.
 * **One rig per output folder.** A folder holding results of another rig is refused unless
   ``force=True`` (which removes those results).
+
+On a cluster of several machines every worker must see the images and the output folder at the
+paths the client gives (a shared file system): workers read the images and write the results.
 
 The rectified images (``rectified=True``) are made by :func:`stereo_fisheye.rectify_rig` once per
 worker: on the CPU by its default (OpenCV) path, pair by pair; on a GPU (``device="cuda"``) by its
@@ -393,13 +398,20 @@ def _run_chunk(chunk: Sequence[PairTask], job: _Job) -> list[dict]:
     again = {pid for pid, rec in earlier.items() if rec is not None and rec.get("run") == job.key}
     chunk = [t for t in chunk if t.pair_id not in again]
     rows.extend(summary_row(earlier[pid]) for pid in sorted(again))  # type: ignore[arg-type]
-    done = [_measure_one(task, rig, target, job, fn) for task in chunk]
-    if job.rectified:
-        _rectify_chunk(chunk, [rec for rec, _ in done], rig, job)
-    for task, (rec, t0) in zip(chunk, done):
+
+    def finish(task: PairTask, rec: dict, t0) -> None:
         _finish_record(rec, job, t0)
         _io.write_json(_paths(job, task.pair_id)["json"], rec)  # last: a result file that exists is complete
         rows.append(summary_row(rec))
+
+    if not job.rectified:  # each result is written as soon as its pair is measured
+        for task in chunk:
+            finish(task, *_measure_one(task, rig, target, job, fn))
+        return rows
+    done = [_measure_one(task, rig, target, job, fn) for task in chunk]
+    _rectify_chunk(chunk, [rec for rec, _ in done], rig, job)  # all of the chunk at once
+    for task, (rec, t0) in zip(chunk, done):
+        finish(task, rec, t0)
     return rows
 
 
@@ -802,6 +814,22 @@ def connect(scheduler: str, timeout: float = DEFAULT_SCHEDULER_TIMEOUT):
                          f"({type(exc).__name__}: {str(exc)[:200]})") from None
 
 
+_QUIET_CLUSTER = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.tick.interval": "500ms",
+    "distributed.admin.system-monitor.interval": "5s",
+}
+
+
+def _wait_for_a_worker(client, scheduler: str, timeout: float) -> None:
+    """Refuse a scheduler without workers (the batch would wait for ever) after ``timeout`` s."""
+    try:
+        client.wait_for_workers(1, timeout=timeout)
+    except Exception:
+        raise InputError(f"the Dask scheduler at {scheduler} has no workers (waited {timeout:g} s); start "
+                         f"some (dask worker {scheduler}) or run without --scheduler") from None
+
+
 def local_cluster(workers: int | None = None):
     """A local ``dask.distributed`` cluster of ``workers`` processes (default: one per core), one
     thread each, its HTTP server on a free loopback port, quiet logs; returns ``(cluster, client)``."""
@@ -812,8 +840,14 @@ def local_cluster(workers: int | None = None):
     n = default_workers() if workers is None else workers
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 1024:
         raise InputError(f"workers must be a whole number from 1 to 1024, got {workers!r}")
-    cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True, dashboard_address="127.0.0.1:0",
-                           silence_logs=logging.ERROR)
+    import dask
+
+    # CPU the measurements need rather than the cluster's self-observation: the workers' statistical
+    # profiler (samples the running task every 10 ms) is off, and the event-loop tick (20 ms) and the
+    # system monitor (0.5 s) run less often — 5 % of a core idle becomes 2 %
+    with dask.config.set(_QUIET_CLUSTER):
+        cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True,
+                               dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     try:
         client = Client(cluster, set_as_default=False)
     except BaseException:
@@ -958,7 +992,8 @@ def measure_batch(
     retry_failed : measure again the pairs whose earlier failure was their own (corrupt, no target)
     allow_unmatched : measure the pairs found even if some files have no partner
     scheduler_timeout : seconds to wait for the scheduler at ``scheduler``
-    chunk_size : pairs per task (default 1; 8 when rectifying on a GPU, so that pairs go in batches)
+    chunk_size : pairs per task (default: 8 when rectifying on a GPU, so that pairs go in batches;
+        otherwise 1 to 4, fewer tasks for many pairs while every worker gets >= 8 tasks)
     measure_fn : ``fn(rig, left_path, right_path, target, **measure_kw)`` returning an object with
         ``to_dict()`` (and ``save_ply(path)`` for ``ply``); default :func:`stereo_fisheye.measure_pair`.
         It must be importable by the workers (a module-level function).
@@ -1041,14 +1076,16 @@ def measure_batch(
         if client is None:
             if scheduler is not None:
                 client = own_client = connect(scheduler, scheduler_timeout)
+                _wait_for_a_worker(client, scheduler, scheduler_timeout)
             else:
                 own_cluster, client = local_cluster(workers)
                 own_client = client
         dev = _check_device(client, device) if rectified else _device_name(device)
         key = f"stereo-fisheye-batch-{rig_fp[:12]}-{uuid.uuid4().hex[:8]}"
-        job = _Job(key=key, out_dir=str(out.resolve()), rig_fp=rig_fp, settings_fp=settings_fp, ply=bool(ply), full=bool(full),
-                   rectified=bool(rectified), device=dev, rectify_backend=rectify_backend,
-                   rectify_kw=rectify_kw, rectify_fp=_digest({"kw": _describe(rectify_kw), "backend": rectify_backend}),
+        job = _Job(key=key, out_dir=str(out.resolve()), rig_fp=rig_fp, settings_fp=settings_fp, ply=bool(ply),
+                   full=bool(full), rectified=bool(rectified), device=dev, rectify_backend=rectify_backend,
+                   rectify_kw=rectify_kw,
+                   rectify_fp=_digest({"kw": _describe(rectify_kw), "backend": rectify_backend}),
                    measure_kw=measure_kw, measure_fn=measure_fn, made_by=made)
         manifest = {
             "format": BATCH_FORMAT, "version": FORMAT_VERSION, "rig_fingerprint": rig_fp,
@@ -1080,7 +1117,7 @@ def measure_batch(
         if todo:
             plugin_name = key
             client.register_plugin(_worker_plugin_class()(key, rig, target), name=plugin_name)
-            csize = chunk_size or (8 if job.rectified and dev.startswith("cuda") else 1)
+            csize = chunk_size or _default_chunk(len(todo), nthreads, job)
             chunks = [todo[i:i + csize] for i in range(0, len(todo), csize)]
             for chunk_rows in _run_chunks(client, chunks, job, window=2 * nthreads + 2):
                 for r in chunk_rows:
@@ -1134,6 +1171,14 @@ def measure_batch(
             except Exception:
                 pass
         lock.release()
+
+
+def _default_chunk(n: int, nthreads: int, job: _Job) -> int:
+    """Pairs per task: 8 when rectifying on a GPU (one batched call), else up to 4 when there are
+    many pairs (fewer tasks: less scheduling per pair) while keeping >= 8 tasks per worker thread."""
+    if job.rectified and job.device.startswith("cuda"):
+        return 8
+    return int(max(1, min(4, n // (8 * max(1, nthreads)))))
 
 
 def _now() -> str:

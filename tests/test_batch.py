@@ -434,6 +434,49 @@ def test_cli_measures_and_reports(tmp_path, cli_with_fake, capsys):
     assert lines[2].split() == ["3", "2", "1", "0", "3", "2", "-"]
 
 
+def test_cli_on_an_existing_scheduler_with_the_real_measurement(tmp_path, cluster_client, capsys):
+    cluster, client = cluster_client
+    pairs = tmp_path / "survey"
+    for side in ("left", "right"):
+        (pairs / side).mkdir(parents=True)
+        (pairs / side / f"cam_{side}_07.png").write_bytes((SAMPLE / side / "0001.png").read_bytes())
+    argv = ["measure-batch", "--rig", str(SAMPLE / "true_rig.json"), "--target", str(SAMPLE / "target.yaml"),
+            "--pairs", str(pairs), "--out", str(tmp_path / "out"), "--scheduler", cluster.scheduler_address,
+            "--full", "--ply"]
+    assert cli_main(argv) == 0
+    out = capsys.readouterr().out
+    assert "failed" not in out.split("\n", 3)[-1] and "report.html" in out
+    (rec,) = _results(tmp_path / "out").values()
+    assert rec["pair"] == "cam_left_07" and rec["inputs"]["right"]["name"] == "cam_right_07.png"
+    assert rec["figures"]["distances.mean_abs_mm"] < 0.5 and rec["figures"]["n_points"] > 40
+    assert (tmp_path / "out" / "pairs" / "cam_left_07.measurement.json").exists()
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["pairing_rule"] == "names differing only in a left/right word"
+    # the batch's plugin (rig and target) left the shared cluster with the batch
+    assert not [k for k in client.run(lambda: list(B._WORKER_INPUTS)).values() if k]
+
+
+def test_failure_kinds():
+    assert B._failure(sf.MeasurementError("no target"))["kind"] == "input"
+    assert B._failure(sf.FileFormatError("corrupt"))["kind"] == "input"
+    assert B._failure(PermissionError(13, "Permission denied"))["kind"] == "io"
+    f = B._failure(ZeroDivisionError("bug"))
+    assert f["kind"] == "error" and "ZeroDivisionError" in f["traceback"]
+    assert B.FINAL_FAILURES == ("input",)
+
+
+def test_default_chunk_sizes():
+    def job(rectified, device):
+        return B._Job(key="k", out_dir="/tmp", rig_fp="r", settings_fp="s", ply=False, full=False,
+                      rectified=rectified, device=device, rectify_backend=None, rectify_kw={}, rectify_fp="x",
+                      measure_kw={}, measure_fn=None, made_by="t")
+
+    cpu = job(True, "cpu")
+    assert B._default_chunk(10, 2, cpu) == 1 and B._default_chunk(200, 2, cpu) == 4
+    assert B._default_chunk(40, 2, cpu) == 2 and B._default_chunk(40, 1, cpu) == 4
+    assert B._default_chunk(10, 2, job(True, "cuda")) == 8 and B._default_chunk(10, 2, job(False, "cuda")) == 1
+
+
 def test_cli_bad_options(tmp_path, capsys):
     pairs = _pairs(tmp_path / "survey", 1)
     sf.save_rig(_rig(), tmp_path / "rig.json")
@@ -541,6 +584,14 @@ def test_scheduler_that_does_not_answer_fails_in_bounded_time(tmp_path):
         B.connect("tcp://127.0.0.1:1", timeout=-1)
 
 
+def test_scheduler_without_workers_is_refused(tmp_path):
+    pairs = _pairs(tmp_path / "survey", 1)
+    with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address="127.0.0.1:0") as empty:
+        with pytest.raises(InputError, match="has no workers \\(waited 1 s\\)"):
+            run(_rig(), pairs, tmp_path / "out", None, scheduler=empty.scheduler_address, scheduler_timeout=1.0)
+    assert not (tmp_path / "out" / B.LOCK).exists()
+
+
 def test_scheduler_address_that_is_not_a_scheduler(tmp_path, capsys):
     # something answers, but not Dask: it sends garbage and keeps the connection open
     srv = socket.socket()
@@ -600,10 +651,11 @@ def test_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, client):
 
 
 def test_default_output_folder_and_worker_count(tmp_path, client):
-    pairs = _pairs(tmp_path / "survey", 2)
+    pairs = _pairs(tmp_path / "survey", 40)
     res = sf.measure_batch(_rig(), pairs, TARGET, client, measure_fn=fake_measure)
     assert res.out_dir == pairs / "batch" and res.all_ok and res.workers == sum(client.nthreads().values())
-    assert sorted(_results(pairs / "batch")) == ["0000", "0001"]
+    assert sorted(_results(pairs / "batch")) == [f"{i:04d}" for i in range(40)]  # chunks of several pairs
+    assert len({r["run"] for r in _results(pairs / "batch").values()}) == 1
     for bad in (0, 2.5, True):
         with pytest.raises(InputError, match="workers must be a whole number"):
             sf.measure_batch(_rig(), pairs, TARGET, workers=bad, measure_fn=fake_measure)
