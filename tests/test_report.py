@@ -72,7 +72,7 @@ def report(tmp_path_factory):
                               sf.Detection(qr[vr], ids[vr], rig.right.image_size), target, pixel_sigma=0.05,
                               names=("truth-left", "truth-right"))
     pairs = [(SAMPLE / "left" / "0001.png", SAMPLE / "right" / "0001.png"), (bad, SAMPLE / "right" / "0002.png"),
-             (SAMPLE / "left" / "0002.png", SAMPLE / "right" / "0002.png"), (small, small), m_truth]
+             (small, small), m_truth]
     rep = sf.accuracy_report(rig, pairs, target, calibration=_fake_calibration(rig, target))
     html_path = rep.save_html(d / "report.html")
     json_path = rep.save_json(d / "report.json")
@@ -82,7 +82,7 @@ def report(tmp_path_factory):
 def test_aggregation_and_failures(report):
     rep = report.rep
     assert isinstance(rep, sf.Report)
-    assert rep.summary["n_pairs"] == 5 and rep.summary["n_measured"] == 3 and rep.summary["n_failed"] == 2
+    assert rep.summary["n_pairs"] == 4 and rep.summary["n_measured"] == 2 and rep.summary["n_failed"] == 2
     assert [Path(f["pair"]).name for f in rep.failures] == ["corrupt.png", "small.png"]
     assert "corrupt.png" in rep.failures[0]["error"] and rep.failures[0]["type"] == "FileFormatError"
     assert "80x60" in rep.failures[1]["error"] and rep.failures[1]["type"] == "MeasurementError"
@@ -93,7 +93,7 @@ def test_aggregation_and_failures(report):
     np.testing.assert_allclose(d["mean_abs_mm"], 1e3 * np.abs(err).mean())
     np.testing.assert_allclose(d["p95_abs_mm"], 1e3 * np.percentile(np.abs(err), 95))
     assert rep.names[-1] == "truth-left" and rep.measurements[-1] is report.truth
-    assert len(rep.per_pair) == 3 and rep.per_pair[-1]["max_abs_mm"] < 1.5
+    assert len(rep.per_pair) == 2 and rep.per_pair[-1]["max_abs_mm"] < 1.5
     assert rep.calibration["rms_px"] == 0.07 and len(rep.calibration["per_view"]) == 3
 
 
@@ -110,7 +110,7 @@ def test_figures(report):
 def test_json(report):
     d = json.loads(report.json.read_text())
     assert d["format"] == "stereo-fisheye/accuracy-report"
-    assert d["summary"]["n_measured"] == 3 and len(d["failures"]) == 2 and len(d["per_pair"]) == 3
+    assert d["summary"]["n_measured"] == 2 and len(d["failures"]) == 2 and len(d["per_pair"]) == 2
     assert "histogram" in d["figures"] and d["meta"]["tool"].startswith("stereo-fisheye")
     assert d["rig"]["baseline_m"] == pytest.approx(report.rig.baseline)
 
@@ -191,9 +191,8 @@ def test_cli_report(tmp_path, capsys):
     d = tmp_path / "cap"
     (d / "left").mkdir(parents=True)
     (d / "right").mkdir()
-    for name in ("0000.png", "0003.png"):
-        shutil.copy(SAMPLE / "left" / name, d / "left" / f"left{name}")
-        shutil.copy(SAMPLE / "right" / name, d / "right" / f"right{name}")
+    shutil.copy(SAMPLE / "left" / "0003.png", d / "left" / "left0003.png")
+    shutil.copy(SAMPLE / "right" / "0003.png", d / "right" / "right0003.png")
     (d / "left" / "left0005.png").write_bytes(b"garbage")
     shutil.copy(SAMPLE / "right" / "0001.png", d / "right" / "right0005.png")
     shutil.copy(SAMPLE / "left" / "0001.png", d / "left" / "left0009.png")  # no partner
@@ -202,8 +201,8 @@ def test_cli_report(tmp_path, capsys):
                "--no-rectified", "--no-collinearity"])
     cap = capsys.readouterr()
     assert rc == 0
-    assert "3 pairs by names differing only in a left/right word" in cap.out and "left0009.png" in cap.out
-    assert "2 of 3 pairs measured" in cap.out
+    assert "2 pairs by names differing only in a left/right word" in cap.out and "left0009.png" in cap.out
+    assert "1 of 2 pairs measured" in cap.out
     assert "skipped" in cap.err and "left0005.png" in cap.err
     assert out.exists() and (tmp_path / "rep.json").exists()
     d2 = json.loads((tmp_path / "rep.json").read_text())

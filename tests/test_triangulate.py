@@ -296,3 +296,15 @@ def test_empty_input(rig):
     assert Y.shape == (0, 3)
     tr = triangulate(rig, np.zeros((0, 2)), np.zeros((0, 2)), return_covariance=True, full_output=True)
     assert tr.covariance.shape == (0, 3, 3)
+
+
+def test_public_name_works_whatever_is_imported_first():
+    import subprocess
+    import sys
+
+    code = ("import stereo_fisheye.triangulate\nimport stereo_fisheye as sf, numpy as np\n"
+            "rig = sf.synthetic.make_rig(perturb=False)\nX = np.array([[0.1, 0.2, 0.5]])\n"
+            "Y = sf.triangulate(rig, rig.left.project(X), rig.right.project(rig.to_right(X)))\n"
+            "assert np.allclose(Y, X), Y\nprint('ok')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
