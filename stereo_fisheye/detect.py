@@ -299,11 +299,12 @@ def detect_circle_grid(image, target: CircleGridTarget, camera: CameraModel | No
         Without it the centres are the centres of the fitted ellipses, which are *not* the images
         of the circle centres.  How large that bias is, measured on the project's renderer (9 x 7
         grid of 12 mm circles, 40 mm pitch, 160-200 degree lenses, 1280 x 960, boards at
-        0.3-0.8 m tilted up to 60 degrees; ``benchmarks/bench_detect.py``): RMS 0.08 px, up to
-        0.25 px; it grows with the size of the imaged circle -- a board at 0.15-0.2 m near the rim
-        of a 200-degree lens at 640 x 480 shows 0.36 px RMS and 0.6 px max (twice that at
-        1280 x 960).  With the true camera the error is 0.02 px RMS, 0.1 px max.  A roughly right
-        camera (a first calibration) removes most of the bias; iterate detection and calibration.
+        0.3-0.8 m tilted up to 60 degrees; ``benchmarks/bench_detect.py``): RMS 0.11 px, up to
+        0.53 px; it grows with the size of the imaged circle -- a board at 0.15-0.2 m near the rim
+        of a 200-degree lens at 640 x 480 shows 0.36 px RMS and 0.6 px max (about twice that at
+        1280 x 960).  With the true camera the error is 0.021 px RMS, 0.07 px max on the same
+        images.  A roughly right camera (a first calibration) removes most of the bias; iterate
+        detection and calibration.
 
     Returns
     -------
