@@ -32,10 +32,27 @@ LENSES = (("stereographic", 160.0), ("equisolid", 185.0), ("equidistant", 200.0)
 TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.01)
 
 
-def detections(rig, n_pairs, noise, seed, render=False, distance=(0.2, 0.55), full=False, noise_seed=None):
-    """Boards 0.2-0.55 m away, partial boards allowed (>= 60 % in view) so the edges are covered."""
-    ds = synthetic.make_dataset(rig, TARGET, n_pairs, render=render, seed=seed, distance=distance, full=full,
-                                max_theta=None if full else 0.97 * min(rig.left.fov, rig.right.fov) / 2)
+def detections(rig, n_pairs, noise, seed, render=False, distance=(0.2, 0.55), full=False, noise_seed=None,
+               cache=None):
+    """Boards 0.2-0.55 m away, partial boards allowed (>= 60 % in view) so the edges are covered.
+
+    With ``render`` the images are rendered (or read from ``cache``/<case>/ when there) and detected
+    without a camera (what a user has before calibrating); ``ds.images`` holds them.
+    """
+    from pathlib import Path
+
+    from stereo_fisheye import io
+
+    kw = dict(seed=seed, distance=distance, full=full,
+              max_theta=None if full else 0.97 * min(rig.left.fov, rig.right.fov) / 2)
+    folder = None
+    if render and cache:
+        folder = Path(cache) / f"{rig.meta['kind']}_{rig.meta['fov']:g}_{'full' if full else 'edges'}_{n_pairs}_{seed}"
+    if folder is not None and (folder / "truth.json").is_file():
+        ds = synthetic.make_dataset(rig, TARGET, n_pairs, render=False, **kw)
+        ds.images = [(io.read_image(folder / "left" / n), io.read_image(folder / "right" / n)) for n in ds.names]
+    else:
+        ds = synthetic.make_dataset(rig, TARGET, n_pairs, render=render, out_dir=folder, **kw)
     rng = np.random.default_rng(seed + 1000 if noise_seed is None else noise_seed)
     L, R = [], []
     for i in range(n_pairs):
@@ -161,9 +178,11 @@ def main(argv=None) -> int:
     ap.add_argument("--cases", choices=("both", "full", "edges"), default="both", help="which board sets")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--render", action="store_true", help="render images and detect (slow)")
+    ap.add_argument("--cache", help="with --render: keep / reuse the rendered images in this folder")
     ap.add_argument("--seeds", type=int, default=0, help="also check param_std against N noise seeds (e.g. 20)")
     a = ap.parse_args(argv)
-    print(f"{a.pairs} pairs, {TARGET}, noise {a.noise} px{' (rendered + detected)' if a.render else ''}")
+    print(f"{a.pairs} pairs, {TARGET}, " + ("rendered images; OpenCV gets our detections, ours the images (its time "
+          "includes detecting every image three times)" if a.render else f"noise {a.noise} px"))
     print("full: whole board in view (what OpenCV needs); edges: partial boards reaching the image-circle edge")
     hdr = f"{'lens':<24}{'tool':<9}{'ok':<4}{'rms px':>8}{'field rms':>10}{'field max':>10}{'rot deg':>9}{'t mm':>8}{'time s':>8}"
     print(hdr)
@@ -173,8 +192,12 @@ def main(argv=None) -> int:
     cases = [(kind, fov, full) for full in fulls for kind, fov in LENSES if a.lens in (None, kind)]
     for kind, fov, full in cases:
         rig = synthetic.make_rig(kind, fov)
-        ds, L, R = detections(rig, a.pairs, a.noise, a.seed, a.render, full=full)
-        ours, err_o, t_o = timed(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET), a.repeat)
+        ds, L, R = detections(rig, a.pairs, a.noise, a.seed, a.render, full=full, cache=a.cache)
+        if a.render:  # ours gets the images: detection, calibration, detection again with the camera
+            imgs_l, imgs_r = [im[0] for im in ds.images], [im[1] for im in ds.images]
+            ours, err_o, t_o = timed(lambda il=imgs_l, ir=imgs_r: sf.calibrate_rig(il, ir, TARGET), 1)
+        else:
+            ours, err_o, t_o = timed(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET), a.repeat)
         cv, err_c, t_c = timed(lambda rig=rig, ds=ds, L=L, R=R: opencv_rig(rig, ds, L, R), a.repeat)
         note = ""
         for kw, why in (({"fit_d": True}, " (needed D fitted to the nominal lens)"),

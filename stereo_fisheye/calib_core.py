@@ -21,6 +21,7 @@ Residual weights give IRLS robust losses; the caller does the k-sigma rejection.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,6 +57,32 @@ class Observations:
                               ("cam", "pose", "X", "q", "view", "ids")))
 
 
+class _LimitCache:
+    """Memo of a lens's ``theta_limit`` per parameter vector (it is asked for at every projection)."""
+
+    def __init__(self, fn):
+        self.fn = fn
+        self.memo: dict[bytes, float] = {}
+
+    def __call__(self, params):
+        key = np.asarray(params, float).tobytes()
+        v = self.memo.get(key)
+        if v is None:
+            if len(self.memo) > 256:
+                self.memo.clear()
+            v = self.memo[key] = self.fn(params)
+        return v
+
+
+def fast_lens(lens: LensModel) -> LensModel:
+    """A shallow copy of a registry entry whose ``theta_limit`` is memoised (same maths)."""
+    if isinstance(getattr(lens, "theta_limit", None), _LimitCache):
+        return lens
+    fast = copy.copy(lens)
+    fast.theta_limit = _LimitCache(lens.theta_limit)  # type: ignore[method-assign]
+    return fast
+
+
 @dataclass
 class State:
     """Current values of every parameter block and which are free."""
@@ -69,6 +96,9 @@ class State:
     R_rig: np.ndarray = field(default_factory=lambda: np.eye(3))
     t_rig: np.ndarray = field(default_factory=lambda: np.zeros(3))
     free_rig: bool = False
+
+    def __post_init__(self):
+        self.lenses = [fast_lens(m) for m in self.lenses]
 
     def copy(self) -> "State":
         return State(list(self.lenses), [p.copy() for p in self.intr], [f.copy() for f in self.free_intr],
@@ -121,7 +151,9 @@ class Blocks:
 
 def _cross_rows(a: np.ndarray, J: np.ndarray) -> np.ndarray:
     """Rows ``a x J[k]`` for J (N, 2, 3): the Jacobian of pixels w.r.t. a left rotation increment."""
-    return np.cross(a[:, None, :], J)
+    ax, ay, az = a[:, None, 0], a[:, None, 1], a[:, None, 2]
+    gx, gy, gz = J[..., 0], J[..., 1], J[..., 2]
+    return np.stack([ay * gz - az * gy, az * gx - ax * gz, ax * gy - ay * gx], axis=-1)
 
 
 def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | None = None):
@@ -133,7 +165,7 @@ def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | No
     N = obs.n
     e = np.full((N, 2), np.nan)
     valid = np.zeros(N, dtype=bool)
-    pb = np.einsum("nij,nj->ni", st.R_pose[obs.pose], obs.X)  # rotated board points
+    pb = (st.R_pose[obs.pose] @ obs.X[:, :, None])[:, :, 0]  # rotated board points
     p0 = pb + st.t_pose[obs.pose]
     if jac:
         layout = layout or Layout(st)
@@ -192,18 +224,6 @@ def jacobian_sparse(st: State, obs: Observations) -> sp.csr_matrix:
                          shape=(2 * obs.n, layout.n))
 
 
-def _segment_sum(keys: np.ndarray, vals: np.ndarray, n_keys: int) -> np.ndarray:
-    """Sum of ``vals`` rows per integer key (0..n_keys-1), vectorised (sort + reduceat)."""
-    out = np.zeros((n_keys,) + vals.shape[1:])
-    if keys.size == 0:
-        return out
-    order = np.argsort(keys, kind="stable")
-    k = keys[order]
-    starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-    out[k[starts]] = np.add.reduceat(vals[order], starts, axis=0)
-    return out
-
-
 @dataclass
 class Normal:
     """Normal equations ``A = J^T W J``, ``g = J^T W e`` in block form."""
@@ -216,29 +236,63 @@ class Normal:
     cost: float
 
 
-def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout) -> Normal:
-    use = w > 0
-    ew = np.where(use[:, None], e, 0.0) * w[:, None]  # W e
-    cost = float(np.sum(np.where(use[:, None], e, 0.0) ** 2 * w[:, None]))
+class _Plan:
+    """What stays fixed during one LM run: the rows that count, grouped by camera and board pose."""
+
+    def __init__(self, B: Blocks, w: np.ndarray, layout: Layout):
+        self.use = w > 0
+        self.groups = []
+        for sel, _, _ in B.cam_groups:
+            pidx = B.pose_idx[sel]
+            rows = np.flatnonzero((pidx >= 0) & self.use[sel])
+            order = rows[np.argsort(pidx[rows], kind="stable")]
+            k = pidx[order]
+            if k.size:
+                starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+                ends = np.r_[starts[1:], k.size]
+                segs = list(zip(k[starts].tolist(), starts.tolist(), ends.tolist()))
+            else:
+                segs = []
+            self.groups.append((order, segs))
+
+
+def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, plan: _Plan | None = None) -> Normal:
+    """``J^T W J`` and ``J^T W e`` in blocks: camera block U, pose blocks V, cross terms W.
+
+    One small matrix product per (camera, board) segment of rows: the sparse structure is used
+    without ever forming the full Jacobian.
+    """
+    plan = plan or _Plan(B, w, layout)
+    use = plan.use
+    e0 = np.where(use[:, None], e, 0.0)
+    ew = e0 * w[:, None]  # W e
+    cost = float(np.sum(e0 * ew))
     nc, P = layout.n_cam, layout.n_pose
     U = np.zeros((nc, nc))
     gc = np.zeros(nc)
     W = np.zeros((P, nc, 6))
-    pm = (B.pose_idx >= 0) & use
-    Jpw = B.J_pose * w[:, None, None]
-    V = _segment_sum(B.pose_idx[pm], np.einsum("nki,nkj->nij", Jpw[pm], B.J_pose[pm]), P)
-    gp = _segment_sum(B.pose_idx[pm], np.einsum("nki,nk->ni", B.J_pose[pm], ew[pm]), P)
-    for sel, cols, J in B.cam_groups:
-        if cols.size == 0:
+    V = np.zeros((P, 6, 6))
+    gp = np.zeros((P, 6))
+    for (sel, cols, J), (order, segs) in zip(B.cam_groups, plan.groups):
+        k = cols.size
+        ws = np.where(use[sel], w[sel], 0.0)
+        if k:
+            J2 = J.reshape(-1, k)
+            U[np.ix_(cols, cols)] += (J * ws[:, None, None]).reshape(-1, k).T @ J2
+            gc[cols] += J2.T @ ew[sel].reshape(-1)
+        if not segs:
             continue
-        ws = w[sel]
-        Jw = J * ws[:, None, None]
-        U[np.ix_(cols, cols)] += np.einsum("nki,nkj->ij", Jw, J)
-        gc[cols] += np.einsum("nki,nk->i", J, ew[sel])
-        m = pm[sel]
-        if m.any():
-            Wn = np.einsum("nki,nkj->nij", Jw[m], B.J_pose[sel][m])
-            W[:, cols, :] += _segment_sum(B.pose_idx[sel][m], Wn, P)
+        Jp = B.J_pose[sel][order]
+        Jpw = (Jp * ws[order][:, None, None]).reshape(-1, 6)
+        Jp = Jp.reshape(-1, 6)
+        es = ew[sel][order].reshape(-1)
+        Jc = J[order].reshape(-1, k) if k else None
+        for p, a, b in segs:
+            a2, b2 = 2 * a, 2 * b
+            V[p] += Jpw[a2:b2].T @ Jp[a2:b2]
+            gp[p] += Jp[a2:b2].T @ es[a2:b2]
+            if k:
+                W[p, cols, :] += Jc[a2:b2].T @ Jpw[a2:b2]
     return Normal(U, W, V, gc, gp, cost)
 
 
@@ -257,13 +311,14 @@ def solve_damped(N: Normal, lam: float) -> tuple[np.ndarray, np.ndarray] | None:
     try:
         Vinv = np.linalg.inv(V) if V.shape[0] else V
         if N.U.shape[0]:
-            WV = np.einsum("pij,pjk->pik", N.W, Vinv)  # (P, nc, 6)
-            S = U - np.einsum("pik,plk->il", WV, N.W)
-            rhs = -(N.gc - np.einsum("pik,pk->i", WV, N.gp))
+            nc = U.shape[0]
+            WV = np.swapaxes(N.W @ Vinv, 0, 1).reshape(nc, -1)  # (nc, P * 6)
+            S = U - WV @ np.swapaxes(N.W, 0, 1).reshape(nc, -1).T
+            rhs = -(N.gc - WV @ N.gp.reshape(-1))
             dc = np.linalg.solve(S, rhs)
         else:
             dc = np.zeros(0)
-        dp = -np.einsum("pij,pj->pi", Vinv, N.gp + np.einsum("pki,k->pi", N.W, dc))
+        dp = -(Vinv @ (N.gp + np.swapaxes(N.W, 1, 2) @ dc)[:, :, None])[:, :, 0]
     except np.linalg.LinAlgError:
         return None
     if not (np.all(np.isfinite(dc)) and np.all(np.isfinite(dp))):
@@ -323,7 +378,8 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
     if layout.n == 0 or not use.any():
         cost = float(np.sum(w[use] * np.sum(e[use] ** 2, axis=1)))
         return st, LMInfo(cost, 0, True, int((~valid).sum()))
-    Ne = normal_equations(e, B, w, layout)
+    plan = _Plan(B, w, layout)
+    Ne = normal_equations(e, B, w, layout, plan)
     lam = 1e-4
     it = 0
     converged = False
@@ -339,7 +395,8 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
             if not _params_ok(cand):
                 lam *= 10
                 continue
-            e2, valid2, _ = evaluate(cand, obs, False)
+            # the Jacobian at the trial point too: most steps are taken, and then it is ready
+            e2, valid2, B2 = evaluate(cand, obs, True, layout)
             if not np.all(valid2[use]):
                 lam *= 10
                 continue
@@ -352,9 +409,8 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
             converged = True  # no step lowers the cost: at a minimum to working precision
             break
         rel = (Ne.cost - cost2) / max(Ne.cost, 1e-300)
-        st = cand
-        e, valid, B = evaluate(st, obs, True, layout)
-        Ne = normal_equations(e, B, w, layout)
+        st, e, valid, B = cand, e2, valid2, B2
+        Ne = normal_equations(e, B, w, layout, plan)
         lam = max(lam / 10, 1e-9)
         if rel < ftol:
             converged = True
@@ -382,7 +438,8 @@ def covariance(st: State, obs: Observations, weights: np.ndarray | None = None) 
         return np.zeros((0, 0)), layout, s2
     try:
         Vinv = np.linalg.inv(Ne.V) if Ne.V.shape[0] else Ne.V
-        S = Ne.U - np.einsum("pij,pjk,plk->il", Ne.W, Vinv, Ne.W)
+        WV = np.swapaxes(Ne.W @ Vinv, 0, 1).reshape(nc, -1)
+        S = Ne.U - WV @ np.swapaxes(Ne.W, 0, 1).reshape(nc, -1).T
         cov = np.linalg.inv(S) * s2
     except np.linalg.LinAlgError:
         cov = np.full((nc, nc), np.inf)

@@ -951,6 +951,7 @@ def calibrate_camera(
         cal = _choose_decentering(cal, mono, vw, target, n_terms, fix, opts)
     if redetect and any(s is not None for s in vw.sources):
         cal = _redetect_loop(cal, vw, target, cal.camera.lens, fix, opts, detector, None)
+    cal.info.pop("_mono", None)  # the solver's internals
     return cal
 
 

@@ -197,6 +197,39 @@ def test_analytic_jacobian_matches_finite_differences():
         assert np.allclose(J[:, j], num, rtol=1e-5, atol=1e-4 * max(1.0, np.abs(num).max())), j
 
 
+def test_solver_reaches_the_same_minimum_as_scipy_least_squares():
+    """Our Schur-complement LM against scipy's trust-region solver with the same sparsity pattern."""
+    from scipy.optimize import least_squares
+
+    rig = _rig()
+    ds = _data(n=4)
+    dets = _dets(ds)
+    obs = calib_core.Observations.concat([
+        calib_core.Observations(np.zeros(len(d), int), np.full(len(d), i), TARGET.points()[d.ids], d.points,
+                                np.full(len(d), i), d.ids) for i, d in enumerate(dets)])
+    free = np.array([n != "mu" for n in rig.left.param_names])
+    rng = np.random.default_rng(5)
+    p0 = rig.left.params * (1 + np.where(free, rng.normal(0, 1e-3, free.size), 0.0))  # f, mu, mv, u0, v0
+    R0 = np.array([rodrigues(rng.normal(0, 0.01, 3)) @ R for R, _ in ds.poses])
+    t0 = np.array([t + rng.normal(0, 0.003, 3) for _, t in ds.poses])
+    st0 = calib_core.State([rig.left.lens], [p0], [free], R0, t0, np.ones(4, bool))
+    ours, info = calib_core.levenberg_marquardt(st0, obs, None, 100, 1e-15)
+    layout = calib_core.Layout(st0)
+    nc = layout.n_cam
+
+    def res(x):
+        return calib_core.evaluate(calib_core.apply_step(st0, x[:nc], x[nc:].reshape(-1, 6), layout), obs, False)[0].ravel()
+
+    pattern = calib_core.jacobian_sparse(st0, obs) != 0
+    sol = least_squares(res, np.zeros(layout.n), jac_sparsity=pattern, method="trf", x_scale="jac",
+                        xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    theirs = calib_core.apply_step(st0, sol.x[:nc], sol.x[nc:].reshape(-1, 6), layout)
+    assert info.cost == pytest.approx(2 * sol.cost, rel=1e-7)
+    cov, _, _ = calib_core.covariance(ours, obs)
+    std = np.sqrt(np.diag(cov))
+    assert np.all(np.abs(ours.intr[0][free] - theirs.intr[0][free]) < 1e-3 * std)
+
+
 def test_gauge_and_fixed_parameters():
     ds = _data()
     cal = sf.calibrate_camera(_dets(ds), TARGET, fix=("u0", "v0"))
