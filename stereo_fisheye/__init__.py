@@ -49,6 +49,7 @@ _API: dict[str, str] = {
     # detection
     "detect_circle_grid": "detect",
     "detect_circle_grid_pair": "detect",
+    "draw_detection": "detect",
     "detect_checkerboard": "checkerboard",
     # calibration
     "calibrate_camera": "calibrate",

@@ -361,7 +361,8 @@ def render_view(
         img = img * gain
     if opt.occlusion > 0 and rng.uniform() < opt.occlusion:
         # a random convex blob in the image over part of the board
-        q_c = camera.project((target.center() + rng.uniform(-0.5, 0.5, 3) * [*target.extent, 0]) @ R.T + t, nan_ok=True)[0]
+        p_occ = (target.center() + rng.uniform(-0.5, 0.5, 3) * [*target.extent, 0]) @ R.T + t
+        q_c = camera.project(p_occ[None], nan_ok=True)[0]
         if np.all(np.isfinite(q_c)):
             rad = rng.uniform(0.03, 0.08) * min(w, h)
             cv2.circle(img, (int(q_c[0]), int(q_c[1])), int(rad), float(rng.uniform(0.2, 0.6)), -1)

@@ -149,3 +149,12 @@ def test_embedded_sample_data_matches_its_generator():
     assert names == sorted(p.name for p in (root / "right").iterdir()) == [v["name"] for v in truth["views"]]
     img = sf.io.read_image(root / "left" / names[0])
     assert img.shape == (600, 800)
+
+
+def test_occluder_covers_part_of_the_board():
+    cam = syn.classic_camera("equisolid", 185, (320, 240))
+    R, t = syn.random_board_poses(TARGET, 1, cam, seed=2, distance=(0.3, 0.4))[0]
+    clean = syn.render_view(cam, TARGET, R, t, syn.RenderOptions(noise_sigma=0), seed=4)
+    occluded = syn.render_view(cam, TARGET, R, t, syn.RenderOptions(noise_sigma=0, occlusion=1.0), seed=4)
+    changed = np.abs(occluded.astype(int) - clean.astype(int)) > 20
+    assert 20 < changed.sum() < 0.2 * changed.size
