@@ -1407,10 +1407,13 @@ def _projection_difference(a: CameraModel, b: CameraModel, theta_max_deg: float 
 def split_halves(views: Sequence, target: PlanarTarget, **kw: Any) -> dict:
     """Cross-validation: calibrate the even and the odd views apart and compare the two cameras.
 
-    Returns ``{"a": CameraCalibration, "b": CameraCalibration, "difference": {...}}`` where the
-    difference (px) is taken over rays up to the smaller of the two calibrations' largest observed
-    incidence angles (beyond it both extrapolate).  Keyword arguments go to
-    :func:`calibrate_camera`.
+    Returns ``{"a": CameraCalibration, "b": CameraCalibration, "difference": {...}}``: the
+    projection difference (px: ``rms``, ``max``, ``p95``, ``n``) over rays up to the smaller of the
+    two calibrations' largest observed incidence angles (beyond it both extrapolate), by
+    :func:`stereo_fisheye.compare_cameras` with the rotation between the two camera frames fitted
+    (as mrcal does: the frame is only defined up to what the board poses absorb), plus the
+    difference its covariances predict (``expected_median_px``, ``mean_chi2``; 2 when the
+    covariances are right).  Keyword arguments go to :func:`calibrate_camera`.
     """
     views = list(views)
     if len(views) < 6:
@@ -1420,7 +1423,16 @@ def split_halves(views: Sequence, target: PlanarTarget, **kw: Any) -> dict:
     a = calibrate_camera(views[0::2], target, names=names[0::2], **kw)
     b = calibrate_camera(views[1::2], target, names=names[1::2], **kw)
     tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
-    diff = _projection_difference(a.camera, b.camera, tmax)
+    try:
+        from .compare import compare_cameras
+    except ImportError:  # pragma: no cover - the private stand-in
+        diff = _projection_difference(a.camera, b.camera, tmax)
+    else:
+        c = compare_cameras(a.camera, b.camera, fit_rotation=True, theta_max_deg=tmax)
+        diff = {"rms": c.rms, "max": c.max, "p95": c.p95, "n": c.n, "theta_max_deg": c.theta_max_deg,
+                "rotation_deg": c.rotation_deg,
+                "expected_median_px": c.consistency.get("median_sigma_px"),
+                "mean_chi2": c.consistency.get("mean_chi2")}
     return {"a": a, "b": b, "difference": diff}
 
 

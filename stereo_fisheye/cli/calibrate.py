@@ -161,7 +161,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
         d = sh["difference"]
         print(f"split halves (even / odd views, {sh['a'].n_views} + {sh['b'].n_views}): the two cameras project "
               f"{d['rms']:.4f} px apart (rms; max {d['max']:.4f}, 95 % {d['p95']:.4f}) over rays up to "
-              f"{d['theta_max_deg']:.1f} deg")
+              f"{d['theta_max_deg']:.1f} deg" + (f"; their covariances predict a median of "
+                                                  f"{d['expected_median_px']:.4f} px" if d.get("expected_median_px")
+                                                  else ""))
         extra = {"split_halves": {k: v for k, v in d.items()}}
         cal.camera.meta["calibration"].update(extra)
     if args.compare_models:
