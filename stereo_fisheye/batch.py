@@ -343,6 +343,12 @@ def _finish_record(rec: dict, job: _Job, t0: tuple[float, float]) -> dict:
     return rec
 
 
+def _has_summary_and_points(m: Any) -> bool:
+    """A :class:`stereo_fisheye.Measurement` (or alike): summary dict, ids, points, point_std()."""
+    return (isinstance(getattr(m, "summary", None), Mapping) and hasattr(m, "ids") and hasattr(m, "points")
+            and callable(getattr(m, "point_std", None)))
+
+
 def _points(d: Mapping) -> dict | None:
     """The 3-D points of a measurement's dictionary (ids, xyz_m, std_m), if it has them."""
     p = d.get("points")
@@ -358,7 +364,12 @@ def _measure_one(task: PairTask, rig, target, job: _Job, fn: Callable) -> tuple[
     paths = _paths(job, task.pair_id)
     try:
         m = fn(rig, task.left, task.right, target, **job.measure_kw)
-        d = m.to_dict() if hasattr(m, "to_dict") else m
+        if not job.full and _has_summary_and_points(m):
+            # what the record holds, without building the whole dictionary (covariances, distances)
+            d = {"summary": m.summary,
+                 "points": {"ids": m.ids, "xyz_m": m.points, "std_m": m.point_std()}}
+        else:
+            d = m.to_dict() if hasattr(m, "to_dict") else m
         if not isinstance(d, Mapping):
             raise TypeError(f"the measurement function returned {type(m).__name__}, which has no to_dict()")
         rec["figures"] = _figures(d)

@@ -442,14 +442,19 @@ def test_cli_on_an_existing_scheduler_with_the_real_measurement(tmp_path, cluste
         (pairs / side / f"cam_{side}_07.png").write_bytes((SAMPLE / side / "0001.png").read_bytes())
     argv = ["measure-batch", "--rig", str(SAMPLE / "true_rig.json"), "--target", str(SAMPLE / "target.yaml"),
             "--pairs", str(pairs), "--out", str(tmp_path / "out"), "--scheduler", cluster.scheduler_address,
-            "--full", "--ply"]
+            "--ply"]
     assert cli_main(argv) == 0
     out = capsys.readouterr().out
     assert "failed" not in out.split("\n", 3)[-1] and "report.html" in out
     (rec,) = _results(tmp_path / "out").values()
     assert rec["pair"] == "cam_left_07" and rec["inputs"]["right"]["name"] == "cam_right_07.png"
     assert rec["figures"]["distances.mean_abs_mm"] < 0.5 and rec["figures"]["n_points"] > 40
-    assert (tmp_path / "out" / "pairs" / "cam_left_07.measurement.json").exists()
+    assert not (tmp_path / "out" / "pairs" / "cam_left_07.measurement.json").exists()  # without --full
+    m = sf.measure_pair(sf.load_rig(SAMPLE / "true_rig.json"), str(SAMPLE / "left" / "0001.png"),
+                        str(SAMPLE / "right" / "0001.png"), sf.load_target(SAMPLE / "target.yaml"))
+    assert rec["points"]["ids"] == m.ids.tolist()
+    assert np.allclose(rec["points"]["xyz_m"], m.points, rtol=0, atol=1e-12)
+    assert rec["figures"]["distances.mean_abs_mm"] == pytest.approx(m.summary["distances"]["mean_abs_mm"], rel=1e-9)
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["pairing_rule"] == "names differing only in a left/right word"
     # the batch's plugin (rig and target) left the shared cluster with the batch
