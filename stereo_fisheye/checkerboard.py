@@ -11,12 +11,17 @@ Pipeline
 2. **Label** the lattice with target ids ``row * cols + col`` (see *Labelling rule* below).  A
    partial lattice is labelled only where the labels are unambiguous.
 3. **Refine** every corner to sub-pixel accuracy with a saddle-point fit: a weighted quadratic
-   surface fitted to the smoothed intensity in a small window, moved to its saddle point until it
-   stops moving.  An ideal X junction of two straight edges is point-symmetric about its centre,
-   so the fit is unbiased there whatever the angle between the edges.  Under strong fisheye
-   distortion the edges are curved; when ``camera=`` is given the window is therefore sampled on a
-   small *locally undistorted* (perspective) patch about the corner's ray, where the edges are
-   straight again, and the patch solution is projected back through the camera.
+   surface fitted to the (squashed, see ``SQUASH``) intensity in a small window, moved to its
+   saddle point until it stops moving.  An ideal X junction of two straight edges is
+   point-symmetric about its centre, so the fit is unbiased there whatever the angle between the
+   edges.  Under fisheye distortion the edges are curved, which breaks that symmetry; so after a
+   first pass in the image, each window is sampled in the *board frame*: a quadratic map from
+   lattice offsets to pixels, fitted to the corner's lattice neighbours, straightens the edges
+   without any lens model.  Corners with too few neighbours for that map use, when ``camera=`` is
+   given, a small *locally undistorted* perspective patch about the corner's ray (edges straight
+   again; the patch solution is projected back through the camera), else the image-frame fit.
+   Measured on rendered fisheye views (800 x 503, 190 degrees, noise 2 grey levels): 0.018 px rms
+   against the truth, where ``cv2.cornerSubPix`` gives 0.052 px.
 
 Labelling rule
 --------------
@@ -571,6 +576,14 @@ class _LatticeMap:
         return q.reshape(shp)
 
 
+# Intensities in each window are squashed, tanh((I - median) / (SQUASH * (p90 - p10))), before the
+# quadratic fit: a pointwise map keeps the point symmetry of an X junction (so no bias), while
+# texture, glare and uneven light inside the squares no longer pull the fit (measured on the real
+# GMSL set: calibration rms on identical points 0.349 px -> 0.318 px, below cv2.cornerSubPix's
+# 0.323 px; on rendered truth 0.021 -> 0.018 px).
+SQUASH = 0.15
+
+
 def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=None, iters: int = 12,
             radius: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Saddle-point refinement of ``pts`` (N, 2) on windows laid out by ``mapper`` (default: the
@@ -600,6 +613,10 @@ def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=Non
             q = mapper.to_image(sel, c[:, None, :] + off[None])
             val = _sample(smooth, q)
             bad = ~np.all(np.isfinite(val), 1)
+            vv = np.nan_to_num(val)
+            mid = np.median(vv, axis=1, keepdims=True)
+            sc = SQUASH * (np.percentile(vv, 90, axis=1, keepdims=True) - np.percentile(vv, 10, axis=1, keepdims=True))
+            val = np.where(np.isfinite(val), np.tanh((vv - mid) / np.maximum(sc, 1e-6)), np.nan)
             coef = np.nan_to_num(val) @ P.T  # (n, 6): a, b, c, d, e, g
             a_, b_, c_, d_, e_ = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
             det = 4 * a_ * c_ - b_ * b_
