@@ -350,11 +350,23 @@ def _has_summary_and_points(m: Any) -> bool:
 
 
 def _points(d: Mapping) -> dict | None:
-    """The 3-D points of a measurement's dictionary (ids, xyz_m, std_m), if it has them."""
+    """The 3-D points of a measurement's dictionary (ids, xyz_m, std_m) as plain lists (NaN -> None),
+    if it has them."""
     p = d.get("points")
-    if isinstance(p, Mapping) and all(k in p for k in ("ids", "xyz_m")):
-        return {k: p[k] for k in ("ids", "xyz_m", "std_m") if k in p}
-    return None
+    if not (isinstance(p, Mapping) and all(k in p for k in ("ids", "xyz_m"))):
+        return None
+    out = {"ids": [int(i) for i in np.asarray(p["ids"]).reshape(-1)]}
+    for k in ("xyz_m", "std_m"):
+        if k in p:
+            a = np.asarray(p[k], dtype=float)
+            out[k] = np.where(np.isfinite(a), a, None).tolist()
+    return out
+
+
+def _write_record(path: Path, rec: dict) -> None:
+    """A pair record as one line of compact JSON, atomically (the C encoder: a fraction of a
+    millisecond, where indented JSON goes through Python's slow path)."""
+    _io.write_text(path, json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n")
 
 
 def _measure_one(task: PairTask, rig, target, job: _Job, fn: Callable) -> tuple[dict, tuple[float, float]]:
@@ -412,7 +424,7 @@ def _run_chunk(chunk: Sequence[PairTask], job: _Job) -> list[dict]:
 
     def finish(task: PairTask, rec: dict, t0) -> None:
         _finish_record(rec, job, t0)
-        _io.write_json(_paths(job, task.pair_id)["json"], rec)  # last: a result file that exists is complete
+        _write_record(_paths(job, task.pair_id)["json"], rec)  # last: a result file that exists is complete
         rows.append(summary_row(rec))
 
     if not job.rectified:  # each result is written as soon as its pair is measured
@@ -1270,5 +1282,5 @@ def _record_lost(task: PairTask, job: _Job, exc: BaseException) -> dict:
     rec.update(status="failed", failure={"kind": kind, "type": name, "message": str(exc)[:500] or name})
     _finish_record(rec, job, t0)
     rec["elapsed_s"] = rec["cpu_s"] = None
-    _io.write_json(_paths(job, task.pair_id)["json"], rec)
+    _write_record(_paths(job, task.pair_id)["json"], rec)
     return summary_row(rec)
