@@ -710,8 +710,11 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
     return _Mono(prob, lens, views.image_size, views, pose_of_view, seed_fov)
 
 
-def _reseed_outlier_views(prob: "_Problem", target: PlanarTarget, ratio: float = 3.0, floor_px: float = 1.0) -> bool:
+def _reseed_outlier_views(prob: "_Problem", target: PlanarTarget, ratio: float = 10.0, floor_px: float = 5.0) -> bool:
     """Views that fit far worse than the others after the pose-only stage get other pose seeds.
+
+    A wrong seed shows as a median error tens of times the others' (a merely harder view under
+    the still rough seed model: a few times).
 
     Each candidate of :func:`calib_seed.pose_candidates` (lifted through the current camera) is
     refined alone (pose only) and the one with the smallest median error is kept.
@@ -738,7 +741,7 @@ def _reseed_outlier_views(prob: "_Problem", target: PlanarTarget, ratio: float =
                 o.q, o.X, lens, params, target.center()):
             st1 = core.State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)], R[None].copy(),
                              t[None].copy(), np.ones(1, dtype=bool))
-            st1, _ = core.levenberg_marquardt(st1, o, None, 15, 1e-8)
+            st1, _ = core.levenberg_marquardt(st1, o, None, 10, 1e-8)
             n1, v1 = core.residual_norms(st1, o)
             score = float(np.median(np.where(v1, n1, np.inf)))
             if score < best[0]:
