@@ -31,15 +31,19 @@ def provenance(**extra: Any) -> dict:
     return meta
 
 
-def _image_size(image_size) -> tuple[int, int]:
+def check_image_size(image_size, minimum: int = 1) -> tuple[int, int]:
+    """Validate ``(width, height)``: two integers in ``minimum .. 100000``."""
     try:
         w, h = image_size
         wi, hi = int(w), int(h)
     except Exception:
         raise InputError(f"image_size must be (width, height), got {image_size!r}") from None
-    if wi != w or hi != h or wi <= 0 or hi <= 0 or wi > 100000 or hi > 100000:
-        raise InputError(f"image_size must be two positive integers (width, height), got {image_size!r}")
+    if wi != w or hi != h or wi < minimum or hi < minimum or wi > 100000 or hi > 100000:
+        raise InputError(f"image_size must be two integers >= {minimum} (width, height), got {image_size!r}")
     return wi, hi
+
+
+_image_size = check_image_size
 
 
 class CameraModel:
@@ -339,19 +343,29 @@ class CameraModel:
     __hash__ = None  # type: ignore[assignment]
 
 
+def save_artefact(obj, cls: type, path: str | os.PathLike, provenance_extra: dict) -> None:
+    """Write a camera or rig (``obj.to_dict()``) as JSON, atomically, with provenance in ``meta``."""
+    if not isinstance(obj, cls):
+        raise InputError(f"expected a {cls.__name__} to save, got {type(obj).__name__}")
+    d = obj.to_dict()
+    d["meta"] = {**provenance(**provenance_extra), **obj.meta}
+    _io.write_json(path, d)
+
+
+def load_artefact(cls, path: str | os.PathLike, what: str):
+    """Read a JSON file written by :func:`save_artefact` back into ``cls``."""
+    d = _io.read_json(path, what)
+    try:
+        return cls.from_dict(d)
+    except FileFormatError as exc:
+        raise FileFormatError(f"{path}: {exc}") from exc
+
+
 def save_camera(camera: CameraModel, path: str | os.PathLike, **provenance_extra) -> None:
     """Write a camera as JSON (atomically), adding provenance to its ``meta``."""
-    if not isinstance(camera, CameraModel):
-        raise InputError(f"save_camera needs a CameraModel, got {type(camera).__name__}")
-    d = camera.to_dict()
-    d["meta"] = {**provenance(**provenance_extra), **camera.meta}
-    _io.write_json(path, d)
+    save_artefact(camera, CameraModel, path, provenance_extra)
 
 
 def load_camera(path: str | os.PathLike) -> CameraModel:
     """Read a camera JSON file written by :func:`save_camera`."""
-    d = _io.read_json(path, "camera file")
-    try:
-        return CameraModel.from_dict(d)
-    except FileFormatError as exc:
-        raise FileFormatError(f"{path}: {exc}") from exc
+    return load_artefact(CameraModel, path, "camera file")

@@ -61,6 +61,7 @@ from typing import Any, Mapping, NamedTuple, Protocol, Sequence
 
 import numpy as np
 
+from .camera import check_image_size
 from .errors import InputError, ModelError
 from .models import as_pixels
 
@@ -84,14 +85,7 @@ _LUT_SIZE = 8193
 
 
 def _image_size(image_size) -> tuple[int, int]:
-    try:
-        w, h = image_size
-        wi, hi = int(w), int(h)
-    except Exception:
-        raise InputError(f"image_size must be (width, height), got {image_size!r}") from None
-    if wi != w or hi != h or wi < 2 or hi < 2 or wi > 100000 or hi > 100000:
-        raise InputError(f"image_size must be two integers >= 2 (width, height), got {image_size!r}")
-    return wi, hi
+    return check_image_size(image_size, minimum=2)
 
 
 def _default_center(image_size: tuple[int, int]) -> np.ndarray:

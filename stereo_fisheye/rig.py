@@ -11,8 +11,7 @@ from typing import Mapping
 
 import numpy as np
 
-from . import io as _io
-from .camera import CameraModel, provenance
+from .camera import CameraModel, load_artefact, save_artefact
 from .errors import FileFormatError, InputError
 
 RIG_FORMAT = "stereo-fisheye/rig"
@@ -159,17 +158,9 @@ class StereoRig:
 
 def save_rig(rig: StereoRig, path: str | os.PathLike, **provenance_extra) -> None:
     """Write the rig (both cameras, the transform, provenance) to one JSON file, atomically."""
-    if not isinstance(rig, StereoRig):
-        raise InputError(f"save_rig needs a StereoRig, got {type(rig).__name__}")
-    d = rig.to_dict()
-    d["meta"] = {**provenance(**provenance_extra), **rig.meta}
-    _io.write_json(path, d)
+    save_artefact(rig, StereoRig, path, provenance_extra)
 
 
 def load_rig(path: str | os.PathLike) -> StereoRig:
     """Read a rig file written by :func:`save_rig`."""
-    d = _io.read_json(path, "rig file")
-    try:
-        return StereoRig.from_dict(d)
-    except FileFormatError as exc:
-        raise FileFormatError(f"{path}: {exc}") from exc
+    return load_artefact(StereoRig, path, "rig file")
