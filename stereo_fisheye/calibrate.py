@@ -1025,7 +1025,8 @@ def _holdout_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _O
     return float(np.sqrt(sq / max(n, 1)))
 
 
-def _choose_decentering(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_terms, fix, opts):
+def _choose_decentering(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_terms, fix, opts,
+                        side: str | None = None):
     lens_p = mono.lens
     lens_d = _lens_for(DECENTERED, n_terms)
     params_d = _from_camera(lens_d, cal.camera)
@@ -1034,8 +1035,8 @@ def _choose_decentering(cal: CameraCalibration, mono: _Mono, vw: _Views, target,
     choice = {"criterion": "5-fold cross-validation over views (held-out rms, px)",
               "kannala_brandt": h_plain, DECENTERED: h_dec}
     if np.isfinite(h_dec) and h_dec < 0.98 * h_plain:
-        mono_d = _calibrate_mono(vw, target, lens_d, fix, cal.camera, None, opts)
-        new = _finish_mono(mono_d, target, opts)
+        mono_d = _calibrate_mono(vw, target, lens_d, fix, cal.camera, None, opts, side)
+        new = _finish_mono(mono_d, target, opts, side)
         choice["chosen"] = DECENTERED
         new.info["model_choice"] = choice
         new.camera.meta["calibration"]["model_choice"] = choice
@@ -1102,6 +1103,7 @@ def calibrate_rig(
     outlier_k: float = 5.0,
     min_points: int = 6,
     max_rms: float | None = 2.0,
+    decentering: bool | str = False,
     redetect: bool = True,
     detector: Callable | None = None,
     progress: Callable | None = None,
@@ -1123,6 +1125,9 @@ def calibrate_rig(
     target, model, n_terms, names, fix, fov_guess, loss, outlier_k, min_points, max_rms, redetect,
     detector, progress
         As :func:`calibrate_camera` (``fix`` applies to both cameras).
+    decentering : bool or "auto"
+        As :func:`calibrate_camera`; with "auto" each camera's cross-validation is run and the
+        decentred model is used for both cameras when either needs it.
     image_size : (width, height) or ((w, h), (w, h)), optional
         Checked against the detections.
 
@@ -1139,6 +1144,11 @@ def calibrate_rig(
     """
     target = _check_target(target)
     opts = _opts(loss, outlier_k, min_points, max_rms)
+    if decentering not in (True, False, "auto"):
+        raise InputError(f"decentering must be True, False or 'auto', got {decentering!r}")
+    if decentering is True and model == "kannala_brandt":
+        model = DECENTERED
+    auto = decentering == "auto" and model == "kannala_brandt"
     try:
         nl, nr = len(left_views), len(right_views)
     except TypeError:
@@ -1155,7 +1165,8 @@ def calibrate_rig(
     dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, None, progress)
     vl = _validate(dl, names_l, src_l, target, sizes[0], "left ")
     vr = _validate(dr, names_r, src_r, target, sizes[1], "right ")
-    rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None)
+    rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None, auto, n_terms)
+    lens = get_model(rc.rig.left.model, n_params=rc.rig.left.params.size)  # the model chosen
     rounds = 0
     if redetect and any(s is not None for s in src_l + src_r):
         for _ in range(2):
@@ -1174,12 +1185,28 @@ def calibrate_rig(
     return rc
 
 
-def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _Opts, initial) -> RigCalibration:
-    """Each camera alone, then the joint adjustment."""
+def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _Opts, initial,
+                  auto_decentering: bool = False, n_terms: int = 5) -> RigCalibration:
+    """Each camera alone (optionally choosing the decentring terms), then the joint adjustment."""
     il, ir = initial if initial is not None else (None, None)
     cal_l = _finish_mono(_calibrate_mono(vl, target, lens, fix, il, fov_guess, opts, "left"), target, opts, "left")
     cal_r = _finish_mono(_calibrate_mono(vr, target, lens, fix, ir, fov_guess, opts, "right"), target, opts, "right")
-    return _joint(cal_l, cal_r, vl, vr, target, lens, fix, opts)
+    choice = None
+    if auto_decentering:
+        ch_l = _choose_decentering(cal_l, cal_l.info["_mono"], vl, target, n_terms, fix, opts, side="left")
+        ch_r = _choose_decentering(cal_r, cal_r.info["_mono"], vr, target, n_terms, fix, opts, side="right")
+        choice = {"left": ch_l.info["model_choice"], "right": ch_r.info["model_choice"]}
+        if DECENTERED in (ch_l.camera.model, ch_r.camera.model):
+            lens = _lens_for(DECENTERED, n_terms)
+            cal_l = ch_l if ch_l.camera.model == DECENTERED else _finish_mono(
+                _calibrate_mono(vl, target, lens, fix, cal_l.camera, None, opts, "left"), target, opts, "left")
+            cal_r = ch_r if ch_r.camera.model == DECENTERED else _finish_mono(
+                _calibrate_mono(vr, target, lens, fix, cal_r.camera, None, opts, "right"), target, opts, "right")
+    rc = _joint(cal_l, cal_r, vl, vr, target, lens, fix, opts)
+    if choice is not None:
+        rc.info["model_choice"] = choice
+        rc.rig.meta["calibration"]["model_choice"] = choice
+    return rc
 
 
 def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _Views, target, lens, fix,

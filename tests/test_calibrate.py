@@ -477,6 +477,19 @@ def test_decentering_chosen_by_cross_validation_only_when_present():
     assert plain.camera.model == "kannala_brandt" and plain.info["model_choice"]["chosen"] == "kannala_brandt"
 
 
+def test_rig_decentering_auto():
+    rig = _rig("equidistant", 200.0)
+    opts = synthetic.RenderOptions(decentering=synthetic.Decentering(p1=6e-4, p2=-4e-4))
+    ds = synthetic.make_dataset(rig, TARGET, 10, render=False, seed=7, options=opts, distance=(0.2, 0.55),
+                                full=False, max_theta=97.0)
+    rc = sf.calibrate_rig(_dets(ds, "left", seed=1), _dets(ds, "right", seed=2), TARGET, decentering="auto")
+    assert rc.rig.left.model == rc.rig.right.model == "kannala_brandt_decentered"
+    assert rc.info["model_choice"]["left"]["chosen"] == "kannala_brandt_decentered"
+    assert _rot_err_deg(rc.rig.R, rig.R) < 0.01 and np.linalg.norm(rc.rig.t - rig.t) < 1e-4
+    with pytest.raises(sf.InputError, match="decentering"):
+        sf.calibrate_rig(_dets(ds, "left"), _dets(ds, "right"), TARGET, decentering="maybe")
+
+
 # -- provenance and files ---------------------------------------------------------------------------------
 
 

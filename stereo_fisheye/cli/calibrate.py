@@ -26,6 +26,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--outlier-k", type=float, default=5.0, help="reject points beyond k robust sigmas (default 5)")
     p.add_argument("--max-rms", type=float, default=2.0,
                    help="fail when the final rms exceeds this many pixels (default 2; 0 = no limit)")
+    p.add_argument("--decentering", default="off", choices=("off", "on", "auto"),
+                   help="decentring terms p1, p2: off (default), on, or auto (kept only when cross-validation "
+                        "over the views says they help)")
     p.add_argument("--no-redetect", action="store_true",
                    help="do not detect again with the calibrated camera (bias-corrected centres)")
 
@@ -43,9 +46,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--images", help="folder of images of the target")
     src.add_argument("--detections", help="detections JSON (from `stereo-fisheye detect --json`), instead of images")
     _common(p)
-    p.add_argument("--decentering", default="off", choices=("off", "on", "auto"),
-                   help="decentring terms p1, p2: off (default), on, or auto (kept only when cross-validation "
-                        "over the views says they help)")
     p.add_argument("--compare-models", action="store_true",
                    help="also fit the five classic projections and pinhole + Brown to the same views and "
                         "print their rms: which projection the lens resembles, and why the classic model fails")
@@ -76,6 +76,7 @@ def _options(args) -> dict:
         "model": args.model, "n_terms": args.n_terms, "fix": _fix(args.fix), "fov_guess": args.fov_guess,
         "loss": args.loss, "outlier_k": args.outlier_k, "max_rms": args.max_rms if args.max_rms > 0 else None,
         "redetect": not args.no_redetect,
+        "decentering": {"off": False, "on": True, "auto": "auto"}[args.decentering],
     }
 
 
@@ -152,7 +153,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
         inputs = [Path(args.detections), Path(args.target)]
     out = io.check_output(args.output, inputs)
     opts = _options(args)
-    opts["decentering"] = {"off": False, "on": True, "auto": "auto"}[args.decentering]
     cal = calibrate_camera(views, target, names=names, progress=_bar(len(views), "detect"), **opts)
     _print_camera(cal)
     extra = {}
@@ -167,7 +167,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         extra = {"split_halves": {k: v for k, v in d.items()}}
         cal.camera.meta["calibration"].update(extra)
     if args.compare_models:
-        fits = fit_projections(cal.detections, target, names=names, fov_guess=args.fov_guess, loss=args.loss,
+        fits = fit_projections(cal.detections, target, names=cal.names, fov_guess=args.fov_guess, loss=args.loss,
                                outlier_k=args.outlier_k)
         print(table([[f["model"], f"{f['rms']:.4f}" if np.isfinite(f["rms"]) else "-",
                       f.get("n_points", "-"), f.get("n_rejected", "-"), f.get("error", "")[:60]] for f in fits],
