@@ -6,12 +6,16 @@ Pipeline (METHODS.md §3)
    at the image centre, pixel scale from the image size and a field-of-view guess (eq 18), k1, k2
    fitted to r = f theta over 0-75 degrees; per view a homography (2-D DLT, eq 19) on the ~9
    centres nearest the principal point, lifted to rays through the seed model and decomposed to a
-   pose.  Several field-of-view guesses are tried; the one whose poses fit best wins.
+   pose.  Several field-of-view guesses are tried; the one whose poses fit best wins.  A view
+   whose seed fits tens of times worse than the others (the planar tilt ambiguity of a small
+   patch) is seeded again from all its points and the tilt-mirrored twins; the best is kept.
 2. **Refine**: Levenberg-Marquardt over intrinsics and every board pose (and, for a rig, the rig
    transform) with analytic Jacobians (the registry's ``project_jacobians`` chained with the pose
    derivatives) and the sparse block structure; staged poses -> core (first radial parameter, mv,
-   u0, v0) -> distortion; a robust loss (IRLS) in the stages, then k-sigma rejection of points and
-   views, then a plain least-squares fit on the inliers, whose normal matrix gives the covariance.
+   u0, v0) -> distortion; a robust loss (IRLS) in the stages, then k-sigma rejection (points are
+   judged anew each round, views that do not fit are taken out for good), then a plain
+   least-squares fit on the inliers, whose normal matrix (Schur complement of the pose blocks)
+   gives the covariance of the intrinsics and the rig transform.
 3. **Gauge**: only ``k_i * mu`` (and ``f * mu``) is observable, so ``mu`` is held fixed at its seed
    value; its row and column of the covariance are zero.
 4. **Detect <-> calibrate**: when images are given, they are detected again with the calibrated
