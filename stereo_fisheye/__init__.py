@@ -62,7 +62,8 @@ _API: dict[str, str] = {
     "RectifiedRig": "rectify",
     "collinearity": "rectify",
     # measurement
-    "triangulate": "triangulate",
+    "triangulate": "triangulation",
+    "Triangulation": "triangulation",
     "measure_pair": "measure",
     "Measurement": "measure",
     "accuracy_report": "report",

@@ -25,7 +25,6 @@ the key says ``_mm``; pixels follow the package convention.
 from __future__ import annotations
 
 import os
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -37,11 +36,7 @@ from .detection import Detection
 from .errors import DetectionError, InputError, MeasurementError, StereoFisheyeError
 from .rig import StereoRig
 from .targets import CircleGridTarget, PlanarTarget
-from .triangulate import Triangulation, triangulate
-
-# ``from .triangulate import`` binds the submodule as the package attribute ``triangulate``;
-# the public name must stay the function.
-sys.modules[__package__].triangulate = triangulate  # type: ignore[attr-defined]
+from .triangulation import Triangulation, triangulate
 
 MEASUREMENT_FORMAT = "stereo-fisheye/measurement"
 MIN_COMMON = 6
@@ -750,7 +745,7 @@ def measure_pair(
         )
 
     # -- triangulation, outliers ---------------------------------------------------------------
-    from .triangulate import TriangulationStatus
+    from .triangulation import TriangulationStatus
 
     n_common = int(ids.size)
     rejected: list[dict] = []

@@ -23,7 +23,6 @@ import base64
 import html
 import io as _pyio
 import os
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -37,9 +36,6 @@ from .measure import Measurement, _distance_summary, measure_pair
 from .pairs import Pairing
 from .rig import StereoRig
 from .targets import PlanarTarget
-from .triangulate import triangulate
-
-sys.modules[__package__].triangulate = triangulate  # type: ignore[attr-defined]  # see measure.py
 
 REPORT_FORMAT = "stereo-fisheye/accuracy-report"
 CLASSIC = ("perspective", "stereographic", "equidistant", "equisolid", "orthographic")

@@ -36,9 +36,6 @@ Uncertainty (``return_covariance=True``) is first-order propagation at the solut
 
 from __future__ import annotations
 
-import inspect
-import sys
-import types
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -685,17 +682,3 @@ def triangulate(
     if full_output:
         return out
     return X.reshape(lead + (3,)), out.covariance.reshape(lead + (3, 3))  # type: ignore[union-attr]
-
-
-class _CallableModule(types.ModuleType):
-    """This module and its main function share the name ``triangulate``.  Importing the module
-    by name (``import stereo_fisheye.triangulate``) makes the package attribute
-    ``stereo_fisheye.triangulate`` the module, so the module itself calls the function: then
-    ``sf.triangulate(rig, ql, qr)`` works whatever was imported first."""
-
-    def __call__(self, *args, **kwargs):
-        return triangulate(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
-__signature__ = inspect.signature(triangulate)

@@ -7,10 +7,10 @@ import pytest
 
 import stereo_fisheye as sf
 from stereo_fisheye import synthetic as syn
+from stereo_fisheye import triangulation as T  # noqa: E402
 from stereo_fisheye.rig import rodrigues
 
-triangulate = sf.triangulate  # bind the function before the module is imported by name
-T = __import__("stereo_fisheye.triangulate", fromlist=["Triangulation"])
+triangulate = sf.triangulate
 Status = T.TriangulationStatus
 
 
@@ -302,7 +302,7 @@ def test_public_name_works_whatever_is_imported_first():
     import subprocess
     import sys
 
-    code = ("import stereo_fisheye.triangulate\nimport stereo_fisheye as sf, numpy as np\n"
+    code = ("import stereo_fisheye.triangulation\nimport stereo_fisheye as sf, numpy as np\n"
             "rig = sf.synthetic.make_rig(perturb=False)\nX = np.array([[0.1, 0.2, 0.5]])\n"
             "Y = sf.triangulate(rig, rig.left.project(X), rig.right.project(rig.to_right(X)))\n"
             "assert np.allclose(Y, X), Y\nprint('ok')\n")
