@@ -203,23 +203,36 @@ class CameraModel:
         q, _ = self.project_valid(points, nan_ok=nan_ok)
         return q
 
+    def _within_fov(self, p: np.ndarray) -> np.ndarray:
+        """theta <= fov / 2, compared as cosines (cheaper than the angle)."""
+        n = np.sqrt(np.einsum("...i,...i->...", p, p))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return p[..., 2] >= np.cos(self.theta_max) * n
+
     def project_valid(self, points, nan_ok: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """``(pixels, valid)``: as :meth:`project`, plus the boolean validity mask."""
         p = as_points(points, nan_ok=nan_ok)
         q, valid = self.lens.project(p, self._params)
         if self.fov is not None:
-            valid = valid & (np.arctan2(np.hypot(p[..., 0], p[..., 1]), p[..., 2]) <= self.theta_max)
+            valid = valid & self._within_fov(p)
             q[~valid] = np.nan
         return q, valid
 
-    def project_jacobians(self, points, nan_ok: bool = False):
-        """``(pixels (N,2), dq/dp (N,2,3), dq/dparams (N,2,P), valid (N,))``, analytic."""
+    def project_jacobians(self, points, nan_ok: bool = False, with_params: bool = True):
+        """``(pixels (N,2), dq/dp (N,2,3), dq/dparams (N,2,P), valid (N,))``, analytic.
+
+        ``with_params=False`` skips dq/dparams (None) where the lens model supports it.
+        """
         p = as_points(points, nan_ok=nan_ok)
-        q, Jp, Jk, valid = self.lens.project_jacobians(p, self._params)
+        if not with_params and isinstance(self.lens, RadialModel):
+            q, Jp, Jk, valid = self.lens.project_jacobians(p, self._params, with_params=False)
+        else:
+            q, Jp, Jk, valid = self.lens.project_jacobians(p, self._params)
         if self.fov is not None:
-            valid = valid & (np.arctan2(np.hypot(p[..., 0], p[..., 1]), p[..., 2]) <= self.theta_max)
+            valid = valid & self._within_fov(p)
             for a in (q, Jp, Jk):
-                a[~valid] = np.nan
+                if a is not None:
+                    a[~valid] = np.nan
         return q, Jp, Jk, valid
 
     def unproject(self, pixels, nan_ok: bool = False) -> np.ndarray:

@@ -171,8 +171,12 @@ class RadialModel(LensModel):
         q[~valid] = np.nan
         return q, valid
 
-    def project_jacobians(self, p: np.ndarray, params: np.ndarray):
-        """Pixels, d q / d p (..., 2, 3), d q / d params (..., 2, P) and the validity mask."""
+    def project_jacobians(self, p: np.ndarray, params: np.ndarray, with_params: bool = True):
+        """Pixels, d q / d p (..., 2, 3), d q / d params (..., 2, P) and the validity mask.
+
+        ``with_params=False`` skips the parameter Jacobian (returned as None), e.g. for
+        triangulation, which moves only the point.
+        """
         kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, s, on_axis, valid = self._geometry(p, params)
         valid = valid & np.isfinite(s)
         drdt = self._radial.dr_dtheta(th, kr)
@@ -190,6 +194,11 @@ class RadialModel(LensModel):
         J_p[..., 1, 0] = mv * y * ds_dx
         J_p[..., 1, 1] = mv * (s + y * ds_dy)
         J_p[..., 1, 2] = mv * y * ds_dz
+        q = np.stack([mu * s * x + u0, mv * s * y + v0], axis=-1)
+        if not with_params:
+            for a in (q, J_p):
+                a[~valid] = np.nan
+            return q, J_p, None, valid
         nr = len(self.radial_names)
         J_k = np.empty(shape + (2, self.n_params))
         # d s / d k = (d r / d k) / rho  (on the axis: d r'(0) / d k / z)
@@ -210,7 +219,6 @@ class RadialModel(LensModel):
         J_k[..., 1, nr + 2] = 0.0
         J_k[..., 0, nr + 3] = 0.0
         J_k[..., 1, nr + 3] = 1.0
-        q = np.stack([mu * s * x + u0, mv * s * y + v0], axis=-1)
         for a in (q, J_p, J_k):
             a[~valid] = np.nan
         return q, J_p, J_k, valid
@@ -246,10 +254,11 @@ class RadialModel(LensModel):
         return np.minimum(th, tmax)
 
 
-def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60) -> np.ndarray:
+def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60, tol: float = 1e-14) -> np.ndarray:
     """Solve f(t) = target for t in [0, tmax], f increasing there; NaN where target > f(tmax).
 
-    Newton steps safeguarded by a bisection bracket, so it always converges on the monotonic range.
+    Newton steps safeguarded by a bisection bracket, so it always converges on the monotonic range;
+    only the points not yet converged (step above ``tol`` rad) are iterated further.
     """
     target = np.asarray(target, float)
     fmax = f(np.array(tmax))
@@ -260,19 +269,20 @@ def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60) -
     hi = np.full_like(y, tmax)
     d0 = df(np.zeros(1))[0]
     t = np.clip(y / d0, 0.0, tmax)
+    idx = np.arange(y.size)  # the points still iterating
     for _ in range(iters):
-        fv = f(t) - y
-        lo = np.where(fv <= 0, t, lo)
-        hi = np.where(fv > 0, t, hi)
-        d = df(t)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tn = t - fv / d
-        bad = ~np.isfinite(tn) | (tn <= lo) | (tn >= hi)
-        tn = np.where(bad, 0.5 * (lo + hi), tn)
-        if np.all(np.abs(tn - t) <= 1e-15 * np.maximum(1.0, np.abs(t))):
-            t = tn
+        if idx.size == 0:
             break
-        t = tn
+        ti, yi = t[idx], y[idx]
+        fv = f(ti) - yi
+        lo_i = np.where(fv <= 0, ti, lo[idx])
+        hi_i = np.where(fv > 0, ti, hi[idx])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = ti - fv / df(ti)
+        bad = ~np.isfinite(tn) | (tn < lo_i) | (tn > hi_i)
+        tn = np.where(bad, 0.5 * (lo_i + hi_i), tn)
+        t[idx], lo[idx], hi[idx] = tn, lo_i, hi_i
+        idx = idx[np.abs(tn - ti) > tol]
     out[ok] = t
     return out
 
