@@ -1,0 +1,225 @@
+"""End to end on the real GMSL fisheye captures in ../shared/data (checkerboard 8 x 6 inner corners).
+
+The command line calibrates the mono set and the stereo set with no guesses; the results are held
+against OpenCV's calibrator on the same corners, against themselves (split halves) and against the
+calibrations the data set's source published.  Skipped, with the reason, when the data is absent.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import stereo_fisheye as sf
+from stereo_fisheye import io
+from stereo_fisheye.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+TARGET = REPO / "calibration" / "targets" / "gmsl_checkerboard_8x6.yaml"
+MONO = DATA / "ros_gmsl_mono" / "images"
+LEFT = DATA / "ros_gmsl_stereo" / "left"
+RIGHT = DATA / "ros_gmsl_stereo" / "right"
+
+pytestmark = [
+    pytest.mark.real,
+    pytest.mark.slow,
+    pytest.mark.skipif(not (MONO.is_dir() and LEFT.is_dir() and RIGHT.is_dir()),
+                       reason=f"real data set not found at {DATA} (ros_gmsl_mono/, ros_gmsl_stereo/)"),
+]
+
+
+@pytest.fixture(scope="module")
+def target():
+    return sf.load_target(TARGET)
+
+
+def _detect_folder(folder, target):
+    paths = io.list_images(folder)
+    return [sf.detect_checkerboard(io.read_image(p, grey=True), target) for p in paths], [p.name for p in paths]
+
+
+@pytest.fixture(scope="module")
+def mono(target):
+    return _detect_folder(MONO, target)
+
+
+@pytest.fixture(scope="module")
+def stereo(target):
+    return _detect_folder(LEFT, target), _detect_folder(RIGHT, target)
+
+
+def _inliers(cal, dets):
+    out = [None] * len(dets)
+    for i, r in enumerate(cal.residuals):
+        if r is not None and dets[i] is not None:
+            out[i] = dets[i].subset(np.isin(dets[i].ids, np.asarray(r[0])))
+    return out
+
+
+def _opencv_rms(dets, target, size):
+    """cv2.fisheye.calibrate on the detections; rms sqrt(mean |e|^2) from its own poses."""
+    views = [d for d in dets if d is not None]
+    obj = [target.points()[d.ids].reshape(-1, 1, 3) for d in views]
+    img = [d.points.reshape(-1, 1, 2) for d in views]
+    _, K, D, rv, tv = cv2.fisheye.calibrate(
+        obj, img, size, np.eye(3), np.zeros(4),
+        flags=cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW,
+        criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12))
+    e2 = [((cv2.fisheye.projectPoints(o, r, t, K, D)[0] - q).reshape(-1, 2) ** 2).sum(1)
+          for o, q, r, t in zip(obj, img, rv, tv)]
+    return float(np.sqrt(np.mean(np.concatenate(e2))))
+
+
+def test_every_image_is_detected_with_the_whole_board(mono, stereo, target):
+    for dets, names in (mono, *stereo):
+        assert all(d is not None for d in dets), [n for d, n in zip(dets, names) if d is None]
+        assert np.mean([len(d) == target.n_points for d in dets]) > 0.95
+
+
+def test_cli_calibrate_mono_set(tmp_path, capsys):
+    out = tmp_path / "mono.json"
+    rc = main(["calibrate", "--images", str(MONO), "--target", str(TARGET), "-o", str(out), "--no-redetect"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "rms" in text and "wrote" in text
+    cam = sf.load_camera(out)
+    meta = cam.meta["calibration"]
+    assert meta["rms_px"] < 0.45 and meta["n_views"] == 24
+    fx, fy = cam.focal_pixels()
+    assert fx == pytest.approx(288, abs=4) and fy == pytest.approx(288, abs=4)
+    assert cam.covariance is not None
+    # the source's own (ROS fisheye calibrator) result for this camera, over the observed field
+    ref = sf.import_camera(DATA / "ros_gmsl_mono" / "reference" / "ost.yaml")
+    c = sf.compare_cameras(cam, ref, theta_max_deg=meta.get("theta_max_observed_deg", 70.0))
+    assert c.rms < 1.5
+
+
+def test_mono_rms_at_or_below_opencv_on_the_same_corners(mono, target):
+    dets, names = mono
+    cal = sf.calibrate_camera(dets, target, names=names)
+    same = _inliers(cal, dets)
+    assert cal.rms <= _opencv_rms(same, target, cal.camera.image_size) * (1 + 1e-3)
+    # OpenCV keeps every corner: its rms over all of them is worse
+    assert _opencv_rms(dets, target, cal.camera.image_size) > cal.rms
+
+
+def test_mono_split_halves_agree_within_their_uncertainty(mono, target):
+    dets, names = mono
+    a = sf.calibrate_camera(dets[0::2], target, names=names[0::2])
+    b = sf.calibrate_camera(dets[1::2], target, names=names[1::2])
+    tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
+    c = sf.compare_cameras(a.camera, b.camera, theta_max_deg=tmax)
+    assert c.within_uncertainty() is True
+    assert c.consistency["mean_chi2"] < 3.0
+    assert c.rms < 1.5
+
+
+def test_cli_calibrate_rig_stereo_set(tmp_path, capsys):
+    out = tmp_path / "rig.json"
+    rc = main(["calibrate-rig", "--left", str(LEFT), "--right", str(RIGHT), "--target", str(TARGET), "-o", str(out),
+               "--no-redetect"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "rig: X_right = R X_left + t" in text
+    rig = sf.load_rig(out)
+    meta = rig.meta["calibration"]
+    # 0.039 m squares (inferred, see the target file): the source published 0.117 (its units)
+    assert rig.baseline == pytest.approx(0.117, abs=0.004)
+    assert meta["rms_left_px"] < 0.40 and meta["rms_right_px"] < 0.42
+    assert meta["n_pairs"] >= 40
+    # pairs whose two images disagree with the rig (the board moved between the two exposures)
+    flagged = {r["view"] for r in meta["rejected"] if "relative pose differs from the rig" in r["reason"]}
+    assert {"left-0015.png", "left-0019.png"} <= flagged
+
+
+def test_stereo_per_camera_rms_at_or_below_opencv(stereo, target):
+    for dets, names in stereo:
+        cal = sf.calibrate_camera(dets, target, names=names)
+        assert cal.rms <= _opencv_rms(_inliers(cal, dets), target, cal.camera.image_size) * (1 + 1e-3)
+        rej = [r for r in cal.rejected if r.get("ids") is None]
+        assert len(rej) <= 4 and all(r["reason"] for r in rej)
+
+
+@pytest.mark.xfail(strict=True, reason="calibrate.py drops the right view of a pair that disagrees with the rig as "
+                   "a bad detection instead of flagging the pair (issue 8 report: pair consistency)")
+def test_unsynchronised_pairs_are_flagged_as_pairs(stereo, target):
+    (dl, names), (dr, _) = stereo
+    rc = sf.calibrate_rig(dl, dr, target, names=names, redetect=False)
+    # each view of these pairs fits its own camera; together they disagree with the rig by
+    # 1.2-2.8 degrees / 8-20 mm (relative poses from the two mono calibrations)
+    for name in ("left-0012.png", "left-0035.png", "left-0042.png", "left-0045.png"):
+        reasons = [r["reason"] for r in rc.rejected if r["view"] == name]
+        assert any("relative pose" in x for x in reasons), (name, reasons)
+
+
+# -- bad input: a folder a user might hand over --------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def messy_folder(tmp_path_factory, target):
+    d = tmp_path_factory.mktemp("messy")
+    for p in io.list_images(MONO)[:8]:
+        shutil.copy(p, d / p.name)
+    img = io.read_image(io.list_images(MONO)[8])
+    io.write_image(d / "colour-0008.png", cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))  # a colour file among grey ones
+    shutil.copy(io.list_images(MONO)[3], d / "copy-of-left-0003.png")  # a duplicated frame
+    (d / "notes.txt").write_text("not an image\n")
+    # a board of another size than the target file says (9 x 5 inner corners)
+    from stereo_fisheye.synthetic import RenderOptions, render_view
+
+    cam = sf.CameraModel("equidistant", [1.0, 290.0, 290.0, 399.5, 251.5], (800, 503), fov=190)
+    other = sf.CheckerboardTarget(5, 9, 0.04)
+    io.write_image(d / "otherboard.png", render_view(cam, other, np.eye(3), np.array([-0.16, -0.08, 0.4]),
+                                                     RenderOptions(supersample=2)))
+    return d
+
+
+@pytest.fixture(scope="module")
+def messy_run(messy_folder, tmp_path_factory):
+    out = tmp_path_factory.mktemp("messy_out") / "cam.json"
+    rc = main(["calibrate", "--images", str(messy_folder), "--target", str(TARGET), "-o", str(out), "--no-redetect"])
+    return rc, out
+
+
+def test_messy_folder_calibrates_with_what_is_valid(messy_run):
+    rc, out = messy_run
+    assert rc == 0
+    meta = sf.load_camera(out).meta["calibration"]
+    views = {v["view"] for v in meta["per_view"]}
+    assert "colour-0008.png" in views  # colour and grey files mix
+    rejected = {r["view"]: r["reason"] for r in meta["rejected"] if r.get("ids") is None}
+    assert "otherboard.png" in rejected and rejected["otherboard.png"]  # the wrong board is named
+
+
+def test_wrong_board_reason_from_the_detector(messy_folder, target):
+    from stereo_fisheye.checkerboard import detect_checkerboard_verbose
+
+    det, info = detect_checkerboard_verbose(io.read_image(messy_folder / "otherboard.png"), target)
+    assert det is None and "wrong target file" in info["reason"]
+
+
+@pytest.mark.xfail(strict=True, reason="calibrate does not look for duplicated frames (issue 8 report)")
+def test_messy_folder_duplicate_frame_is_reported(messy_run):
+    _, out = messy_run
+    meta = sf.load_camera(out).meta["calibration"]
+    reasons = [r["reason"] for r in meta["rejected"] if r["view"] == "copy-of-left-0003.png"]
+    assert any("duplicate" in x for x in reasons)
+
+
+@pytest.mark.xfail(strict=True, reason="calibrate stops at the first unreadable file or odd image size instead of "
+                   "skipping it with a message (issue 8 report)")
+def test_unreadable_and_odd_sized_files_are_skipped(tmp_path, capsys):
+    for p in io.list_images(MONO)[:6]:
+        shutil.copy(p, tmp_path / p.name)
+    (tmp_path / "broken.png").write_bytes(b"not a png at all")
+    io.write_image(tmp_path / "small.png", cv2.resize(io.read_image(io.list_images(MONO)[7]), (640, 402)))
+    rc = main(["calibrate", "--images", str(tmp_path), "--target", str(TARGET), "-o", str(tmp_path / "c.json"),
+               "--no-redetect"])
+    err = capsys.readouterr().err
+    assert rc == 0
+    assert "broken.png" in err and "small.png" in err
