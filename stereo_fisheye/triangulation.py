@@ -222,35 +222,22 @@ def _inverse(adj, det) -> np.ndarray:
 
 
 class _View:
-    """One camera as the estimators use it: the registry functions of its lens model (see
-    :mod:`stereo_fisheye.models`) plus the camera's field-of-view limit ``theta_max``, tested on
-    cosines (cheaper than the incidence angle), evaluated once per call."""
+    """One camera as the estimators use it: the camera's own projection functions, called without
+    re-validating arrays the estimator made itself (``nan_ok``)."""
 
     def __init__(self, cam):
+        self.cam = cam
         self.lens = cam.lens
         self.params = cam.params
-        self.cos_max = float(np.cos(cam.theta_max)) if cam.fov is not None else None
-
-    def _fov(self, p: np.ndarray, valid: np.ndarray, unit: bool) -> np.ndarray:
-        if self.cos_max is None:
-            return valid
-        z = p[..., 2]
-        with np.errstate(invalid="ignore"):
-            if unit:
-                return valid & (z >= self.cos_max - 1e-12)
-            return valid & (z >= np.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2 + z * z) * self.cos_max)
 
     def unproject(self, q):
-        v, ok = self.lens.unproject(q, self.params)
-        return v, self._fov(v, ok, True)
+        return self.cam.unproject_valid(q, nan_ok=True)
 
     def project(self, p):
-        q, ok = self.lens.project(p, self.params)
-        return q, self._fov(p, ok, False)
+        return self.cam.project_valid(p, nan_ok=True)
 
-    def project_jacobians(self, p):
-        q, Jp, Jk, ok = self.lens.project_jacobians(p, self.params)
-        return q, Jp, Jk, self._fov(p, ok, False)
+    def project_jacobians(self, p, with_params: bool = True):
+        return self.cam.project_jacobians(p, nan_ok=True, with_params=with_params)
 
 
 class _Pair:
@@ -317,12 +304,13 @@ def _midpoint(rig: _Pair, ql: np.ndarray, qr: np.ndarray, min_parallax: float):
     return X, status, denom, b, vl, w, c
 
 
-def _residuals(rig: _Pair, X, ql, qr, jacobians: bool):
-    """Residuals pi(X) - q of both cameras (with ``jacobians``: (Jl, Jr, Jpr, Kl, Kr, Xr))."""
+def _residuals(rig: _Pair, X, ql, qr, jacobians: bool, with_params: bool = True):
+    """Residuals pi(X) - q of both cameras (with ``jacobians``: (Jl, Jr, Jpr, Kl, Kr, Xr); Kl, Kr
+    (the parameter Jacobians) None unless ``with_params``)."""
     Xr = X @ rig.RT + rig.t
     if jacobians:
-        pl, Jl, Kl, okl = rig.left.project_jacobians(X)
-        pr, Jpr, Kr, okr = rig.right.project_jacobians(Xr)
+        pl, Jl, Kl, okl = rig.left.project_jacobians(X, with_params)
+        pr, Jpr, Kr, okr = rig.right.project_jacobians(Xr, with_params)
         Jr = (Jpr.reshape(-1, 3) @ rig.R).reshape(Jpr.shape)  # one GEMM, not n tiny products
         return pl - ql, pr - qr, okl & okr, (Jl, Jr, Jpr, Kl, Kr, Xr)
     pl, okl = rig.left.project(X)
@@ -346,7 +334,7 @@ def _gn(rig: _Pair, X, ql, qr, wl, wr, max_iter, tol, sin2):
     """
     n = X.shape[0]
     status = np.zeros(n, np.int8)
-    rl, rr, ok, jac = _residuals(rig, X, ql, qr, True)
+    rl, rr, ok, jac = _residuals(rig, X, ql, qr, True, with_params=False)
     Jl, Jr = jac[0], jac[1]
     cl, wcl = _components(Jl, wl)
     cr, wcr = _components(Jr, wr)
@@ -381,7 +369,7 @@ def _gn(rig: _Pair, X, ql, qr, wl, wr, max_iter, tol, sin2):
         it += 1
         iters = it
         wls, wrs = (None, None) if wl is None else (wl[todo], wr[todo])
-        rls, rrs, oks, js = _residuals(rig, X[todo], ql[todo], qr[todo], True)
+        rls, rrs, oks, js = _residuals(rig, X[todo], ql[todo], qr[todo], True, with_params=False)
         hs, gs_ = _normal_eq(js[0], js[1], rls, rrs, wls, wrs)
         adjs, dets = _cofactors(hs)
         st = -_solve(adjs, dets, gs_)
@@ -426,7 +414,7 @@ def _left_after_step(s0, rho, disparity_scale):
 def _linearise(rig, X, ql, qr, wl, wr, want_cal: bool):
     """At the solution: pixel covariance ``(J^T W J)^-1`` (n, 3, 3), the linearised optimal
     residuals (n, 2, 2) and, with ``want_cal``, ``dX / d(calibration)`` (n, 3, P)."""
-    rl, rr, ok, jac = _residuals(rig, X, ql, qr, True)
+    rl, rr, ok, jac = _residuals(rig, X, ql, qr, True, with_params=want_cal)
     Jl, Jr, Jpr, Kl, Kr, Xr = jac
     h, g = _normal_eq(Jl, Jr, rl, rr, wl, wr)
     adj, det = _cofactors(h)
