@@ -265,3 +265,23 @@ def test_align_pair_labels_flips_disagreeing_right(rolled):
     lonely = Detection(left.points[:1], left.ids[:1], left.image_size)
     with pytest.raises(sf.InputError, match="two corners"):
         align_pair_labels(left, lonely, BOARD)
+
+
+def test_stereo_pair_gets_one_labelling_near_the_vertical(cam):
+    """Board rows 1 degree off the vertical in the left image and, the right camera being rolled by
+    2 degrees, 1 degree past it in the right: the per-image rule labels the two images differently;
+    align_pair_labels makes them agree (both the truth's labelling, or both its half turn)."""
+    rig = sf.StereoRig(cam, cam, rodrigues(np.radians([0.0, 0.0, 2.0])), [-0.08, 0.0, 0.0])
+    R, t = _pose_facing(BOARD, 0.22, roll_deg=89.0, offset=(0.04, 0.0))
+    left = Scene(cam, BOARD, R, t, seed=21)
+    right = Scene(cam, BOARD, rig.R @ R, rig.R @ t + rig.t, seed=22)
+    dl = sf.detect_checkerboard(left.image, BOARD)
+    dr = sf.detect_checkerboard(right.image, BOARD)
+    _, wl = _errors(dl, left.q, BOARD)
+    _, wr = _errors(dr, right.q, BOARD)
+    assert wl != wr  # the image rule alone disagrees across the pair here
+    assert dl.info["orientation_margin"] < 0.1 and dr.info["orientation_margin"] < 0.1
+    fixed, flipped = align_pair_labels(dl, dr, BOARD)
+    assert flipped
+    e, wf = _errors(fixed, right.q, BOARD)
+    assert wf == wl and np.abs(e).max() < 0.25
