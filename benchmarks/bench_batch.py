@@ -1,24 +1,29 @@
 """Batch measurement on Dask: pairs per second for 1 and 2 workers, scaling, and the batch overhead.
 
 Renders a survey of ``--pairs`` synthetic pairs once (185 deg equisolid rig, 9x7 circle grid, small
-images) into a cache folder, then measures it
+images) into a cache folder, then measures it in ``--rounds`` interleaved rounds (every round-th
+pair), each round
 
-* directly: ``sf.measure_pair`` in a loop in this process (and once more with ``save_json``, what a
-  hand-written loop that keeps its results would do) — the baseline;
-* with ``sf.measure_batch`` on a local cluster of 1 and of 2 worker processes (one thread each),
-  each after a warm-up batch (so that the workers' imports are not counted per pair);
-* a rerun of the 2-worker batch, which finds every result valid and measures nothing (the cost of
-  resuming).
+* directly: ``sf.measure_pair`` in a loop in this process — the baseline;
+* with ``sf.measure_batch`` on a fresh local cluster of 1, then of 2 worker processes (one thread
+  each), after a warm-up batch of 4 pairs (cluster start and the workers' imports are fixed costs,
+  printed apart, not per-pair costs);
+* once more with the same batch, which finds every result valid and measures nothing (the cost of
+  resuming);
+* with a plain ``multiprocessing`` pool of 1 and 2 processes (no Dask, no result files): the scaling
+  the cores themselves allow at that moment, against which the batch's scaling is judged.
 
-and prints pairs/s, the speed-up and scaling efficiency of 2 workers over 1, and the per-pair
-overhead of the batch machinery (1 worker) over the direct call. Every process is single-threaded
-(OpenCV and BLAS) so that 1 worker = 1 core; the machine's load average is printed before and after
-— other processes on the cores disturb the figures.
+Interleaving makes a change of the machine's load hit the three alike. It prints pairs/s, the
+speed-up and scaling efficiency of 2 workers over 1, and the per-pair overhead of the batch (1
+worker) over the direct call, in wall time and in CPU time of all processes (the batch's CPU
+includes its scheduler, client, workers and their background threads). Every process is
+single-threaded (OpenCV and BLAS) so that 1 worker = 1 core; the load average is printed — other
+processes on the cores disturb the figures.
 
 Targets (issue 9): 2 workers >= 1.7x one worker on a 2-core machine; overhead <= 10 % of the
 single-pair time.
 
-Run:  python benchmarks/bench_batch.py [--pairs 200] [--size 480x360] [--cache DIR]
+Run:  python benchmarks/bench_batch.py [--pairs 200] [--size 480x360] [--cache DIR] [--rounds 4]
 """
 
 from __future__ import annotations
@@ -103,6 +108,41 @@ def cpu_seconds() -> float:
     return total
 
 
+_POOL: dict = {}
+
+
+def _pool_init(rig_dict: dict, target_args: tuple) -> None:
+    import cv2
+
+    import stereo_fisheye as sf
+
+    cv2.setNumThreads(1)
+    _POOL["rig"] = sf.StereoRig.from_dict(rig_dict)
+    _POOL["target"] = sf.CircleGridTarget(*target_args)
+
+
+def _pool_measure(pair: tuple[str, str]) -> bool:
+    import stereo_fisheye as sf
+
+    try:
+        sf.measure_pair(_POOL["rig"], pair[0], pair[1], _POOL["target"])
+        return True
+    except sf.StereoFisheyeError:
+        return False
+
+
+def pool_rate(nproc: int, rig, pairs: list[tuple[str, str]]) -> float:
+    """Wall seconds for measuring ``pairs`` with a plain process pool of ``nproc`` (no Dask, no
+    result files): what the machine itself allows."""
+    import multiprocessing as mp
+
+    with mp.get_context("spawn").Pool(nproc, _pool_init, (rig.to_dict(), TARGET_ARGS)) as pool:
+        pool.map(_pool_measure, pairs[: 2 * nproc], chunksize=1)  # imports and warm-up
+        t0 = time.perf_counter()
+        pool.map(_pool_measure, pairs, chunksize=1)
+        return time.perf_counter() - t0
+
+
 def load() -> str:
     la = os.getloadavg()
     return f"{la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f}"
@@ -113,8 +153,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pairs", type=int, default=200, help="pairs in the survey (default 200)")
     ap.add_argument("--size", default="480x360", help="image size WxH (default 480x360)")
     ap.add_argument("--cache", type=Path, default=default_cache(), help=f"cache folder (default {default_cache()})")
-    ap.add_argument("--direct", type=int, default=None,
-                    help="pairs timed for the direct baseline (default: all of them)")
+    ap.add_argument("--rounds", type=int, default=4,
+                    help="the survey is measured in this many interleaved rounds (direct, 1 worker, 2 workers "
+                    "on every round-th pair), so that a change of load hits all three alike (default 4)")
     args = ap.parse_args(argv)
 
     import cv2
@@ -132,74 +173,83 @@ def main(argv: list[str] | None = None) -> int:
     ncores = B.default_workers()
     print(f"\nsurvey: {n} pairs {size[0]}x{size[1]} in {folder}; cores available: {ncores}; "
           f"load average before: {load()}")
+    print("(batch figures exclude cluster start and a warm-up batch of 4 pairs per cluster: fixed costs, "
+          "printed apart)\n")
 
-    # -- direct ---------------------------------------------------------------------------------
-    nd = n if args.direct is None else min(n, args.direct)
     sf.measure_pair(rig, str(pairs[0][0]), str(pairs[0][1]), target)  # imports, caches
     work = Path(tempfile.mkdtemp(prefix="bench_batch_"))
-    t0, c0 = time.perf_counter(), time.process_time()
+    wall = {"direct": 0.0, 1: 0.0, 2: 0.0, "pool1": 0.0, "pool2": 0.0}
+    cpu = {"direct": 0.0, 1: 0.0, 2: 0.0}
+    fixed = {1: [], 2: []}
+    rerun = {1: 0.0, 2: 0.0}
     fails = 0
-    for a, b in pairs[:nd]:
-        try:
-            sf.measure_pair(rig, str(a), str(b), target)
-        except sf.StereoFisheyeError:
-            fails += 1
-    t_direct = (time.perf_counter() - t0) / nd
-    c_direct = (time.process_time() - c0) / nd
-    t0 = time.perf_counter()
-    for i, (a, b) in enumerate(pairs[:nd]):
-        try:
-            sf.measure_pair(rig, str(a), str(b), target).save_json(work / f"direct_{i}.json")
-        except sf.StereoFisheyeError:
-            pass
-    t_direct_json = (time.perf_counter() - t0) / nd
-    print(f"direct measure_pair: {1 / t_direct:.2f} pairs/s ({1e3 * t_direct:.0f} ms/pair wall, "
-          f"{1e3 * c_direct:.0f} ms/pair CPU; {fails}/{nd} pairs without a measurement); with save_json "
-          f"{1e3 * t_direct_json:.0f} ms/pair wall")
+    for k in range(args.rounds):
+        sub = pairs[k::args.rounds]
+        t0, c0 = time.perf_counter(), time.process_time()
+        for a, b in sub:
+            try:
+                sf.measure_pair(rig, str(a), str(b), target)
+            except sf.StereoFisheyeError:
+                fails += 1
+        w_round = {"direct": time.perf_counter() - t0}
+        wall["direct"] += w_round["direct"]
+        cpu["direct"] += time.process_time() - c0
+        strs = [(str(a), str(b)) for a, b in sub]
+        for nw in (1, 2):
+            wall[f"pool{nw}"] += pool_rate(nw, rig, strs)
+            t0 = time.perf_counter()
+            cluster, client = B.local_cluster(nw)
+            t_start = time.perf_counter() - t0
+            try:
+                t0 = time.perf_counter()
+                sf.measure_batch(rig, pairs[:4], target, client, out_dir=work / f"warm{nw}_{k}")
+                fixed[nw].append((t_start, time.perf_counter() - t0))
+                out = work / f"batch{nw}_{k}"
+                t0, c0 = time.perf_counter(), cpu_seconds()
+                res = sf.measure_batch(rig, sub, target, client, out_dir=out)
+                w_round[nw] = time.perf_counter() - t0
+                cpu[nw] += cpu_seconds() - c0  # workers, nannies, scheduler and client together
+                t0 = time.perf_counter()
+                again = sf.measure_batch(rig, sub, target, client, out_dir=out)
+                rerun[nw] += time.perf_counter() - t0
+            finally:
+                client.close()
+                cluster.close()
+            assert res.counts["total"] == len(sub) and res.counts["failed"] == sum(
+                1 for r in res.rows if r["status"] != "ok")
+            assert again.counts["measured"] == 0 and again.counts["skipped"] == len(sub)
+            wall[nw] += w_round[nw]
+        print(f"round {k + 1}/{args.rounds}: {len(sub)} pairs; direct {len(sub) / w_round['direct']:.2f}, "
+              f"1 worker {len(sub) / w_round[1]:.2f}, 2 workers {len(sub) / w_round[2]:.2f} pairs/s "
+              f"(2 vs 1: {w_round[1] / w_round[2]:.2f}x); load {load()}", flush=True)
 
-    # -- batch ----------------------------------------------------------------------------------
-    warm = pairs[: min(8, n)]
-    results, cpu = {}, {}
+    print(f"\n{'':24s}{'pairs/s':>9s}{'ms/pair wall':>14s}{'ms/pair CPU':>13s}")
+    print(f"{'direct measure_pair':24s}{n / wall['direct']:9.2f}{1e3 * wall['direct'] / n:14.1f}"
+          f"{1e3 * cpu['direct'] / n:13.1f}   ({fails} of {n} pairs without a measurement: recorded failures)")
     for nw in (1, 2):
-        t0 = time.perf_counter()
-        cluster, client = B.local_cluster(nw)
-        t_start = time.perf_counter() - t0
-        try:
-            t0 = time.perf_counter()
-            sf.measure_batch(rig, warm, target, client, out_dir=work / f"warm{nw}")
-            t_warm = time.perf_counter() - t0
-            out = work / f"batch{nw}"
-            t0, c0 = time.perf_counter(), cpu_seconds()
-            res = sf.measure_batch(rig, pairs, target, client, out_dir=out)
-            t_batch = time.perf_counter() - t0
-            cpu[nw] = (cpu_seconds() - c0) / n  # workers, nannies, scheduler and client together
-            t0 = time.perf_counter()
-            again = sf.measure_batch(rig, pairs, target, client, out_dir=out)
-            t_rerun = time.perf_counter() - t0
-        finally:
-            client.close()
-            cluster.close()
-        assert again.counts["measured"] == 0 and again.counts["skipped"] == n
-        results[nw] = t_batch
-        print(f"batch, {nw} worker{'s' if nw > 1 else ' '}: {n / t_batch:6.2f} pairs/s ({1e3 * t_batch / n:.0f} ms/pair"
-              f" wall, {1e3 * cpu[nw]:.0f} ms/pair CPU in all processes; {res.counts['failed']} failed) | cluster start {t_start:.1f} s, warm-up of {len(warm)} pairs "
-              f"{t_warm:.1f} s, rerun (all {n} reused) {t_rerun:.2f} s = {1e3 * t_rerun / n:.1f} ms/pair")
-
-    speedup = results[1] / results[2]
-    overhead = (results[1] / n - t_direct) / t_direct
-    overhead_json = (results[1] / n - t_direct_json) / t_direct_json
-    print(f"\n2 workers vs 1:            {speedup:.2f}x  (scaling efficiency {100 * speedup / 2:.0f} %; target >= 1.70x)")
-    print(f"batch (1 worker) vs direct: {results[1] / n / t_direct:.3f}x wall time per pair -> overhead "
-          f"{100 * overhead:+.1f} % of measure_pair (target <= 10 %); {100 * overhead_json:+.1f} % against "
-          "measure_pair + save_json")
-    print(f"  in CPU time (insensitive to other load): {1e3 * (cpu[1] - c_direct):+.1f} ms/pair = "
-          f"{100 * (cpu[1] - c_direct) / c_direct:+.1f} % (1 worker), {100 * (cpu[2] - c_direct) / c_direct:+.1f} % "
-          "(2 workers)")
+        st = sum(f[0] for f in fixed[nw]) / len(fixed[nw])
+        wu = sum(f[1] for f in fixed[nw]) / len(fixed[nw])
+        print(f"{'measure_batch, %d worker%s' % (nw, 's' if nw > 1 else ''):24s}{n / wall[nw]:9.2f}"
+              f"{1e3 * wall[nw] / n:14.1f}{1e3 * cpu[nw] / n:13.1f}   (CPU of all processes; cluster start {st:.1f} s, "
+              f"warm-up {wu:.1f} s; rerun with all reused {1e3 * rerun[nw] / n:.1f} ms/pair)")
+    for nw in (1, 2):
+        print(f"{'process pool, %d proc%s' % (nw, 's' if nw > 1 else ''):24s}{n / wall[f'pool{nw}']:9.2f}"
+              f"{1e3 * wall[f'pool{nw}'] / n:14.1f}{'':13s}   (multiprocessing, no Dask, no files: the machine's own "
+              "scaling)")
+    speedup = wall[1] / wall[2]
+    ov = wall[1] / wall["direct"] - 1
+    ov_cpu = cpu[1] / cpu["direct"] - 1
+    print(f"\n2 workers vs 1 worker:       {speedup:.2f}x, scaling efficiency {100 * speedup / 2:.0f} %  "
+          f"(target >= 1.70x); a plain process pool: {wall['pool1'] / wall['pool2']:.2f}x on the same cores "
+          f"-> Dask keeps {100 * speedup / (wall['pool1'] / wall['pool2']):.0f} % of it")
+    print(f"batch overhead per pair:     {100 * ov:+.1f} % wall, {100 * ov_cpu:+.1f} % CPU "
+          f"({1e3 * (cpu[1] - cpu['direct']) / n:+.1f} ms) of the direct measure_pair, 1 worker  (target <= 10 %)")
+    print(f"                             {100 * (cpu[2] / cpu['direct'] - 1):+.1f} % CPU with 2 workers")
     gpu = B._cuda_available()
-    print(f"GPU (batched torch rectification): {'available - run with --rectified --device cuda' if gpu else 'none here'}")
-    print(f"load average after: {load()}" + (
-        "  <- the cores were shared with other work; the figures are disturbed" if os.getloadavg()[0] > 0.5 * ncores
-        else ""))
+    print(f"GPU (batched torch rectification): {'available - use --rectified --device cuda' if gpu else 'none here'}")
+    busy = os.getloadavg()[0] > 0.5 * ncores
+    print(f"load average after: {load()}" + ("  <- other work shared the cores: the figures are disturbed" if busy
+                                             else ""))
     shutil.rmtree(work, ignore_errors=True)
     return 0
 

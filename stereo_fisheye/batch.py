@@ -841,6 +841,10 @@ _QUIET_CLUSTER = {
     "distributed.worker.profile.enabled": False,
     "distributed.admin.tick.interval": "500ms",
     "distributed.admin.system-monitor.interval": "5s",
+    # Dask sets MALLOC_TRIM_THRESHOLD_=65536 in its workers (against fragmentation in long dataframe
+    # work); it also freezes glibc's mmap threshold, so that every image-sized array is a fresh mmap:
+    # 4x the page faults of a plain process and ~7 ms more system time per pair measured. Unset here.
+    "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
 }
 
 
@@ -865,9 +869,9 @@ def local_cluster(workers: int | None = None):
         raise InputError(f"workers must be a whole number from 1 to 1024, got {workers!r}")
     import dask
 
-    # CPU the measurements need rather than the cluster's self-observation: the workers' statistical
+    # CPU for the measurements rather than for the cluster's self-observation: the workers' statistical
     # profiler (samples the running task every 10 ms) is off, and the event-loop tick (20 ms) and the
-    # system monitor (0.5 s) run less often — 5 % of a core idle becomes 2 %
+    # system monitor (0.5 s) run less often — 5 % of a core idle becomes 2 %; and no malloc trimming
     with dask.config.set(_QUIET_CLUSTER):
         cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True,
                                dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
