@@ -169,6 +169,23 @@ def mono_section(label, paths, target, report):
         rows += [["ours, OpenCV's corners (inliers)", f"{cal_t.rms:.4f}", sum(v["n"] for v in cal_t.per_view),
                   cal_t.n_views, "-"],
                  ["cv2.fisheye, the same points", f"{cv_t['rms']:.4f}", cv_t["n"], cv_t["views"], "-"]]
+        # the two detectors on identical views and ids (inliers of both), no further rejection
+        a_in, b_in = inliers(cal, ours), inliers(cal_t, th)
+        da, db = [], []
+        for x, y in zip(a_in, b_in):
+            if x is None or y is None:
+                da.append(None)
+                db.append(None)
+                continue
+            ids = np.intersect1d(x.ids, y.ids)
+            da.append(x.subset(np.isin(x.ids, ids)))
+            db.append(y.subset(np.isin(y.ids, ids)))
+        ca = sf.calibrate_camera(da, target, names=names, outlier_k=1e6)
+        cb_ = sf.calibrate_camera(db, target, names=names, outlier_k=1e6)
+        rows += [["detectors on identical ids: ours", f"{ca.rms:.4f}", sum(v["n"] for v in ca.per_view), ca.n_views, "-"],
+                 ["detectors on identical ids: OpenCV", f"{cb_.rms:.4f}", sum(v["n"] for v in cb_.per_view),
+                  cb_.n_views, "-"]]
+        report.setdefault("detectors_identical_ids", {})[label] = {"ours": ca.rms, "opencv": cb_.rms}
     from stereo_fisheye.cli.common import table
 
     print(table(rows, ["calibration", "rms px", "points", "views", "time s"]))
