@@ -245,8 +245,24 @@ def main(argv: list[str] | None = None) -> int:
     print(f"batch overhead per pair:     {100 * ov:+.1f} % wall, {100 * ov_cpu:+.1f} % CPU "
           f"({1e3 * (cpu[1] - cpu['direct']) / n:+.1f} ms) of the direct measure_pair, 1 worker  (target <= 10 %)")
     print(f"                             {100 * (cpu[2] / cpu['direct'] - 1):+.1f} % CPU with 2 workers")
-    gpu = B._cuda_available()
-    print(f"GPU (batched torch rectification): {'available - use --rectified --device cuda' if gpu else 'none here'}")
+    if B._cuda_available():  # the rectified images, on the CPU (OpenCV) and on the GPU (torch, 8 pairs a call)
+        sub = pairs[: min(n, 64)]
+        cluster, client = B.local_cluster(2)
+        try:
+            rate = {}
+            for dev in ("cpu", "cuda"):
+                sf.measure_batch(rig, pairs[:8], target, client, out_dir=work / f"rwarm_{dev}", rectified=True,
+                                 device=dev)
+                t0 = time.perf_counter()
+                sf.measure_batch(rig, sub, target, client, out_dir=work / f"rect_{dev}", rectified=True, device=dev)
+                rate[dev] = len(sub) / (time.perf_counter() - t0)
+        finally:
+            client.close()
+            cluster.close()
+        print(f"with --rectified, 2 workers: {rate['cpu']:.2f} pairs/s on the CPU (OpenCV), {rate['cuda']:.2f} "
+              f"pairs/s with --device cuda (torch, batches of 8) -> {rate['cuda'] / rate['cpu']:.2f}x")
+    else:
+        print("GPU (batched torch rectification, --rectified --device cuda): no CUDA device here")
     busy = os.getloadavg()[0] > 0.5 * ncores
     print(f"load average after: {load()}" + ("  <- other work shared the cores: the figures are disturbed" if busy
                                              else ""))

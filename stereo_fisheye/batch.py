@@ -605,8 +605,18 @@ def summary_row(rec: Mapping) -> dict:
     return row
 
 
+_HEADLINE = ("n_points", "distances.mean_abs_mm", "distances.rms_mm", "distances.p95_abs_mm", "distances.max_abs_mm",
+             "distances.coverage_95", "reprojection_rms_px", "straightness.rms_mm", "planarity.rms_mm",
+             "shape.rms_mm")
+
+
+def _column_key(k: str) -> tuple:
+    """Headline figures of a measurement first, then the rest grouped by name."""
+    return (_HEADLINE.index(k), "") if k in _HEADLINE else (len(_HEADLINE), k)
+
+
 def _columns(rows: Sequence[Mapping]) -> list[str]:
-    extra = sorted({k for r in rows for k in r} - set(_SUMMARY_FIRST))
+    extra = sorted({k for r in rows for k in r} - set(_SUMMARY_FIRST), key=_column_key)
     return list(_SUMMARY_FIRST) + extra
 
 
