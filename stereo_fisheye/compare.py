@@ -151,6 +151,12 @@ def _fit_rotation(b: CameraModel, rays: np.ndarray, q: np.ndarray, iters: int = 
     return R
 
 
+def _observed_deg(cam: CameraModel) -> float | None:
+    cal = cam.meta.get("calibration") if isinstance(cam.meta, dict) else None
+    v = cal.get("theta_max_observed_deg") if isinstance(cal, dict) else None
+    return float(v) if isinstance(v, (int, float)) and np.isfinite(v) and v > 0 else None
+
+
 def compare_cameras(
     cam_a: CameraModel,
     cam_b: CameraModel,
@@ -169,8 +175,9 @@ def compare_cameras(
     fit_rotation : bool
         Fit the rotation between the two camera frames first (default, as mrcal does).
     theta_max_deg : float, optional
-        Compare rays up to this incidence angle only (e.g. the largest angle the calibration data
-        covered: beyond it both models extrapolate).  Default: both cameras' valid range.
+        Compare rays up to this incidence angle only.  Default: the smaller of the largest angles
+        the two calibrations' data covered (``meta["calibration"]["theta_max_observed_deg"]``,
+        written by calibration; beyond it both models extrapolate), else both cameras' valid range.
     step_px : float, optional
         Grid spacing in pixels (default: width / 64).
     uncertainty : bool
@@ -207,6 +214,10 @@ def compare_cameras(
     if not (np.isfinite(step) and 0.5 <= step <= max(w, h)):
         raise InputError(f"step_px must be between 0.5 and the image size, got {step_px}")
     tmax = min(cam_a.theta_max, cam_b.theta_max)
+    if theta_max_deg is None:
+        seen = [_observed_deg(c) for c in (cam_a, cam_b)]
+        if all(x is not None for x in seen):
+            theta_max_deg = min(seen)
     if theta_max_deg is not None:
         t = float(theta_max_deg)
         if not (0 < t <= 180):

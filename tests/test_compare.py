@@ -52,6 +52,14 @@ def test_theta_limit_and_step(cam):
     assert c.n < full.n
 
 
+def test_default_angle_is_the_observed_one(cam):
+    a = cam.with_params(cam.params, meta={"calibration": {"theta_max_observed_deg": 55.0}})
+    b = cam.with_params(cam.params, meta={"calibration": {"theta_max_observed_deg": 62.0}})
+    assert sf.compare_cameras(a, b).theta_max_deg == pytest.approx(55.0)
+    assert sf.compare_cameras(a, cam).theta_max_deg > 90  # one camera does not say: the valid range
+    assert sf.compare_cameras(a, b, theta_max_deg=30).theta_max_deg == pytest.approx(30.0)
+
+
 def _with_cov(cam, cov):
     return cam.with_params(cam.params, covariance=cov)
 

@@ -39,7 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("a", help="camera A (FILE or FILE:left / FILE:right for a rig)")
     c.add_argument("b", help="camera B")
     c.add_argument("--no-rotation", action="store_true", help="compare the rays as they are (no fitted rotation)")
-    c.add_argument("--theta-max", type=float, metavar="DEG", help="compare rays up to this incidence angle only")
+    c.add_argument("--theta-max", type=float, metavar="DEG",
+                   help="compare rays up to this incidence angle (default: the largest angle both calibrations' "
+                        "data covered, when their files record it; else the valid range)")
     c.add_argument("--step", type=float, metavar="PX", help="grid spacing in pixels (default width / 64)")
     c.add_argument("--plot", help="write a PNG figure of the difference map")
     c.add_argument("--json", help="write the statistics as JSON")
