@@ -528,28 +528,32 @@ class _LatticeMap:
     without a lens model."""
 
     def __init__(self, lat: "_Lattice"):
-        key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
         n = len(lat.pts)
         self.coef = np.full((n, 6, 2), np.nan)
         self.good = np.zeros(n, bool)
-        for k, (a, b) in enumerate(lat.ij.tolist()):
-            rows, tgt, wts = [], [], []
-            for da in range(-2, 3):
-                for db in range(-2, 3):
-                    m = key.get((a + da, b + db))
-                    if m is None:
-                        continue
-                    rows.append([1.0, da, db, da * da, da * db, db * db])
-                    tgt.append(lat.pts[m] - lat.pts[k])
-                    wts.append(np.exp(-(da * da + db * db) / 2.0))
-            if len(rows) < 6:
+        # neighbours within two lattice steps, as a (n, 25) index table (-1: absent)
+        lo = lat.ij.min(0) - 2
+        shape = lat.ij.max(0) - lo + 3
+        grid = np.full(tuple(shape), -1, int)
+        grid[tuple((lat.ij - lo).T)] = np.arange(n)
+        d = np.arange(-2, 3)
+        da, db = (x.ravel() for x in np.meshgrid(d, d, indexing="ij"))
+        nb = grid[(lat.ij[:, 0:1] - lo[0] + da), (lat.ij[:, 1:2] - lo[1] + db)]
+        A_full = np.stack([np.ones(25), da, db, da * da, da * db, db * db], 1).astype(float)
+        w_full = np.sqrt(np.exp(-(da * da + db * db) / 2.0))
+        # points sharing a neighbourhood pattern share one weighted pseudo-inverse
+        patterns, inverse = np.unique(nb >= 0, axis=0, return_inverse=True)
+        for g, mask in enumerate(patterns):
+            if mask.sum() < 6:
                 continue
-            A = np.array(rows) * np.sqrt(wts)[:, None]
-            B = np.array(tgt) * np.sqrt(wts)[:, None]
+            A = A_full[mask] * w_full[mask, None]
             if np.linalg.matrix_rank(A, tol=1e-6) < 6:
                 continue
-            self.coef[k] = np.linalg.lstsq(A, B, rcond=None)[0]
-            self.good[k] = True
+            pinv = np.linalg.pinv(A)  # (6, m)
+            members = np.nonzero(inverse.ravel() == g)[0]
+            tgt = lat.pts[nb[members][:, mask]] - lat.pts[members][:, None, :]  # (k, m, 2)
+            self.coef[members] = np.einsum("cm,kmd->kcd", pinv, tgt * w_full[mask][None, :, None])
+            self.good[members] = True
         self.pts = lat.pts
         J = self.coef[:, 1:3, :]  # d pixel / d (di, dj)
         det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
@@ -614,8 +618,10 @@ def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=Non
             val = _sample(smooth, q)
             bad = ~np.all(np.isfinite(val), 1)
             vv = np.nan_to_num(val)
-            mid = np.median(vv, axis=1, keepdims=True)
-            sc = SQUASH * (np.percentile(vv, 90, axis=1, keepdims=True) - np.percentile(vv, 10, axis=1, keepdims=True))
+            srt = np.sort(vv, axis=1)
+            m = srt.shape[1]
+            mid = srt[:, m // 2: m // 2 + 1]
+            sc = SQUASH * (srt[:, (9 * m) // 10: (9 * m) // 10 + 1] - srt[:, m // 10: m // 10 + 1])
             val = np.where(np.isfinite(val), np.tanh((vv - mid) / np.maximum(sc, 1e-6)), np.nan)
             coef = np.nan_to_num(val) @ P.T  # (n, 6): a, b, c, d, e, g
             a_, b_, c_, d_, e_ = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
@@ -974,7 +980,10 @@ def detect_checkerboard_verbose(
     lat = _Lattice(lat.ij[ok], pts[ok], lat.method)
     strength = strength[ok]
     n_before = len(lat.pts)
-    lat = _complete_lattice(smooth, lat, max(target.rows, target.cols) + 1)
+    ext = lat.ij.max(0) - lat.ij.min(0) + 1
+    full = n_before == target.n_points and sorted(ext) == sorted((target.rows, target.cols))
+    if not full:
+        lat = _complete_lattice(smooth, lat, max(target.rows, target.cols) + 1)
     if len(lat.pts) > n_before:
         # refine the recovered corners like the others (they have neighbours now)
         pts2, ok2, strength2, diag["refinement"] = _refine_corners(smooth, lat, camera)
