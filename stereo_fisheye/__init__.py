@@ -51,6 +51,8 @@ _API: dict[str, str] = {
     "detect_circle_grid_pair": "detect",
     "draw_detection": "detect",
     "detect_checkerboard": "checkerboard",
+    "detect_checkerboard_verbose": "checkerboard",
+    "align_pair_labels": "checkerboard",
     # calibration
     "calibrate_camera": "calibrate",
     "calibrate_rig": "calibrate",
@@ -75,6 +77,9 @@ _API: dict[str, str] = {
     "LineCorrection": "lines",
     # real rigs and interoperability
     "compare_cameras": "compare",
+    "CameraComparison": "compare",
+    "ExportResult": "interop",
+    "fit_opencv_fisheye": "interop",
     "export_camera": "interop",
     "import_camera": "interop",
 }

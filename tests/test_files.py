@@ -257,3 +257,10 @@ def test_every_registered_model_loads_in_a_fresh_process(tmp_path):
     files = [str(p) for p in sorted(tmp_path.glob("*.json"))]
     r = subprocess.run([sys.executable, "-c", code, *files], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_every_public_name_resolves():
+    for name in sf.__all__:
+        assert getattr(sf, name) is not None, name
+    with pytest.raises(AttributeError):
+        sf.no_such_function  # noqa: B018
