@@ -35,6 +35,7 @@ _API: dict[str, str] = {
     # lens models, cameras, rigs, targets
     "get_model": "models",
     "list_models": "models",
+    "model_variants": "models",
     "CameraModel": "camera",
     "save_camera": "camera",
     "load_camera": "camera",
@@ -58,6 +59,8 @@ _API: dict[str, str] = {
     "calibrate_rig": "calibrate",
     "CameraCalibration": "calibrate",
     "RigCalibration": "calibrate",
+    "fit_projections": "calibrate",
+    "split_halves": "calibrate",
     # rectification
     "correct_image": "rectify",
     "rectify_rig": "rectify",

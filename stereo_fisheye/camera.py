@@ -10,7 +10,7 @@ import numpy as np
 
 from . import io as _io
 from .errors import FileFormatError, InputError, ModelError
-from .models import LensModel, RadialModel, as_pixels, as_points, get_model
+from .models import LensModel, RadialModel, as_pixels, as_points, get_model, model_variants
 
 CAMERA_FORMAT = "stereo-fisheye/camera"
 FORMAT_VERSION = 1
@@ -91,14 +91,10 @@ class CameraModel:
             if not isinstance(model, str):
                 raise ModelError(f"model must be a model name (str), got {type(model).__name__}")
             if isinstance(params, Mapping):
-                base = get_model(model)
-                names = [n for n in base.param_names]
-                if model == "kannala_brandt":
-                    ks = sorted((k for k in params if k.startswith("k") and k[1:].isdigit()), key=lambda k: int(k[1:]))
-                    names = ks + ["mu", "mv", "u0", "v0"]
-                    lens = get_model(model, n_params=len(names))
-                else:
-                    lens = base
+                # the variant (e.g. number of polynomial terms) whose parameter names are given
+                candidates = list(model_variants(model).values()) or [get_model(model)]
+                keys = set(params)
+                lens = max(candidates, key=lambda m: (len(keys & set(m.param_names)), -len(m.param_names)))
                 missing = [n for n in lens.param_names if n not in params]
                 extra = [n for n in params if n not in lens.param_names]
                 if missing or extra:

@@ -36,6 +36,7 @@ generic tests in ``tests/test_models.py`` run over every entry.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Callable
 
@@ -339,8 +340,14 @@ def kb_monotonic_limit(k: np.ndarray) -> float:
     """First theta in (0, pi] where r'(theta) = sum (2i-1) k_i theta^(2i-2) stops being > 0.
 
     Returns 0 when r'(0) = k1 <= 0 (no monotonic range), pi when r' > 0 on all of (0, pi].
+    Memoised on the coefficients (it is asked for on every projection).
     """
-    k = np.asarray(k, float)
+    return _kb_monotonic_limit(tuple(float(x) for x in np.asarray(k, float).reshape(-1)))
+
+
+@functools.lru_cache(maxsize=4096)
+def _kb_monotonic_limit(k_tuple: tuple[float, ...]) -> float:
+    k = np.array(k_tuple)
     if k[0] <= 0:
         return 0.0
     # r'(theta) as a polynomial in s = theta^2: sum (2i-1) k_i s^(i-1)
@@ -411,6 +418,12 @@ def register_model(model: LensModel, variants: dict[int, LensModel] | None = Non
     REGISTRY[model.name] = model
     if variants:
         _VARIANTS[model.name] = dict(variants)
+
+
+def model_variants(name: str) -> dict[int, LensModel]:
+    """The variants of a variable-size model keyed by parameter count ({} for fixed-size models)."""
+    get_model(name)  # unknown names raise
+    return dict(_VARIANTS.get(name, {}))
 
 
 def list_models() -> list[str]:

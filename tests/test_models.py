@@ -251,3 +251,10 @@ def test_nan_ok_gives_nan_rows():
         cam.unproject(np.zeros((3, 3)))
     with pytest.raises(sf.InputError, match="not finite"):
         cam.unproject([[np.nan, 1.0]])
+
+
+@pytest.mark.parametrize("name", ["kannala_brandt", "kannala_brandt_decentered"])
+def test_parameters_by_name_pick_the_variant(name):
+    for n, m in models.model_variants(name).items():
+        cam = sf.CameraModel(name, dict(zip(m.param_names, m.example_params())), (1280, 960))
+        assert cam.lens is m and len(cam.params) == n
