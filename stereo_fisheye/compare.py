@@ -9,10 +9,14 @@ to B's is fitted first (least squares over the compared rays), as mrcal's
 ``mrcal-show-projection-diff`` does; ``fit_rotation=False`` compares the rays as they are.
 
 When both cameras carry a covariance (from calibration), the difference expected from their
-stated uncertainty is propagated to every grid point: ``C = J_A S_A J_A^T + J_B S_B J_B^T`` with
-``J = dq / dparams``.  Calibrations that agree within their uncertainty have normalised
-differences ``d^T C^-1 d`` distributed as chi-square with 2 degrees of freedom (mean 2, 95 % below
-5.99); :attr:`CameraComparison.consistency` reports both.
+stated uncertainty is propagated to every grid point: ``C = G_A S_A G_A^T + G_B S_B G_B^T`` with
+``G = dd / dparams`` the Jacobian of the whole comparison ``d = B(R A^-1(q)) - q``, through A's
+unprojection, B's projection and, when it is fitted, the rotation's own dependence on both
+parameter sets (the part of a parameter change that a rotation of the frame absorbs does not show
+in ``d``, so it must not show in ``C`` either; mrcal propagates the same way).  Calibrations that
+agree within their uncertainty have normalised differences ``d^T C^-1 d`` distributed as
+chi-square with 2 degrees of freedom (mean 2, 95 % below 5.99), with or without the fitted
+rotation; :attr:`CameraComparison.consistency` reports both.
 """
 
 from __future__ import annotations
@@ -51,7 +55,8 @@ class CameraComparison:
         Largest incidence angle compared.
     sigma : (nv, nu) ndarray or None
         Standard deviation (px, worst direction) of the difference expected from the two
-        covariances; None when a camera has no covariance.
+        covariances, after what the fitted rotation (if any) absorbs; None when a camera has no
+        covariance.
     chi2 : (nv, nu) ndarray or None
         Normalised squared difference ``d^T C^-1 d``.
     consistency : dict
@@ -151,6 +156,50 @@ def _fit_rotation(b: CameraModel, rays: np.ndarray, q: np.ndarray, iters: int = 
     return R
 
 
+def _difference_jacobians(cam_a: CameraModel, cam_b: CameraModel, rays: np.ndarray, R: np.ndarray,
+                          ok: np.ndarray, fit_rotation: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Jacobians ``(N, 2, P_A)``, ``(N, 2, P_B)`` of the compared difference with respect to the
+    parameters of A and of B, through the whole comparison.
+
+    The difference at grid pixel ``q`` is ``d = B(R v) - q`` with ``v = A^-1(q)``:
+
+    * B's parameters enter through the projection: ``dq/dparams`` of B at ``R v``;
+    * A's enter through the ray: ``A(v) = q`` held fixed gives ``dv = -J_v^+ J_A dparams_A``
+      (``J_v = dA/dv``, 2 x 3; the pseudo-inverse takes the move across the ray, the
+      projection ignores the move along it), carried through ``R`` and B's ``dq/dp``;
+    * with ``fit_rotation`` the rotation is itself a function of both parameter sets: the
+      least-squares fit over the compared points moves by ``dw = -(J_w^T J_w)^-1 J_w^T J_params``
+      (Gauss-Newton, ``J_w`` = ``dd/dw`` for ``R <- exp(w) R``), and every point's Jacobian picks
+      up ``J_w dw``.  This is the part of a parameter change that a rotation of the frame absorbs;
+      without it the predicted difference is too large wherever the covariance is mostly rotation
+      (principal point, correlated focal terms).
+
+    Rows outside ``ok`` are NaN and take no part in the rotation term.
+    """
+    n = len(rays)
+    va = np.where(ok[:, None], rays, [0.0, 0.0, 1.0])
+    rb = va @ R.T
+    _, Jva, Ja, _ = cam_a.project_jacobians(va, nan_ok=True)
+    _, Jpb, Jb, _ = cam_b.project_jacobians(rb, nan_ok=True)
+    Ga = np.full((n, 2, cam_a.params.size), np.nan)
+    Gb = np.full((n, 2, cam_b.params.size), np.nan)
+    Jv, Ja, Jp, Jb = Jva[ok], Ja[ok], Jpb[ok], Jb[ok]
+    # dv/dparams_A = -J_v^T (J_v J_v^T)^-1 J_A
+    pinv = np.einsum("nji,njk->nik", Jv, np.linalg.inv(np.einsum("nij,nkj->nik", Jv, Jv)))
+    dv = -np.einsum("nij,njk->nik", pinv, Ja)
+    ga = np.einsum("nij,jk,nkl->nil", Jp, R, dv)
+    gb = Jb
+    if fit_rotation:
+        Jw = np.einsum("nij,njk->nik", Jp, -skew(rb[ok])).reshape(-1, 3)
+        H = Jw.T @ Jw
+        for g in (ga, gb):
+            flat = g.reshape(-1, g.shape[-1])
+            dw = -np.linalg.lstsq(H, Jw.T @ flat, rcond=None)[0]  # (3, P)
+            g += (Jw @ dw).reshape(g.shape)
+    Ga[ok], Gb[ok] = ga, gb
+    return Ga, Gb
+
+
 def _observed_deg(cam: CameraModel) -> float | None:
     cal = cam.meta.get("calibration") if isinstance(cam.meta, dict) else None
     v = cal.get("theta_max_observed_deg") if isinstance(cal, dict) else None
@@ -246,10 +295,9 @@ def compare_cameras(
     sigma = chi2 = None
     consistency: dict = {}
     if uncertainty and cam_a.covariance is not None and cam_b.covariance is not None:
-        _, _, Ja, _ = cam_a.project_jacobians(np.where(ok[:, None], rays, [0.0, 0.0, 1.0]), nan_ok=True)
-        _, _, Jb, _ = cam_b.project_jacobians(rb, nan_ok=True)
-        C = (np.einsum("nij,jk,nlk->nil", Ja, cam_a.covariance, Ja)
-             + np.einsum("nij,jk,nlk->nil", Jb, cam_b.covariance, Jb))
+        Ga, Gb = _difference_jacobians(cam_a, cam_b, rays, R, ok, fit_rotation)
+        C = (np.einsum("nij,jk,nlk->nil", Ga, cam_a.covariance, Ga)
+             + np.einsum("nij,jk,nlk->nil", Gb, cam_b.covariance, Gb))
         C[~ok] = np.nan
         ev = np.linalg.eigvalsh(np.where(ok[:, None, None], C, np.eye(2)))
         sig = np.sqrt(np.clip(ev[:, -1], 0, None))

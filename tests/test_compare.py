@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye.compare import _fit_rotation
+from stereo_fisheye.compare import _difference_jacobians, _fit_rotation
 from stereo_fisheye.rig import rodrigues
 
 SIZE = (640, 400)
@@ -89,6 +89,83 @@ def test_uncertainty_consistency_is_calibrated(cam):
     assert 0.9 < np.mean(fracs) < 0.99
     assert np.mean(big) < 0.5
     assert c.sigma is not None and np.nanmedian(c.sigma) == pytest.approx(c.consistency["median_sigma_px"])
+
+
+
+def _signed_difference(a, b, q, fit_rotation):
+    """``B(R A^-1(q)) - q`` with R refitted for these parameters (the function compare propagates)."""
+    rays = a.unproject(q)
+    R = _fit_rotation(b, rays, q) if fit_rotation else np.eye(3)
+    return b.project(rays @ R.T) - q
+
+
+@pytest.mark.parametrize("fit_rotation", [False, True])
+def test_difference_jacobians_match_finite_differences(cam, fit_rotation):
+    """The propagated Jacobians are those of the whole unproject-with-A, fit-rotation,
+    project-with-B function, the rotation's dependence on both parameter sets included."""
+    rng = np.random.default_rng(2)
+    b = cam.with_params(cam.params + np.r_[0, 2e-6, -1e-6, 0, 0, 0, 1e-4, 2e-4, -1e-4])  # residuals ~1e-4 px
+    q = rng.uniform([20, 20], np.subtract(SIZE, 20), (60, 2))
+    rays = cam.unproject(q)
+    R = _fit_rotation(b, rays, q) if fit_rotation else np.eye(3)
+    Ga, Gb = _difference_jacobians(cam, b, rays, R, np.ones(len(q), bool), fit_rotation)
+    steps = np.r_[1e-6, 1e-6, 1e-7, 1e-8, 1e-9, 1e-4, 1e-4, 1e-4, 1e-4]
+    for which, G in (("a", Ga), ("b", Gb)):
+        for k in (0, 1, 2, 6, 7, 8):
+            dp = np.zeros(cam.params.size)
+            dp[k] = steps[k]
+            pa, pb = (cam.params, b.params)
+            if which == "a":
+                up = _signed_difference(cam.with_params(pa + dp), b, q, fit_rotation)
+                dn = _signed_difference(cam.with_params(pa - dp), b, q, fit_rotation)
+            else:
+                up = _signed_difference(cam, b.with_params(pb + dp), q, fit_rotation)
+                dn = _signed_difference(cam, b.with_params(pb - dp), q, fit_rotation)
+            num = (up - dn) / (2 * steps[k])
+            scale = np.abs(num).max()
+            assert np.abs(G[:, :, k] - num).max() < 2e-4 * scale + 1e-9, (which, k)
+    if fit_rotation:  # a principal-point move is mostly a rotation: little of it is left
+        assert np.abs(Gb[:, :, 7]).max() < 0.5
+
+
+def test_uncertainty_consistency_with_and_without_the_fitted_rotation(cam):
+    """Two cameras drawn from known Gaussians around one true camera: the observed differences
+    are as large as predicted (mean chi-square 2, 95 % inside the bound) whether or not the
+    rotation is fitted.  The covariance is dominated by the principal point, which the fitted
+    rotation mostly absorbs: a prediction that ignores the fit expects far too much."""
+    P = cam.params.size
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(P, P))
+    scale = np.r_[0.0, 3e-4, 1e-4, 2e-5, 5e-6, 0.05, 0.05, 0.3, 0.3]
+    cov_a = A @ A.T * np.outer(scale, scale) / P
+    B = rng.normal(size=(P, P))
+    cov_b = 2.0 * B @ B.T * np.outer(scale, scale) / P  # the two need not be alike
+    roots = []
+    for cov in (cov_a, cov_b):
+        w, V = np.linalg.eigh(cov)
+        roots.append(V * np.sqrt(np.clip(w, 0, None)))
+    stats = {}
+    for fit in (False, True):
+        means, fracs, sig, big = [], [], [], []
+        for _ in range(100):
+            pa = cam.params + roots[0] @ rng.normal(size=P)
+            db = roots[1] @ rng.normal(size=P)
+            a = cam.with_params(pa, covariance=cov_a)
+            c = sf.compare_cameras(a, cam.with_params(cam.params + db, covariance=cov_b),
+                                   fit_rotation=fit, step_px=32, theta_max_deg=80)
+            means.append(c.consistency["mean_chi2"])
+            fracs.append(c.consistency["frac_within_95"])
+            sig.append(c.consistency["median_sigma_px"])
+            if len(big) < 20:  # the difference of parameter vectors five times too far apart
+                b5 = cam.with_params(pa + 5 * (cam.params + db - pa), covariance=cov_b)
+                big.append(sf.compare_cameras(a, b5, fit_rotation=fit, step_px=32,
+                                              theta_max_deg=80).within_uncertainty())
+        stats[fit] = (np.mean(means), np.mean(fracs), np.median(sig), np.mean(big))
+    for fit, (mean_chi2, frac, _, big) in stats.items():
+        assert 1.6 < mean_chi2 < 2.4, (fit, mean_chi2)  # 100 draws: about +-0.2
+        assert 0.92 < frac < 0.98, (fit, frac)
+        assert big < 0.2, (fit, big)
+    assert stats[True][2] < 0.3 * stats[False][2]  # the rotation takes up most of the expected difference
 
 
 def test_figure_png(cam):
