@@ -421,6 +421,28 @@ def _sub(obs: core.Observations, m: np.ndarray) -> core.Observations:
     return core.Observations(obs.cam[m], obs.pose[m], obs.X[m], obs.q[m], obs.view[m], obs.ids[m])
 
 
+def _merge_rejected(entries: list[dict]) -> list[dict]:
+    """One entry per (view, side, whole view or points): later duplicates merged into the first.
+
+    A view dropped whole once per outlier round, or outlier points listed again, is listed once:
+    the first reason is kept (further different reasons are appended) and point ids are united.
+    """
+    out: list[dict] = []
+    where: dict = {}
+    for r in entries:
+        key = (r.get("view"), r.get("index"), r.get("side"), r.get("ids") is None)
+        if key not in where:
+            where[key] = len(out)
+            out.append(dict(r))
+            continue
+        e = out[where[key]]
+        if r["reason"] not in e["reason"]:
+            e["reason"] = f"{e['reason']}; then: {r['reason']}"
+        if r.get("ids") is not None:
+            e["ids"] = sorted(set(e["ids"]) | set(r["ids"]))
+    return out
+
+
 # -- the adjustment with rejection -------------------------------------------------------------
 
 
@@ -493,7 +515,7 @@ class _Problem:
 
     @property
     def all_rejected(self) -> list[dict]:
-        return self.rejected + self.point_rejected
+        return _merge_rejected(self.rejected + self.point_rejected)
 
     def reject(self) -> bool:
         """k-sigma rejection against the current fit; True when the set of inliers changed.
@@ -525,7 +547,7 @@ class _Problem:
                 self.rejected.append(self._entry(
                     img, f"{nb} of {n} points do not fit (median error {med:.3g} px, threshold "
                     f"{thr[img % 2]:.3g} px{f'; {n_inv} beyond the model valid range' if n_inv else ''}): "
-                    "swapped or mislabelled ids, a wrong target or a bad detection"))
+                    + self._why_view(img, med, thr[img % 2])))
                 self.base[m] = False
             else:
                 parts = []
@@ -555,6 +577,28 @@ class _Problem:
                     self.point_rejected = [e for e in self.point_rejected if 2 * e["index"] + c != k]
                     changed = True
         return changed
+
+    def _board_distance(self, img: int) -> float:
+        v, c = divmod(int(img), 2)
+        sel = self.image == img
+        b = int(self.obs.pose[sel][0])
+        R, t = self._pose_in_cam(b, c)
+        return float(np.linalg.norm(R @ self.obs.X[sel].mean(0) + t))
+
+    def _why_view(self, img: int, med: float, thr: float) -> str:
+        """The likely cause of a view that does not fit, from how it does not fit."""
+        if not (np.isfinite(med) and med <= 2 * thr):
+            return "swapped or mislabelled ids, a wrong target or a bad detection"
+        c = int(img) % 2
+        others = np.unique(self.image[self.base & (self.obs.cam == c)])
+        dist = self._board_distance(img)
+        d_med = float(np.median([self._board_distance(k) for k in others])) if others.size else float("nan")
+        sel = self.image == img
+        span = np.ptp(self.obs.q[sel], axis=0)
+        where = (f"; the board is close, {dist:.3g} m vs a median of {d_med:.3g} m, and spans {span[0]:.0f} x "
+                 f"{span[1]:.0f} px, where blur and the board's flatness matter most" if dist < 0.6 * d_med else "")
+        return ("the errors are small but systematic over the whole board (median within twice the threshold: not "
+                f"mislabelled ids): a bent board or corners biased by blur{where}")
 
     def refine(self, stages: list[list[np.ndarray]], max_rounds: int = 5, last_rounds: int = 2) -> None:
         """Staged robust fits, k-sigma rejection rounds, then least squares on the inliers."""
@@ -1092,6 +1136,121 @@ def _robust_rig(rel: dict, rot_floor_deg: float = 0.25, t_floor: float = 0.002, 
     return R, t, bad
 
 
+CHI2_6_MEDIAN = 5.348  # median of chi-square with 6 degrees of freedom
+CHI2_6_PAIR = 27.86  # its 1 - 1e-4 quantile: the pair test's threshold
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _pose_alone(lens: LensModel, params: np.ndarray, o: core.Observations, R0, t0, sigma: float):
+    """One board pose fitted alone to one image's points (intrinsics fixed) and its 6x6 covariance.
+
+    Returns ``(R, t, cov)``; ``cov`` is of (left rotation increment (rad), translation (m)), from
+    ``sigma^2 (J^T J)^-1`` (conditional on the intrinsics), or None when the points do not fix a pose.
+    """
+    o = core.Observations(np.zeros(o.n, dtype=np.int64), np.zeros(o.n, dtype=np.int64), o.X, o.q, o.view, o.ids)
+    st = core.State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)], np.asarray(R0)[None].copy(),
+                    np.asarray(t0, float)[None].copy(), np.ones(1, dtype=bool))
+    st, _ = core.levenberg_marquardt(st, o, None, 20, 1e-10)
+    _, valid, B = core.evaluate(st, o, True)
+    J = B.J_pose[valid].reshape(-1, 6)
+    try:
+        cov = np.linalg.inv(J.T @ J) * max(sigma, 1e-4) ** 2
+    except np.linalg.LinAlgError:
+        cov = None
+    return st.R_pose[0], st.t_pose[0], cov
+
+
+def _relative_with_cov(pl, pr):
+    """Relative pose ``X_right = R X_left + t`` of one pair and its covariance.
+
+    ``pl``, ``pr``: ``(R, t, cov)`` of the board in each camera.  The rotation error is a left
+    increment of ``R``; first order: ``dphi = c - R a``, ``dt = d - R b + [R t_l]x dphi`` for
+    increments ``(a, b)`` of the left pose and ``(c, d)`` of the right one.
+    """
+    Rl, tl, Cl = pl
+    Rr, tr, Cr = pr
+    R = Rr @ Rl.T
+    t = tr - R @ tl
+    Px = _skew(R @ tl)
+    Jl = np.zeros((6, 6))
+    Jr = np.zeros((6, 6))
+    Jl[:3, :3] = -R
+    Jl[3:, :3] = -Px @ R
+    Jl[3:, 3:] = -R
+    Jr[:3, :3] = np.eye(3)
+    Jr[3:, :3] = Px
+    Jr[3:, 3:] = np.eye(3)
+    return R, t, Jl @ Cl @ Jl.T + Jr @ Cr @ Jr.T
+
+
+def _pair_distances(rel: dict, R, t) -> dict[int, float]:
+    """Squared Mahalanobis distance of each pair's relative pose from the rig ``(R, t)``."""
+    out = {}
+    for i, (Ri, ti, C) in rel.items():
+        r = np.r_[rotation_vector(Ri @ R.T), ti - t]
+        try:
+            out[i] = float(r @ np.linalg.solve(C, r))
+        except np.linalg.LinAlgError:
+            out[i] = float("inf")
+    return out
+
+
+def _pair_test(rel: dict, R, t, refit: bool = True, rounds: int = 5, scale: float | None = None):
+    """Pairs whose relative pose disagrees with the rig by more than their covariance allows.
+
+    ``rel``: pair -> ``(R, t, cov)`` (:func:`_relative_with_cov`).  The covariances are scaled by
+    ``max(1, median(d^2) / median(chi2_6))`` (formal covariances of real data are optimistic;
+    the scale is estimated from the pairs themselves), and a pair with a scaled ``d^2`` above the
+    1e-4 tail of chi-square(6) disagrees (``scale`` given: used as it is, e.g. to test again
+    with the scale of a first test).  With ``refit`` the rig is re-estimated from the
+    agreeing pairs (information-weighted) and the test repeated.  Returns ``(R, t, bad, scale)``;
+    ``bad``: pair -> ``(degrees, metres, sigmas)`` (sigmas: ``sqrt(d^2 / scale)``).
+    """
+    from .rig import rodrigues
+
+    keys = list(rel)
+    bad: dict = {}
+    fixed = scale
+    for _ in range(rounds if refit else 1):
+        d2 = _pair_distances(rel, R, t)
+        fin = [v for v in d2.values() if np.isfinite(v)]
+        scale = fixed if fixed is not None else (
+            max(1.0, float(np.median(fin)) / CHI2_6_MEDIAN) if len(fin) >= 3 else 1.0)
+        inl = [i for i in keys if d2[i] / scale <= CHI2_6_PAIR]
+        bad = {i: d2[i] for i in keys if i not in inl}
+        if not refit or not inl:
+            break
+        A = np.zeros((6, 6))
+        g = np.zeros(6)
+        for i in inl:
+            Ri, ti, C = rel[i]
+            Ci = np.linalg.pinv(C)
+            A += Ci
+            g += Ci @ np.r_[rotation_vector(Ri @ R.T), ti - t]
+        dx = np.linalg.lstsq(A, g, rcond=None)[0]
+        R = rodrigues(dx[:3]) @ R
+        t = t + dx[3:]
+        if np.linalg.norm(dx[:3]) < 1e-9 and np.linalg.norm(dx[3:]) < 1e-9:
+            break
+    out = {}
+    for i, v in bad.items():
+        Ri, ti, _ = rel[i]
+        out[i] = (float(np.degrees(np.linalg.norm(rotation_vector(Ri @ R.T)))), float(np.linalg.norm(ti - t)),
+                  float(np.sqrt(v / scale)))
+    return R, t, out, scale
+
+
+def _pair_reason(da: float, dt: float, dist: float, after: str = "") -> str:
+    how = (f"Mahalanobis distance {dist:.3g} in its scaled covariance, threshold {np.sqrt(CHI2_6_PAIR):.3g}{after}"
+           if np.isfinite(dist) else "too few pairs to weigh it by its covariance")
+    return (f"pair disagrees with the rig (board moved between exposures?): its relative pose differs from the rig "
+            f"by {da:.3g} deg / {dt * 1000:.3g} mm ({how}); pair constraint dropped, its views still calibrate each "
+            "camera")
+
+
 def calibrate_rig(
     left_views: Sequence,
     right_views: Sequence,
@@ -1213,26 +1372,79 @@ def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _O
     return rc
 
 
+def _mono_pose_covs(cal: CameraCalibration) -> dict[int, tuple]:
+    """Per used view: its board pose fitted alone with the camera's own calibration, with covariance."""
+    prob = cal.info["_mono"].prob
+    lens, params = prob.st.lenses[0], prob.st.intr[0]
+    out = {}
+    for i, p in enumerate(cal.poses):
+        if p is None:
+            continue
+        m = prob.active & (prob.obs.view == i)
+        if m.sum() < 4:
+            continue
+        R, t, C = _pose_alone(lens, params, _sub(prob.obs, m), p[0], p[1], cal.sigma)
+        if C is not None:
+            out[i] = (R, t, C)
+    return out
+
+
+def _joint_retest(prob: "_Problem", pose_l: dict, pose_r: dict, sigmas, scale: float) -> dict[int, tuple]:
+    """Pairs still sharing a board pose, tested again against the refitted rig and intrinsics.
+
+    Each view's pose is fitted alone with its camera's current intrinsics; the relative poses are
+    held against the current rig (:func:`_pair_test` without re-estimating the rig), with the
+    covariance scale of the first test.
+    """
+    st = prob.st
+    rel = {}
+    for i, b in pose_l.items():
+        if pose_r.get(i) != b:
+            continue
+        sides = []
+        for c in (0, 1):
+            m = prob.base & (prob.obs.view == i) & (prob.obs.cam == c)
+            if m.sum() < 4:
+                break
+            R0, t0 = prob._pose_in_cam(b, c)
+            R, t, C = _pose_alone(st.lenses[c], st.intr[c], _sub(prob.obs, m), R0, t0, sigmas[c])
+            if C is None:
+                break
+            sides.append((R, t, C))
+        if len(sides) == 2:
+            rel[i] = _relative_with_cov(*sides)
+    if not rel:
+        return {}
+    _, _, bad, _ = _pair_test(rel, st.R_rig, st.t_rig, refit=False, scale=scale)
+    return bad
+
+
 def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _Views, target, lens, fix,
            opts: _Opts) -> RigCalibration:
     rel = _relative_poses(cal_l, cal_r)
     if not rel:
         raise CalibrationError("no pair has the board detected in both cameras: the rig transform is unobservable")
-    R_rig, t_rig, bad = _robust_rig(rel)
-    relabelled = _resolve_symmetry(bad, cal_r, target, R_rig, t_rig, rel)
-    rejected: list[dict] = []
-    names = vl.names
-    for i, (da, dt) in bad.items():
-        rejected.append({"view": names[i], "index": i, "side": "pair", "ids": None,
-                         "reason": f"pair constraint dropped: its relative pose differs from the rig by {da:.3g} deg / "
-                                   f"{dt * 1000:.3g} mm (board moved between exposures, or the sides label the "
-                                   "board differently); its views still calibrate each camera"})
+    R_rig, t_rig, bad0 = _robust_rig(rel)  # a robust start
+    relabelled = _resolve_symmetry(bad0, cal_r, target, R_rig, t_rig, rel)
     mono_l, mono_r = cal_l.info["_mono"], cal_r.info["_mono"]
     pl, pr = mono_l.prob, mono_r.prob
     for i, perm in relabelled.items():  # the right view's labels turned to agree with the left
         m = pr.obs.view == i
         pr.obs.ids[m] = perm[pr.obs.ids[m]]
         pr.obs.X[m] = target.points()[pr.obs.ids[m]]
+    # the pair test proper: relative poses with their covariances from the two monocular fits
+    cl, cr = _mono_pose_covs(cal_l), _mono_pose_covs(cal_r)
+    relc = {i: _relative_with_cov(cl[i], cr[i]) for i in rel if i in cl and i in cr}
+    bad: dict = {}
+    scale = 1.0
+    if len(relc) >= 3:
+        R_rig, t_rig, bad, scale = _pair_test(relc, R_rig, t_rig)
+    else:  # too few pairs to scale covariances: the robust start's verdict
+        bad = {i: (da, dt, float("nan")) for i, (da, dt) in bad0.items()}
+    rejected: list[dict] = []
+    names = vl.names
+    for i in sorted(bad):
+        rejected.append({"view": names[i], "index": i, "side": "pair", "ids": None, "reason": _pair_reason(*bad[i])})
     # board poses in the left frame: one per pair, two for a split pair
     n = len(names)
     pose_l: dict[int, int] = {}
@@ -1267,26 +1479,34 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     free = [_stages(lens, fix)[-1], _stages(lens, fix)[-1]]
     st = core.State([lens, lens], [pl.st.intr[0].copy(), pr.st.intr[0].copy()], free,
                     np.array(Rs), np.array(ts), np.ones(len(Rs), dtype=bool), R_rig, t_rig, True)
-    w_cam = np.array([1.0 / max(cal_l.sigma, 1e-4) ** 2, 1.0 / max(cal_r.sigma, 1e-4) ** 2])
+    sig = (cal_l.sigma, cal_r.sigma)
+    w_cam = np.array([1.0 / max(sig[0], 1e-4) ** 2, 1.0 / max(sig[1], 1e-4) ** 2])
     prob = _Problem(st, obs, [vl.names, vr.names], opts, w_cam, sides=("left", "right"))
     prob.rejected = [r for r in cal_l.rejected + cal_r.rejected if r.get("ids") is None] + rejected
-    prob.refine([free], last_rounds=1)
-    # per-pair consistency after the joint fit: a pair much worse jointly than alone is split
-    split = _inconsistent_pairs(prob, cal_l, cal_r, pose_l, pose_r)
-    if split:
-        for i, ratio in split.items():
+
+    def split(found: dict) -> None:
+        for i, (da, dt, ns) in sorted(found.items()):
             b_new = prob.st.R_pose.shape[0]
-            prob.st.R_pose = np.concatenate([prob.st.R_pose, (R_rig.T @ cal_r.poses[i][0])[None]])
-            prob.st.t_pose = np.concatenate([prob.st.t_pose, (R_rig.T @ (cal_r.poses[i][1] - prob.st.t_rig))[None]])
+            Rr, tr = prob._pose_in_cam(pose_r[i], 1)
+            prob.st.R_pose = np.concatenate([prob.st.R_pose, (prob.st.R_rig.T @ Rr)[None]])
+            prob.st.t_pose = np.concatenate([prob.st.t_pose, (prob.st.R_rig.T @ (tr - prob.st.t_rig))[None]])
             prob.st.free_pose = np.concatenate([prob.st.free_pose, [True]])
-            m = (prob.obs.view == i) & (prob.obs.cam == 1)
-            prob.obs.pose[m] = b_new
+            prob.obs.pose[(prob.obs.view == i) & (prob.obs.cam == 1)] = b_new
+            pose_r[i] = b_new
             prob.rejected.append({"view": names[i], "index": i, "side": "pair", "ids": None,
-                                  "reason": f"pair constraint dropped: it fits {ratio:.3g}x worse with the rig than "
-                                            "alone (board moved between exposures?); its views still calibrate each "
-                                            "camera"})
-        prob.st.R_pose[-len(split):] = [prob.st.R_rig.T @ cal_r.poses[i][0] for i in split]
-        prob.st.t_pose[-len(split):] = [prob.st.R_rig.T @ (cal_r.poses[i][1] - prob.st.t_rig) for i in split]
+                                  "reason": _pair_reason(da, dt, ns, " after refitting the rig")})
+
+    # refit the rig on the agreeing pairs and test the pairs again until none is left over
+    for _ in range(3):
+        prob.fit(free, robust=True, ftol=1e-7)
+        found = _joint_retest(prob, pose_l, pose_r, sig, scale)
+        if not found:
+            break
+        split(found)
+    prob.refine([free], last_rounds=1)
+    found = _joint_retest(prob, pose_l, pose_r, sig, scale)
+    if found:
+        split(found)
         prob.refine([free], last_rounds=1)
     for c, side in ((0, "left"), (1, "right")):
         _require_views(len(prob.usable_views(c)), names, prob.rejected, side)

@@ -145,16 +145,28 @@ def test_stereo_per_camera_rms_at_or_below_opencv(stereo, target):
         assert len(rej) <= 4 and all(r["reason"] for r in rej)
 
 
-@pytest.mark.xfail(strict=True, reason="calibrate.py drops the right view of a pair that disagrees with the rig as "
-                   "a bad detection instead of flagging the pair (issue 8 report: pair consistency)")
 def test_unsynchronised_pairs_are_flagged_as_pairs(stereo, target):
     (dl, names), (dr, _) = stereo
     rc = sf.calibrate_rig(dl, dr, target, names=names, redetect=False)
     # each view of these pairs fits its own camera; together they disagree with the rig by
-    # 1.2-2.8 degrees / 8-20 mm (relative poses from the two mono calibrations)
-    for name in ("left-0012.png", "left-0035.png", "left-0042.png", "left-0045.png"):
-        reasons = [r["reason"] for r in rc.rejected if r["view"] == name]
-        assert any("relative pose" in x for x in reasons), (name, reasons)
+    # 0.7-2.8 degrees / 3-20 mm (relative poses from the two mono calibrations)
+    for name in ("left-0004.png", "left-0012.png", "left-0024.png", "left-0035.png", "left-0042.png",
+                 "left-0045.png", "left-0015.png", "left-0019.png"):
+        mine = [r for r in rc.rejected if r["view"] == name and r.get("ids") is None]
+        assert [r["side"] for r in mine] == ["pair"], (name, mine)
+        assert "pair disagrees with the rig (board moved between exposures?)" in mine[0]["reason"]
+        assert " deg / " in mine[0]["reason"] and "Mahalanobis distance" in mine[0]["reason"]
+        row = next(v for v in rc.per_view if v["view"] == name)
+        assert row["n_left"] >= 40 and row["n_right"] >= 40  # both views still calibrate their cameras
+    # one entry per view, side and kind
+    keys = [(r["view"], r["side"], r.get("ids") is None) for r in rc.rejected]
+    assert len(keys) == len(set(keys))
+    # close, blurred boards: a truthful reason, not "mislabelled ids"
+    for name in ("left-0040.png", "left-0041.png"):
+        reasons = [r["reason"] for r in rc.rejected if r["view"] == name and r.get("ids") is None]
+        assert reasons and all("systematic" in x and "the board is close" in x for x in reasons), reasons
+    assert rc.left.rms < 0.35 and rc.right.rms < 0.37
+    assert rc.rig.baseline == pytest.approx(0.117, abs=0.004)
 
 
 # -- bad input: a folder a user might hand over --------------------------------------------------
