@@ -187,6 +187,7 @@ class _Views:
     sources: list  # image array or path (for re-detection) or None
     rejected: list[dict]
     image_size: tuple[int, int]
+    notes: dict = field(default_factory=dict)  # view -> why it has no detection
 
 
 def _view_name(v, i: int, names: Sequence[str] | None) -> str:
@@ -204,9 +205,13 @@ def _check_target(target) -> PlanarTarget:
     return target
 
 
-def _load(views, names, side: str = ""):
-    """Images read (grey) or Detections taken as they are: ``(items, names, sources)``."""
+def _load(views, names, side: str = "", skip_bad: bool = False, notes: dict | None = None):
+    """Images read (grey) or Detections taken as they are: ``(items, names, sources)``.
+
+    With ``skip_bad`` an unreadable file becomes an empty view whose reason goes into ``notes``.
+    """
     from . import io as _io
+    from .errors import FileFormatError
 
     if isinstance(views, (str, os.PathLike, np.ndarray, Detection)) or not isinstance(views, Iterable):
         raise InputError(f"{side}views must be a sequence of images (arrays or paths) or Detections")
@@ -221,7 +226,14 @@ def _load(views, names, side: str = ""):
         if v is None or isinstance(v, Detection):
             pass
         elif isinstance(v, (str, os.PathLike)):
-            img = _io.read_image(v, grey=True)
+            try:
+                img = _io.read_image(v, grey=True)
+            except FileFormatError as exc:
+                if not skip_bad:
+                    raise
+                if notes is not None:
+                    notes[i] = f"skipped, unreadable: {exc}"
+                v = None
         elif isinstance(v, np.ndarray):
             if v.ndim not in (2, 3) or v.size == 0:
                 raise InputError(f"{side}{name}: an image must be an (H, W) or (H, W, 3) array, got shape {v.shape}")
@@ -233,18 +245,66 @@ def _load(views, names, side: str = ""):
     return items, nm, src
 
 
-def _missing(dets, names, sources, side: str) -> list[dict]:
+def _missing(dets, names, sources, side: str, notes: dict | None = None) -> list[dict]:
     out = []
+    notes = notes or {}
     for i, d in enumerate(dets):
         if d is None:
-            why = ("no target detected in the image" if sources[i] is not None
-                   else "no detection (None): the target was not found in this view")
+            why = notes.get(i) or ("no target detected in the image" if sources[i] is not None
+                                   else "no detection (None): the target was not found in this view")
             out.append({"view": names[i], "index": i, "side": side.strip() or None, "reason": why, "ids": None})
     return out
 
 
-def _validate(dets, nm, src, target: PlanarTarget, image_size, side: str = "") -> _Views:
-    """Image sizes agree (and with ``image_size``), ids within the target; None views listed."""
+def _duplicates(dets, src, nm, notes: dict) -> list:
+    """Views with the same image content or the same detection as an earlier one: used once."""
+    import hashlib
+
+    seen_img: dict = {}
+    seen_det: dict = {}
+    dets = list(dets)
+    for i, d in enumerate(dets):
+        if d is None:
+            continue
+        if src[i] is not None:
+            a = np.ascontiguousarray(src[i])
+            key = (a.shape, hashlib.sha1(a.tobytes()).hexdigest())
+            if key in seen_img:
+                notes[i] = f"duplicate of {nm[seen_img[key]]} (identical image content): used once"
+                dets[i] = src[i] = None
+                continue
+            seen_img[key] = i
+        key = (d.ids.tobytes(), np.round(d.points, 6).tobytes())
+        if key in seen_det:
+            notes[i] = f"duplicate of {nm[seen_det[key]]} (identical detections): used once"
+            dets[i] = src[i] = None
+            continue
+        seen_det[key] = i
+    return dets
+
+
+def _validate(dets, nm, src, target: PlanarTarget, image_size, side: str = "", skip_bad: bool = False,
+              notes: dict | None = None) -> _Views:
+    """Image sizes agree (and with ``image_size``), ids within the target; None views listed.
+
+    With ``skip_bad`` views of another size than the majority are left out with a note instead
+    of raising.  Duplicated views (identical image or detections) are always used once.
+    """
+    notes = dict(notes or {})
+    src = list(src)
+    dets = _duplicates(dets, src, nm, notes)
+    if skip_bad and image_size is None:
+        count: dict = {}
+        for d in dets:
+            if d is not None:
+                count[tuple(d.image_size)] = count.get(tuple(d.image_size), 0) + 1
+        if len(count) > 1:
+            major = max(count, key=lambda k: count[k])
+            for i, d in enumerate(dets):
+                if d is not None and tuple(d.image_size) != major:
+                    notes[i] = (f"skipped: image size {tuple(d.image_size)} differs from the majority {major} "
+                                f"({count[major]} views)")
+                    dets[i] = src[i] = None
     sizes: dict = {}
     for i, d in enumerate(dets):
         if d is not None:
@@ -271,18 +331,27 @@ def _validate(dets, nm, src, target: PlanarTarget, image_size, side: str = "") -
             raise InputError(
                 f"{side}{nm[i]}: feature ids go up to {int(d.ids.max())} but the target {target!r} has "
                 f"{target.n_points} features: wrong target (rows x cols)?")
-    return _Views(list(dets), list(nm), list(src), _missing(dets, nm, src, side), isz)
+    return _Views(list(dets), list(nm), list(src), _missing(dets, nm, src, side, notes), isz, notes)
 
 
 def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", detector=None,
-             progress=None) -> _Views:
+             progress=None, skip_bad: bool = False) -> _Views:
     """Turn images / paths / Detections into Detections, validated against the target."""
-    items, nm, src = _load(views, names, side)
+    notes: dict = {}
+    items, nm, src = _load(views, names, side, skip_bad, notes)
     it: Iterable = range(len(items))
     if progress is not None and any(x is not None for x in src):
         it = progress(it)
-    dets = [items[i] if src[i] is None else _detect(src[i], target, None, detector) for i in it]
-    return _validate(dets, nm, src, target, image_size, side)
+    dets = []
+    for i in it:
+        if src[i] is None:
+            dets.append(items[i])
+            continue
+        d, why = _detect_explain(src[i], target, None, detector)
+        if d is None and why:
+            notes[i] = f"no target detected: {why}"
+        dets.append(d)
+    return _validate(dets, nm, src, target, image_size, side, skip_bad, notes)
 
 
 def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoRig | None, progress=None):
@@ -309,6 +378,24 @@ def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoR
         dl.append(a)
         dr.append(b)
     return dl, dr
+
+
+def _detect_explain(img, target, camera, detector):
+    """``(Detection or None, reason or None)``: the detector's own reason when nothing is found."""
+    from .targets import CheckerboardTarget, CircleGridTarget
+
+    if detector is None and isinstance(target, CheckerboardTarget):
+        from .checkerboard import detect_checkerboard_verbose
+
+        d, info = detect_checkerboard_verbose(img, target, camera)
+        return d, info.get("reason")
+    if detector is None and isinstance(target, CircleGridTarget):
+        from .detect import detect_circle_grid_explain
+
+        info: dict = {}
+        d = detect_circle_grid_explain(img, target, camera, info)
+        return d, info.get("reason")
+    return _detect(img, target, camera, detector), None
 
 
 def _detect(img, target, camera, detector):
@@ -928,6 +1015,7 @@ def calibrate_camera(
     redetect: bool = True,
     detector: Callable | None = None,
     progress: Callable | None = None,
+    skip_bad_input: bool = False,
 ) -> CameraCalibration:
     """Calibrate one camera from views of a planar target.
 
@@ -973,6 +1061,10 @@ def calibrate_camera(
     detector : callable (image, target, camera) -> Detection or None, optional
     progress : callable wrapping an iterable, optional
         E.g. ``tqdm``; wraps the detection loop.
+    skip_bad_input : bool
+        Leave out, each with its reason in ``.rejected``, files that cannot be read and views of
+        another image size than the majority, instead of raising (what the CLI does on a folder).
+        Duplicated views (identical image content or detections) are always used once and listed.
 
     Returns
     -------
@@ -995,7 +1087,7 @@ def calibrate_camera(
         model = DECENTERED
     lens = _lens_for(model, n_terms)
     fix = _check_fix(lens, fix)
-    vw = _prepare(views, target, image_size, names, detector=detector, progress=progress)
+    vw = _prepare(views, target, image_size, names, detector=detector, progress=progress, skip_bad=skip_bad_input)
     mono = _calibrate_mono(vw, target, lens, fix, initial, fov_guess, opts)
     cal = _finish_mono(mono, target, opts)
     if decentering == "auto" and model == "kannala_brandt":
@@ -1030,7 +1122,8 @@ def _redetect_loop(cal: CameraCalibration, vw: _Views, target, lens, fix, opts, 
                 continue
             dets.append(_detect(src, target, cal.camera, detector))
         try:
-            vw2 = _validate(dets, vw.names, vw.sources, target, vw.image_size, side + " " if side else "")
+            vw2 = _validate(dets, vw.names, vw.sources, target, vw.image_size, side + " " if side else "",
+                            notes=vw.notes)
             mono = _calibrate_mono(vw2, target, lens, fix, cal.camera, None, opts, side)
             new = _finish_mono(mono, target, opts, side)
         except CalibrationError:

@@ -205,7 +205,7 @@ def test_messy_folder_calibrates_with_what_is_valid(messy_run):
     views = {v["view"] for v in meta["per_view"]}
     assert "colour-0008.png" in views  # colour and grey files mix
     rejected = {r["view"]: r["reason"] for r in meta["rejected"] if r.get("ids") is None}
-    assert "otherboard.png" in rejected and rejected["otherboard.png"]  # the wrong board is named
+    assert "wrong target file" in rejected["otherboard.png"]  # the wrong board is named, with the real reason
 
 
 def test_wrong_board_reason_from_the_detector(messy_folder, target):
@@ -215,16 +215,27 @@ def test_wrong_board_reason_from_the_detector(messy_folder, target):
     assert det is None and "wrong target file" in info["reason"]
 
 
-@pytest.mark.xfail(strict=True, reason="calibrate does not look for duplicated frames (issue 8 report)")
 def test_messy_folder_duplicate_frame_is_reported(messy_run):
     _, out = messy_run
     meta = sf.load_camera(out).meta["calibration"]
-    reasons = [r["reason"] for r in meta["rejected"] if r["view"] == "copy-of-left-0003.png"]
-    assert any("duplicate" in x for x in reasons)
+    # the first in file order (natural sort: copy-of-... first) is used, the other named as its duplicate
+    reasons = [r["reason"] for r in meta["rejected"] if r["view"] == "left-0003.png"]
+    assert reasons == ["duplicate of copy-of-left-0003.png (identical image content): used once"]
+    assert "copy-of-left-0003.png" in {v["view"] for v in meta["per_view"]}
+    assert "left-0003.png" not in {v["view"] for v in meta["per_view"]}
 
 
-@pytest.mark.xfail(strict=True, reason="calibrate stops at the first unreadable file or odd image size instead of "
-                   "skipping it with a message (issue 8 report)")
+def test_messy_folder_messages_name_each_file(messy_folder, tmp_path, capsys, target):
+    rc = main(["calibrate", "--images", str(messy_folder), "--target", str(TARGET), "-o", str(tmp_path / "c.json"),
+               "--no-redetect"])
+    err = capsys.readouterr().err
+    assert rc == 0
+    assert "notes.txt: skipped, not an image file" in err
+    assert "left-0003.png: duplicate of copy-of-left-0003.png" in err
+    assert "otherboard.png: no target detected:" in err and "wrong target file" in err
+    assert "continuing with 9 of 11 image files" in err
+
+
 def test_unreadable_and_odd_sized_files_are_skipped(tmp_path, capsys):
     for p in io.list_images(MONO)[:6]:
         shutil.copy(p, tmp_path / p.name)
@@ -234,4 +245,7 @@ def test_unreadable_and_odd_sized_files_are_skipped(tmp_path, capsys):
                "--no-redetect"])
     err = capsys.readouterr().err
     assert rc == 0
-    assert "broken.png" in err and "small.png" in err
+    assert "broken.png: skipped, unreadable:" in err
+    assert "small.png: skipped: image size (640, 402) differs from the majority (800, 503) (6 views)" in err
+    meta = sf.load_camera(tmp_path / "c.json").meta["calibration"]
+    assert meta["n_views"] == 6

@@ -115,6 +115,28 @@ def _print_rejected(rejected) -> None:
         print(f"  {side}{r['view']}: {what}: {r['reason']}")
 
 
+def _report_folder(folder) -> None:
+    """Files of an image folder that are not images: named on stderr (they are skipped)."""
+    from .. import io
+
+    images = {p.name for p in io.list_images(folder)}
+    for f in sorted(Path(folder).iterdir()):
+        if f.is_file() and f.name not in images and not f.name.startswith("."):
+            print(f"{f.name}: skipped, not an image file", file=sys.stderr)
+
+
+_INPUT_WORDS = ("skipped", "duplicate of", "no target detected")
+
+
+def _report_skipped(rejected, n_files: int, side: str = "") -> None:
+    """Per-file messages (stderr) for the files left out before calibration, and what is used."""
+    bad = [r for r in rejected if r.get("ids") is None and any(w in r["reason"] for w in _INPUT_WORDS)]
+    for r in bad:
+        print(f"{side}{r['view']}: {r['reason']}", file=sys.stderr)
+    if bad:
+        print(f"{side}continuing with {n_files - len(bad)} of {n_files} image files", file=sys.stderr)
+
+
 def _load_detections(path: Path):
     from .. import io
     from ..detection import Detection
@@ -148,12 +170,15 @@ def run_calibrate(args: argparse.Namespace) -> int:
             raise InputError(f"{args.images}: no images (png, jpg, tif, bmp, ...)")
         names = [p.name for p in views]
         inputs = [*views, Path(args.target)]
+        _report_folder(args.images)
     else:
         views, names = _load_detections(Path(args.detections))
         inputs = [Path(args.detections), Path(args.target)]
     out = io.check_output(args.output, inputs)
     opts = _options(args)
-    cal = calibrate_camera(views, target, names=names, progress=_bar(len(views), "detect"), **opts)
+    cal = calibrate_camera(views, target, names=names, progress=_bar(len(views), "detect"), skip_bad_input=True,
+                           **opts)
+    _report_skipped(cal.rejected, len(views))
     _print_camera(cal)
     extra = {}
     if args.split_halves:
