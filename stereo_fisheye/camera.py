@@ -240,7 +240,8 @@ class CameraModel:
         q = as_pixels(pixels, nan_ok=nan_ok)
         v, valid = self.lens.unproject(q, self._params)
         if self.fov is not None:
-            valid = valid & (np.arccos(np.clip(v[..., 2], -1, 1)) <= self.theta_max + 1e-12)
+            with np.errstate(invalid="ignore"):  # unit rays: z = cos(theta)
+                valid = valid & (v[..., 2] >= np.cos(self.theta_max) - 1e-12)
             v[~valid] = np.nan
         return v, valid
 

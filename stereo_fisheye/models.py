@@ -230,14 +230,17 @@ class RadialModel(LensModel):
         xd = (q[..., 0] - u0) / mu
         yd = (q[..., 1] - v0) / mv
         rd = np.hypot(xd, yd)
-        tmax = self.theta_limit(params)
-        theta = self.inverse_radius(rd, params)
-        valid = np.isfinite(theta) & (theta <= tmax)
-        rs = np.where(rd > 0, rd, 1.0)
-        c = np.where(rd > 0, xd / rs, 1.0)
-        sn = np.where(rd > 0, yd / rs, 0.0)
-        st = np.sin(theta)
-        v = np.stack([st * c, st * sn, np.cos(theta)], axis=-1)
+        theta = self.inverse_radius(rd, params)  # NaN outside the valid range
+        valid = np.isfinite(theta)
+        v = np.empty(q.shape[:-1] + (3,))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.sin(theta) / rd  # sin(theta) * (cos phi, sin phi) = s * (xd, yd)
+        np.multiply(s, xd, out=v[..., 0])
+        np.multiply(s, yd, out=v[..., 1])
+        np.cos(theta, out=v[..., 2])
+        centre = rd == 0
+        if centre.any():  # the principal point: the optical axis
+            v[centre] = (0.0, 0.0, 1.0)
         v[~valid] = np.nan
         return v, valid
 
@@ -251,8 +254,11 @@ class RadialModel(LensModel):
                 th = self._radial.inverse(rd, kr, tmax)
         else:
             th = _bracketed_newton(lambda t: self._radial.r(t, kr), lambda t: self._radial.dr_dtheta(t, kr), rd, tmax)
-        th = np.where((rd >= 0) & np.isfinite(rd) & (th <= tmax + 1e-12), th, np.nan)
-        return np.minimum(th, tmax)
+        with np.errstate(invalid="ignore"):
+            bad = ~(th <= tmax + 1e-12) | ~(rd >= 0)  # NaN compares False: NaN rd or theta is bad
+        th = np.minimum(th, tmax)
+        th[bad] = np.nan
+        return th
 
 
 def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60, tol: float = 1e-14) -> np.ndarray:
