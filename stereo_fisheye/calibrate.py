@@ -1363,6 +1363,7 @@ def calibrate_rig(
     redetect: bool = True,
     detector: Callable | None = None,
     progress: Callable | None = None,
+    skip_bad_input: bool = False,
 ) -> RigCalibration:
     """Calibrate a stereo rig: both cameras' intrinsics, the rig transform and every board pose.
 
@@ -1379,8 +1380,10 @@ def calibrate_rig(
     left_views, right_views : sequences of equal length
         Pair i is ``(left_views[i], right_views[i])``: images, paths, Detections or None.
     target, model, n_terms, names, fix, fov_guess, loss, outlier_k, min_points, max_rms, redetect,
-    detector, progress
-        As :func:`calibrate_camera` (``fix`` applies to both cameras).
+    detector, progress, skip_bad_input
+        As :func:`calibrate_camera` (``fix`` applies to both cameras; with ``skip_bad_input`` an
+        unreadable file or an image of a minority size loses only its own side of the pair, with
+        the reason in ``.rejected``).
     decentering : bool or "auto"
         As :func:`calibrate_camera`; with "auto" each camera's cross-validation is run and the
         decentred model is used for both cameras when either needs it.
@@ -1416,11 +1419,13 @@ def calibrate_rig(
         sizes = [tuple(image_size[0]), tuple(image_size[1])]
     lens = _lens_for(model, n_terms)
     fix = _check_fix(lens, fix)
-    items_l, names_l, src_l = _load(left_views, names, "left ")
-    items_r, names_r, src_r = _load(right_views, names, "right ")
+    notes_l: dict = {}
+    notes_r: dict = {}
+    items_l, names_l, src_l = _load(left_views, names, "left ", skip_bad_input, notes_l)
+    items_r, names_r, src_r = _load(right_views, names, "right ", skip_bad_input, notes_r)
     dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, None, progress)
-    vl = _validate(dl, names_l, src_l, target, sizes[0], "left ")
-    vr = _validate(dr, names_r, src_r, target, sizes[1], "right ")
+    vl = _validate(dl, names_l, src_l, target, sizes[0], "left ", skip_bad_input, notes_l)
+    vr = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)
     rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None, auto, n_terms)
     lens = get_model(rc.rig.left.model, n_params=rc.rig.left.params.size)  # the model chosen
     rounds = 0
@@ -1428,8 +1433,8 @@ def calibrate_rig(
         for _ in range(2):
             dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rc.rig)
             try:
-                vl2 = _validate(dl, names_l, src_l, target, sizes[0], "left ")
-                vr2 = _validate(dr, names_r, src_r, target, sizes[1], "right ")
+                vl2 = _validate(dl, names_l, src_l, target, sizes[0], "left ", skip_bad_input, notes_l)
+                vr2 = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)
                 new = _rig_pipeline(vl2, vr2, target, lens, fix, None, opts, (rc.rig.left, rc.rig.right))
             except CalibrationError:
                 break

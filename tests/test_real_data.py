@@ -253,3 +253,24 @@ def test_unreadable_and_odd_sized_files_are_skipped(tmp_path, capsys):
     assert "small.png: skipped: image size (640, 402) differs from the majority (800, 503) (6 views)" in err
     meta = sf.load_camera(tmp_path / "c.json").meta["calibration"]
     assert meta["n_views"] == 6
+
+
+def test_cli_calibrate_rig_skips_an_unreadable_file_and_continues(tmp_path, capsys):
+    import shutil
+
+    left, right = tmp_path / "left", tmp_path / "right"
+    left.mkdir()
+    right.mkdir()
+    names = sorted(p.name for p in LEFT.iterdir())[:12]
+    for n in names:
+        shutil.copy(LEFT / n, left / n)
+        shutil.copy(RIGHT / n.replace("left", "right"), right / n.replace("left", "right"))
+    (right / names[3].replace("left", "right")).write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    out = tmp_path / "rig.json"
+    rc = main(["calibrate-rig", "--left", str(left), "--right", str(right), "--target", str(TARGET), "-o", str(out),
+               "--no-redetect"])
+    assert rc == 0
+    rig = sf.load_rig(out)
+    reasons = [r["reason"] for r in rig.meta["calibration"]["rejected"] if r.get("side") == "right"]
+    assert any("unreadable" in r and names[3].replace("left", "right") in r for r in reasons), reasons
+    assert rig.baseline == pytest.approx(0.117, abs=0.006)

@@ -219,6 +219,7 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
     right = [q for _, q in pairing.pairs]
     out = io.check_output(args.output, [*left, *right, Path(args.target)])
     rc = calibrate_rig(left, right, target, names=[p.name for p in left], progress=_bar(len(left), "detect pairs"),
+                       skip_bad_input=True,
                        **_options(args))
     _print_camera(rc.left, "left camera")
     _print_camera(rc.right, "right camera")
