@@ -43,8 +43,9 @@ def detections(rig, n_pairs, noise, seed, render=False, distance=(0.2, 0.55), fu
 
     from stereo_fisheye import io
 
-    kw = dict(seed=seed, distance=distance, full=full,
-              max_theta=None if full else 0.97 * min(rig.left.fov, rig.right.fov) / 2)
+    # board centres anywhere up to the rim: whole boards (every circle in view) then reach the edge of
+    # the image circle too, so the field is observed, not extrapolated, up to its edge
+    kw = dict(seed=seed, distance=distance, full=full, max_theta=0.97 * min(rig.left.fov, rig.right.fov) / 2)
     folder = None
     if render and cache:
         folder = Path(cache) / f"{rig.meta['kind']}_{rig.meta['fov']:g}_{'full' if full else 'edges'}_{n_pairs}_{seed}"

@@ -1237,23 +1237,34 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
-def _pose_alone(lens: LensModel, params: np.ndarray, o: core.Observations, R0, t0, sigma: float):
-    """One board pose fitted alone to one image's points (intrinsics fixed) and its 6x6 covariance.
+def _poses_alone(lens: LensModel, params: np.ndarray, subsets: list, inits: list, sigma: float) -> list:
+    """Board poses each fitted alone to one image's points (intrinsics fixed), with 6x6 covariances.
 
-    Returns ``(R, t, cov)``; ``cov`` is of (left rotation increment (rad), translation (m)), from
-    ``sigma^2 (J^T J)^-1`` (conditional on the intrinsics), or None when the points do not fix a pose.
+    The poses are independent, so they are fitted together in one sparse adjustment (each pose
+    block is only coupled to its own points).  ``subsets``: one :class:`core.Observations` per
+    pose; ``inits``: their ``(R0, t0)``.  Returns ``(R, t, cov)`` per pose; ``cov`` is of (left
+    rotation increment (rad), translation (m)), ``sigma^2 (J^T J)^-1`` conditional on the
+    intrinsics, or None when the points do not fix the pose.
     """
-    o = core.Observations(np.zeros(o.n, dtype=np.int64), np.zeros(o.n, dtype=np.int64), o.X, o.q, o.view, o.ids)
-    st = core.State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)], np.asarray(R0)[None].copy(),
-                    np.asarray(t0, float)[None].copy(), np.ones(1, dtype=bool))
-    st, _ = core.levenberg_marquardt(st, o, None, 20, 1e-10)
-    _, valid, B = core.evaluate(st, o, True)
-    J = B.J_pose[valid].reshape(-1, 6)
-    try:
-        cov = np.linalg.inv(J.T @ J) * max(sigma, 1e-4) ** 2
-    except np.linalg.LinAlgError:
-        cov = None
-    return st.R_pose[0], st.t_pose[0], cov
+    if not subsets:
+        return []
+    parts = [core.Observations(np.zeros(o.n, dtype=np.int64), np.full(o.n, k, dtype=np.int64), o.X, o.q, o.view,
+                               o.ids) for k, o in enumerate(subsets)]
+    obs = core.Observations.concat(parts)
+    st = core.State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)],
+                    np.stack([np.asarray(r, float) for r, _ in inits]).copy(),
+                    np.stack([np.asarray(t, float) for _, t in inits]).copy(), np.ones(len(subsets), dtype=bool))
+    st, _ = core.levenberg_marquardt(st, obs, None, 30, 1e-12)
+    _, valid, B = core.evaluate(st, obs, True)
+    out = []
+    for k in range(len(subsets)):
+        J = B.J_pose[valid & (obs.pose == k)].reshape(-1, 6)
+        try:
+            cov = np.linalg.inv(J.T @ J) * max(sigma, 1e-4) ** 2
+        except np.linalg.LinAlgError:
+            cov = None
+        out.append((st.R_pose[k], st.t_pose[k], cov))
+    return out
 
 
 def _relative_with_cov(pl, pr):
@@ -1474,17 +1485,18 @@ def _mono_pose_covs(cal: CameraCalibration) -> dict[int, tuple]:
     """Per used view: its board pose fitted alone with the camera's own calibration, with covariance."""
     prob = cal.info["_mono"].prob
     lens, params = prob.st.lenses[0], prob.st.intr[0]
-    out = {}
+    views, subsets, inits = [], [], []
     for i, p in enumerate(cal.poses):
         if p is None:
             continue
         m = prob.active & (prob.obs.view == i)
         if m.sum() < 4:
             continue
-        R, t, C = _pose_alone(lens, params, _sub(prob.obs, m), p[0], p[1], cal.sigma)
-        if C is not None:
-            out[i] = (R, t, C)
-    return out
+        views.append(i)
+        subsets.append(_sub(prob.obs, m))
+        inits.append((p[0], p[1]))
+    fitted = _poses_alone(lens, params, subsets, inits, cal.sigma)
+    return {i: f for i, f in zip(views, fitted) if f[2] is not None}
 
 
 def _joint_retest(prob: "_Problem", pose_l: dict, pose_r: dict, sigmas, scale: float) -> dict[int, tuple]:
@@ -1495,21 +1507,21 @@ def _joint_retest(prob: "_Problem", pose_l: dict, pose_r: dict, sigmas, scale: f
     covariance scale of the first test.
     """
     st = prob.st
-    rel = {}
+    pairs = []
     for i, b in pose_l.items():
         if pose_r.get(i) != b:
             continue
-        sides = []
-        for c in (0, 1):
-            m = prob.base & (prob.obs.view == i) & (prob.obs.cam == c)
-            if m.sum() < 4:
-                break
-            R0, t0 = prob._pose_in_cam(b, c)
-            R, t, C = _pose_alone(st.lenses[c], st.intr[c], _sub(prob.obs, m), R0, t0, sigmas[c])
-            if C is None:
-                break
-            sides.append((R, t, C))
-        if len(sides) == 2:
+        ms = [prob.base & (prob.obs.view == i) & (prob.obs.cam == c) for c in (0, 1)]
+        if all(m.sum() >= 4 for m in ms):
+            pairs.append((i, b, ms))
+    fitted = []
+    for c in (0, 1):  # every view of one camera in one adjustment
+        fitted.append(_poses_alone(st.lenses[c], st.intr[c], [_sub(prob.obs, ms[c]) for _, _, ms in pairs],
+                                   [prob._pose_in_cam(b, c) for _, b, _ in pairs], sigmas[c]))
+    rel = {}
+    for k, (i, _, _) in enumerate(pairs):
+        sides = (fitted[0][k], fitted[1][k])
+        if sides[0][2] is not None and sides[1][2] is not None:
             rel[i] = _relative_with_cov(*sides)
     if not rel:
         return {}
