@@ -43,8 +43,6 @@ def check_image_size(image_size, minimum: int = 1) -> tuple[int, int]:
     return wi, hi
 
 
-_image_size = check_image_size
-
 
 class CameraModel:
     """A camera: lens model + parameters + image size.
@@ -116,7 +114,7 @@ class CameraModel:
         self.lens = lens
         self._params = p
         self._params.setflags(write=False)
-        self.image_size = _image_size(image_size) if tuple(image_size) != (0, 0) else (0, 0)
+        self.image_size = check_image_size(image_size) if tuple(image_size) != (0, 0) else (0, 0)
         if self.image_size == (0, 0):
             raise InputError("image_size=(width, height) is required")
         if fov is not None:
