@@ -440,6 +440,20 @@ def _structure_tensor(g: np.ndarray, sigma: float = 1.0, rho: float = 2.0):
     return np.stack([np.cos(ang), np.sin(ang)], -1), coh
 
 
+
+def _walk_chain(links, seen, s0: int) -> list[int]:
+    """Follow the links from sample ``s0`` to the end of its chain, marking what it visits."""
+    chain = [s0]
+    seen[s0] = True
+    cur, prev = s0, -1
+    while True:
+        nxt = [x for x in links[cur] if x != prev and not seen[x]]
+        if not nxt:
+            return chain
+        prev, cur = cur, nxt[0]
+        seen[cur] = True
+        chain.append(cur)
+
 def _track_lines(
     P: np.ndarray,
     tdir: np.ndarray,
@@ -499,31 +513,12 @@ def _track_lines(
     for s0 in order:
         if seen[s0] or len(links[s0]) > 1:
             continue
-        chain = [s0]
-        seen[s0] = True
-        cur, prev = s0, -1
-        while True:
-            nxt = [x for x in links[cur] if x != prev and not seen[x]]
-            if not nxt:
-                break
-            prev, cur = cur, nxt[0]
-            seen[cur] = True
-            chain.append(cur)
+        chain = _walk_chain(links, seen, s0)
         if len(chain) >= 2:
             pieces.append(gi[np.array(chain)])
     for s0 in range(m):  # closed loops (rare): cut anywhere
         if not seen[s0] and links[s0]:
-            chain = [s0]
-            seen[s0] = True
-            cur, prev = s0, -1
-            while True:
-                nxt = [x for x in links[cur] if x != prev and not seen[x]]
-                if not nxt:
-                    break
-                prev, cur = cur, nxt[0]
-                seen[cur] = True
-                chain.append(cur)
-            pieces.append(gi[np.array(chain)])
+            pieces.append(gi[np.array(_walk_chain(links, seen, s0))])
     lines = _merge_overlapping(P, _join_pieces(P, pieces))
     out = []
     for ln in lines:
