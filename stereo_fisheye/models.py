@@ -151,7 +151,7 @@ class RadialModel(LensModel):
     def _geometry(self, p: np.ndarray, params: np.ndarray):
         kr, mu, mv, u0, v0 = self.split(params)
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
-        rho = np.hypot(x, y)
+        rho = np.sqrt(x * x + y * y)  # (faster than np.hypot; coordinates are far from overflow)
         n2 = rho * rho + z * z
         theta = np.arctan2(rho, z)
         tmax = self.theta_limit(params)
@@ -229,7 +229,7 @@ class RadialModel(LensModel):
         kr, mu, mv, u0, v0 = self.split(params)
         xd = (q[..., 0] - u0) / mu
         yd = (q[..., 1] - v0) / mv
-        rd = np.hypot(xd, yd)
+        rd = np.sqrt(xd * xd + yd * yd)
         theta = self.inverse_radius(rd, params)  # NaN outside the valid range
         valid = np.isfinite(theta)
         v = np.empty(q.shape[:-1] + (3,))
