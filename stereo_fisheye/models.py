@@ -419,6 +419,17 @@ _VARIANTS: dict[str, dict[int, LensModel]] = {
 }
 
 
+def classic_unit_radius(name: str, theta) -> np.ndarray:
+    """r(theta) / f of one of the five classic projections (eqs 4-8); NaN beyond its valid range."""
+    if name not in CLASSIC_MODELS:
+        raise ModelError(f"{name!r} is not a classic projection; one of {CLASSIC_MODELS}")
+    m = REGISTRY[name]
+    p = np.array([1.0, 1.0, 1.0, 0.0, 0.0])
+    th = np.asarray(theta, float)
+    inside = th <= m.theta_limit(p)
+    return np.where(inside, m.radius(np.where(inside, th, 0.0), p), np.nan)
+
+
 def register_model(model: LensModel, variants: dict[int, LensModel] | None = None) -> None:
     """Add a model to the registry (optionally with variants keyed by parameter count)."""
     REGISTRY[model.name] = model

@@ -33,19 +33,20 @@ from . import io as _io
 from .detection import Detection
 from .errors import InputError, StereoFisheyeError
 from .measure import Measurement, _distance_summary, measure_pair
+from .models import CLASSIC_MODELS, classic_unit_radius
 from .pairs import Pairing
 from .rig import StereoRig
 from .targets import PlanarTarget
 
 REPORT_FORMAT = "stereo-fisheye/accuracy-report"
-CLASSIC = ("perspective", "stereographic", "equidistant", "equisolid", "orthographic")
-_UNIT_R = {  # r(theta) / f of the classic projections (Zhao eqs 4-8), for the comparison figure
-    "perspective": lambda t: np.where(t < np.radians(85), np.tan(np.minimum(t, np.radians(85))), np.nan),
-    "stereographic": lambda t: 2 * np.tan(t / 2),
-    "equidistant": lambda t: t,
-    "equisolid": lambda t: 2 * np.sin(t / 2),
-    "orthographic": lambda t: np.where(t <= np.pi / 2, np.sin(np.minimum(t, np.pi / 2)), np.nan),
-}
+CLASSIC = CLASSIC_MODELS
+
+
+def _unit_r(name: str, th: np.ndarray) -> np.ndarray:
+    """r(theta) / f of a classic projection for the comparison figure (perspective cut at 85 deg)."""
+    r = classic_unit_radius(name, th)
+    return np.where(th < np.radians(85), r, np.nan) if name == "perspective" else r
+
 
 
 # -- figures ---------------------------------------------------------------------------------------
@@ -175,14 +176,14 @@ def _fig_projections(rig: StereoRig) -> bytes:
         a1.plot(np.degrees(th), r, color="k", lw=2, ls=ls, label=f"fitted ({side}: {cam.model})")
         if side == "left":
             for name in CLASSIC:
-                a1.plot(np.degrees(th), f * _UNIT_R[name](th), color=styles[name], lw=1, label=name)
+                a1.plot(np.degrees(th), f * _unit_r(name, th), color=styles[name], lw=1, label=name)
         rd = r / (f * th + 1e-300) - 1
         rd[0] = 0.0
         a2.plot(np.degrees(th), 100 * rd, color="k", lw=2, ls=ls, label=f"fitted ({side})")
         if side == "left":
             for name in CLASSIC:
                 with np.errstate(invalid="ignore", divide="ignore"):
-                    cr = _UNIT_R[name](th) / th - 1
+                    cr = _unit_r(name, th) / th - 1
                 cr[0] = 0.0
                 a2.plot(np.degrees(th), 100 * cr, color=styles[name], lw=1, label=name)
     if observed:

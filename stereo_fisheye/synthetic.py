@@ -27,18 +27,11 @@ import numpy as np
 
 from .camera import CameraModel
 from .errors import InputError
+from .models import CLASSIC_MODELS, classic_unit_radius
 from .rig import StereoRig, rodrigues
 from .targets import CheckerboardTarget, CircleGridTarget, PlanarTarget
 
 TRUTH_FORMAT = "stereo-fisheye/synthetic-truth"
-
-_UNIT_RADIUS = {  # r(theta) / f of the classic projections
-    "perspective": np.tan,
-    "stereographic": lambda t: 2 * np.tan(t / 2),
-    "equidistant": lambda t: t,
-    "equisolid": lambda t: 2 * np.sin(t / 2),
-    "orthographic": np.sin,
-}
 
 
 def classic_camera(
@@ -63,11 +56,11 @@ def classic_camera(
     aspect : mv / mu
     f : focal length in model units (the gauge; mu = pixels per unit)
     """
-    if kind not in _UNIT_RADIUS:
-        raise InputError(f"unknown classic projection {kind!r}; one of {sorted(_UNIT_RADIUS)}")
+    if kind not in CLASSIC_MODELS:
+        raise InputError(f"unknown classic projection {kind!r}; one of {sorted(CLASSIC_MODELS)}")
     w, h = image_size
     tmax = np.radians(fov) / 2
-    g = float(_UNIT_RADIUS[kind](tmax))
+    g = float(classic_unit_radius(kind, tmax))
     if not np.isfinite(g) or g <= 0:
         raise InputError(f"a {kind} lens cannot have a {fov} degree field of view")
     r_px = fill * min(w, h) / 2

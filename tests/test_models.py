@@ -258,3 +258,12 @@ def test_parameters_by_name_pick_the_variant(name):
     for n, m in models.model_variants(name).items():
         cam = sf.CameraModel(name, dict(zip(m.param_names, m.example_params())), (1280, 960))
         assert cam.lens is m and len(cam.params) == n
+
+
+def test_classic_unit_radius_is_the_registry_formula():
+    th = np.radians([0.0, 30.0, 89.0, 120.0])
+    assert np.allclose(models.classic_unit_radius("equisolid", th), 2 * np.sin(th / 2))
+    r = models.classic_unit_radius("perspective", th)
+    assert np.allclose(r[:3], np.tan(th[:3])) and np.isnan(r[3])
+    with pytest.raises(sf.ModelError):
+        models.classic_unit_radius("kannala_brandt", th)
