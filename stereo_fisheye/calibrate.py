@@ -15,10 +15,18 @@ Pipeline (METHODS.md §3)
    u0, v0) -> distortion; a robust loss (IRLS) in the stages, then k-sigma rejection (points are
    judged anew each round, views that do not fit are taken out for good), then a plain
    least-squares fit on the inliers, whose normal matrix (Schur complement of the pose blocks)
-   gives the covariance of the intrinsics and the rig transform.
-3. **Gauge**: only ``k_i * mu`` (and ``f * mu``) is observable, so ``mu`` is held fixed at its seed
+   gives the formal covariance of the intrinsics and the rig transform.
+3. **Uncertainty**: the formal covariance assumes independent residuals; real ones are
+   correlated within a view (board flatness, blur, model misfit where the view lies), and the
+   views scatter more than it says.  The stated covariance (``.covariance``, and the camera's and
+   the rig's) is the formal one enlarged along the directions where the views (pairs, for a rig)
+   disagree more than it predicts, from the view-clustered sandwich estimate
+   (:func:`calib_core.uncertainty`: one pass at the solution, no refit); ``.covariance_formal``
+   keeps the formal one and ``info["uncertainty"]`` the inflation (largest variance ratio,
+   standard-deviation ratio per parameter).
+4. **Gauge**: only ``k_i * mu`` (and ``f * mu``) is observable, so ``mu`` is held fixed at its seed
    value; its row and column of the covariance are zero.
-4. **Detect <-> calibrate**: when images are given, they are detected again with the calibrated
+5. **Detect <-> calibrate**: when images are given, they are detected again with the calibrated
    camera (bias-corrected centres) and the calibration is refined again while that lowers the
    error.
 
@@ -84,9 +92,16 @@ class CameraCalibration:
         One entry per view that was used: ``view`` (name), ``index``, ``n`` (points), ``rms``,
         ``max`` (px).
     covariance : (P, P) ndarray
-        Covariance of ``camera.params`` (the gauge ``mu`` and fixed parameters have zero rows).
+        Stated covariance of ``camera.params`` (the gauge ``mu`` and fixed parameters have zero
+        rows): the formal one, enlarged along the directions where the views disagree with each
+        other more than independent pixel noise predicts (view-clustered estimate, see
+        :func:`stereo_fisheye.calib_core.uncertainty`); never smaller than ``covariance_formal``.
+        This is ``camera.covariance``.
     param_std : (P,) ndarray
         Standard deviations, ``sqrt(diag(covariance))``.
+    covariance_formal : (P, P) ndarray
+        The textbook ``s2 (J^T J)^-1`` (poses marginalised): right only when every residual is
+        independent.  ``info["uncertainty"]`` says how much the stated one exceeds it.
     rejected : list of dict
         Views and points dropped, each ``{"view", "index", "reason", "ids"}`` (``ids`` None when
         the whole view was dropped).
@@ -109,10 +124,17 @@ class CameraCalibration:
     detections: list = field(default_factory=list, repr=False)
     residuals: list = field(default_factory=list, repr=False)  # per view (ids, (n, 2) px) or None
     info: dict = field(default_factory=dict)
+    covariance_formal: np.ndarray | None = None
 
     @property
     def param_names(self) -> tuple[str, ...]:
         return self.camera.param_names
+
+    @property
+    def param_std_formal(self) -> np.ndarray:
+        """(P,) standard deviations from the formal covariance (independent residuals)."""
+        c = self.covariance if self.covariance_formal is None else self.covariance_formal
+        return np.sqrt(np.clip(np.diag(c), 0, None))
 
     @property
     def n_views(self) -> int:
@@ -131,9 +153,10 @@ class CameraCalibration:
             "per_view": self.per_view,
             "rejected": self.rejected,
             "param_std": {n: float(s) for n, s in zip(self.param_names, self.param_std)},
+            "param_std_formal": {n: float(s) for n, s in zip(self.param_names, self.param_std_formal)},
             "gauge": f"{GAUGE} held fixed (only k_i * mu is observable)",
             **{k: v for k, v in self.info.items() if k in ("seed_fov_deg", "theta_max_observed_deg",
-                                                               "redetect_rounds", "model_choice")},
+                                                               "redetect_rounds", "model_choice", "uncertainty")},
         }
 
 
@@ -151,7 +174,10 @@ class RigCalibration:
     left, right : CameraCalibration
         Per-camera results from the joint adjustment (covariances are blocks of the joint one).
     covariance : (6, 6) ndarray
-        Covariance of the rig transform.
+        Stated covariance of the rig transform (as the cameras': never smaller than the formal
+        one, enlarged where the pairs disagree more than pixel noise predicts); ``rig.covariance``.
+    covariance_formal : (6, 6) ndarray
+        The formal one (independent residuals).
     per_view : list of dict
         Per pair: ``view``, ``index``, ``rms_left``, ``rms_right``, ``n_left``, ``n_right``.
     rejected : list of dict
@@ -170,6 +196,7 @@ class RigCalibration:
     poses: list
     names: list[str]
     info: dict = field(default_factory=dict)
+    covariance_formal: np.ndarray | None = None
 
     @property
     def rig_std(self) -> np.ndarray:
@@ -946,16 +973,52 @@ def _observed_theta_max(prob: _Problem, c: int) -> float:
     return float(np.degrees(np.max(np.arctan2(np.hypot(p[:, 0], p[:, 1]), p[:, 2]))))
 
 
-def _camera_result(prob: _Problem, c: int, cov_full: np.ndarray, layout: core.Layout, views: _Views,
-                   target: PlanarTarget, image_size, s2: float, extra_info: dict) -> CameraCalibration:
-    lens = prob.st.lenses[c]
-    params = prob.st.intr[c].copy()
-    P = lens.n_params
-    cols = layout.intr_cols[c]
+UNCERTAINTY_METHOD = ("formal covariance enlarged where the views disagree more than it predicts: view-clustered "
+                      "sandwich (CR2 leverage correction, poses marginalised), Ledoit-Wolf shrinkage, never below "
+                      "the formal one")
+
+
+def _block(cov_full: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """A camera's (P, P) block of a camera-block covariance; zero rows for fixed parameters."""
+    P = cols.size
     cov = np.zeros((P, P))
     f = np.flatnonzero(cols >= 0)
     cov[np.ix_(f, f)] = cov_full[np.ix_(cols[f], cols[f])]
-    cov = 0.5 * (cov + cov.T)
+    return 0.5 * (cov + cov.T)
+
+
+def _inflation(formal: np.ndarray, stated: np.ndarray, names: Sequence[str], unc: core.Uncertainty) -> dict:
+    """How much the stated covariance exceeds the formal one (JSON-friendly).
+
+    ``max_variance_ratio``: the largest generalised eigenvalue of (stated, formal) over the free
+    parameters (1 when they agree); ``std_ratio``: per free parameter, stated / formal standard
+    deviation.
+    """
+    free = np.flatnonzero(np.diag(formal) > 0)
+    out: dict = {"method": UNCERTAINTY_METHOD, "n_views": unc.n_clusters, "shrinkage": float(unc.shrinkage)}
+    ratio = 1.0
+    if free.size and unc.clustered is not None:
+        d = 1.0 / np.sqrt(np.diag(formal)[free])
+        try:
+            L = np.linalg.cholesky(formal[np.ix_(free, free)] * d[:, None] * d[None, :])
+            Li = np.linalg.inv(L)
+            ratio = float(np.linalg.eigvalsh(Li @ (stated[np.ix_(free, free)] * d[:, None] * d[None, :]) @ Li.T)[-1])
+        except np.linalg.LinAlgError:  # pragma: no cover - the formal covariance is positive definite
+            ratio = float("nan")
+    out["max_variance_ratio"] = max(ratio, 1.0) if np.isfinite(ratio) else ratio
+    out["std_ratio"] = {names[j]: float(np.sqrt(stated[j, j] / formal[j, j])) for j in free}
+    if unc.note:
+        out["note"] = unc.note
+    return out
+
+
+def _camera_result(prob: _Problem, c: int, unc: core.Uncertainty, views: _Views,
+                   target: PlanarTarget, image_size, extra_info: dict) -> CameraCalibration:
+    lens = prob.st.lenses[c]
+    params = prob.st.intr[c].copy()
+    cols = unc.layout.intr_cols[c]
+    cov = _block(unc.stated, cols)
+    cov_formal = _block(unc.formal, cols)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
     norms, valid = core.residual_norms(prob.st, prob.obs)
     e_all, _, _ = core.evaluate(prob.st, prob.obs, jac=False)
@@ -972,11 +1035,12 @@ def _camera_result(prob: _Problem, c: int, cov_full: np.ndarray, layout: core.La
         resid[v] = (prob.obs.ids[s].copy(), e_all[s].copy())
     sigma = core.robust_sigma(norms[m]) if m.any() else float("nan")
     rejected = [r for r in prob.all_rejected if r.get("side") == prob.sides[c]]
-    info = {"theta_max_observed_deg": _observed_theta_max(prob, c), "s2": s2, **extra_info}
+    info = {"theta_max_observed_deg": _observed_theta_max(prob, c), "s2": unc.s2,
+            "uncertainty": _inflation(cov_formal, cov, lens.param_names, unc), **extra_info}
     # the camera itself, with provenance
     cam = CameraModel(get_model(lens.name, n_params=lens.n_params), params, image_size, covariance=cov)
     cal = CameraCalibration(cam, rms, per_view, cov, std, rejected, poses, list(views.names), sigma,
-                            list(views.dets), resid, info)
+                            list(views.dets), resid, info, cov_formal)
     cam.meta = provenance(calibration={**cal.summary(), "target": target.to_dict(), "model": lens.name})
     return cal
 
@@ -989,7 +1053,8 @@ def _check_quality(cal: CameraCalibration, opts: _Opts, side: str | None) -> Non
             f"target geometry, a lens outside the model ({cal.camera.model}), or bad detections; worst view "
             f"{cal.worst_view()['view'] if cal.per_view else '-'}")
     k0 = cal.camera.params[0]
-    rel = cal.param_std[0] / abs(k0) if k0 else np.inf
+    # observability of the focal length: the formal covariance (a systematic error is no reason)
+    rel = cal.param_std_formal[0] / abs(k0) if k0 else np.inf
     if opts.max_rms is not None and not rel <= opts.max_focal_rel_std:
         raise CalibrationError(
             f"{who}the focal length is not determined by these views (relative std {rel:.2g}); use more views, "
@@ -1102,9 +1167,9 @@ def _finish_mono(mono: _Mono, target: PlanarTarget, opts: _Opts, side: str | Non
                  extra: dict | None = None) -> CameraCalibration:
     prob = mono.prob
     _check_observable(prob, 0, side)
-    cov, layout, s2 = core.covariance(prob.st, prob.obs, prob.active.astype(float))
+    unc = core.uncertainty(prob.st, prob.obs, prob.active.astype(float))
     info = {"seed_fov_deg": mono.seed_fov, **(extra or {})}
-    cal = _camera_result(prob, 0, cov, layout, mono.views, target, mono.image_size, s2, info)
+    cal = _camera_result(prob, 0, unc, mono.views, target, mono.image_size, info)
     cal.info["_mono"] = mono
     _check_quality(cal, opts, side)
     return cal
@@ -1621,12 +1686,16 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     for c, side in ((0, "left"), (1, "right")):
         _require_views(len(prob.usable_views(c)), names, prob.rejected, side)
         _check_observable(prob, c, side)
-    cov, layout, s2 = core.covariance(prob.st, prob.obs, prob.active * w_cam[prob.obs.cam])
-    left = _camera_result(prob, 0, cov, layout, vl, target, vl.image_size, s2, {"seed_fov_deg": cal_l.info.get("seed_fov_deg")})
-    right = _camera_result(prob, 1, cov, layout, vr, target, vr.image_size, s2, {"seed_fov_deg": cal_r.info.get("seed_fov_deg")})
-    rc = layout.rig_col
-    cov_rig = cov[rc:rc + 6, rc:rc + 6].copy()
-    cov_rig = 0.5 * (cov_rig + cov_rig.T)
+    unc = core.uncertainty(prob.st, prob.obs, prob.active * w_cam[prob.obs.cam])
+    s2 = unc.s2
+    left = _camera_result(prob, 0, unc, vl, target, vl.image_size, {"seed_fov_deg": cal_l.info.get("seed_fov_deg")})
+    right = _camera_result(prob, 1, unc, vr, target, vr.image_size, {"seed_fov_deg": cal_r.info.get("seed_fov_deg")})
+    rcols = unc.layout.rig_col + np.arange(6)
+    cov_rig = _block(unc.stated, rcols)
+    cov_rig_formal = _block(unc.formal, rcols)
+    rig_names = ("rx", "ry", "rz", "tx", "ty", "tz")
+    unc_rig = _inflation(cov_rig_formal, cov_rig, rig_names, unc)
+    unc_rig["max_variance_ratio_joint"] = float(max(unc.ratios[0], 1.0)) if unc.ratios.size else 1.0
     norms, valid = core.residual_norms(prob.st, prob.obs)
     m = prob.active & valid
     rms = float(np.sqrt(np.mean(norms[m] ** 2)))
@@ -1650,19 +1719,20 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                "per_view": per_view, "rejected": prob.all_rejected, "target": target.to_dict(), "model": lens.name,
                "rig_std": {"rotation_deg": np.degrees(np.sqrt(np.diag(cov_rig)[:3])).tolist(),
                            "translation_mm": (1000 * np.sqrt(np.diag(cov_rig)[3:])).tolist()},
-               "gauge": f"{GAUGE} held fixed in both cameras"}
+               "gauge": f"{GAUGE} held fixed in both cameras", "uncertainty": unc_rig}
     rig = StereoRig(left.camera, right.camera, prob.st.R_rig, prob.st.t_rig, covariance=cov_rig,
                     meta=provenance(calibration=summary))
     for cal in (left, right):
         cal.info.pop("_mono", None)
     if opts.max_rms is not None and not rms <= opts.max_rms:
         raise CalibrationError(f"the rig does not fit (rms {rms:.3g} px > max_rms={opts.max_rms:g} px)")
-    info = {"s2": s2, "rig_rotvec": rotation_vector(prob.st.R_rig),
+    info = {"s2": s2, "rig_rotvec": rotation_vector(prob.st.R_rig), "uncertainty": unc_rig,
             "relabelled_right": {names[i]: "turned by a symmetry of the grid to agree with the left labels"
                                  for i in relabelled}}
     if relabelled:
         rig.meta["calibration"]["relabelled_right"] = info["relabelled_right"]
-    return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.all_rejected, poses, list(names), info)
+    return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.all_rejected, poses, list(names), info,
+                          cov_rig_formal)
 
 
 def _symmetry_perms(target: PlanarTarget) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -1768,6 +1838,11 @@ def _projection_difference(a: CameraModel, b: CameraModel, theta_max_deg: float 
             "theta_max_deg": theta_max_deg}
 
 
+def _with_covariance(cam: CameraModel, cov: np.ndarray | None) -> CameraModel:
+    """The same camera carrying another covariance (e.g. the formal one)."""
+    return CameraModel(cam.lens, cam.params, cam.image_size, fov=cam.fov, covariance=cov, meta=cam.meta)
+
+
 def split_halves(views: Sequence, target: PlanarTarget, **kw: Any) -> dict:
     """Cross-validation: calibrate the even and the odd views apart and compare the two cameras.
 
@@ -1776,8 +1851,11 @@ def split_halves(views: Sequence, target: PlanarTarget, **kw: Any) -> dict:
     two calibrations' largest observed incidence angles (beyond it both extrapolate), by
     :func:`stereo_fisheye.compare_cameras` with the rotation between the two camera frames fitted
     (as mrcal does: the frame is only defined up to what the board poses absorb), plus the
-    difference its covariances predict (``expected_median_px``, ``mean_chi2``; 2 when the
-    covariances are right).  Keyword arguments go to :func:`calibrate_camera`.
+    difference the two stated covariances predict (``expected_median_px``, ``mean_chi2``: 2 when
+    the covariances are right, ``frac_within_95``: 0.95, ``within_uncertainty``) and the same
+    with the formal covariances (``..._formal``), and how much each half's stated covariance
+    exceeds its formal one (``inflation``: largest variance ratio per half).  Keyword arguments
+    go to :func:`calibrate_camera`.
     """
     views = list(views)
     if len(views) < 6:
@@ -1793,10 +1871,19 @@ def split_halves(views: Sequence, target: PlanarTarget, **kw: Any) -> dict:
         diff = _projection_difference(a.camera, b.camera, tmax)
     else:
         c = compare_cameras(a.camera, b.camera, fit_rotation=True, theta_max_deg=tmax)
+        cf = compare_cameras(_with_covariance(a.camera, a.covariance_formal),
+                             _with_covariance(b.camera, b.covariance_formal), fit_rotation=True, theta_max_deg=tmax)
         diff = {"rms": c.rms, "max": c.max, "p95": c.p95, "n": c.n, "theta_max_deg": c.theta_max_deg,
                 "rotation_deg": c.rotation_deg,
                 "expected_median_px": c.consistency.get("median_sigma_px"),
-                "mean_chi2": c.consistency.get("mean_chi2")}
+                "mean_chi2": c.consistency.get("mean_chi2"),
+                "frac_within_95": c.consistency.get("frac_within_95"),
+                "within_uncertainty": c.within_uncertainty(),
+                "expected_median_px_formal": cf.consistency.get("median_sigma_px"),
+                "mean_chi2_formal": cf.consistency.get("mean_chi2"),
+                "frac_within_95_formal": cf.consistency.get("frac_within_95"),
+                "inflation": {"a": a.info["uncertainty"]["max_variance_ratio"],
+                              "b": b.info["uncertainty"]["max_variance_ratio"]}}
     return {"a": a, "b": b, "difference": diff}
 
 

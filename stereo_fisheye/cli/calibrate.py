@@ -86,9 +86,24 @@ def _bar(total: int, desc: str):
 
 def _param_rows(cal) -> list[list[str]]:
     rows = []
+    ratio = (cal.info.get("uncertainty") or {}).get("std_ratio", {})
     for n, v, s in zip(cal.param_names, cal.camera.params, cal.param_std):
-        rows.append([n, f"{v:.8g}", "fixed (gauge)" if n == "mu" else ("fixed" if s == 0 else f"{s:.3g}")])
+        fixed = "fixed (gauge)" if n == "mu" else ("fixed" if s == 0 else "")
+        rows.append([n, f"{v:.8g}", fixed or f"{s:.3g}", f"{ratio[n]:.2f}" if n in ratio and not fixed else ""])
     return rows
+
+
+def _uncertainty_line(u: dict | None, what: str = "views") -> str:
+    """One line on how the stated covariance relates to the formal one."""
+    if not u:
+        return ""
+    if u.get("note"):
+        return f"uncertainty: formal covariance only ({u['note']})"
+    r = list(u.get("std_ratio", {}).values())
+    span = f"{min(r):.2f}-{max(r):.2f}" if r else "-"
+    return (f"uncertainty: {what} disagree {u['max_variance_ratio']:.3g}x more (variance, worst direction) than "
+            f"independent pixel noise predicts over {u['n_views']} {what}; stated std = formal std x {span} "
+            f"(view-clustered estimate, shrinkage {u['shrinkage']:.2f}; never below the formal one)")
 
 
 def _print_camera(cal, title: str = "") -> None:
@@ -101,7 +116,10 @@ def _print_camera(cal, title: str = "") -> None:
           f"observed up to {cal.info.get('theta_max_observed_deg', float('nan')):.1f} deg")
     print(table([[v["view"], v["n"], f"{v['rms']:.4f}", f"{v['max']:.4f}"] for v in worst],
                 ["worst views", "points", "rms px", "max px"]))
-    print(table(_param_rows(cal), ["parameter", "value", "std"]))
+    print(table(_param_rows(cal), ["parameter", "value", "std", "std/formal"]))
+    line = _uncertainty_line(cal.info.get("uncertainty"), "pairs" if title else "views")
+    if line:
+        print(line)
     _print_rejected(cal.rejected)
 
 
@@ -186,9 +204,15 @@ def run_calibrate(args: argparse.Namespace) -> int:
         d = sh["difference"]
         print(f"split halves (even / odd views, {sh['a'].n_views} + {sh['b'].n_views}): the two cameras project "
               f"{d['rms']:.4f} px apart (rms; max {d['max']:.4f}, 95 % {d['p95']:.4f}) over rays up to "
-              f"{d['theta_max_deg']:.1f} deg" + (f"; their covariances predict a median of "
-                                                  f"{d['expected_median_px']:.4f} px" if d.get("expected_median_px")
-                                                  else ""))
+              f"{d['theta_max_deg']:.1f} deg")
+        if d.get("mean_chi2") is not None:
+            verdict = {True: "agree within", False: "do NOT agree within", None: "-"}[d.get("within_uncertainty")]
+            print(f"  stated covariances: expected median {d['expected_median_px']:.4f} px, mean chi2 "
+                  f"{d['mean_chi2']:.3g} (2 if consistent), {100 * d['frac_within_95']:.0f} % within 95 %: the halves "
+                  f"{verdict} their stated uncertainty (inflation {d['inflation']['a']:.3g} / "
+                  f"{d['inflation']['b']:.3g})")
+            print(f"  formal covariances: expected median {d['expected_median_px_formal']:.4f} px, mean chi2 "
+                  f"{d['mean_chi2_formal']:.3g}, {100 * d['frac_within_95_formal']:.0f} % within 95 %")
         extra = {"split_halves": {k: v for k, v in d.items()}}
         cal.camera.meta["calibration"].update(extra)
     if args.compare_models:
@@ -231,6 +255,12 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
         ["t (mm)", ", ".join(f"{x * 1000:.3f}" for x in rc.rig.t), ", ".join(f"{s * 1000:.2g}" for s in std[3:])],
         ["baseline (mm)", f"{rc.rig.baseline * 1000:.3f}", ""],
     ], ["", "value", "std"]))
+    u = rc.info.get("uncertainty") or {}
+    if u.get("std_ratio"):
+        print(table([[k, f"{v:.2f}"] for k, v in u["std_ratio"].items()], ["rig parameter", "std/formal"]))
+    line = _uncertainty_line(u, "pairs")
+    if line:
+        print(line.replace("uncertainty:", "rig uncertainty:", 1))
     print(f"rms {rc.rms:.4f} px over both cameras, {len(rc.per_view)} pairs ({pairing.describe()})")
     _print_rejected([r for r in rc.rejected if r.get("side") == "pair"])
     save_rig(rc.rig, out)
