@@ -108,19 +108,97 @@ def test_mono_rms_at_or_below_opencv_on_the_same_corners(mono, target):
     assert _opencv_rms(dets, target, cal.camera.image_size) > cal.rms
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "open (issue 8): with compare_cameras propagating both covariances through the fitted rotation "
-    "(cd57669), the real mono halves differ by mean chi-square ~29 (fy by 1.8 px, cx by 3.5 px): the formal "
-    "covariance understates systematic error in this capture; the check reports it honestly"))
+def _halves_comparison(a, b):
+    """compare_cameras of two half calibrations with their stated and with their formal covariances."""
+    from stereo_fisheye.calibrate import _with_covariance
+
+    tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
+    c = sf.compare_cameras(a.camera, b.camera, theta_max_deg=tmax)
+    cf = sf.compare_cameras(_with_covariance(a.camera, a.covariance_formal),
+                            _with_covariance(b.camera, b.covariance_formal), theta_max_deg=tmax)
+    return c, cf
+
+
 def test_mono_split_halves_agree_within_their_uncertainty(mono, target):
+    """The even and the odd views of the mono set (12 + 12).
+
+    The formal covariances (independent residuals) say the halves should agree to a median of
+    0.56 px; they differ by 0.81 px rms (mv by 1.8 px, u0 by 3.5 px), mean chi-square 28.9.  The
+    views scatter more than pixel noise predicts; the stated (view-clustered) covariance sees it
+    (inflation ~13-21 in variance) and the halves agree within it."""
     dets, names = mono
     a = sf.calibrate_camera(dets[0::2], target, names=names[0::2])
     b = sf.calibrate_camera(dets[1::2], target, names=names[1::2])
-    tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
-    c = sf.compare_cameras(a.camera, b.camera, theta_max_deg=tmax)
+    c, cf = _halves_comparison(a, b)
     assert c.within_uncertainty() is True
     assert c.consistency["mean_chi2"] < 3.0
     assert c.rms < 1.5
+    # the formal covariances do not hold: the reason for the stated ones
+    assert cf.within_uncertainty() is False and cf.consistency["mean_chi2"] > 10
+    for cal in (a, b):
+        u = cal.info["uncertainty"]
+        assert u["n_views"] == 12 and u["max_variance_ratio"] > 4
+        assert all(r > 1.5 for r in u["std_ratio"].values())
+        assert np.all(cal.param_std >= cal.param_std_formal)
+
+
+def test_stereo_split_halves_agree_within_their_uncertainty(stereo, target):
+    """Each camera of the stereo set alone, even / odd views (23 + 23), through sf.split_halves."""
+    for dets, names in stereo:
+        d = sf.split_halves(dets, target, names=names)["difference"]
+        assert d["within_uncertainty"] is True and d["mean_chi2"] < 3.0, d
+        assert d["inflation"]["a"] > 2 and d["inflation"]["b"] > 2, d
+
+
+def test_rig_halves_agree_within_their_uncertainty(stereo, target):
+    """Two rig calibrations from the even and the odd pairs: cameras and rig transform.
+
+    Formal: the right cameras differ by mean chi-square 13 and the rig transforms by chi-square
+    91 (6 dof); stated: 1.5 and 9.8 (95 % of chi-square(6) is below 12.6)."""
+    from scipy.stats import chi2
+
+    from stereo_fisheye.rig import rotation_vector
+
+    (dl, names), (dr, _) = stereo
+    h = [sf.calibrate_rig(dl[k::2], dr[k::2], target, names=names[k::2], redetect=False) for k in (0, 1)]
+    for side in ("left", "right"):
+        c, _ = _halves_comparison(getattr(h[0], side), getattr(h[1], side))
+        assert c.within_uncertainty() is True and c.consistency["mean_chi2"] < 3.0, (side, c.consistency)
+    d = np.r_[rotation_vector(h[0].rig.R @ h[1].rig.R.T), h[0].rig.t - h[1].rig.t]
+    stated = d @ np.linalg.solve(h[0].covariance + h[1].covariance, d)
+    formal = d @ np.linalg.solve(h[0].covariance_formal + h[1].covariance_formal, d)
+    assert stated < chi2.ppf(0.95, 6) < formal, (stated, formal)
+    for rc in h:
+        u = rc.rig.meta["calibration"]["uncertainty"]
+        assert u["max_variance_ratio"] > 2 and set(u["std_ratio"]) == {"rx", "ry", "rz", "tx", "ty", "tz"}
+
+
+def test_random_split_halves_are_consistent_on_average(mono, stereo, target):
+    """Even / odd is one split of many, and a kind one (neighbouring frames look alike).
+
+    Over 8 random halves of each set (mono / left / right) the formal covariances are off by an
+    order of magnitude: mean chi-square 42 / 20 / 19.  The stated ones: 4.1 / 2.7 / 3.1 (medians
+    3.6 / 2.1 / 2.2; 80 / 93 / 84 % of the image within the 95 % bound; over 20 other splits
+    3.7 / 3.1 / 3.2).  2 is the ideal, but one comparison scatters widely (0.4 to 9 here): the
+    same test on synthetic halves with per-view correlated errors, where the covariance is known
+    to be about right, gives 2.7.  What is left is a limitation, not noise: a half whose views
+    all sit in the middle of the image (split 0 of the mono set: none at the top or the left)
+    states too little (chi-square 9.8, and 9.0 even where both halves have data): errors its
+    views share, they cannot show by disagreeing with each other."""
+    for dets, _ in (mono, *stereo):
+        rng = np.random.default_rng(1)
+        n = len(dets)
+        chi_s, chi_f, within = [], [], []
+        for _ in range(8):
+            p = rng.permutation(n)
+            a = sf.calibrate_camera([dets[i] for i in np.sort(p[: n // 2])], target)
+            b = sf.calibrate_camera([dets[i] for i in np.sort(p[n // 2:])], target)
+            c, cf = _halves_comparison(a, b)
+            chi_s.append(c.consistency["mean_chi2"])
+            chi_f.append(cf.consistency["mean_chi2"])
+            within.append(c.consistency["frac_within_95"])
+        assert np.median(chi_s) < 4.5 and np.mean(chi_s) < 5.5 and np.mean(within) > 0.7, (chi_s, within)
+        assert np.mean(chi_f) > 15.0 and np.mean(chi_f) > 4 * np.mean(chi_s), (chi_f, chi_s)
 
 
 def test_cli_calibrate_rig_stereo_set(tmp_path, capsys):
