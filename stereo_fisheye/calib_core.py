@@ -556,12 +556,15 @@ def _cluster_sums(B: Blocks, e: np.ndarray, w: np.ndarray, Ne: Normal, layout: L
         ws = w[sel][m]
         order = np.argsort(cs, kind="stable")
         Js, cs, ws = Js[order], cs[order], ws[order]
-        g_rows = np.einsum("nik,ni->nk", Js, ew[sel][m][order])
-        u_rows = np.einsum("nik,nil->nkl", Js * ws[:, None, None], Js)
+        k = cols.size
+        J2 = Js.reshape(-1, k)  # rows (2 n, k), each cluster's rows contiguous
+        Jw2 = (Js * ws[:, None, None]).reshape(-1, k)
+        e2 = ew[sel][m][order].reshape(-1)
         starts = np.flatnonzero(np.r_[True, cs[1:] != cs[:-1]])
-        ids = cs[starts]
-        G[np.ix_(ids, cols)] += np.add.reduceat(g_rows, starts, axis=0)
-        Sv[np.ix_(ids, cols, cols)] += np.add.reduceat(u_rows, starts, axis=0)
+        ends = np.r_[starts[1:], cs.size]
+        for v, a, b in zip(cs[starts].tolist(), (2 * starts).tolist(), (2 * ends).tolist()):
+            G[v, cols] += J2[a:b].T @ e2[a:b]
+            Sv[v, cols[:, None], cols[None, :]] += Jw2[a:b].T @ J2[a:b]
     P = layout.n_pose
     if P:
         pose_cl = np.full(P, -1, dtype=np.int64)
@@ -651,10 +654,10 @@ def uncertainty(st: State, obs: Observations, weights: np.ndarray | None = None,
                            f"{n_cl} views: too few for the view-clustered estimate (at least {need})")
     G, Sv = _cluster_sums(B, e, w, Ne, layout, cl, n_cl)
     H = (G * d) @ Linv.T  # h_v = R^T g_v  (rows)
-    T = np.einsum("ij,vjk,lk->vil", Linv, Sv * d[:, None] * d[None, :], Linv)
+    T = Linv @ (Sv * d[:, None] * d[None, :]) @ Linv.T  # T_v = R^T S_v R
     lam, U = np.linalg.eigh(0.5 * (T + np.swapaxes(T, 1, 2)))
     f = 1.0 / np.sqrt(1.0 - np.clip(lam, 0.0, leverage_max))
-    Ht = np.einsum("vij,vj,vkj,vk->vi", U, f, U, H)  # (I - T_v)^-1/2 h_v
+    Ht = (U @ (f * (np.swapaxes(U, 1, 2) @ H[:, :, None])[:, :, 0])[:, :, None])[:, :, 0]  # (I - T_v)^-1/2 h_v
     Bt = Ht.T @ Ht
     clustered = R @ Bt @ R.T
     X = Ht / np.sqrt(max(s2, 1e-300))  # whitened by the formal covariance: sum x x^T = I if it is right

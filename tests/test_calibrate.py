@@ -122,6 +122,88 @@ def test_rig_std_matches_the_spread_over_noise_seeds():
     assert np.all((ratio > 1 / 1.8) & (ratio < 1.8)), ratio
 
 
+# -- stated vs formal covariance -------------------------------------------------------------------
+
+
+def _warped(dets, amp=0.3, seed=7):
+    """Each view's points displaced by its own smooth random field (affine + quadratic, px)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for d in dets:
+        c = (d.points - [639.5, 479.5]) / 640.0
+        f = np.stack([c[:, 0] ** 2, c[:, 0] * c[:, 1], c[:, 1] ** 2], 1)
+        dq = c @ rng.normal(0, amp, (2, 2)).T + rng.normal(0, amp, 2) + f @ rng.normal(0, amp, (2, 3)).T
+        out.append(sf.Detection(d.points + dq, d.ids, d.image_size))
+    return out
+
+
+def _psd_excess(big, small):
+    """Smallest eigenvalue of big - small, scaled by small's diagonal (over its free parameters)."""
+    f = np.diag(small) > 0
+    d = 1 / np.sqrt(np.diag(small)[f])
+    return float(np.linalg.eigvalsh((big - small)[np.ix_(f, f)] * d[:, None] * d[None, :]).min())
+
+
+def test_independent_noise_stated_covariance_is_the_formal_one_within_a_few_percent(tmp_path):
+    cal = sf.calibrate_camera(_dets(_data(n=12)), TARGET)
+    u = cal.info["uncertainty"]
+    assert u["n_views"] == 12 and "view-clustered" in u["method"] and "note" not in u
+    assert set(u["std_ratio"]) == set(cal.param_names) - {"mu"}
+    assert all(1.0 <= r < 1.25 for r in u["std_ratio"].values()), u
+    assert 1.0 <= u["max_variance_ratio"] < 2.0
+    # the stated covariance is the camera's, never below the formal one
+    assert cal.camera.covariance is not None and np.array_equal(cal.camera.covariance, cal.covariance)
+    assert _psd_excess(cal.covariance, cal.covariance_formal) > -1e-9
+    np.testing.assert_allclose(cal.param_std, np.sqrt(np.diag(cal.covariance)))
+    assert np.all(cal.param_std_formal <= cal.param_std + 1e-15)
+    meta = cal.camera.meta["calibration"]
+    assert meta["uncertainty"] == u and set(meta["param_std_formal"]) == set(cal.param_names)
+    sf.save_camera(cal.camera, tmp_path / "cam.json")
+    back = sf.load_camera(tmp_path / "cam.json")
+    assert back.meta["calibration"]["uncertainty"]["std_ratio"] == pytest.approx(u["std_ratio"])
+
+
+def test_correlated_view_errors_enlarge_the_stated_covariance_and_it_covers_the_truth():
+    dets = _warped(_dets(_data(n=12)))
+    cal = sf.calibrate_camera(dets, TARGET)
+    u = cal.info["uncertainty"]
+    assert u["max_variance_ratio"] > 4 and min(u["std_ratio"].values()) > 1.5, u
+    # the truth lies within the stated uncertainty over the image, not within the formal one
+    from stereo_fisheye.calibrate import _with_covariance
+
+    truth = _rig().left
+    t0 = _with_covariance(truth, np.zeros((truth.params.size,) * 2))  # exact: only the calibration's counts
+    ok = sf.compare_cameras(t0, cal.camera, fit_rotation=True, theta_max_deg=80)
+    bad = sf.compare_cameras(t0, _with_covariance(cal.camera, cal.covariance_formal), fit_rotation=True,
+                             theta_max_deg=80)
+    assert ok.consistency["mean_chi2"] < 6 < bad.consistency["mean_chi2"], (ok.consistency, bad.consistency)
+
+
+def test_fewer_than_six_views_state_the_formal_covariance_and_say_so():
+    cal = sf.calibrate_camera(_dets(_data(n=12))[:5], TARGET)
+    u = cal.info["uncertainty"]
+    assert "too few" in u["note"] and u["max_variance_ratio"] == 1.0
+    np.testing.assert_array_equal(cal.covariance, cal.covariance_formal)
+
+
+def test_rig_states_formal_and_clustered_covariances_per_pair():
+    ds = _data(n=12)
+    L, R = _warped(_dets(ds, "left", seed=1), seed=3), _warped(_dets(ds, "right", seed=2), seed=4)
+    rc = sf.calibrate_rig(L, R, TARGET)
+    u = rc.info["uncertainty"]
+    assert u["n_views"] == 12 and set(u["std_ratio"]) == {"rx", "ry", "rz", "tx", "ty", "tz"}
+    assert u["max_variance_ratio"] > 2 and u["max_variance_ratio_joint"] >= u["max_variance_ratio"]
+    assert rc.rig.meta["calibration"]["uncertainty"] == u
+    assert np.array_equal(rc.rig.covariance, rc.covariance) and _psd_excess(rc.covariance, rc.covariance_formal) > -1e-9
+    for cal in (rc.left, rc.right):
+        assert cal.info["uncertainty"]["n_views"] == 12
+        assert _psd_excess(cal.covariance, cal.covariance_formal) > -1e-9
+    # the rig transform's error against the truth, within the stated covariance
+    rig = _rig()
+    err = np.r_[rotation_vector(rc.rig.R @ rig.R.T), rc.rig.t - rig.t]
+    assert err @ np.linalg.solve(rc.covariance, err) < 22.5  # chi-square(6) 99.9 %
+
+
 # -- the seed and the solver ------------------------------------------------------------------------
 
 
@@ -512,7 +594,13 @@ def test_split_halves_cross_validation():
     from stereo_fisheye.calibrate import split_halves
 
     out = split_halves(_dets(_data(n=12)), TARGET)
-    assert out["difference"]["rms"] < 0.1 and out["difference"]["n"] > 1000
+    d = out["difference"]
+    assert d["rms"] < 0.1 and d["n"] > 1000
+    # independent noise: the halves agree within both covariances, and the two are close
+    assert d["within_uncertainty"] is True and d["mean_chi2"] < 4 and d["frac_within_95"] > 0.85
+    assert d["mean_chi2_formal"] >= d["mean_chi2"] and d["expected_median_px_formal"] <= d["expected_median_px"]
+    assert d["mean_chi2_formal"] < 1.6 * d["mean_chi2"]
+    assert d["inflation"]["a"] == out["a"].info["uncertainty"]["max_variance_ratio"]
     assert out["a"].n_views == 6 and out["b"].n_views == 6
     with pytest.raises(sf.InputError, match="at least 6"):
         split_halves(_dets(_data())[:4], TARGET)
@@ -568,6 +656,7 @@ def test_cli_calibrate_and_calibrate_rig(rendered_rig_dir, capsys):
                "--target", str(d / "target.yaml"), "-o", str(out_rig)])
     text = capsys.readouterr().out
     assert rc == 0 and "X_right = R X_left + t" in text and "baseline" in text
+    assert "rig uncertainty: stated std = formal std x" in text and "the 6 pairs scatter" in text and "std/formal" in text
     back = sf.load_rig(out_rig)
     # six small pairs: a weak rig, but its error is within what its covariance says
     err = np.r_[rotation_vector(back.R @ rig.R.T), back.t - rig.t]
@@ -606,8 +695,13 @@ def test_cli_calibrate_from_a_detections_file_with_split_halves(tmp_path, capsys
                "-o", str(tmp_path / "cam.json"), "--split-halves", "--compare-models"])
     text = capsys.readouterr().out
     assert rc == 0 and "split halves" in text and "pinhole_brown" in text and "im0.png" not in text.split("worst views")[0]
+    # the stated uncertainty beside the formal one, for the camera and for the split halves
+    assert "std/formal" in text and "uncertainty: stated std = formal std x" in text and "the 12 views scatter" in text
+    assert "stated covariances: expected median" in text and "agree within their stated uncertainty" in text
+    assert "formal covariances: expected median" in text
     cam = sf.load_camera(tmp_path / "cam.json")
-    assert cam.meta["calibration"]["split_halves"]["rms"] < 0.1
+    sh = cam.meta["calibration"]["split_halves"]
+    assert sh["rms"] < 0.1 and sh["within_uncertainty"] is True and sh["mean_chi2_formal"] >= sh["mean_chi2"]
     # the data are an equisolid lens: it and the general polynomial fit best, pinhole + Brown worst
     ranked = [f["model"] for f in cam.meta["calibration"]["model_comparison"]]
     assert set(ranked[:2]) == {"kannala_brandt", "equisolid"}

@@ -101,9 +101,9 @@ def _uncertainty_line(u: dict | None, what: str = "views") -> str:
         return f"uncertainty: formal covariance only ({u['note']})"
     r = list(u.get("std_ratio", {}).values())
     span = f"{min(r):.2f}-{max(r):.2f}" if r else "-"
-    return (f"uncertainty: {what} disagree {u['max_variance_ratio']:.3g}x more (variance, worst direction) than "
-            f"independent pixel noise predicts over {u['n_views']} {what}; stated std = formal std x {span} "
-            f"(view-clustered estimate, shrinkage {u['shrinkage']:.2f}; never below the formal one)")
+    return (f"uncertainty: stated std = formal std x {span}, variance up to {u['max_variance_ratio']:.3g}x the formal "
+            f"(the {u['n_views']} {what} scatter more than independent pixel noise predicts; view-clustered estimate, "
+            f"shrinkage {u['shrinkage']:.2f}, never below the formal one)")
 
 
 def _print_camera(cal, title: str = "") -> None:
@@ -249,15 +249,16 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
     _print_camera(rc.right, "right camera")
     std = rc.rig_std
     ang = np.degrees(rotation_vector(rc.rig.R))
+    u = rc.info.get("uncertainty") or {}
+    ratio = [u.get("std_ratio", {}).get(k) for k in ("rx", "ry", "rz", "tx", "ty", "tz")]
+    rat = [", ".join("-" if x is None else f"{x:.2f}" for x in part) for part in (ratio[:3], ratio[3:])]
     print("== rig: X_right = R X_left + t")
     print(table([
-        ["rotation vector (deg)", ", ".join(f"{a:.4f}" for a in ang), ", ".join(f"{s:.2g}" for s in np.degrees(std[:3]))],
-        ["t (mm)", ", ".join(f"{x * 1000:.3f}" for x in rc.rig.t), ", ".join(f"{s * 1000:.2g}" for s in std[3:])],
-        ["baseline (mm)", f"{rc.rig.baseline * 1000:.3f}", ""],
-    ], ["", "value", "std"]))
-    u = rc.info.get("uncertainty") or {}
-    if u.get("std_ratio"):
-        print(table([[k, f"{v:.2f}"] for k, v in u["std_ratio"].items()], ["rig parameter", "std/formal"]))
+        ["rotation vector (deg)", ", ".join(f"{a:.4f}" for a in ang), ", ".join(f"{s:.2g}" for s in np.degrees(std[:3])),
+         rat[0]],
+        ["t (mm)", ", ".join(f"{x * 1000:.3f}" for x in rc.rig.t), ", ".join(f"{s * 1000:.2g}" for s in std[3:]), rat[1]],
+        ["baseline (mm)", f"{rc.rig.baseline * 1000:.3f}", "", ""],
+    ], ["", "value", "std", "std/formal"]))
     line = _uncertainty_line(u, "pairs")
     if line:
         print(line.replace("uncertainty:", "rig uncertainty:", 1))
