@@ -11,7 +11,9 @@ only know from a calibration).
 
 Printed per lens: success, rms, field error (pixel distance between the calibrated and the true
 projection of rays over the whole image up to 85 deg, RMS and max), rig rotation / translation
-error, wall time, and the time ratio ours / OpenCV.
+error, wall time, and the time ratio ours / OpenCV; the share of our time spent on the
+uncertainty (formal + view-clustered covariance, computed once per fit at the solution); with
+``--seeds`` the stated and the formal standard deviations against the spread over noise seeds.
 
     python benchmarks/bench_calibrate.py [--noise 0.02] [--repeat 3] [--render] [--seeds 20]
 """
@@ -147,18 +149,21 @@ def timed(fn, repeat):
 
 
 def covariance_check(n_seeds: int, noise: float, pairs: int, seed: int) -> None:
-    """Reported param_std / rig std against the spread of the estimates over noise seeds."""
+    """Reported param_std / rig std (stated, and formal) against the spread of the estimates over
+    noise seeds (independent noise: both should be ~1; the stated one is never below the formal)."""
     print(f"\nreported std / spread over {n_seeds} noise seeds (noise {noise} px, edges data; 1 = consistent)")
     for kind, fov in LENSES:
         rig = synthetic.make_rig(kind, fov)
-        est, std, rest, rstd = [], [], [], []
+        est, std, rest, rstd, fstd, frstd = [], [], [], [], [], []
         for k in range(n_seeds):
             _, L, R = detections(rig, pairs, noise, seed, full=False, noise_seed=seed + 5000 + k)
             rc = sf.calibrate_rig(L, R, TARGET)
             est.append(np.r_[rc.left.camera.params, rc.right.camera.params])
             std.append(np.r_[rc.left.param_std, rc.right.param_std])
+            fstd.append(np.r_[rc.left.param_std_formal, rc.right.param_std_formal])
             rest.append(np.r_[rotation_vector(rc.rig.R @ rig.R.T), rc.rig.t])
             rstd.append(rc.rig_std)
+            frstd.append(np.sqrt(np.diag(rc.covariance_formal)))
         names = [f"L.{n}" for n in rc.left.param_names] + [f"R.{n}" for n in rc.right.param_names]
         spread = np.std(est, 0, ddof=1)
         held = spread <= 1e-9 * np.abs(np.mean(est, 0))  # the gauge mu: the same in every run
@@ -167,7 +172,10 @@ def covariance_check(n_seeds: int, noise: float, pairs: int, seed: int) -> None:
         cells = [f"{n}={r:.2f}" for n, r in zip(names, ratio) if np.isfinite(r)]
         cells += [f"rig.{n}={r:.2f}" for n, r in zip(("rx", "ry", "rz", "tx", "ty", "tz"), rr)]
         allr = np.r_[ratio[np.isfinite(ratio)], rr]
-        print(f"{kind} {fov:g}: range {allr.min():.2f}..{allr.max():.2f}  " + " ".join(cells))
+        fr = np.r_[(np.mean(fstd, 0) / np.where(held, np.nan, spread))[np.isfinite(ratio)],
+                   np.mean(frstd, 0) / np.std(rest, 0, ddof=1)]
+        print(f"{kind} {fov:g}: stated range {allr.min():.2f}..{allr.max():.2f} (formal {fr.min():.2f}..{fr.max():.2f})  "
+              + " ".join(cells))
 
 
 def main(argv=None) -> int:
@@ -189,6 +197,19 @@ def main(argv=None) -> int:
     print(hdr)
     print("-" * len(hdr))
     ratios = []
+    from stereo_fisheye import calib_core
+
+    unc_time = [0.0, 0]
+    plain_uncertainty = calib_core.uncertainty
+
+    def timed_uncertainty(*args, **kw):  # the share of our time the covariances take
+        t0 = time.perf_counter()
+        out = plain_uncertainty(*args, **kw)
+        unc_time[0] += time.perf_counter() - t0
+        unc_time[1] += 1
+        return out
+
+    calib_core.uncertainty = timed_uncertainty
     fulls = {"both": (True, False), "full": (True,), "edges": (False,)}[a.cases]
     cases = [(kind, fov, full) for full in fulls for kind, fov in LENSES if a.lens in (None, kind)]
     for kind, fov, full in cases:
@@ -199,6 +220,9 @@ def main(argv=None) -> int:
             ours, err_o, t_o = timed(lambda il=imgs_l, ir=imgs_r: sf.calibrate_rig(il, ir, TARGET), 1)
         else:
             ours, err_o, t_o = timed(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET), a.repeat)
+        unc_time[:] = [0.0, 0]
+        timed(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET), 1) if not a.render else None
+        t_unc, n_unc = unc_time
         cv, err_c, t_c = timed(lambda rig=rig, ds=ds, L=L, R=R: opencv_rig(rig, ds, L, R), a.repeat)
         note = ""
         for kw, why in (({"fit_d": True}, " (needed D fitted to the nominal lens)"),
@@ -214,6 +238,11 @@ def main(argv=None) -> int:
             e = errors(rig, ours.rig.left, ours.rig.right, ours.rig.R, ours.rig.t)
             print(f"{name:<24}{'ours':<9}{'yes':<4}{ours.rms:8.4f}{e['field_rms']:10.4f}{e['field_max']:10.4f}"
                   f"{e['rot_deg']:9.5f}{e['t_mm']:8.4f}{t_o:8.3f}")
+            if n_unc:
+                u = ours.info["uncertainty"]
+                print(f"{'':<24}{'':<9}{'':<4}uncertainty: {n_unc} evaluations, {1000 * t_unc:.1f} ms in all "
+                      f"({100 * t_unc / t_o:.1f} % of ours); rig std stated / formal {min(u['std_ratio'].values()):.2f}"
+                      f"..{max(u['std_ratio'].values()):.2f}")
         else:
             print(f"{name:<24}{'ours':<9}{'NO':<4}  {err_o}")
         if cv is not None and not err_c:

@@ -579,7 +579,8 @@ def _cluster_sums(B: Blocks, e: np.ndarray, w: np.ndarray, Ne: Normal, layout: L
 
 
 def uncertainty(st: State, obs: Observations, weights: np.ndarray | None = None, *,
-                min_clusters: int | None = None, leverage_max: float = 0.95, shrink: bool = True) -> Uncertainty:
+                min_clusters: int | None = None, leverage_max: float = 0.95, shrink: bool = True,
+                clustered: bool = True) -> Uncertainty:
     """Formal, view-clustered and stated covariance of the camera block at a least-squares optimum.
 
     One evaluation of the Jacobian at the solution and small dense algebra: no refit.
@@ -620,6 +621,9 @@ def uncertainty(st: State, obs: Observations, weights: np.ndarray | None = None,
         Cap on the leverage eigenvalues (a cluster that alone fixes a direction).
     shrink : bool
         Apply the shrinkage (False: ``max(L, 1)`` of the raw clustered estimate).
+    clustered : bool
+        False: the formal covariance only (``stated`` is it; for fits whose covariance nobody
+        is given, e.g. the single-camera fits inside a rig calibration).
 
     Returns
     -------
@@ -647,6 +651,8 @@ def uncertainty(st: State, obs: Observations, weights: np.ndarray | None = None,
     Linv = np.linalg.inv(L)
     R = d[:, None] * Linv.T  # R R^T = S^-1
     formal = s2 * (R @ R.T)
+    if not clustered:
+        return Uncertainty(formal, None, formal.copy(), empty, 0, s2, layout, "formal covariance only (not asked for)")
     cl, n_cl = view_clusters(obs, w)
     need = 6 if min_clusters is None else int(min_clusters)
     if n_cl < need:

@@ -1167,7 +1167,8 @@ def _finish_mono(mono: _Mono, target: PlanarTarget, opts: _Opts, side: str | Non
                  extra: dict | None = None) -> CameraCalibration:
     prob = mono.prob
     _check_observable(prob, 0, side)
-    unc = core.uncertainty(prob.st, prob.obs, prob.active.astype(float))
+    # a side of a rig: the joint fit states the covariances, this one's formal part is enough
+    unc = core.uncertainty(prob.st, prob.obs, prob.active.astype(float), clustered=side is None)
     info = {"seed_fov_deg": mono.seed_fov, **(extra or {})}
     cal = _camera_result(prob, 0, unc, mono.views, target, mono.image_size, info)
     cal.info["_mono"] = mono
