@@ -12,14 +12,15 @@ see their SOURCE.md).  For each set the program
    OpenCV from its own poses) are over identical points; also both calibrators on OpenCV's corners;
 3. cross-validates: each calibrator on the even and on the odd views, the two halves compared with
    ``sf.compare_cameras`` (fitted rotation, rays up to the smaller observed angle) and, for ours,
-   the difference their stated covariances predict;
+   the difference their stated covariances predict, beside what the formal ones predict; then
+   ``--splits`` random halves (default 8) for the same check on more than one split;
 4. stereo: ``sf.calibrate_rig`` against ``cv2.fisheye.stereoCalibrate`` (intrinsics seeded from its
    mono fits) on the pairs both sides detect, with the ids both sides see; rms, baseline, rotation;
 5. compares our cameras with the calibrations the data set's source published (reference/).
 
 Prints every figure with the ratio ours / OpenCV; ``--json`` also writes them.
 
-Run:  python benchmarks/bench_real.py [--data ../shared/data] [--json out.json]
+Run:  python benchmarks/bench_real.py [--data ../shared/data] [--json out.json] [--splits 8]
 """
 
 from __future__ import annotations
@@ -127,14 +128,27 @@ def ours_calibrate(dets, target, names):
     return cal, time.perf_counter() - t0
 
 
+def compare_halves(a, b) -> tuple:
+    """compare_cameras of two half calibrations with their stated and with their formal covariances."""
+    from stereo_fisheye.calibrate import _with_covariance
+
+    tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
+    c = sf.compare_cameras(a.camera, b.camera, theta_max_deg=tmax)
+    cf = sf.compare_cameras(_with_covariance(a.camera, a.covariance_formal),
+                            _with_covariance(b.camera, b.covariance_formal), theta_max_deg=tmax)
+    return c, cf, tmax
+
+
 def halves(dets, target, names, guess):
     """Both calibrators on even and odd views; the halves compared."""
     out = {}
     a, _ = ours_calibrate(dets[0::2], target, names[0::2])
     b, _ = ours_calibrate(dets[1::2], target, names[1::2])
-    tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
-    c = sf.compare_cameras(a.camera, b.camera, theta_max_deg=tmax)
-    out["ours"] = {**c.summary(), "within_uncertainty": c.within_uncertainty()}
+    c, cf, tmax = compare_halves(a, b)
+    out["ours"] = {**c.summary(), "within_uncertainty": c.within_uncertainty(), "formal": cf.consistency,
+                   "within_formal": cf.within_uncertainty(),
+                   "inflation": [x.info["uncertainty"]["max_variance_ratio"] for x in (a, b)],
+                   "std_ratio": [x.info["uncertainty"]["std_ratio"] for x in (a, b)]}
     size = dets[next(i for i, d in enumerate(dets) if d is not None)].image_size
     ca = cv_fisheye_calibrate(inliers(a, dets[0::2]), target, size, guess)
     cb = cv_fisheye_calibrate(inliers(b, dets[1::2]), target, size, guess)
@@ -146,7 +160,27 @@ def halves(dets, target, names, guess):
     return out
 
 
-def mono_section(label, paths, target, report):
+def random_splits(dets, target, k: int, seed: int = 1) -> dict:
+    """Ours on ``k`` random halves of the views: the halves compared, stated vs formal covariances."""
+    rng = np.random.default_rng(seed)
+    views = [d for d in dets if d is not None]
+    n = len(views)
+    rows = []
+    for _ in range(k):
+        p = rng.permutation(n)
+        a = sf.calibrate_camera([views[i] for i in np.sort(p[: n // 2])], target)
+        b = sf.calibrate_camera([views[i] for i in np.sort(p[n // 2:])], target)
+        c, cf, _ = compare_halves(a, b)
+        rows.append([c.consistency["mean_chi2"], cf.consistency["mean_chi2"], c.consistency["frac_within_95"],
+                     cf.consistency["frac_within_95"]])
+    r = np.array(rows)
+    return {"n": k, "mean_chi2_stated": float(r[:, 0].mean()), "median_chi2_stated": float(np.median(r[:, 0])),
+            "mean_chi2_formal": float(r[:, 1].mean()), "median_chi2_formal": float(np.median(r[:, 1])),
+            "frac_within_95_stated": float(r[:, 2].mean()), "frac_within_95_formal": float(r[:, 3].mean()),
+            "chi2_stated": r[:, 0].tolist()}
+
+
+def mono_section(label, paths, target, report, splits: int = 0):
     print(f"\n=== {label}: {len(paths)} images")
     imgs, ours, theirs, t_o, t_c, n_cv = detect_set(paths, target)
     names = [Path(p).name for p in paths]
@@ -201,10 +235,19 @@ def mono_section(label, paths, target, report):
                                           f"cv2.fisheye {c['rms_px']:.3f} px rms (p95 {c['p95_px']:.3f}); ratio "
                                           f"{o['rms_px'] / c['rms_px']:.2f}" + (f" ({c['note']})" if c['note'] else "")))
     if o.get("consistency"):
-        k = o["consistency"]
-        print(f"  ours: expected from the covariances {k['median_sigma_px']:.3f} px (median sigma), mean chi2 "
-              f"{k['mean_chi2']:.2f}, {100 * k['frac_within_95']:.0f} % within 95 %: "
-              f"{'within' if o['within_uncertainty'] else 'NOT within'} the stated uncertainty")
+        for what, k, ok in (("stated", o["consistency"], o["within_uncertainty"]),
+                            ("formal", o["formal"], o["within_formal"])):
+            print(f"  ours, {what} covariances: expected {k['median_sigma_px']:.3f} px (median sigma), mean chi2 "
+                  f"{k['mean_chi2']:.2f} (2 if right), {100 * k['frac_within_95']:.0f} % within 95 %: "
+                  f"{'within' if ok else 'NOT within'} the {what} uncertainty")
+        print(f"  stated / formal: largest variance ratio {o['inflation'][0]:.3g} / {o['inflation'][1]:.3g} (halves), "
+              f"std ratio {min(min(r.values()) for r in o['std_ratio']):.2f}-{max(max(r.values()) for r in o['std_ratio']):.2f}")
+    if splits:
+        rs = random_splits(ours, target, splits)
+        print(f"  {splits} random halves: mean chi2 stated {rs['mean_chi2_stated']:.2f} (median "
+              f"{rs['median_chi2_stated']:.2f}), formal {rs['mean_chi2_formal']:.2f} (median {rs['median_chi2_formal']:.2f}); "
+              f"within 95 %: stated {100 * rs['frac_within_95_stated']:.0f} %, formal {100 * rs['frac_within_95_formal']:.0f} %")
+        hv["random_splits"] = rs
     report[label] = {
         "detect_ms": {"ours": 1000 * t_o, "opencv": 1000 * t_c}, "found": {"ours": n_o, "opencv": n_cv},
         "rms": {"ours": cal.rms, "opencv_same_points": cv_same["rms"], "opencv_all_corners": cv_all["rms"]},
@@ -339,6 +382,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
     ap.add_argument("--json", help="write the figures as JSON")
+    ap.add_argument("--splits", type=int, default=8, help="random halves for the uncertainty check (0: none)")
     args = ap.parse_args(argv)
     data = Path(args.data)
     if not (data / "ros_gmsl_mono").is_dir():
@@ -347,11 +391,11 @@ def main(argv=None) -> int:
     target = sf.load_target(TARGET_FILE)
     report: dict = {}
     print(f"stereo-fisheye {sf.__version__}, OpenCV {cv2.__version__}; target {target}")
-    mono_section("mono", io.list_images(data / "ros_gmsl_mono" / "images"), target, report)
+    mono_section("mono", io.list_images(data / "ros_gmsl_mono" / "images"), target, report, args.splits)
     cals = {}
     for side in ("left", "right"):
         cal, dets, cvs = mono_section(f"stereo {side} (alone)", io.list_images(data / "ros_gmsl_stereo" / side),
-                                      target, report)
+                                      target, report, args.splits)
         cals[side] = (cal, dets, cvs)
     rc = stereo_section(data, target, report, cals)
     reference_section(data, report, cals, rc)
