@@ -579,7 +579,7 @@ def _cluster_sums(B: Blocks, e: np.ndarray, w: np.ndarray, Ne: Normal, layout: L
 
 
 def uncertainty(st: State, obs: Observations, weights: np.ndarray | None = None, *,
-                min_clusters: int | None = None, leverage_max: float = 0.95, shrink: bool = True,
+                min_clusters: int | None = None, leverage_max: float = 0.99, shrink: bool = True,
                 clustered: bool = True) -> Uncertainty:
     """Formal, view-clustered and stated covariance of the camera block at a least-squares optimum.
 

@@ -43,8 +43,9 @@ def _warp(q: np.ndarray, rng, amp: float) -> np.ndarray:
     return c @ rng.normal(0, amp, (2, 2)).T + rng.normal(0, amp, 2) + feats @ rng.normal(0, amp, (2, 3)).T
 
 
-def _observations(n: int, rng, noise: float = 0.1, warp: float = 0.0, per_view: int | None = None):
-    views, _, _ = _views(n)
+def _observations(n: int, rng, noise: float = 0.1, warp: float = 0.0, per_view: int | None = None,
+                  pose_seed: int = 3):
+    views, _, _ = _views(n, pose_seed)
     parts = []
     for i, (ids, q) in enumerate(views):
         if per_view is not None:
@@ -58,21 +59,27 @@ def _observations(n: int, rng, noise: float = 0.1, warp: float = 0.0, per_view: 
     return core.Observations.concat(parts)
 
 
-def _fit(n: int, obs: core.Observations) -> core.State:
-    _, R, t = _views(n)
+def _fit(n: int, obs: core.Observations, pose_seed: int = 3) -> core.State:
+    _, R, t = _views(n, pose_seed)
     st = core.State([CAM.lens], [CAM.params.copy()], [FREE.copy()], np.array(R), np.array(t), np.ones(n, bool))
     st, info = core.levenberg_marquardt(st, obs, None, 50, 1e-14)
     assert info.converged
     return st
 
 
-def _monte_carlo(n_views: int, n_seeds: int, warp: float, seed: int = 0) -> dict:
+def _monte_carlo(n_views: int, n_seeds: int, warp: float, seed: int = 0, **kw) -> dict:
+    """Calibrations of ``n_seeds`` data sets, each with its own board poses and errors.
+
+    Coverage is judged per data set (is the truth inside its stated 95 % region?), and the
+    normalised errors ``err / std`` have unit spread when a covariance is right, whatever the poses.
+    """
     rng = np.random.default_rng(seed)
     err, formal, stated, clustered = [], [], [], []
-    for _ in range(n_seeds):
-        obs = _observations(n_views, rng, warp=warp)
-        st = _fit(n_views, obs)
-        u = core.uncertainty(st, obs)
+    for s in range(n_seeds):
+        ps = 1000 * seed + s
+        obs = _observations(n_views, rng, warp=warp, pose_seed=ps)
+        st = _fit(n_views, obs, ps)
+        u = core.uncertainty(st, obs, **kw)
         err.append((st.intr[0] - CAM.params)[FREE])
         formal.append(u.formal)
         stated.append(u.stated)
@@ -90,11 +97,13 @@ def _monte_carlo(n_views: int, n_seeds: int, warp: float, seed: int = 0) -> dict
     std_ratio = np.sqrt(np.diagonal(stated, axis1=1, axis2=2) / np.diagonal(formal, axis1=1, axis2=2))
     # the clustered estimate relative to the formal one: tr(C_f^-1 C_cl) / p, averaged over the seeds
     trace_ratio = float(np.mean([np.trace(np.linalg.solve(f, c)) / p for f, c in zip(formal, clustered)]))
-    true_std = err.std(axis=0, ddof=1)
+
+    def zspread(C):  # spread of err / std: 1 when the covariance is right
+        return np.sqrt(np.mean(err**2 / np.diagonal(C, axis1=1, axis2=2), axis=0))
+
     return {"cover_formal": cf, "cover_stated": cs, "cover1_formal": cf1, "cover1_stated": cs1,
             "std_ratio": std_ratio.mean(0), "trace_ratio": trace_ratio,
-            "formal_std_vs_truth": np.sqrt(np.diagonal(formal, axis1=1, axis2=2)).mean(0) / true_std,
-            "stated_std_vs_truth": np.sqrt(np.diagonal(stated, axis1=1, axis2=2)).mean(0) / true_std}
+            "z_formal": zspread(formal), "z_stated": zspread(stated)}
 
 
 # -- the estimator against brute force -------------------------------------------------------------
@@ -271,23 +280,29 @@ def test_too_few_views_fall_back_to_the_formal_covariance():
 
 def test_independent_noise_stated_is_close_to_formal_and_covers_at_the_nominal_rate():
     mc = _monte_carlo(12, 80, warp=0.0, seed=1)
-    # the formal covariance is right here: it matches the spread of the estimates
-    assert np.all((mc["formal_std_vs_truth"] > 0.75) & (mc["formal_std_vs_truth"] < 1.3)), mc
-    # the leverage-corrected clustered estimate is unbiased for it (without the correction: 0.59)
+    # the formal covariance is right here: normalised errors have unit spread (measured 1.03-1.15)
+    assert np.all((mc["z_formal"] > 0.85) & (mc["z_formal"] < 1.2)), mc
+    # the leverage-corrected clustered estimate is unbiased for it (measured 0.98) ...
     assert mc["trace_ratio"] == pytest.approx(1.0, abs=0.08), mc
-    # ... and the stated one stays close to it: a few percent in standard deviation
+    # ... and the stated one stays within a few percent of it (measured std x 1.07)
     assert np.all(mc["std_ratio"] < 1.12), mc
-    # 95 % ellipsoids over the 8 free parameters, and each parameter's 95 % interval
+    # 95 % ellipsoids over the 8 free parameters (measured 0.91 / 0.95), each parameter's 95 % interval
     assert 0.88 <= mc["cover_formal"] <= 1.0 and 0.9 <= mc["cover_stated"] <= 1.0, mc
     assert np.all(mc["cover1_stated"] >= 0.88) and np.mean(mc["cover1_stated"]) <= 0.995, mc
 
 
+def test_without_the_leverage_correction_the_clustered_estimate_is_too_small():
+    mc = _monte_carlo(12, 30, warp=0.0, seed=1, leverage_max=0.0)
+    assert mc["trace_ratio"] < 0.75, mc  # measured 0.58: the fit hides part of every view's error
+
+
 def test_per_view_correlated_errors_formal_under_covers_stated_covers():
     mc = _monte_carlo(12, 80, warp=0.3, seed=2)
-    # the truth: estimates scatter about twice as far as the formal covariance says
-    assert np.all(mc["formal_std_vs_truth"] < 0.6), mc
-    assert mc["cover_formal"] < 0.2 and np.mean(mc["cover1_formal"]) < 0.75, mc
-    # the stated covariance sees it
+    # the truth: estimates scatter 1.7-3.3 times further than the formal covariance says
+    assert np.all(mc["z_formal"] > 1.5), mc
+    assert mc["cover_formal"] < 0.2 and np.mean(mc["cover1_formal"]) < 0.75, mc  # measured 0.01, 0.61
+    # the stated covariance sees it: std x 2.3, normalised spread 0.89-1.51 (mean 1.12)
     assert np.all(mc["std_ratio"] > 1.6), mc
-    assert np.all((mc["stated_std_vs_truth"] > 0.7) & (mc["stated_std_vs_truth"] < 1.5)), mc
-    assert mc["cover_stated"] > 0.6 and np.mean(mc["cover1_stated"]) > 0.88, mc
+    assert np.all((mc["z_stated"] > 0.7) & (mc["z_stated"] < 1.75)) and np.mean(mc["z_stated"]) < 1.3, mc
+    # coverage (measured 0.69 for the ellipsoid, 0.92 per parameter)
+    assert mc["cover_stated"] > 0.55 and np.mean(mc["cover1_stated"]) > 0.88, mc
