@@ -22,11 +22,13 @@ coverage of the reported 95 % interval, against the targets (mean <= 0.1 mm, p95
 Rendering is slow (1280 x 960 with supersampling): ``--cache DIR`` keeps the images for later runs.
 
     python benchmarks/bench_measure.py [--size 1280x960] [--calib-pairs 20] [--pairs 10] [--cache DIR]
+                                       [--edge-supersample N]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
@@ -40,13 +42,14 @@ TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.012)
 GOAL = {"mean": 0.1, "p95": 0.4}  # mm (issue 6)
 
 
-def dataset(rig, n, seed, cache: Path | None, name: str, **pose_kw):
+def dataset(rig, n, seed, cache: Path | None, name: str, opts: synthetic.RenderOptions, **pose_kw):
     """Rendered pairs (and their truth), from the cache folder when it holds them."""
-    opts = synthetic.RenderOptions()
     if cache is not None:
         d = cache / name
-        if (d / "truth.json").exists() and len(sfio.list_images(d / "left")) == n:
-            truth = synthetic.load_truth(d / "truth.json")
+        truth = synthetic.load_truth(d / "truth.json") if (d / "truth.json").exists() else None
+        # images rendered with other options (or by an older renderer) are rendered again
+        if truth is not None and truth.get("render") == {k: v for k, v in dataclasses.asdict(opts).items() if k != "decentering"} \
+                and len(sfio.list_images(d / "left")) == n:
             imgs = [(sfio.read_image(d / "left" / v["name"]), sfio.read_image(d / "right" / v["name"]))
                     for v in truth["views"]]
             return truth, imgs
@@ -167,15 +170,19 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=0.05, help="OpenCV's centre noise (px), default 0.05")
     ap.add_argument("--cache", help="folder keeping the rendered images between runs")
     ap.add_argument("--seed", type=int, default=6)
+    ap.add_argument("--edge-supersample", type=int, default=synthetic.RenderOptions().edge_supersample,
+                    help="renderer's samples per axis on edge pixels (0: the regular 3 x 3 grid alone, whose "
+                         "coherent edge quantisation costs ~0.02 px per centre)")
     a = ap.parse_args(argv)
     size = synthetic.parse_size(a.size)
     cache = Path(a.cache) if a.cache else None
     rig = synthetic.make_rig("equisolid", 185.0, size, 0.12, seed=a.seed)
-    tag = f"{size[0]}x{size[1]}_s{a.seed}"
+    opts = synthetic.RenderOptions(edge_supersample=a.edge_supersample)
+    tag = f"{size[0]}x{size[1]}_s{a.seed}" + ("" if a.edge_supersample == synthetic.RenderOptions().edge_supersample else f"_e{a.edge_supersample}")
     t0 = time.perf_counter()
-    cal_truth, cal_imgs = dataset(rig, a.calib_pairs, a.seed + 100, cache, f"calib_{tag}_{a.calib_pairs}",
+    cal_truth, cal_imgs = dataset(rig, a.calib_pairs, a.seed + 100, cache, f"calib_{tag}_{a.calib_pairs}", opts,
                                   distance=(0.2, 0.6), full=False, max_theta=0.97 * 185 / 2)
-    meas_truth, meas_imgs = dataset(rig, a.pairs, a.seed + 200, cache, f"measure_{tag}_{a.pairs}",
+    meas_truth, meas_imgs = dataset(rig, a.pairs, a.seed + 200, cache, f"measure_{tag}_{a.pairs}", opts,
                                     distance=(0.3, 0.8))
     print(f"rendered / loaded {a.calib_pairs} calibration and {a.pairs} measurement pairs at {size[0]}x{size[1]} "
           f"in {time.perf_counter() - t0:.0f} s; target {TARGET}")

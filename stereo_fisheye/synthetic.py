@@ -1,6 +1,8 @@
 """Ground-truth renderer: planar targets seen through any CameraModel, with known answers.
 
-Each pixel is inverse-mapped (supersampled for anti-aliasing) to a ray, the ray is intersected with
+Each pixel integrates the light over its area: a regular grid of samples everywhere, and a dense
+stratified, jittered grid in the pixels an edge crosses (``RenderOptions.edge_supersample``).  Each
+sample is inverse-mapped to a ray, the ray is intersected with
 the board plane and the board's pattern is looked up there; then optical blur, vignetting and
 uneven light, noise and quantisation are applied.  A small decentring (tangential) distortion can
 be added on top of the camera model so that no test scene is exactly the model being fitted; the
@@ -258,7 +260,12 @@ def random_board_poses(
 class RenderOptions:
     """How real a rendered image looks."""
 
-    supersample: int = 3
+    supersample: int = 3  # samples per pixel axis everywhere (a regular grid)
+    # samples per axis (stratified, jittered) in pixels whose regular samples disagree -- pattern
+    # edges -- and their neighbours: a sensor integrates light over the pixel, and a coarse regular
+    # grid quantises an edge's coverage coherently along the edge (3 x 3: ~0.02 px circle-centre
+    # errors no real camera has).  0: the regular grid only.
+    edge_supersample: int = 16
     blur_sigma: float = 0.7
     noise_sigma: float = 2.0  # grey levels of an 8-bit image
     vignetting: float = 0.0  # 0 .. 1: relative darkening at the edge of the image circle
@@ -295,6 +302,22 @@ def _pattern(target: PlanarTarget, bx: np.ndarray, by: np.ndarray, opt: RenderOp
     return np.where(on, val, np.nan)
 
 
+def _radiance(camera: CameraModel, target: PlanarTarget, R: np.ndarray, t: np.ndarray, q: np.ndarray,
+              opt: RenderOptions) -> np.ndarray:
+    """Scene value (0..1) seen at pixel positions ``q`` (n, 2): the board's pattern, the background
+    beside the board, 0 outside the image circle."""
+    q = opt.decentering.remove(camera, q)
+    ray, valid = camera.unproject_valid(q, nan_ok=True)
+    nrm = R[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lam = float(nrm @ t) / (ray @ nrm)
+        pb = (ray * lam[:, None] - t) @ R  # board coordinates
+    ok = valid & (lam > 0) & np.isfinite(lam)
+    refl = np.where(ok, _pattern(target, pb[:, 0], pb[:, 1], opt), np.nan)
+    refl = np.where(np.isnan(refl) & valid, opt.background, refl)
+    return np.nan_to_num(refl, nan=0.0)
+
+
 def render_view(
     camera: CameraModel,
     target: PlanarTarget,
@@ -317,28 +340,45 @@ def render_view(
     offs = (np.arange(s) + 0.5) / s - 0.5
     R = np.asarray(R, float)
     t = np.asarray(t, float)
-    nrm = R[:, 2]
-    nt = float(nrm @ t)
     acc = np.zeros((h, w))
-    inside = np.zeros((h, w))
+    first = np.zeros((h, w))
+    mixed = np.zeros((h, w), bool)
     rows_per_chunk = max(1, 2_000_000 // (w * s * s))
     for r0 in range(0, h, rows_per_chunk):
         r1 = min(h, r0 + rows_per_chunk)
         vv, uu = np.mgrid[r0:r1, 0:w].astype(float)
+        k = 0
         for dy in offs:
             for dx in offs:
                 q = np.stack([uu + dx, vv + dy], -1).reshape(-1, 2)
-                q = opt.decentering.remove(camera, q)
-                ray, valid = camera.unproject_valid(q, nan_ok=True)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    lam = nt / (ray @ nrm)
-                    pb = (ray * lam[:, None] - t) @ R  # board coordinates
-                ok = valid & (lam > 0) & np.isfinite(lam)
-                refl = np.where(ok, _pattern(target, pb[:, 0], pb[:, 1], opt), np.nan)
-                refl = np.where(np.isnan(refl) & valid, opt.background, refl)
-                acc[r0:r1] += np.nan_to_num(refl, nan=0.0).reshape(r1 - r0, w)
-                inside[r0:r1] += valid.reshape(r1 - r0, w)
+                val = _radiance(camera, target, R, t, q, opt).reshape(r1 - r0, w)
+                acc[r0:r1] += val
+                if k == 0:
+                    first[r0:r1] = val
+                else:
+                    mixed[r0:r1] |= val != first[r0:r1]
+                k += 1
     img = acc / (s * s)
+    e = int(opt.edge_supersample)
+    if e > 0 and mixed.any():
+        # edge pixels -- mixed samples, or a value unlike a neighbour's (an edge running between two
+        # rows of samples) -- and their neighbours, integrated again on an e x e stratified grid,
+        # each sample jittered inside its cell
+        mixed[:, 1:] |= img[:, 1:] != img[:, :-1]
+        mixed[:, :-1] |= img[:, 1:] != img[:, :-1]
+        mixed[1:] |= img[1:] != img[:-1]
+        mixed[:-1] |= img[1:] != img[:-1]
+        edge = cv2.dilate(mixed.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        iy, ix = np.nonzero(edge)
+        cell = (np.arange(e) + 0.0) / e - 0.5
+        gy, gx = (a.ravel() for a in np.meshgrid(cell, cell, indexing="ij"))
+        chunk = max(1, 2_000_000 // (e * e))
+        for a in range(0, iy.size, chunk):
+            sy, sx = iy[a:a + chunk], ix[a:a + chunk]
+            n = sy.size
+            jit = rng.uniform(0.0, 1.0 / e, (n, e * e, 2))
+            q = np.stack([sx[:, None] + gx + jit[..., 0], sy[:, None] + gy + jit[..., 1]], -1).reshape(-1, 2)
+            img[sy, sx] = _radiance(camera, target, R, t, q, opt).reshape(n, e * e).mean(1)
     if opt.blur_sigma > 0:
         img = cv2.GaussianBlur(img, (0, 0), opt.blur_sigma)
     if opt.vignetting > 0 or opt.light_gradient > 0:

@@ -32,7 +32,8 @@ def test_circle_centres_land_where_project_says(kind, fov):
     # fronto-parallel board, centred on the optical axis, close enough for big circles
     R = np.eye(3)
     t = -TARGET.center() + [0, 0, 0.25]
-    img = syn.render_view(cam, TARGET, R, t, syn.RenderOptions(noise_sigma=0, blur_sigma=0.5, supersample=4))
+    img = syn.render_view(cam, TARGET, R, t, syn.RenderOptions(noise_sigma=0, blur_sigma=0.5, supersample=4, bit_depth=16))
+    img = img / 257.0  # 16 bits: no rounding bias at the symmetric centre
     q, vis = syn.true_projections(cam, TARGET, R, t)
     assert vis.all()
     radius_px = TARGET.radius / 0.25 * cam.focal_pixels()[0]
@@ -42,6 +43,28 @@ def test_circle_centres_land_where_project_says(kind, fov):
     assert err[centre] < 0.01
     # elsewhere the blob centroid is biased (not the image of the centre) but by a fraction of a pixel
     assert err.max() < 0.4
+
+
+@pytest.mark.parametrize("supersample", [2, 3])
+def test_pixels_integrate_light_over_their_area(supersample):
+    # a perspective camera and a fronto-parallel board: every circle images as an exact circle about
+    # the projection of its centre, so the darkness centroid of an area-integrating pixel grid is that
+    # projection (board offset by odd fractions of a pixel: every sub-pixel phase occurs)
+    cam = syn.classic_camera("perspective", 90.0, (640, 480))
+    R, t = np.eye(3), -TARGET.center() + [0.0123, -0.0071, 0.45]
+    q, vis = syn.true_projections(cam, TARGET, R, t)
+    assert vis.all()
+    half = int(1.4 * TARGET.radius / 0.45 * cam.focal_pixels()[0]) + 2
+
+    def centroid_rms(**kw):
+        opt = syn.RenderOptions(noise_sigma=0, blur_sigma=0, supersample=supersample, bit_depth=16, **kw)
+        img = syn.render_view(cam, TARGET, R, t, opt).astype(float) / 257.0
+        return float(np.sqrt(np.mean(np.sum((_centroids(img, q, half) - q) ** 2, axis=1))))
+
+    ours = centroid_rms()
+    assert ours < 0.004  # 6 px radius circles; ~0.002 px measured
+    # a regular grid alone quantises each edge's coverage coherently along the edge
+    assert centroid_rms(edge_supersample=0) > 3 * ours
 
 
 def test_stereo_truth_is_consistent_with_the_rig(tmp_path):
