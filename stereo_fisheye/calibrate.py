@@ -994,7 +994,7 @@ def _inflation(formal: np.ndarray, stated: np.ndarray, names: Sequence[str], unc
     parameters (1 when they agree); ``std_ratio``: per free parameter, stated / formal standard
     deviation.
     """
-    free = np.flatnonzero(np.diag(formal) > 0)
+    free = np.flatnonzero((np.diag(formal) > 0) & np.isfinite(np.diag(formal)))
     out: dict = {"method": UNCERTAINTY_METHOD, "n_views": unc.n_clusters, "shrinkage": float(unc.shrinkage)}
     ratio = 1.0
     if free.size and unc.clustered is not None:
@@ -1841,7 +1841,7 @@ def _projection_difference(a: CameraModel, b: CameraModel, theta_max_deg: float 
 
 def _with_covariance(cam: CameraModel, cov: np.ndarray | None) -> CameraModel:
     """The same camera carrying another covariance (e.g. the formal one)."""
-    return CameraModel(cam.lens, cam.params, cam.image_size, fov=cam.fov, covariance=cov, meta=cam.meta)
+    return cam.with_params(cam.params, covariance=cov)
 
 
 def split_halves(views: Sequence, target: PlanarTarget, **kw: Any) -> dict:

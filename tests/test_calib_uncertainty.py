@@ -306,3 +306,23 @@ def test_per_view_correlated_errors_formal_under_covers_stated_covers():
     assert np.all((mc["z_stated"] > 0.7) & (mc["z_stated"] < 1.75)) and np.mean(mc["z_stated"]) < 1.3, mc
     # coverage (measured 0.69 for the ellipsoid, 0.92 per parameter)
     assert mc["cover_stated"] > 0.55 and np.mean(mc["cover1_stated"]) > 0.88, mc
+
+
+def test_degenerate_problems_say_why():
+    obs = _observations(6, np.random.default_rng(8))
+    st = _fit(6, obs)
+    # a free board pose that no point sees: the normal matrix is singular
+    bad = st.copy()
+    bad.R_pose = np.concatenate([bad.R_pose, bad.R_pose[:1]])
+    bad.t_pose = np.concatenate([bad.t_pose, bad.t_pose[:1]])
+    bad.free_pose = np.ones(7, bool)
+    u = core.uncertainty(bad, obs)
+    assert u.note == "singular normal matrix" and np.isinf(u.stated).all() and u.clustered is None
+    # nothing free in the camera block
+    fixed = st.copy()
+    fixed.free_intr = [np.zeros(CAM.params.size, bool)]
+    u = core.uncertainty(fixed, obs)
+    assert u.stated.shape == (0, 0) and u.note == "no free camera parameter"
+    # formal only, when asked
+    u = core.uncertainty(st, obs, clustered=False)
+    assert u.clustered is None and "formal covariance only" in u.note and np.array_equal(u.stated, u.formal)
