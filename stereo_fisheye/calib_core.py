@@ -423,27 +423,16 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
 
 
 def covariance(st: State, obs: Observations, weights: np.ndarray | None = None) -> tuple[np.ndarray, Layout, float]:
-    """``(cov, layout, s2)``: covariance of the camera block (intrinsics, rig), ``s2 * S^-1``.
+    """``(cov, layout, s2)``: the formal covariance of the camera block (intrinsics, rig), ``s2 * S^-1``.
 
     ``S`` is the Schur complement of the pose blocks in ``J^T W J``: its inverse is exactly the
     camera block of the inverse normal matrix, i.e. the covariance with the poses marginalised.
     ``s2`` is the weighted residual variance ``sum w |e|^2 / (2 N - n_free)`` (1 when the
-    weights are inverse variances and the model fits).
+    weights are inverse variances and the model fits).  ``inf`` when ``S`` is singular.  What
+    users are given is :func:`uncertainty`'s ``stated`` covariance.
     """
-    layout = Layout(st)
-    e, valid, B = evaluate(st, obs, True, layout)
-    w = np.ones(obs.n) if weights is None else np.asarray(weights, float)
-    w = np.where(valid, w, 0.0)
-    Ne = normal_equations(e, B, w, layout)
-    s2 = _residual_variance(Ne, w, layout)
-    nc = layout.n_cam
-    if nc == 0:
-        return np.zeros((0, 0)), layout, s2
-    try:
-        cov = np.linalg.inv(_schur(Ne)) * s2
-    except np.linalg.LinAlgError:
-        cov = np.full((nc, nc), np.inf)
-    return cov, layout, s2
+    u = uncertainty(st, obs, weights, clustered=False)
+    return u.formal, u.layout, u.s2
 
 
 def _residual_variance(Ne: Normal, w: np.ndarray, layout: Layout) -> float:
