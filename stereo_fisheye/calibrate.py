@@ -168,7 +168,8 @@ class RigCalibration:
     ----------
     rig : StereoRig
         ``X_right = R @ X_left + t`` (metres) with its 6x6 ``covariance`` (rotation vector of a
-        small left-multiplied rotation, then t) and provenance in ``meta``.
+        small left-multiplied rotation, then t), its ``joint_covariance`` (this
+        ``joint_covariance``) and provenance in ``meta``.
     rms : float
         Pixels, over the inlier points of both cameras (as cv2.fisheye.stereoCalibrate).
     left, right : CameraCalibration
@@ -184,6 +185,18 @@ class RigCalibration:
         Views, points and pair constraints dropped, with ``side`` and the reason.
     poses : list
         Board pose in the left frame per pair (None when unused).
+    joint_covariance : (P, P) ndarray
+        Stated covariance of everything calibrated at once, over ``joint_names`` (=
+        ``rig.calibration_names``: ``left.<param>`` for every left parameter, fixed ones such as
+        the gauge ``mu`` with zero rows, then ``right.<param>``, then ``rig.w_x, w_y, w_z, t_x,
+        t_y, t_z``), board poses marginalised: with the cross-terms between the two cameras and
+        the rig transform (e.g. the right principal point against the rig rotation) that
+        triangulation needs.  Its diagonal blocks are ``left.covariance``, ``right.covariance``
+        and ``covariance``.  The rig-rotation part is over ``w`` with ``R_true = exp([w]x) R``:
+        the adjustment's own update ``R <- exp(dw) R`` and the convention of
+        :func:`stereo_fisheye.triangulate`.
+    joint_covariance_formal : (P, P) ndarray
+        The same from the formal covariance (independent residuals).
     """
 
     rig: StereoRig
@@ -197,6 +210,13 @@ class RigCalibration:
     names: list[str]
     info: dict = field(default_factory=dict)
     covariance_formal: np.ndarray | None = None
+    joint_covariance: np.ndarray | None = None
+    joint_covariance_formal: np.ndarray | None = None
+
+    @property
+    def joint_names(self) -> list[str]:
+        """Names of the rows of :attr:`joint_covariance` (``rig.calibration_names``)."""
+        return self.rig.calibration_names
 
     @property
     def rig_std(self) -> np.ndarray:
@@ -987,6 +1007,15 @@ def _block(cov_full: np.ndarray, cols: np.ndarray) -> np.ndarray:
     return 0.5 * (cov + cov.T)
 
 
+def _joint_columns(layout: core.Layout) -> np.ndarray:
+    """Columns of a two-camera rig problem's camera block in the order of
+    ``StereoRig.calibration_names``: every left parameter (-1 where fixed), every right one, the
+    rig rotation increment and translation.  The layout's rotation increment is the LM's
+    ``R_rig <- exp([dw]x) R_rig`` (:func:`calib_core.apply_step`), the left-multiplied ``w`` that
+    triangulation's ``rig.w_*`` means, so no conversion is needed."""
+    return np.concatenate([layout.intr_cols[0], layout.intr_cols[1], layout.rig_col + np.arange(6)])
+
+
 def _inflation(formal: np.ndarray, stated: np.ndarray, names: Sequence[str], unc: core.Uncertainty) -> dict:
     """How much the stated covariance exceeds the formal one (JSON-friendly).
 
@@ -1694,6 +1723,11 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     rcols = unc.layout.rig_col + np.arange(6)
     cov_rig = _block(unc.stated, rcols)
     cov_rig_formal = _block(unc.formal, rcols)
+    # everything at once, in the order triangulation uses: the layout's rig block is over the
+    # LM's left-multiplied rotation increment, R <- exp(dw) R, as triangulation's rig.w_* is
+    jcols = _joint_columns(unc.layout)
+    cov_joint = _block(unc.stated, jcols)
+    cov_joint_formal = _block(unc.formal, jcols)
     rig_names = ("rx", "ry", "rz", "tx", "ty", "tz")
     unc_rig = _inflation(cov_rig_formal, cov_rig, rig_names, unc)
     unc_rig["max_variance_ratio_joint"] = float(max(unc.ratios[0], 1.0)) if unc.ratios.size else 1.0
@@ -1722,7 +1756,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                            "translation_mm": (1000 * np.sqrt(np.diag(cov_rig)[3:])).tolist()},
                "gauge": f"{GAUGE} held fixed in both cameras", "uncertainty": unc_rig}
     rig = StereoRig(left.camera, right.camera, prob.st.R_rig, prob.st.t_rig, covariance=cov_rig,
-                    meta=provenance(calibration=summary))
+                    joint_covariance=cov_joint, meta=provenance(calibration=summary))
     for cal in (left, right):
         cal.info.pop("_mono", None)
     if opts.max_rms is not None and not rms <= opts.max_rms:
@@ -1733,7 +1767,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     if relabelled:
         rig.meta["calibration"]["relabelled_right"] = info["relabelled_right"]
     return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.all_rejected, poses, list(names), info,
-                          cov_rig_formal)
+                          cov_rig_formal, cov_joint, cov_joint_formal)
 
 
 def _symmetry_perms(target: PlanarTarget) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:

@@ -26,10 +26,12 @@ Uncertainty (``return_covariance=True``) is first-order propagation at the solut
 * pixel noise: ``Cov = (J^T W J)^-1`` with ``W = diag(1 / sigma^2)`` for a given ``pixel_sigma``;
   without one, ``sigma`` is estimated from the reprojection residuals of the points themselves
   (each point leaves 4 - 3 = 1 degree of freedom), i.e. ``Cov = sigma_hat^2 (J^T J)^-1``;
-* calibration: when the cameras carry ``.covariance`` (over their parameters) and/or the rig
-  carries ``.covariance`` (6x6 over a left-multiplied small rotation vector ``w`` with
-  ``R_true = exp([w]x) R`` and ``t_true = t + dt``), the sensitivity ``dX / d(params)`` (implicit
-  function theorem on the normal equations) propagates it.  Calibration errors are shared by every
+* calibration: when the rig carries a ``joint_covariance`` (all calibrated quantities with their
+  cross-terms, from :func:`calibrate_rig`), or else the cameras carry ``.covariance`` (over their
+  parameters) and/or the rig carries ``.covariance`` (6x6 over a left-multiplied small rotation
+  vector ``w`` with ``R_true = exp([w]x) R`` and ``t_true = t + dt``; the calibration's LM updates
+  the rig rotation the same way), the sensitivity ``dX / d(params)`` (implicit function theorem on
+  the normal equations) propagates it.  Calibration errors are shared by every
   point of a pair, so they correlate the points: :meth:`Triangulation.joint_covariance` gives the
   full covariance of any set of points, which distances and fits need.
 """
@@ -454,26 +456,44 @@ def _pixel_sigma(pixel_sigma, n: int) -> np.ndarray | None:
 
 
 def _calibration_blocks(rig: StereoRig, calibration_covariance):
-    """Names and (P, P) covariance of (left params, right params, rig rotation, rig translation)."""
-    names = [f"left.{p}" for p in rig.left.param_names] + [f"right.{p}" for p in rig.right.param_names] + \
-        ["rig.w_x", "rig.w_y", "rig.w_z", "rig.t_x", "rig.t_y", "rig.t_z"]
+    """Names and (P, P) covariance of (left params, right params, rig rotation, rig translation).
+
+    In order of precedence: an explicit ``calibration_covariance``; the rig's
+    :attr:`~stereo_fisheye.StereoRig.joint_covariance` (with the cross-terms of the joint
+    calibration); the block-diagonal assembly of ``rig.left.covariance``, ``rig.right.covariance``
+    and ``rig.covariance`` (missing parts zero); None when there is none of these.
+    """
+    names = rig.calibration_names
     P = len(names)
     if calibration_covariance is not None:
         C = np.asarray(calibration_covariance, dtype=np.float64)
         if C.shape != (P, P) or not np.all(np.isfinite(C)):
             raise InputError(f"calibration_covariance must be a finite ({P}, {P}) array over {names}; got {C.shape}")
         return names, C
+    joint = rig.joint_covariance
+    if joint is not None:
+        return names, joint
+    return names, block_diagonal_covariance(rig)
+
+
+def block_diagonal_covariance(rig: StereoRig) -> np.ndarray | None:
+    """(P, P) calibration covariance over ``rig.calibration_names`` from the parts alone.
+
+    ``rig.left.covariance``, ``rig.right.covariance`` and ``rig.covariance`` on the diagonal, the
+    cross-terms zero (what triangulation uses for a rig without a joint covariance); None when the
+    rig carries none of them.
+    """
     if rig.left.covariance is None and rig.right.covariance is None and rig.covariance is None:
-        return names, None
-    C = np.zeros((P, P))
+        return None
     pl, pr = len(rig.left.param_names), len(rig.right.param_names)
+    C = np.zeros((pl + pr + 6, pl + pr + 6))
     if rig.left.covariance is not None:
         C[:pl, :pl] = rig.left.covariance
     if rig.right.covariance is not None:
         C[pl : pl + pr, pl : pl + pr] = rig.right.covariance
     if rig.covariance is not None:
         C[pl + pr :, pl + pr :] = rig.covariance
-    return names, C
+    return C
 
 
 def triangulate(
@@ -511,9 +531,11 @@ def triangulate(
         ``(N,)`` or ``(N, 2)``.  It also weights the optimal estimate.  Default: estimated from the
         reprojection residuals (one value for all points; 1 degree of freedom per point).
     calibration_covariance : (P, P) array, optional
-        Full covariance over (left params, right params, rig rotation vector, rig translation) —
-        use when calibration provides cross-covariances; default: block-diagonal from
-        ``rig.left.covariance``, ``rig.right.covariance`` and ``rig.covariance``.
+        Full covariance over ``rig.calibration_names`` (left params, right params, rig rotation
+        vector, rig translation); it wins over what the rig carries.  Default: the rig's
+        ``joint_covariance`` (set by :func:`calibrate_rig`, with the cross-terms between the
+        cameras and the rig transform), else block-diagonal from ``rig.left.covariance``,
+        ``rig.right.covariance`` and ``rig.covariance``.
     full_output : bool
         Return a :class:`Triangulation` (points, validity and status, residuals, parallax,
         covariances, calibration sensitivities) instead.

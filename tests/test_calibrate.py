@@ -90,6 +90,83 @@ def test_calibrate_rig_meets_the_targets(kind, fov):
     assert np.all(rc.rig_std[:3] < np.radians(0.01)) and np.all(rc.rig_std[3:] < 1e-4)
     assert rc.left.camera.covariance is not None and rc.right.param_std.shape == (rc.right.camera.params.size,)
     assert rc.rig.meta["calibration"]["n_pairs"] == 14
+    _check_joint_blocks(rc)
+
+
+def _check_joint_blocks(rc):
+    """The joint covariance's diagonal blocks are exactly the per-camera and rig covariances."""
+    pl, pr = rc.rig.left.params.size, rc.rig.right.params.size
+    names = rc.joint_names
+    assert names == rc.rig.calibration_names and len(names) == pl + pr + 6
+    assert names[:pl] == [f"left.{n}" for n in rc.rig.left.param_names] and names[pl + pr] == "rig.w_x"
+    np.testing.assert_array_equal(rc.rig.joint_covariance, rc.joint_covariance)
+    for C, cl, cr, cg in ((rc.joint_covariance, rc.left.covariance, rc.right.covariance, rc.covariance),
+                          (rc.joint_covariance_formal, rc.left.covariance_formal, rc.right.covariance_formal,
+                           rc.covariance_formal)):
+        assert C.shape == (pl + pr + 6,) * 2 and np.array_equal(C, C.T)
+        np.testing.assert_array_equal(C[:pl, :pl], cl)
+        np.testing.assert_array_equal(C[pl : pl + pr, pl : pl + pr], cr)
+        np.testing.assert_array_equal(C[pl + pr :, pl + pr :], cg)
+        assert np.linalg.eigvalsh(C)[0] > -1e-12 * np.abs(C).max()
+        for side in ("left", "right"):  # the gauge: zero rows
+            k = names.index(f"{side}.mu")
+            assert not C[k].any() and not C[:, k].any()
+    np.testing.assert_array_equal(rc.rig.left.covariance, rc.left.covariance)
+    np.testing.assert_array_equal(rc.rig.covariance, rc.covariance)
+    # the cross-terms are there, and strong (what the block-diagonal assembly drops): the two
+    # principal points move together (|corr| ~0.8), the right one against the rig rotation (~0.7)
+    C = rc.joint_covariance
+    d = np.sqrt(np.diag(C))
+    corr = C / np.outer(np.where(d > 0, d, 1.0), np.where(d > 0, d, 1.0))
+    assert np.abs(corr[:pl, pl : pl + pr]).max() > 0.5
+    assert np.abs(corr[pl : pl + pr, pl + pr :]).max() > 0.4
+
+
+def test_joint_covariance_columns_follow_the_adjustments_own_updates():
+    """The joint covariance's rows are the adjustment's parameter increments, mapped to the names
+    triangulation uses: a small LM step (calib_core.apply_step, R_rig <- exp(dw) R_rig) changes a
+    triangulated point by the calibration Jacobian triangulation computes, on a rig turned by 35
+    degrees (where a right-multiplied rotation increment would differ)."""
+    from stereo_fisheye.calibrate import _joint_columns
+
+    truth = _rig()
+    R = rodrigues(np.radians([5.0, 35.0, -10.0])) @ truth.R
+    rig = sf.StereoRig(truth.left, truth.right, R, truth.t)
+    ds = _data(n=3)
+    lens = [rig.left.lens, rig.right.lens]
+    free = [np.array([n != "mu" for n in rig.left.param_names])] * 2
+    st = calib_core.State(lens, [rig.left.params.copy(), rig.right.params.copy()], free,
+                          np.array([p[0] for p in ds.poses]), np.array([p[1] for p in ds.poses]),
+                          np.ones(3, bool), rig.R.copy(), rig.t.copy(), True)
+    layout = calib_core.Layout(st)
+    cols = _joint_columns(layout)
+    assert cols.size == len(rig.calibration_names) and np.all(cols[free[0].size * 2 :] >= 0)
+    # points seen by both cameras, off-axis, and their exact pixels
+    rng = np.random.default_rng(3)
+    X = np.c_[rng.uniform(-0.3, 0.3, (40, 2)), rng.uniform(0.4, 0.9, 40)]
+    ql, vl = rig.left.project_valid(X, nan_ok=True)
+    qr, vr = rig.right.project_valid(rig.to_right(X), nan_ok=True)
+    ok = vl & vr
+    assert ok.sum() >= 10
+    ql, qr = ql[ok], qr[ok]
+    P = len(rig.calibration_names)
+    tr = sf.triangulate(rig, ql, qr, return_covariance=True, pixel_sigma=1e-6, calibration_covariance=np.eye(P),
+                        full_output=True)
+    for j in range(layout.n_cam):  # one parameter increment at a time
+        dc = np.zeros(layout.n_cam)
+        dc[j] = h = 1e-6 if j >= layout.rig_col else 1e-4
+        moved = []
+        for sgn in (1, -1):
+            s2 = calib_core.apply_step(st, sgn * dc, np.zeros((layout.n_pose, 6)), layout)
+            r2 = sf.StereoRig(rig.left.with_params(s2.intr[0]), rig.right.with_params(s2.intr[1]), s2.R_rig, s2.t_rig)
+            moved.append(sf.triangulate(r2, ql, qr, tol=1e-10))
+        fd = (moved[0] - moved[1]) / (2 * h)
+        k = int(np.flatnonzero(cols == j)[0])
+        np.testing.assert_allclose(tr.calibration_jacobian[:, :, k], fd, rtol=1e-4,
+                                   atol=1e-5 * np.abs(fd).max(), err_msg=rig.calibration_names[k])
+    # the other convention would be caught: exp(dw) R differs from R exp(dw) by far more than that
+    w = np.array([1e-6, 0.0, 0.0])
+    assert np.abs(rodrigues(w) @ R - R @ rodrigues(w)).max() > 0.3e-6
 
 
 @pytest.mark.slow
@@ -588,6 +665,12 @@ def test_results_carry_provenance_and_round_trip(tmp_path):
     assert np.allclose(back.R, rc.rig.R) and np.allclose(back.covariance, rc.rig.covariance)
     assert np.allclose(back.left.covariance, rc.rig.left.covariance)
     assert back.meta["calibration"]["rms_px"] == pytest.approx(rc.rms)
+    # the joint covariance travels in the rig file, exactly, and still matches the cameras
+    np.testing.assert_array_equal(back.joint_covariance, rc.joint_covariance)
+    assert back.calibration_names == rc.joint_names
+    pl = back.left.params.size
+    np.testing.assert_array_equal(back.joint_covariance[:pl, :pl], back.left.covariance)
+    np.testing.assert_array_equal(back.joint_covariance[-6:, -6:], back.covariance)
 
 
 def test_split_halves_cross_validation():

@@ -265,6 +265,219 @@ def test_joint_covariance_blocks(rig):
         plain.std()
 
 
+# -- the joint calibration covariance carried by the rig ------------------------------------------
+
+
+def _random_joint(rig, seed=0, scale=1e-8):
+    """A random positive definite joint covariance over rig.calibration_names (left mu fixed)."""
+    rng = np.random.default_rng(seed)
+    P = len(rig.calibration_names)
+    A = rng.normal(size=(P, P))
+    C = (A @ A.T + P * np.eye(P)) * scale
+    k = rig.calibration_names.index("left.mu")
+    C[k, :] = C[:, k] = 0.0
+    return C
+
+
+def _bare(rig):
+    """The rig's geometry without any covariance."""
+    return sf.StereoRig(rig.left.with_params(rig.left.params), rig.right.with_params(rig.right.params), rig.R, rig.t)
+
+
+def test_rig_joint_covariance_fills_the_parts_and_triangulation_uses_it(rig):
+    from stereo_fisheye.triangulation import block_diagonal_covariance
+
+    X, ql, qr = _scene(rig, n=6, seed=20)
+    C = _random_joint(rig)
+    r2 = sf.StereoRig(_bare(rig).left, _bare(rig).right, rig.R, rig.t, joint_covariance=C)
+    pl, pr = len(rig.left.params), len(rig.right.params)
+    # the parts are the diagonal blocks
+    np.testing.assert_array_equal(r2.left.covariance, C[:pl, :pl])
+    np.testing.assert_array_equal(r2.right.covariance, C[pl : pl + pr, pl : pl + pr])
+    np.testing.assert_array_equal(r2.covariance, C[pl + pr :, pl + pr :])
+    np.testing.assert_array_equal(r2.joint_covariance, C)
+    assert r2.calibration_names[:pl] == [f"left.{n}" for n in rig.left.param_names]
+    assert r2.calibration_names[-6:] == ["rig.w_x", "rig.w_y", "rig.w_z", "rig.t_x", "rig.t_y", "rig.t_z"]
+    tr = triangulate(r2, ql, qr, return_covariance=True, pixel_sigma=0.1, full_output=True)
+    assert tr.calibration_names == r2.calibration_names
+    np.testing.assert_array_equal(tr.calibration_param_covariance, C)
+    G = tr.calibration_jacobian
+    np.testing.assert_allclose(tr.covariance_calibration, G @ C @ np.swapaxes(G, 1, 2), rtol=1e-10, atol=1e-22)
+    # the cross-terms matter: the block-diagonal assembly gives other point covariances
+    Bd = block_diagonal_covariance(r2)
+    assert np.count_nonzero(Bd) < np.count_nonzero(C)
+    tb = triangulate(r2, ql, qr, return_covariance=True, pixel_sigma=0.1, full_output=True, calibration_covariance=Bd)
+    assert not np.allclose(tb.covariance_calibration, tr.covariance_calibration, rtol=1e-3)
+    # an explicit calibration_covariance wins over the joint one
+    E = np.eye(len(C)) * 1e-9
+    te = triangulate(r2, ql, qr, return_covariance=True, pixel_sigma=0.1, full_output=True, calibration_covariance=E)
+    np.testing.assert_array_equal(te.calibration_param_covariance, E)
+
+
+def test_a_joint_covariance_that_no_longer_matches_the_cameras_is_dropped(rig):
+    from stereo_fisheye.triangulation import block_diagonal_covariance
+
+    X, ql, qr = _scene(rig, n=4, seed=21)
+    C = _random_joint(rig, seed=1)
+    r2 = sf.StereoRig(_bare(rig).left, _bare(rig).right, rig.R, rig.t, joint_covariance=C)
+    r2.covariance = np.eye(6) * 1e-8  # the rig transform's covariance replaced
+    assert r2.joint_covariance is None and "joint_covariance" not in r2.to_dict()
+    tr = triangulate(r2, ql, qr, return_covariance=True, pixel_sigma=0.1, full_output=True)
+    np.testing.assert_array_equal(tr.calibration_param_covariance, block_diagonal_covariance(r2))
+    # a camera replaced by one without covariance, or a covariance edited in place: dropped too
+    r3 = sf.StereoRig(_bare(rig).left, _bare(rig).right, rig.R, rig.t, joint_covariance=C)
+    assert r3.joint_covariance is not None
+    r3.right = r3.right.with_params(r3.right.params)
+    assert r3.joint_covariance is None
+    r4 = sf.StereoRig(_bare(rig).left, _bare(rig).right, rig.R, rig.t, joint_covariance=C)
+    r4.left.covariance[0, 0] *= 2
+    assert r4.joint_covariance is None
+    # the same numbers put back: it holds again; the setter drops it on purpose
+    r4.left.covariance[0, 0] /= 2
+    assert r4.joint_covariance is not None
+    r4.joint_covariance = None
+    assert r4.joint_covariance is None and r4.covariance is not None
+
+
+def test_rig_joint_covariance_round_trip_and_old_files(rig, tmp_path):
+    C = _random_joint(rig, seed=2)
+    r2 = sf.StereoRig(_bare(rig).left, _bare(rig).right, rig.R, rig.t, joint_covariance=C)
+    sf.save_rig(r2, tmp_path / "rig.json")
+    back = sf.load_rig(tmp_path / "rig.json")
+    np.testing.assert_array_equal(back.joint_covariance, r2.joint_covariance)  # exactly: JSON keeps every digit
+    np.testing.assert_array_equal(back.left.covariance, r2.left.covariance)
+    d = r2.to_dict()
+    assert d["joint_covariance"]["names"] == r2.calibration_names
+    # an old file (no joint covariance) still loads, and triangulates with the block-diagonal assembly
+    old = dict(d)
+    del old["joint_covariance"]
+    r_old = sf.StereoRig.from_dict(old)
+    assert r_old.joint_covariance is None and r_old.covariance is not None
+    # malformed entries are file errors
+    for bad, match in ((np.eye(3).tolist(), "names"), ({"names": ["a"], "matrix": C.tolist()}, "calibrated quantities"),
+                       ({"names": d["joint_covariance"]["names"], "matrix": (2 * C).tolist()}, "differs"),
+                       ({"names": 7, "matrix": C.tolist()}, "invalid rig")):
+        with pytest.raises(sf.FileFormatError, match=match):
+            sf.StereoRig.from_dict({**d, "joint_covariance": bad})
+
+
+def test_rig_joint_covariance_bad_input(rig):
+    b = _bare(rig)
+    C = _random_joint(rig, seed=3)
+    P = len(C)
+
+    def make(J, left=b.left, cov=None):
+        return sf.StereoRig(left, b.right, rig.R, rig.t, covariance=cov, joint_covariance=J)
+
+    with pytest.raises(sf.InputError, match=rf"\({P}, {P}\)"):
+        make(np.eye(6))
+    with pytest.raises(sf.InputError, match="numbers"):
+        make([["a"] * P] * P)
+    nan = C.copy()
+    nan[2, 3] = np.nan
+    with pytest.raises(sf.InputError, match="finite"):
+        make(nan)
+    asym = C.copy()
+    asym[2, 3] += 1e-9
+    with pytest.raises(sf.InputError, match="symmetric"):
+        make(asym)
+    neg = C.copy()
+    neg[0, 0] *= -1
+    with pytest.raises(sf.InputError, match="non-negative diagonal"):
+        make(neg)
+    k = rig.calibration_names.index("left.mu")
+    notpsd = C.copy()
+    notpsd[0, 2] = notpsd[2, 0] = 1.5 * np.sqrt(C[0, 0] * C[2, 2])  # a correlation of 1.5
+    with pytest.raises(sf.InputError, match="semi-definite"):
+        make(notpsd)
+    zero_row = C.copy()
+    zero_row[k, 0] = zero_row[0, k] = 1e-10
+    with pytest.raises(sf.InputError, match="zero variance"):
+        make(zero_row)
+    # parts given that are not the joint one's blocks
+    with pytest.raises(sf.InputError, match="covariance \\(rig transform\\) differs"):
+        make(C, cov=np.eye(6) * 1e-8)
+    other = b.left.with_params(b.left.params, covariance=C[: len(b.left.params), : len(b.left.params)] * 1.01)
+    with pytest.raises(sf.InputError, match="left.covariance differs"):
+        make(C, left=other)
+    with pytest.raises(sf.InputError, match="semi-definite|symmetric|finite"):
+        r = make(C)
+        r.joint_covariance = np.full((P, P), np.inf)
+
+
+def _held_out(rig, n=24, seed=42):
+    """Points 0.3-1.2 m from the left camera, in view of both (fixed, not the calibration boards)."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(20 * n, 3))
+    X[:, 2] = np.abs(X[:, 2]) + 0.3
+    X *= rng.uniform(0.3, 1.2, (len(X), 1)) / np.linalg.norm(X, axis=1)[:, None]
+    ql, vl = rig.left.project_valid(X, nan_ok=True)
+    qr, vr = rig.right.project_valid(rig.to_right(X), nan_ok=True)
+    m = np.flatnonzero(vl & vr)[:n]
+    assert m.size == n
+    return X[m], ql[m], qr[m]
+
+
+@pytest.mark.slow
+def test_monte_carlo_calibration_error_follows_the_joint_covariance_not_the_block_diagonal():
+    """Calibrate a rig from noisy projected points 30 times; triangulate the true pixels of fixed
+    held-out points with each calibrated rig.  The errors are calibration error alone; their
+    spread (points and, above all, distances between them) follows the joint covariance the rig
+    carries, and not the block-diagonal one that drops the cross-terms."""
+    from stereo_fisheye.triangulation import block_diagonal_covariance
+
+    target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
+    truth = syn.make_rig("equisolid", 185.0, seed=0)
+    ds = syn.make_dataset(truth, target, 8, render=False, seed=5, distance=(0.2, 0.55), full=True)
+    X, ql, qr = _held_out(truth)
+    I, J = np.triu_indices(len(X), 1)
+    d_true = np.linalg.norm(X[I] - X[J], axis=1)
+
+    def dets(side, seed, noise=0.05):
+        rng = np.random.default_rng(seed)
+        out = []
+        for i in range(len(ds.poses)):
+            q, vis = ds.true_points(i, side)
+            ids = np.flatnonzero(vis)
+            out.append(sf.Detection(q[ids] + rng.normal(0, noise, (ids.size, 2)), ids, truth.left.image_size))
+        return out
+
+    chi2 = {"joint": [], "block": []}
+    z = {"joint": [], "block": []}
+    sd = {"joint": [], "block": []}
+    errs = []
+    for s in range(30):
+        rc = sf.calibrate_rig(dets("left", 1000 + s), dets("right", 2000 + s), target)
+        for kind in ("joint", "block"):
+            C = None if kind == "joint" else block_diagonal_covariance(rc.rig)
+            tr = triangulate(rc.rig, ql, qr, return_covariance=True, pixel_sigma=1e-9, full_output=True,
+                             calibration_covariance=C)
+            if kind == "joint":
+                assert tr.calibration_param_covariance is rc.rig.joint_covariance
+            e = tr.points - X
+            chi2[kind].append(np.einsum("ni,nij,nj->n", e, np.linalg.inv(tr.covariance_calibration), e))
+            u = tr.points[I] - tr.points[J]
+            d = np.linalg.norm(u, axis=1)
+            g = np.einsum("ni,nip->np", u / d[:, None], tr.calibration_jacobian[I] - tr.calibration_jacobian[J])
+            s_d = np.sqrt(np.einsum("np,pq,nq->n", g, tr.calibration_param_covariance, g))
+            z[kind].append((d - d_true) / s_d)
+            sd[kind].append(s_d)
+        errs.append(d - d_true)
+    rms = np.sqrt(np.mean(np.square(errs), axis=0))  # observed spread of each distance (m)
+    fig = {}
+    for kind in ("joint", "block"):
+        zz = np.concatenate(z[kind])
+        fig[kind] = (np.mean(np.concatenate(chi2[kind])), np.mean(zz**2), np.mean(np.abs(zz) < 1.96),
+                     np.median(np.mean(sd[kind], axis=0) / rms))
+    cj, zj, covj, rj = fig["joint"]
+    cb, zb, covb, rb = fig["block"]
+    # joint: points chi-square(3) on average, distances z ~ N(0, 1), predicted/observed spread ~ 1
+    assert 2.3 < cj < 3.9, fig
+    assert 0.6 < zj < 1.6 and 0.88 < covj < 0.99 and 0.75 < rj < 1.33, fig
+    # block-diagonal: the distances' spread is wrong by a large factor (here: overstated)
+    assert abs(np.log(rb)) > 0.7 and abs(np.log(zb)) > 4 * abs(np.log(zj)), fig
+
+
 def test_bad_input(rig):
     q = np.zeros((3, 2))
     with pytest.raises(sf.InputError, match="StereoRig"):
