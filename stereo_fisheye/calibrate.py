@@ -23,7 +23,9 @@ Pipeline (METHODS.md §3)
    disagree more than it predicts, from the view-clustered sandwich estimate
    (:func:`calib_core.uncertainty`: one pass at the solution, no refit); ``.covariance_formal``
    keeps the formal one and ``info["uncertainty"]`` the inflation (largest variance ratio,
-   standard-deviation ratio per parameter).
+   standard-deviation ratio per parameter).  A rig calibration states all of it at once as well
+   (``RigCalibration.joint_covariance``, carried by the rig as ``rig.joint_covariance``): both
+   cameras and the rig transform with their cross-terms, which triangulation propagates.
 4. **Gauge**: only ``k_i * mu`` (and ``f * mu``) is observable, so ``mu`` is held fixed at its seed
    value; its row and column of the covariance are zero.
 5. **Detect <-> calibrate**: when images are given, they are detected again with the calibrated
