@@ -16,8 +16,9 @@ Pipeline (METHODS.md section 2, with no operator):
    partial boards (see :func:`detect_circle_grid` for the rules, and when it returns ``None``).
 3. **Sub-pixel centres.**  Edge points where the grey profile on 64 rays across each circle's
    rim crosses the mid level between the circle's dark and the board's bright level (bicubic
-   samples), fitted by a conic, outlier rays dropped; circles whose edges do not fit an ellipse
-   (partly hidden) are dropped.
+   samples), each then placed where a sharp step would leave the same dark area across the
+   blurred edge (+- 1 px: it averages the pixel noise), fitted by a conic, outlier rays dropped;
+   circles whose edges do not fit an ellipse (partly hidden) are dropped.
 4. **Bias correction** (with ``camera=``): the circle of the target's radius in the board plane
    that best explains the edge rays (``camera.unproject``) is found in space and its centre
    projected with ``camera.project`` -- the image of the circle's true centre

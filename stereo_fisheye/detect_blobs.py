@@ -17,6 +17,7 @@ MAX_CANDIDATES = 4000  # blobs kept for grid search; more is clutter (bounded wo
 CONTOUR_PIXELS = 30_000  # mask boundary pixels above which blobs are found by component labelling
 MIN_AREA = 6  # pixels; smaller blobs cannot give a trustworthy centre
 N_RAYS = 64  # edge samples per circle
+AREA_HALF_WIDTH = 1.0  # pixels either side of an edge integrated to place it (see edge_points)
 
 
 def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
@@ -281,7 +282,7 @@ def _sample(g: np.ndarray, pts: np.ndarray) -> np.ndarray:
 
 
 def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
-                half_width: float = 2.5, step: float = 0.25):
+                half_width: float = 2.5, step: float = 0.25, area_half_width: float | None = AREA_HALF_WIDTH):
     """Sub-pixel edge points of dark ellipses on rays through their centres.
 
     Parameters
@@ -290,12 +291,20 @@ def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int =
     centres : (n, 2) approximate centres (pixels)
     A : (n, 2, 2) maps the unit circle onto the approximate ellipse: ``x = c + A @ (cos t, sin t)``
     half_width : pixels searched either side of the approximate edge along each ray
+    area_half_width : pixels, or None
+        With a value, each edge point is then moved to where a sharp step with the same dark area
+        would be: the integral of the normalised profile over +- ``area_half_width`` about the
+        level crossing (bicubic samples every 1/8 pixel).  It uses every sample across the
+        blurred edge, not the two beside the crossing, so it averages the pixel noise: centre
+        errors 0.0078 px RMS instead of 0.0085 on ``bench_measure``'s images (1.5 px: 0.0070, but
+        more sensitive to light that changes across a circle -- 0.0108 instead of 0.0104 on
+        ``bench_detect``'s vignetted, unevenly lit views, where 1.0 px gives 0.0103).
 
     Returns
     -------
     pts : (n, K, 2) edge points (pixels), where the profile crosses the mid level between the
         circle's dark level and the board's bright level (linear interpolation between bicubic
-        samples ``step`` pixels apart)
+        samples ``step`` pixels apart), refined by area (``area_half_width``)
     ok : (n, K) bool, whether the ray gave an edge point
     levels : (n, 2) dark and bright levels
     """
@@ -331,8 +340,27 @@ def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int =
         f = (lev - p0) / (p1 - p0)
     f = np.clip(np.nan_to_num(f, nan=0.5), 0, 1)
     de = (d0 + f * (d1 - d0)).reshape(n, n_rays)
+    if area_half_width is not None:
+        de = _area_edges(g, centres, u, de, dark, bright, float(area_half_width))
     edge = centres[:, None, :] + u * de[..., None]
     return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
+
+
+def _area_edges(g: np.ndarray, centres: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
+                bright: np.ndarray, w: float) -> np.ndarray:
+    """Edge distances (n, K) from the centres: where a sharp dark-to-bright step along each ray
+    ``u`` (n, K, 2) would leave the same dark area in ``de +- w`` as the normalised profile."""
+    offs = np.linspace(-w, w, int(round(16 * w)) + 1)  # 1/8 pixel
+    dist = np.maximum(de[..., None] + offs, 0.0)  # (n, K, S); clamped only where de <= w (not used)
+    n, k = de.shape
+    px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * k, -1)
+    py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * k, -1)
+    prof = _remap(g, px, py).reshape(n, k, -1).astype(np.float64)
+    span = np.maximum(bright - dark, 1e-6)[:, None, None]
+    p = np.clip((prof - dark[:, None, None]) / span, 0.0, 1.0)
+    h = offs[1] - offs[0]
+    dark_len = h * (np.sum(1.0 - p, axis=-1) - 0.5 * (2.0 - p[..., 0] - p[..., -1]))  # trapezoid rule
+    return np.where(de > w, de - w + dark_len, de)  # tiny circles: the window would cross the centre
 
 
 def fit_conics(pts: np.ndarray, w: np.ndarray):
