@@ -571,7 +571,8 @@ def _render_html(rep: Report) -> str:
     parts.append("<h2>How to read this report</h2><p>Every distance between two measured target centres is compared "
                  "with its true length from the target definition. Each measurement comes with a standard deviation "
                  "propagated from the detection noise (estimated from the pair itself unless given) and, where the "
-                 "rig carries it, the calibration covariance; the share of errors inside 1.96 standard deviations "
+                 "rig carries it, the calibration covariance (the joint one of the whole rig, cross-terms included, when "
+                 "the rig file has it); the share of errors inside 1.96 standard deviations "
                  "should be close to 95 %. Straightness, planarity and rigid-fit figures are compared with what "
                  "noise alone would give: a value well above it is a real deformation or a calibration error.</p>")
     parts.append(f"<p class='muted'>Made by {html.escape(rep.meta.get('tool', ''))}; command: "
@@ -638,6 +639,8 @@ def _calibration_info(rig: StereoRig, calibration) -> dict:
             std = np.asarray(std, float)
             info["rig_std"] = {"rotation_deg": np.degrees(std[:3]).tolist(), "translation_mm": (1e3 * std[3:]).tolist()}
     info["rig_has_covariance"] = rig.covariance is not None
+    # the joint one (cross-terms between the cameras and the rig transform) is what triangulation uses
+    info["rig_has_joint_covariance"] = getattr(rig, "joint_covariance", None) is not None
     info["cameras_have_covariance"] = rig.left.covariance is not None and rig.right.covariance is not None
     return info
 

@@ -113,6 +113,8 @@ def test_json(report):
     assert d["summary"]["n_measured"] == 2 and len(d["failures"]) == 2 and len(d["per_pair"]) == 2
     assert "histogram" in d["figures"] and d["meta"]["tool"].startswith("stereo-fisheye")
     assert d["rig"]["baseline_m"] == pytest.approx(report.rig.baseline)
+    # the sample rig carries its joint calibration covariance, and the report says so
+    assert d["calibration"]["rig_has_joint_covariance"] is True and report.rig.joint_covariance is not None
 
 
 def test_html_is_self_contained(report):
