@@ -426,6 +426,35 @@ def ellipse_params(centre: np.ndarray, A: np.ndarray) -> np.ndarray:
     return np.stack([centre[:, 0], centre[:, 1], np.sqrt(l1), np.sqrt(l2), ang], -1)
 
 
+def centre_covariance(ellipses: np.ndarray, n: int = 128) -> np.ndarray:
+    """Shape (n_e, 2, 2) of the covariance of ellipse centres fitted to noisy edges.
+
+    For edge positions with independent noise of unit variance per pixel of edge length, normal to
+    the edge, the centre's information is ``integral n n^T ds`` over the ellipse (``n`` the unit
+    normal, ``ds`` the arc length in pixels); its inverse is returned (px^2 per unit edge noise).
+    A circle of radius ``r`` gives ``I / (pi r)``: small circles are noisier, and a foreshortened
+    circle is least certain along its major axis (its sharp ends carry little edge).  Multiplied by
+    an edge-noise variance estimated elsewhere (e.g. from triangulation residuals), it is the
+    anisotropic per-circle pixel covariance.  ``ellipses`` (n_e, 5): cx, cy, a, b, angle (deg).
+    """
+    e = np.asarray(ellipses, dtype=np.float64)
+    a, b = e[:, 2:3], np.maximum(e[:, 3:4], 1e-6)
+    ang = np.radians(e[:, 4:5])
+    t = np.arange(n) * (2 * np.pi / n)
+    ds = np.hypot(a * np.sin(t), b * np.cos(t)) * (2 * np.pi / n)  # arc length per sample
+    nx, ny = b * np.cos(t), a * np.sin(t)  # normal in the ellipse's own frame
+    nn = np.hypot(nx, ny)
+    nx, ny = nx / nn, ny / nn
+    c, s = np.cos(ang), np.sin(ang)
+    ux, uy = c * nx - s * ny, s * nx + c * ny  # normal in the image
+    ixx, ixy, iyy = (ux * ux * ds).sum(1), (ux * uy * ds).sum(1), (uy * uy * ds).sum(1)
+    det = ixx * iyy - ixy * ixy
+    out = np.empty((e.shape[0], 2, 2))
+    out[:, 0, 0], out[:, 1, 1] = iyy / det, ixx / det
+    out[:, 0, 1] = out[:, 1, 0] = -ixy / det
+    return out
+
+
 def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iterations: int = 1):
     """Sub-pixel ellipses fitted to edge points, with outlier rays dropped.
 

@@ -87,6 +87,27 @@ class Detection:
             out[hit] = self.points[order][pos[hit]]
         return out
 
+    def centre_covariance(self, ids=None) -> np.ndarray | None:
+        """Relative covariance shapes (n, 2, 2) of the centres of ``ids`` (all when None) from the
+        fitted ellipses (:func:`stereo_fisheye.detect_blobs.centre_covariance`: px^2 per unit edge
+        noise); None without ellipses (e.g. checkerboard corners).  Rows of ids not detected are NaN.
+        """
+        if self.ellipses is None:
+            return None
+        from .detect_blobs import centre_covariance
+
+        C = centre_covariance(self.ellipses)
+        if ids is None:
+            return C
+        ids = np.asarray(ids, dtype=np.int64)
+        out = np.full((ids.size, 2, 2), np.nan)
+        order = np.argsort(self.ids)
+        pos = np.clip(np.searchsorted(self.ids[order], ids), 0, max(self.ids.size - 1, 0))
+        if self.ids.size:
+            hit = self.ids[order][pos] == ids
+            out[hit] = C[order][pos[hit]]
+        return out
+
     def common(self, other: "Detection") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(ids, points_self, points_other)`` for ids present in both detections."""
         ids = np.intersect1d(self.ids, other.ids)

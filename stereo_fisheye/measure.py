@@ -595,6 +595,9 @@ def _outliers(tri: Triangulation, keep: np.ndarray, sigma_given: bool, rounds: i
     given ``pixel_sigma`` (residuals also carry calibration errors, so a given sigma alone would
     reject good points).  A boolean mask."""
     r2 = np.sum(tri.reprojection_error**2, axis=1)
+    if tri.residual_variance is not None:
+        # anisotropic centre covariances known up to a scale: residuals in units of their own spread
+        r2 = r2 / tri.residual_variance
     floor = np.max(tri.pixel_sigma, axis=1) ** 2 if sigma_given else np.zeros(r2.size)
     good = keep.copy()
     for _ in range(rounds):
@@ -651,7 +654,11 @@ def measure_pair(
         Triangulation method (:func:`stereo_fisheye.triangulate`).
     pixel_sigma : float or (2,), optional
         Detection noise (px per axis, or (left, right)).  Default: estimated from the pair's own
-        reprojection residuals (robustly; one degree of freedom per point).
+        reprojection residuals (one degree of freedom per point).  Circle detections (with fitted
+        ellipses) then get one anisotropic covariance per centre --
+        :meth:`Detection.centre_covariance`: small circles noisier, foreshortened ones least
+        certain along their major axis -- whose common scale the residuals estimate; other
+        detections one isotropic sigma.
     calibration_covariance : (P, P), optional
         Full calibration covariance (see :func:`stereo_fisheye.triangulate`); default: the blocks
         the rig and its cameras carry.
@@ -749,8 +756,13 @@ def measure_pair(
 
     n_common = int(ids.size)
     rejected: list[dict] = []
+    pcov = None
+    if pixel_sigma is None and dl.ellipses is not None and dr.ellipses is not None:
+        pcov = np.stack([dl.centre_covariance(ids), dr.centre_covariance(ids)], axis=1)
+        if not np.all(np.isfinite(pcov)):
+            pcov = None
     tri = triangulate(rig, ql, qr, method=method, return_covariance=True, full_output=True,
-                      pixel_sigma=pixel_sigma, calibration_covariance=calibration_covariance)
+                      pixel_sigma=pixel_sigma, pixel_covariance=pcov, calibration_covariance=calibration_covariance)
     for k in np.flatnonzero(~tri.valid):
         rejected.append({"id": int(ids[k]), "reason": f"not triangulated ({TriangulationStatus(tri.status[k]).name})"})
     keep = tri.valid.copy()
@@ -763,10 +775,14 @@ def measure_pair(
             # re-triangulate the inliers so that the noise estimate reflects them alone
             keep &= ~out
             ids, ql, qr = ids[keep], ql[keep], qr[keep]
+            pcov = None if pcov is None else pcov[keep]
             tri = triangulate(rig, ql, qr, method=method, return_covariance=True, full_output=True,
                               pixel_sigma=None if pixel_sigma is None else _subset_sigma(pixel_sigma, keep),
-                              calibration_covariance=calibration_covariance)
+                              pixel_covariance=pcov, calibration_covariance=calibration_covariance)
             keep = tri.valid.copy()
+    if pcov is not None and keep.sum() >= 2:
+        # the centres' covariance shapes are known, their common scale (edge noise) is not
+        tri = tri.with_pixel_scale(tri.residual_scale())
     n_ok = int(keep.sum())
     if n_ok < min_common:
         raise MeasurementError(

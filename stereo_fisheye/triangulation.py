@@ -38,7 +38,7 @@ Uncertainty (``return_covariance=True``) is first-order propagation at the solut
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import numpy as np
@@ -95,6 +95,11 @@ class Triangulation:
     calibration_jacobian : (N, 3, P) float or None
         ``dX / d(calibration parameters)``, the parameters named in ``calibration_names``.
     calibration_param_covariance : (P, P) float or None
+    iterations : int
+    residual_variance : (N,) float or None
+        With ``pixel_covariance``: each point's expected squared reprojection residual (px^2, both
+        images) under those pixel errors; ``sum |r|^2 / sum residual_variance`` estimates a common
+        scale of the given covariances.
     """
 
     points: np.ndarray
@@ -113,6 +118,7 @@ class Triangulation:
     calibration_param_covariance: np.ndarray | None = None
     calibration_names: list[str] = field(default_factory=list)
     iterations: int = 0
+    residual_variance: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -140,6 +146,35 @@ class Triangulation:
             S = self.calibration_jacobian[idx].reshape(3 * k, -1)
             C += S @ self.calibration_param_covariance @ S.T
         return C
+
+    def residual_scale(self, index=None) -> float:
+        """Variance factor of the given ``pixel_covariance`` that the residuals of the points
+        ``index`` (valid ones; all when None) support: ``sum |r|^2 / sum residual_variance``
+        (1 when the covariances are right; each residual has 1 degree of freedom)."""
+        if self.residual_variance is None:
+            raise InputError("residual_scale needs triangulate(..., pixel_covariance=..., return_covariance=True)")
+        m = self.valid.copy() if index is None else np.zeros(len(self), bool)
+        if index is not None:
+            m[np.asarray(index)] = True
+            m &= self.valid
+        r2 = np.sum(self.reprojection_error[m] ** 2, axis=1)
+        den = float(np.sum(self.residual_variance[m]))
+        return float(np.sum(r2) / den) if den > 0 else float("nan")
+
+    def with_pixel_scale(self, s2: float) -> "Triangulation":
+        """A copy whose pixel-noise part is scaled by the variance factor ``s2`` (covariances
+        known up to a common scale, e.g. ``s2 = residual_scale()``); ``sigma_estimated`` is set."""
+        s2 = float(s2)
+        if not (np.isfinite(s2) and s2 > 0):
+            raise InputError(f"the variance factor must be finite and > 0, got {s2}")
+        out = replace(self, pixel_sigma=self.pixel_sigma * np.sqrt(s2), sigma_estimated=True)
+        if self.residual_variance is not None:
+            out.residual_variance = self.residual_variance * s2
+        if self.covariance_pixel is not None:
+            out.covariance_pixel = self.covariance_pixel * s2
+            out.covariance = out.covariance_pixel + (0.0 if self.covariance_calibration is None
+                                                     else self.covariance_calibration)
+        return out
 
     def std(self) -> np.ndarray:
         """(N, 3) standard deviations of x, y, z (m); requires covariances."""
@@ -432,7 +467,44 @@ def _linearise(rig, X, ql, qr, wl, wr, want_cal: bool):
         # p_right = exp([w]x) R X + t + dt, so d p_right / d w = -[R X]x
         B = np.concatenate([JlT @ Kl, JrT @ Kr, JrT @ (Jpr @ -skew(Xr - rig.t)), JrT @ Jpr], axis=2)
         G = -(Hinv @ B)
-    return Hinv, rl, rr, ok & (det > 0), G
+    return Hinv, rl, rr, ok & (det > 0), G, (Jl, Jr)
+
+
+def _sandwich(Hinv, Jl, Jr, wl, wr, C):
+    """Pixel covariance (n, 3, 3) of the weighted estimate ``X = H^-1 J^T W q`` under pixel errors
+    of covariance ``C`` (n, 2, 2, 2) (left, right), and the expected squared residual (n,).
+
+    ``Cov X = H^-1 (sum_s w_s^2 J_s^T C_s J_s) H^-1``; the residuals ``r = (I - J H^-1 J^T W) e``
+    have ``E |r|^2 = tr(M C M^T)``.
+    """
+    n = Hinv.shape[0]
+    wl = np.ones(n) if wl is None else wl
+    wr = np.ones(n) if wr is None else wr
+    J = np.concatenate([Jl, Jr], axis=1)  # (n, 4, 3)
+    w = np.concatenate([np.repeat(wl[:, None], 2, 1), np.repeat(wr[:, None], 2, 1)], axis=1)  # (n, 4)
+    Cf = np.zeros((n, 4, 4))
+    Cf[:, :2, :2], Cf[:, 2:, 2:] = C[:, 0], C[:, 1]
+    A = Hinv @ (J.transpose(0, 2, 1) * w[:, None, :])  # (n, 3, 4): dX / dq
+    cov = A @ Cf @ A.transpose(0, 2, 1)
+    M = np.eye(4) - J @ A
+    r2 = np.einsum("nij,njk,nik->n", M, Cf, M)
+    return cov, r2
+
+
+def _pixel_covariance(pixel_covariance, n: int) -> np.ndarray | None:
+    if pixel_covariance is None:
+        return None
+    try:
+        C = np.asarray(pixel_covariance, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError("pixel_covariance must be an (N, 2, 2, 2) array of numbers (px^2)") from None
+    if C.shape != (n, 2, 2, 2):
+        raise InputError(f"pixel_covariance must have shape (N, 2, 2, 2) with N = {n} (left, right 2 x 2 per point); "
+                         f"got {C.shape}")
+    a, b, d = C[..., 0, 0], C[..., 0, 1], C[..., 1, 1]
+    if not np.all(np.isfinite(C)) or not np.allclose(C[..., 0, 1], C[..., 1, 0]) or np.any(a <= 0) or np.any(a * d - b * b <= 0):
+        raise InputError("pixel_covariance must be finite, symmetric and positive definite (px^2)")
+    return C
 
 
 def _pixel_sigma(pixel_sigma, n: int) -> np.ndarray | None:
@@ -506,6 +578,7 @@ def triangulate(
     pixel_sigma=None,
     calibration_covariance=None,
     full_output: bool = False,
+    pixel_covariance=None,
     min_parallax: float = 1e-5,
     max_iter: int = 20,
     tol: float = 1e-3,
@@ -530,6 +603,14 @@ def triangulate(
         Pixel noise (px, standard deviation per coordinate): a scalar, ``(2,)`` for (left, right),
         ``(N,)`` or ``(N, 2)``.  It also weights the optimal estimate.  Default: estimated from the
         reprojection residuals (one value for all points; 1 degree of freedom per point).
+    pixel_covariance : (N, 2, 2, 2) array, optional
+        Instead of ``pixel_sigma``: the 2 x 2 covariance (px^2) of each point's left
+        (``[:, 0]``) and right (``[:, 1]``) pixel errors, e.g. anisotropic circle centres
+        (:meth:`Detection.centre_covariance` times an edge-noise variance).  The optimal estimate
+        weights each image by its mean variance; the pixel part of the covariance is the exact
+        first-order one of that estimate under these errors (a sandwich), and
+        ``Triangulation.residual_variance`` gives each point's expected squared residual under
+        them (so a common scale of the covariances can be estimated from the residuals).
     calibration_covariance : (P, P) array, optional
         Full covariance over ``rig.calibration_names`` (left params, right params, rig rotation
         vector, rig translation); it wins over what the rig carries.  Default: the rig's
@@ -585,7 +666,14 @@ def triangulate(
         raise InputError(f"min_parallax must be >= 0 (rad), got {min_parallax}")
     if int(max_iter) < 2 or not (tol > 0):
         raise InputError("max_iter must be >= 2 and tol > 0")
-    sig = _pixel_sigma(pixel_sigma, n)
+    pcov = _pixel_covariance(pixel_covariance, n)
+    if pcov is not None:
+        if pixel_sigma is not None:
+            raise InputError("give pixel_sigma or pixel_covariance, not both")
+        # the estimator's weights: each image's mean variance
+        sig = np.sqrt(0.5 * np.trace(pcov, axis1=2, axis2=3))  # (n, 2)
+    else:
+        sig = _pixel_sigma(pixel_sigma, n)
     cov_names, cov_theta = _calibration_blocks(rig, calibration_covariance) if return_covariance else ([], None)
     want_cal = return_covariance and cov_theta is not None
     optimal = method == "optimal"
@@ -598,7 +686,7 @@ def triangulate(
     need_res = full_output or return_covariance
     res = np.full((n, 2), np.nan) if need_res else None
     # equal sigmas weight nothing: the estimate is the unweighted one, the covariance scales by sigma^2
-    uniform = sig is None or bool(np.all(sig == sig[0, 0]))
+    uniform = pcov is None and (sig is None or bool(np.all(sig == sig[0, 0])))
     wl_all = None if uniform else 1.0 / sig[:, 0] ** 2  # type: ignore[index]
     wr_all = None if uniform else 1.0 / sig[:, 1] ** 2  # type: ignore[index]
     iters = 0
@@ -637,19 +725,23 @@ def triangulate(
         good = np.flatnonzero(status == 0)
         if return_covariance:
             cov_pix = np.full((n, 3, 3), np.nan)
+            r2_exp = None if pcov is None else np.full(n, np.nan)
             if want_cal:
                 G = np.full((n, 3, cov_theta.shape[0]), np.nan)  # type: ignore[union-attr]
         for s0 in range(0, good.size, CHUNK):
             gi = good[s0 : s0 + CHUNK]
             wl = None if wl_all is None else wl_all[gi]
             wr = None if wr_all is None else wr_all[gi]
-            Hinv, rl, rr, okc, Gc = _linearise(pair, X[gi], ql[gi], qr[gi], wl, wr, want_cal)
+            Hinv, rl, rr, okc, Gc, Jlr = _linearise(pair, X[gi], ql[gi], qr[gi], wl, wr, want_cal)
             status[gi[~okc]] = TriangulationStatus.OUT_OF_VIEW
             if not optimal:
                 res[gi, 0] = np.sqrt(rl[:, 0] ** 2 + rl[:, 1] ** 2)
                 res[gi, 1] = np.sqrt(rr[:, 0] ** 2 + rr[:, 1] ** 2)
             if cov_pix is not None:
-                cov_pix[gi] = Hinv
+                if pcov is None:
+                    cov_pix[gi] = Hinv
+                else:
+                    cov_pix[gi], r2_exp[gi] = _sandwich(Hinv, *Jlr, wl, wr, pcov[gi])  # type: ignore[index]
             if G is not None:
                 G[gi] = Gc
     valid = status == 0
@@ -673,6 +765,9 @@ def triangulate(
     )
     if return_covariance:
         cp = cov_pix
+        if pcov is not None:
+            r2_exp[~valid] = np.nan  # type: ignore[index]
+            out.residual_variance = r2_exp
         if uniform:
             cp = cp * sig[:, :1, None] ** 2  # type: ignore[operator]
         cp[~valid] = np.nan  # type: ignore[index]

@@ -418,3 +418,26 @@ def test_draw_detection_marks_every_circle(full_views):
     assert red.sum() > 63 * 4
     none = D.draw_detection(img, None)
     assert none.shape[:2] == img.shape[:2]
+
+
+def test_centre_covariance_shapes_from_the_ellipses():
+    from stereo_fisheye.detect_blobs import centre_covariance
+
+    # a circle of radius r: I / (pi r) (unit edge noise per pixel of edge)
+    C = centre_covariance(np.array([[10.0, 20.0, 5.0, 5.0, 0.0], [0.0, 0.0, 20.0, 20.0, 37.0]]))
+    np.testing.assert_allclose(C[0], np.eye(2) / (np.pi * 5), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(C[1], np.eye(2) / (np.pi * 20), rtol=1e-9, atol=1e-15)
+    # a foreshortened circle is least certain along its major axis, whatever its angle
+    for ang in (0.0, 30.0, 90.0, 145.0):
+        Ce = centre_covariance(np.array([[0.0, 0.0, 8.0, 3.0, ang]]))[0]
+        w, V = np.linalg.eigh(Ce)
+        major = np.array([np.cos(np.radians(ang)), np.sin(np.radians(ang))])
+        assert abs(V[:, 1] @ major) > 1 - 1e-9 and w[1] > 1.5 * w[0]
+    # Detection.centre_covariance: by id, NaN where not detected, None without ellipses
+    ell = np.array([[1.0, 1.0, 4.0, 4.0, 0.0], [5.0, 5.0, 6.0, 3.0, 10.0]])
+    d = sf.Detection([[1.0, 1.0], [5.0, 5.0]], [3, 7], (64, 64), ellipses=ell)
+    got = d.centre_covariance([7, 4, 3])
+    np.testing.assert_allclose(got[0], centre_covariance(ell[1:])[0])
+    assert np.isnan(got[1]).all()
+    np.testing.assert_allclose(got[2], centre_covariance(ell[:1])[0])
+    assert sf.Detection([[1.0, 1.0]], [0], (64, 64)).centre_covariance() is None

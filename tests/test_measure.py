@@ -315,3 +315,50 @@ def test_right_labels_turned_by_the_grid_symmetry_are_matched(rig, poses):
     # without the check the turned labels pair wrong centres: errors of centimetres and more
     m1 = sf.measure_pair(rig, dl, bad, TARGET, pixel_sigma=0.05, check_labels=False, reject_outliers=False)
     assert np.abs(m1.distances["error_m"]).max() > 0.01
+
+
+def _true_ellipses(cam, R, t, target=TARGET, k=48):
+    """(n, 5) ellipses fitted to the projected rims of every circle (its true image outline)."""
+    from stereo_fisheye.detect_blobs import ellipse_params, fit_conics
+
+    a = np.arange(k) * 2 * np.pi / k
+    rim = target.points()[:, None, :] + target.radius * np.stack([np.cos(a), np.sin(a), 0 * a], -1)[None]
+    q = cam.project(rim.reshape(-1, 3) @ R.T + t, nan_ok=True).reshape(-1, k, 2)
+    c, A, _, ok = fit_conics(np.nan_to_num(q), np.isfinite(q[..., 0]).astype(float))
+    return ellipse_params(c, A)
+
+
+def test_anisotropic_centre_noise_is_modelled_from_the_ellipses(rig, poses):
+    """Centres noisier along their ellipse's major axis and on small circles (the detector's
+    errors, measured on rendered images): with the ellipses, each centre gets its own covariance
+    shape and the pair's residuals its scale -- the distances' uncertainty is then honest."""
+    rng = np.random.default_rng(5)
+    s2 = 0.2**2  # edge-noise variance (px^2 per pixel of edge)
+    e, s, e_iso, s_iso, scale = [], [], [], [], []
+    for R, t in poses:
+        ql, qr, vl, vr = _truth(rig, R, t)
+        ids = np.arange(TARGET.n_points)
+        dets, plain = [], []
+        for q, v, cam, Rc, tc in ((ql, vl, rig.left, R, t), (qr, vr, rig.right, rig.R @ R, rig.R @ t + rig.t)):
+            ell = _true_ellipses(cam, Rc, tc)[v]
+            d0 = sf.Detection(q[v], ids[v], cam.image_size, ellipses=ell)
+            L = np.linalg.cholesky(s2 * d0.centre_covariance())
+            noisy = q[v] + np.einsum("nij,nj->ni", L, rng.normal(size=(int(v.sum()), 2)))
+            dets.append(sf.Detection(noisy, ids[v], cam.image_size, ellipses=ell))
+            plain.append(sf.Detection(noisy, ids[v], cam.image_size))
+        m = sf.measure_pair(rig, *dets, TARGET, collinearity=False)
+        mi = sf.measure_pair(rig, *plain, TARGET, collinearity=False)
+        e.append(m.distances["error_m"])
+        s.append(m.distances["sigma_m"])
+        e_iso.append(mi.distances["error_m"])
+        s_iso.append(mi.distances["sigma_m"])
+        scale.append(m.summary["pixel_sigma_estimated"])
+    e, s, e_iso, s_iso = (np.concatenate(x) for x in (e, s, e_iso, s_iso))
+    assert all(scale)
+    cov = np.mean(np.abs(e) <= 1.96 * s)
+    z = np.sqrt(np.mean((e / s) ** 2))
+    z_iso = np.sqrt(np.mean((e_iso / s_iso) ** 2))
+    assert 0.92 <= cov <= 0.98, cov  # 94.3 % measured (23 436 distances)
+    assert 0.9 < z < 1.1, z  # 1.02
+    # one isotropic sigma per pair misses it (z 1.24, 89 % inside the 95 % interval)
+    assert abs(z - 1) < abs(z_iso - 1), (z, z_iso)

@@ -521,3 +521,70 @@ def test_public_name_works_whatever_is_imported_first():
             "assert np.allclose(Y, X), Y\nprint('ok')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def _random_covariances(rng, n):
+    """(n, 2, 2, 2) anisotropic pixel covariances (left, right), 0.02-0.2 px standard deviations."""
+    out = np.empty((n, 2, 2, 2))
+    for s in range(2):
+        a, b, th = rng.uniform(0.02, 0.2, n), rng.uniform(0.02, 0.2, n), rng.uniform(0, np.pi, n)
+        c, si = np.cos(th), np.sin(th)
+        Rm = np.stack([np.stack([c, -si], -1), np.stack([si, c], -1)], -2)
+        out[:, s] = Rm @ (np.eye(2) * np.stack([a * a, b * b], -1)[:, None, :]) @ Rm.transpose(0, 2, 1)
+    return out
+
+
+def test_anisotropic_pixel_covariance_is_propagated_exactly(rig):
+    """Monte Carlo: with per-point anisotropic pixel errors the returned covariance is the spread
+    of the points (chi-square mean 3), and ``residual_variance`` the mean squared residual."""
+    rng = np.random.default_rng(8)
+    X, ql, qr = _scene(rig, n=300, seed=8, rmax=1.2)
+    C = _random_covariances(rng, len(X))
+    L = np.linalg.cholesky(C)
+    chi, r2, r2_exp = [], [], []
+    for _ in range(60):
+        nl = np.einsum("nij,nj->ni", L[:, 0], rng.normal(size=(len(X), 2)))
+        nr = np.einsum("nij,nj->ni", L[:, 1], rng.normal(size=(len(X), 2)))
+        t = triangulate(rig, ql + nl, qr + nr, pixel_covariance=C, return_covariance=True, full_output=True)
+        assert t.valid.all() and not t.sigma_estimated
+        d = t.points - X
+        chi.append(np.einsum("ni,nij,nj->n", d, np.linalg.inv(t.covariance_pixel), d))
+        r2.append(np.sum(t.reprojection_error**2, axis=1))
+        r2_exp.append(t.residual_variance)
+    chi = np.concatenate(chi)
+    assert 2.9 < chi.mean() < 3.1, chi.mean()  # 18 000 points
+    assert np.mean(np.concatenate(r2)) == pytest.approx(np.mean(np.concatenate(r2_exp)), rel=0.04)
+    # an isotropic sigma of the same mean variance misstates the points' spread
+    s_iso = np.sqrt(0.5 * np.trace(C, axis1=2, axis2=3))
+    t_iso = triangulate(rig, ql + nl, qr + nr, pixel_sigma=s_iso, return_covariance=True, full_output=True)
+    np.testing.assert_allclose(t_iso.points, t.points, atol=1e-12)  # the same estimate (same weights)
+    ratio = np.trace(t.covariance_pixel, axis1=1, axis2=2) / np.trace(t_iso.covariance_pixel, axis1=1, axis2=2)
+    assert ratio.min() < 0.7 and ratio.max() > 1.3
+    # a common scale of the covariances, recovered from the residuals and applied
+    t4 = triangulate(rig, ql + 2 * nl, qr + 2 * nr, pixel_covariance=C, return_covariance=True, full_output=True)
+    k = t4.residual_scale()
+    assert k == pytest.approx(4.0, rel=0.25)  # 300 residuals, one degree of freedom each
+    t4s = t4.with_pixel_scale(k)
+    assert t4s.sigma_estimated
+    np.testing.assert_allclose(t4s.covariance_pixel, k * t4.covariance_pixel)
+    np.testing.assert_allclose(t4s.pixel_sigma, np.sqrt(k) * t4.pixel_sigma)
+
+
+def test_pixel_covariance_bad_input(rig):
+    X, ql, qr = _scene(rig, n=5, seed=9)
+    C = np.tile(np.eye(2) * 0.01, (5, 2, 1, 1))
+    with pytest.raises(sf.InputError, match="not both"):
+        triangulate(rig, ql, qr, pixel_sigma=0.1, pixel_covariance=C)
+    with pytest.raises(sf.InputError, match=r"\(N, 2, 2, 2\)"):
+        triangulate(rig, ql, qr, pixel_covariance=C[:4])
+    bad = C.copy()
+    bad[0, 1] = [[0.01, 0.02], [0.02, 0.01]]  # not positive definite
+    with pytest.raises(sf.InputError, match="positive definite"):
+        triangulate(rig, ql, qr, pixel_covariance=bad)
+    with pytest.raises(sf.InputError, match="pixel_covariance"):
+        triangulate(rig, ql, qr, pixel_covariance="x")
+    t = triangulate(rig, ql, qr, pixel_sigma=0.1, return_covariance=True, full_output=True)
+    with pytest.raises(sf.InputError, match="residual_scale needs"):
+        t.residual_scale()
+    with pytest.raises(sf.InputError, match="variance factor"):
+        t.with_pixel_scale(0.0)
