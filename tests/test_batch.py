@@ -373,7 +373,7 @@ def test_batched_torch_rectification_agrees_with_opencv(tmp_path, client, sample
 
 
 def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client, sample_rig):
-    n = 8
+    n = 32  # enough that the interrupt lands mid-batch (a pair takes ~0.1 s; 8 could all finish first)
     pairs = _sample_copies(tmp_path / "survey", n // 4)
     out = tmp_path / "out"
     argv = ["measure-batch", "--rig", str(SAMPLE / "true_rig.json"), "--target", str(SAMPLE / "target.yaml"),
