@@ -39,10 +39,28 @@ def skew(r: np.ndarray) -> np.ndarray:
 
 
 def rotation_vector(R: np.ndarray) -> np.ndarray:
-    """Rotation vector of a rotation matrix (inverse of :func:`rodrigues`)."""
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(np.asarray(R, float)).as_rotvec()
+    """Rotation vector (axis * angle, angle in [0, pi]) of rotation matrices (..., 3, 3): the
+    inverse of :func:`rodrigues`.  Closed form (a calibration calls it hundreds of times):
+    ``2 sin(theta) axis`` from the antisymmetric part, and near a half turn, where that vanishes,
+    the axis from the symmetric part ``(R + R^T) / 2 = cos(theta) I + (1 - cos(theta)) a a^T``."""
+    R = np.asarray(R, dtype=np.float64)
+    c = np.clip(0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0), -1.0, 1.0)
+    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    s = 0.5 * np.linalg.norm(v, axis=-1)
+    th = np.arctan2(s, c)  # well conditioned at 0 and pi, where arccos(c) is not
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(th > 1e-6, th / (2.0 * np.where(s > 0, s, 1.0)), 0.5 + th * th / 12.0)
+    w = v * f[..., None]
+    near_pi = c < -0.99  # theta > ~172 degrees: sin(theta) too small to carry the axis
+    if np.any(near_pi):
+        Rn, cn, vn, tn = R[near_pi], c[near_pi], v[near_pi], th[near_pi]
+        A = (0.5 * (Rn + np.swapaxes(Rn, -1, -2)) - cn[:, None, None] * np.eye(3)) / (1.0 - cn)[:, None, None]
+        k = np.argmax(np.diagonal(A, axis1=-2, axis2=-1), axis=-1)
+        a = A[np.arange(len(k)), :, k]
+        a /= np.linalg.norm(a, axis=-1, keepdims=True)
+        a *= np.where(np.sum(a * vn, axis=-1) < 0, -1.0, 1.0)[:, None]
+        w[near_pi] = a * tn[:, None]
+    return w
 
 
 def check_rotation(R, what: str = "R") -> np.ndarray:
