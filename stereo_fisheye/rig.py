@@ -22,12 +22,24 @@ JOINT_RTOL = 1e-9  # how closely the joint covariance's diagonal blocks must equ
 def rodrigues(rvec: np.ndarray) -> np.ndarray:
     """Rotation matrix of a rotation vector (axis * angle, rad); vectorised over (..., 3)."""
     r = np.asarray(rvec, dtype=np.float64)
-    th = np.linalg.norm(r, axis=-1)[..., None, None]
-    K = skew(r)
-    th_s = np.where(th > 1e-12, th, 1.0)
-    a = np.where(th > 1e-12, np.sin(th_s) / th_s, 1.0 - th**2 / 6)
-    b = np.where(th > 1e-12, (1 - np.cos(th_s)) / th_s**2, 0.5 - th**2 / 24)
-    return np.eye(3) + a * K + b * (K @ K)
+    x, y, z = r[..., 0], r[..., 1], r[..., 2]
+    th2 = x * x + y * y + z * z
+    th = np.sqrt(th2)
+    small = th < 1e-6  # series: the next terms are below 1e-24
+    th_s = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th2 / 6, np.sin(th_s) / th_s)
+    b = np.where(small, 0.5 - th2 / 24, (1 - np.cos(th_s)) / (th_s * th_s))
+    # R = I + a [r]x + b [r]x^2, with [r]x^2 = r r^T - |r|^2 I, written out
+    R = np.empty(r.shape[:-1] + (3, 3))
+    bx, by, bz = b * x, b * y, b * z
+    ax, ay, az = a * x, a * y, a * z
+    R[..., 0, 0] = 1 - by * y - bz * z
+    R[..., 1, 1] = 1 - bx * x - bz * z
+    R[..., 2, 2] = 1 - bx * x - by * y
+    R[..., 0, 1], R[..., 1, 0] = bx * y - az, bx * y + az
+    R[..., 0, 2], R[..., 2, 0] = bx * z + ay, bx * z - ay
+    R[..., 1, 2], R[..., 2, 1] = by * z - ax, by * z + ax
+    return R
 
 
 def skew(r: np.ndarray) -> np.ndarray:

@@ -33,3 +33,12 @@ def test_half_turn_axis_up_to_sign():
     assert np.linalg.norm(w) == pytest.approx(np.pi, abs=1e-12)
     assert abs(abs(w @ axis) - np.pi) < 1e-12
     np.testing.assert_allclose(rodrigues(w), rodrigues(np.pi * axis), atol=1e-14)
+
+
+def test_rodrigues_matches_scipy_and_its_series():
+    w = np.random.default_rng(4).normal(size=(4000, 3)) * 1.5
+    np.testing.assert_allclose(rodrigues(w), Rotation.from_rotvec(w).as_matrix(), atol=1e-14)
+    for t in (0.0, 1e-9, 9.9e-7, 1.01e-6, 1e-3):  # both sides of the small-angle series
+        v = np.array([t, -t / 2, t / 3])
+        np.testing.assert_allclose(rodrigues(v), Rotation.from_rotvec(v).as_matrix(), atol=2e-16)
+    assert rodrigues(np.zeros((2, 4, 3))).shape == (2, 4, 3, 3)
