@@ -117,7 +117,7 @@ def _dense(st, obs, w):
     return J * sw[:, None], e.reshape(-1) * sw
 
 
-def _fd_cluster_gradients(st, obs, w, cl, n_cl, h=1e-7):
+def _fd_cluster_gradients(st, obs, w, cl, n_cl, h=1e-6):
     """Gradient of each cluster's cost 0.5 sum w |e|^2 over every parameter, by central differences."""
     layout = core.Layout(st)
     nc = layout.n_cam

@@ -226,7 +226,7 @@ def test_independent_noise_stated_covariance_is_the_formal_one_within_a_few_perc
     u = cal.info["uncertainty"]
     assert u["n_views"] == 12 and "view-clustered" in u["method"] and "note" not in u
     assert set(u["std_ratio"]) == set(cal.param_names) - {"mu"}
-    assert all(1.0 <= r < 1.25 for r in u["std_ratio"].values()), u
+    assert all(1.0 - 1e-12 <= r < 1.25 for r in u["std_ratio"].values()), u  # 1 to rounding
     assert 1.0 <= u["max_variance_ratio"] < 2.0
     # the stated covariance is the camera's, never below the formal one
     assert cal.camera.covariance is not None and np.array_equal(cal.camera.covariance, cal.covariance)
