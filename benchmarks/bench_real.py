@@ -38,6 +38,7 @@ from stereo_fisheye import io
 
 REPO = Path(__file__).resolve().parents[1]
 TARGET_FILE = REPO / "calibration" / "targets" / "gmsl_checkerboard_8x6.yaml"
+OURS: dict = {}  # extra keyword arguments of our calibrators (--board-warp)
 CRIT = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 1e-3)
 
 
@@ -124,7 +125,7 @@ def cv_fisheye_calibrate(dets, target, size, guess=None):
 
 def ours_calibrate(dets, target, names):
     t0 = time.perf_counter()
-    cal = sf.calibrate_camera(dets, target, names=names)
+    cal = sf.calibrate_camera(dets, target, names=names, **OURS)
     return cal, time.perf_counter() - t0
 
 
@@ -168,8 +169,8 @@ def random_splits(dets, target, k: int, seed: int = 1) -> dict:
     rows = []
     for _ in range(k):
         p = rng.permutation(n)
-        a = sf.calibrate_camera([views[i] for i in np.sort(p[: n // 2])], target)
-        b = sf.calibrate_camera([views[i] for i in np.sort(p[n // 2:])], target)
+        a = sf.calibrate_camera([views[i] for i in np.sort(p[: n // 2])], target, **OURS)
+        b = sf.calibrate_camera([views[i] for i in np.sort(p[n // 2:])], target, **OURS)
         c, cf, _ = compare_halves(a, b)
         rows.append([c.consistency["mean_chi2"], cf.consistency["mean_chi2"], c.consistency["frac_within_95"],
                      cf.consistency["frac_within_95"]])
@@ -214,8 +215,8 @@ def mono_section(label, paths, target, report, splits: int = 0):
             ids = np.intersect1d(x.ids, y.ids)
             da.append(x.subset(np.isin(x.ids, ids)))
             db.append(y.subset(np.isin(y.ids, ids)))
-        ca = sf.calibrate_camera(da, target, names=names, outlier_k=1e6)
-        cb_ = sf.calibrate_camera(db, target, names=names, outlier_k=1e6)
+        ca = sf.calibrate_camera(da, target, names=names, outlier_k=1e6, **OURS)
+        cb_ = sf.calibrate_camera(db, target, names=names, outlier_k=1e6, **OURS)
         rows += [["detectors on identical ids: ours", f"{ca.rms:.4f}", sum(v["n"] for v in ca.per_view), ca.n_views, "-"],
                  ["detectors on identical ids: OpenCV", f"{cb_.rms:.4f}", sum(v["n"] for v in cb_.per_view),
                   cb_.n_views, "-"]]
@@ -268,7 +269,7 @@ def stereo_section(data, target, report, cals):
     names = [p.name for p, _ in pairing.pairs]
     print(f"\n=== stereo: {len(names)} pairs")
     t0 = time.perf_counter()
-    rc = sf.calibrate_rig(dl, dr, target, names=names)
+    rc = sf.calibrate_rig(dl, dr, target, names=names, **OURS)
     t_ours = time.perf_counter() - t0
     size = rc.rig.left.image_size
     cl, cr = cals["left"][2], cals["right"][2]
@@ -332,7 +333,7 @@ def stereo_section(data, target, report, cals):
         sel_l.append(a if ok else None)
         sel_r.append(b if ok else None)
     t0 = time.perf_counter()
-    rc_same = sf.calibrate_rig(sel_l, sel_r, target, names=names, outlier_k=1e6)
+    rc_same = sf.calibrate_rig(sel_l, sel_r, target, names=names, outlier_k=1e6, **OURS)
     t_same = time.perf_counter() - t0
     n_same = sum(v.get("n_left", 0) + v.get("n_right", 0) for v in rc_same.per_view)
     print(f"ours on the same {sum(a is not None for a in sel_l)} pairs / {n_same} points (no rejection): rms "
@@ -383,7 +384,10 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
     ap.add_argument("--json", help="write the figures as JSON")
     ap.add_argument("--splits", type=int, default=8, help="random halves for the uncertainty check (0: none)")
+    ap.add_argument("--board-warp", action="store_true", help="ours fits the board's deflection (board_warp=True)")
     args = ap.parse_args(argv)
+    if args.board_warp:
+        OURS["board_warp"] = True
     data = Path(args.data)
     if not (data / "ros_gmsl_mono").is_dir():
         print(f"no real data at {data} (expected ros_gmsl_mono/ and ros_gmsl_stereo/)", file=sys.stderr)

@@ -100,6 +100,9 @@ class State:
     R_rig: np.ndarray = field(default_factory=lambda: np.eye(3))
     t_rig: np.ndarray = field(default_factory=lambda: np.zeros(3))
     free_rig: bool = False
+    warp: np.ndarray | None = None  # (2,) board deflection (c_x, c_y), metres; None: a flat board
+    warp_frame: np.ndarray | None = None  # (4,) x_mid, y_mid, half width, half height (m), see warp_basis
+    free_warp: bool = False  # fit the deflection (two columns shared by every view)
 
     def __post_init__(self):
         self.lenses = [fast_lens(m) for m in self.lenses]
@@ -107,7 +110,8 @@ class State:
     def copy(self) -> "State":
         return State(list(self.lenses), [p.copy() for p in self.intr], [f.copy() for f in self.free_intr],
                      self.R_pose.copy(), self.t_pose.copy(), self.free_pose.copy(), self.R_rig.copy(),
-                     self.t_rig.copy(), self.free_rig)
+                     self.t_rig.copy(), self.free_rig,
+                     None if self.warp is None else self.warp.copy(), self.warp_frame, self.free_warp)
 
     @property
     def n_cams(self) -> int:
@@ -135,6 +139,10 @@ class Layout:
         if st.free_rig and st.n_cams > 1:
             self.rig_col = off
             off += 6
+        self.warp_col = -1
+        if st.free_warp and st.warp is not None:
+            self.warp_col = off
+            off += 2
         self.n_cam = off
         self.pose_index = np.full(st.free_pose.size, -1, dtype=np.int64)  # local index of a free pose
         nf = int(st.free_pose.sum())
@@ -160,21 +168,70 @@ def _cross_rows(a: np.ndarray, J: np.ndarray) -> np.ndarray:
     return np.stack([ay * gz - az * gy, az * gx - ax * gz, ax * gy - ay * gx], axis=-1)
 
 
+WARP_MODEL = ("z = c_x (1 - u^2) + c_y (1 - v^2) in the board frame, u, v the board coordinates "
+              "normalised to [-1, 1] over the target's points; z points into the board (away from a camera "
+              "facing its printed side), so c > 0: the middle lies behind its edges")
+
+
+def warp_basis(frame: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """The board deflection's basis ``(1 - u^2, 1 - v^2)`` at board points X.
+
+    The deflected board (:data:`WARP_MODEL`) has ``z = warp_basis(frame, X) @ (c_x, c_y)``: a
+    parabolic bow along x with depth ``c_x`` at ``u = 0`` and zero at the target's left and right
+    edges, and the same along y with ``c_y``; the middle is displaced by ``c_x + c_y``.
+
+    Parameters
+    ----------
+    frame : (4,) array_like
+        ``(x_mid, y_mid, half_width, half_height)`` of the target's points, metres, in the board
+        frame: ``u = (x - x_mid) / half_width``, ``v = (y - y_mid) / half_height``.  The half
+        sizes must be positive.
+    X : (N, 3) ndarray
+        Board points (metres, board frame); their z is ignored.
+
+    Returns
+    -------
+    (N, 2) ndarray
+        ``(1 - u^2, 1 - v^2)``, dimensionless: 1 on the centre lines, 0 on the edges, negative
+        beyond them.
+    """
+    u = (X[:, 0] - frame[0]) / frame[2]
+    v = (X[:, 1] - frame[1]) / frame[3]
+    return np.stack([1.0 - u * u, 1.0 - v * v], axis=1)
+
+
+def board_points(st: State, X: np.ndarray) -> np.ndarray:
+    """Board points as the model sees them: X (N, 3, metres, board frame) with z moved by the
+    deflection ``st.warp`` (:func:`warp_basis`); X itself (not a copy) when ``st.warp`` is None."""
+    if st.warp is None:
+        return X
+    Xw = X.copy()
+    Xw[:, 2] += warp_basis(st.warp_frame, X) @ st.warp
+    return Xw
+
+
 def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | None = None):
     """Residuals ``e = project - q`` (N, 2), validity (N,) and the Jacobian :class:`Blocks`.
 
     Invalid projections (outside a model's valid range) give NaN residual rows and zero Jacobian
-    rows; the caller decides what to do with them.
+    rows; the caller decides what to do with them.  With ``st.warp`` the board points are
+    deflected along the board normal (:func:`board_points`); the two deflection parameters are
+    camera-block columns shared by every view.
     """
     N = obs.n
     e = np.full((N, 2), np.nan)
     valid = np.zeros(N, dtype=bool)
-    pb = (st.R_pose[obs.pose] @ obs.X[:, :, None])[:, :, 0]  # rotated board points
+    X = board_points(st, obs.X)
+    pb = (st.R_pose[obs.pose] @ X[:, :, None])[:, :, 0]  # rotated board points
     p0 = pb + st.t_pose[obs.pose]
     if jac:
         layout = layout or Layout(st)
         groups = []
         J_pose = np.zeros((N, 2, 6))
+        if layout.warp_col >= 0:
+            # d p0 / d c_k = (board normal in camera 0) * basis_k
+            normal = st.R_pose[obs.pose][:, :, 2]
+            basis = warp_basis(st.warp_frame, obs.X)
     for c in range(st.n_cams):
         sel = np.flatnonzero(obs.cam == c)
         if sel.size == 0:
@@ -201,6 +258,10 @@ def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | No
         if c > 0 and layout.rig_col >= 0:
             parts.append(np.concatenate([_cross_rows(pc - st.t_rig, Jp), Jp], axis=2))
             cols.append(layout.rig_col + np.arange(6))
+        if layout.warp_col >= 0:
+            gn = np.einsum("nij,nj->ni", Jp_pose, normal[sel])  # (n, 2): pixels per metre along the normal
+            parts.append(gn[:, :, None] * basis[sel][:, None, :])
+            cols.append(layout.warp_col + np.arange(2))
         groups.append((sel, np.concatenate(cols), np.concatenate(parts, axis=2)))
     if not jac:
         return e, valid, None
@@ -341,6 +402,8 @@ def apply_step(st: State, dc: np.ndarray, dp: np.ndarray, layout: Layout) -> Sta
         d = dc[layout.rig_col : layout.rig_col + 6]
         new.R_rig = rodrigues(d[:3]) @ st.R_rig
         new.t_rig = st.t_rig + d[3:]
+    if layout.warp_col >= 0:
+        new.warp = st.warp + dc[layout.warp_col : layout.warp_col + 2]
     idx = np.flatnonzero(layout.pose_index >= 0)
     if idx.size:
         d = dp[layout.pose_index[idx]]

@@ -158,7 +158,8 @@ class CameraCalibration:
             "param_std_formal": {n: float(s) for n, s in zip(self.param_names, self.param_std_formal)},
             "gauge": f"{GAUGE} held fixed (only k_i * mu is observable)",
             **{k: v for k, v in self.info.items() if k in ("seed_fov_deg", "theta_max_observed_deg",
-                                                               "redetect_rounds", "model_choice", "uncertainty")},
+                                                               "redetect_rounds", "model_choice", "uncertainty",
+                                                               "board_deflection")},
         }
 
 
@@ -523,6 +524,39 @@ class _Opts:
     max_iter: int = 50
     fronto_deg: float = 5.0
     max_focal_rel_std: float = 0.02
+    board_warp: bool = False
+
+
+WARP_MIN_VIEWS = 4  # board_warp: the deflection is shared by the views; with fewer it trades off with the lens
+
+
+def _warp_frame(target: PlanarTarget) -> np.ndarray:
+    """``(x_mid, y_mid, half_width, half_height)`` (4,), metres, of the target's points in the board
+    frame: the box that :func:`calib_core.warp_basis` normalises to ``u, v`` in [-1, 1]."""
+    P = target.points()
+    lo, hi = P[:, :2].min(0), P[:, :2].max(0)
+    return np.r_[(lo + hi) / 2, np.maximum((hi - lo) / 2, 1e-9)]
+
+
+def _check_board_warp(board_warp) -> bool:
+    if not isinstance(board_warp, (bool, np.bool_)):
+        raise InputError(f"board_warp must be True or False, got {board_warp!r}")
+    return bool(board_warp)
+
+
+def _check_warp_views(opts: _Opts, vw: _Views, side: str = "") -> None:
+    n = sum(d is not None for d in vw.dets)
+    if opts.board_warp and n < WARP_MIN_VIEWS:
+        raise InputError(f"{side}board_warp=True needs at least {WARP_MIN_VIEWS} views with a detected target "
+                         f"(the deflection is shared by the views; with fewer it trades off with the lens "
+                         f"distortion), got {n}")
+
+
+def _start_warp(st: core.State, target: PlanarTarget, warp: np.ndarray | None = None) -> None:
+    """Make the board deflection (c_x, c_y) in metres free in ``st``, starting flat or from ``warp``."""
+    st.warp = np.zeros(2) if warp is None else np.asarray(warp, float).copy()
+    st.warp_frame = _warp_frame(target)
+    st.free_warp = True
 
 
 def _opts(loss, outlier_k, min_points, max_rms) -> _Opts:
@@ -890,6 +924,9 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
         prob.fit([stages[0]], robust=True, ftol=1e-7, max_iter=8)
     prob.reject_mirrored(target)
     prob.refine([[s] for s in stages[1:]])
+    if opts.board_warp:  # the board's deflection, once the lens is close
+        _start_warp(prob.st, target)
+        prob.refine([stages[-1:]])
     _require_views(len(prob.usable_views(0)), views.names, prob.rejected, side)
     return _Mono(prob, lens, views.image_size, views, pose_of_view, seed_fov)
 
@@ -1043,6 +1080,19 @@ def _inflation(formal: np.ndarray, stated: np.ndarray, names: Sequence[str], unc
     return out
 
 
+def _deflection_info(st: core.State, unc: core.Uncertainty) -> dict:
+    """The fitted board deflection (JSON-friendly): ``model`` (:data:`calib_core.WARP_MODEL`),
+    ``c_mm`` = (c_x, c_y) in mm, ``frame_m`` (the [-1, 1] box, :func:`calib_core.warp_basis`) and,
+    when the covariance is finite, ``std_mm`` (stated) and ``std_formal_mm`` (formal)."""
+    out = {"model": core.WARP_MODEL, "c_mm": (1000 * st.warp).tolist(),
+           "frame_m": np.asarray(st.warp_frame, float).tolist()}
+    k = unc.layout.warp_col
+    if k >= 0 and np.all(np.isfinite(unc.stated)):
+        out["std_mm"] = (1000 * np.sqrt(np.diag(unc.stated)[k:k + 2])).tolist()
+        out["std_formal_mm"] = (1000 * np.sqrt(np.diag(unc.formal)[k:k + 2])).tolist()
+    return out
+
+
 def _camera_result(prob: _Problem, c: int, unc: core.Uncertainty, views: _Views,
                    target: PlanarTarget, image_size, extra_info: dict) -> CameraCalibration:
     lens = prob.st.lenses[c]
@@ -1068,6 +1118,8 @@ def _camera_result(prob: _Problem, c: int, unc: core.Uncertainty, views: _Views,
     rejected = [r for r in prob.all_rejected if r.get("side") == prob.sides[c]]
     info = {"theta_max_observed_deg": _observed_theta_max(prob, c), "s2": unc.s2,
             "uncertainty": _inflation(cov_formal, cov, lens.param_names, unc), **extra_info}
+    if prob.st.warp is not None:
+        info["board_deflection"] = _deflection_info(prob.st, unc)
     # the camera itself, with provenance
     cam = CameraModel(get_model(lens.name, n_params=lens.n_params), params, image_size, covariance=cov)
     cal = CameraCalibration(cam, rms, per_view, cov, std, rejected, poses, list(views.names), sigma,
@@ -1112,6 +1164,7 @@ def calibrate_camera(
     detector: Callable | None = None,
     progress: Callable | None = None,
     skip_bad_input: bool = False,
+    board_warp: bool = False,
 ) -> CameraCalibration:
     """Calibrate one camera from views of a planar target.
 
@@ -1161,6 +1214,13 @@ def calibrate_camera(
         Leave out, each with its reason in ``.rejected``, files that cannot be read and views of
         another image size than the majority, instead of raising (what the CLI does on a folder).
         Duplicated views (identical image content or detections) are always used once and listed.
+    board_warp : bool
+        Also fit a deflection of the board shared by all views, ``z = c_x (1 - u^2) + c_y (1 -
+        v^2)`` in the board frame (:func:`calib_core.warp_basis`; z points into the board, so
+        ``c > 0`` puts the middle behind the edges), once the lens is close.  The fitted (c_x,
+        c_y) in mm with its standard deviation is ``info["board_deflection"]`` and goes into the
+        camera's ``meta``; the camera itself is an ordinary one and the target is unchanged.
+        Needs at least 4 views.  Default False: a flat board.
 
     Returns
     -------
@@ -1170,13 +1230,14 @@ def calibrate_camera(
     ------
     InputError
         Views not a sequence, unreadable images, different image sizes, ids beyond the target,
-        bad options.
+        bad options (``board_warp`` not a bool, or True with fewer than 4 views with detections).
     CalibrationError
         Fewer than 3 usable views, all views fronto-parallel, an undetermined focal length, or a
         final rms above ``max_rms``; the message names the views and reasons.
     """
     target = _check_target(target)
     opts = _opts(loss, outlier_k, min_points, max_rms)
+    opts.board_warp = _check_board_warp(board_warp)
     if decentering not in (True, False, "auto"):
         raise InputError(f"decentering must be True, False or 'auto', got {decentering!r}")
     if decentering is True and model == "kannala_brandt":
@@ -1184,6 +1245,7 @@ def calibrate_camera(
     lens = _lens_for(model, n_terms)
     fix = _check_fix(lens, fix)
     vw = _prepare(views, target, image_size, names, detector=detector, progress=progress, skip_bad=skip_bad_input)
+    _check_warp_views(opts, vw)
     mono = _calibrate_mono(vw, target, lens, fix, initial, fov_guess, opts)
     cal = _finish_mono(mono, target, opts)
     if decentering == "auto" and model == "kannala_brandt":
@@ -1252,9 +1314,12 @@ def _holdout_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _O
         train = ~np.isin(prob.obs.view, fold) & prob.active
         st = core.State([lens], [params.copy()], [stages[-1].copy()], prob.st.R_pose.copy(),
                         prob.st.t_pose.copy(), prob.st.free_pose.copy())
+        if prob.st.warp is not None:  # the held-out views see the same (fitted) board
+            st.warp, st.warp_frame, st.free_warp = prob.st.warp.copy(), prob.st.warp_frame, True
         st_tr, _ = core.levenberg_marquardt(st, _sub(prob.obs, train), None, opts.max_iter)
         st_te = st_tr.copy()
         st_te.free_intr = [np.zeros(lens.n_params, dtype=bool)]
+        st_te.free_warp = False
         o_te = _sub(prob.obs, test)
         st_te, _ = core.levenberg_marquardt(st_te, o_te, None, opts.max_iter)
         norms, valid = core.residual_norms(st_te, o_te)
@@ -1472,6 +1537,7 @@ def calibrate_rig(
     detector: Callable | None = None,
     progress: Callable | None = None,
     skip_bad_input: bool = False,
+    board_warp: bool = False,
 ) -> RigCalibration:
     """Calibrate a stereo rig: both cameras' intrinsics, the rig transform and every board pose.
 
@@ -1488,8 +1554,9 @@ def calibrate_rig(
     left_views, right_views : sequences of equal length
         Pair i is ``(left_views[i], right_views[i])``: images, paths, Detections or None.
     target, model, n_terms, names, fix, fov_guess, loss, outlier_k, min_points, max_rms, redetect,
-    detector, progress, skip_bad_input
-        As :func:`calibrate_camera` (``fix`` applies to both cameras; with ``skip_bad_input`` an
+    detector, progress, skip_bad_input, board_warp
+        As :func:`calibrate_camera` (one deflection for the board both cameras see, in
+        ``info["board_deflection"]``, each camera's and the rig's ``meta``) (``fix`` applies to both cameras; with ``skip_bad_input`` an
         unreadable file or an image of a minority size loses only its own side of the pair, with
         the reason in ``.rejected``).
     decentering : bool or "auto"
@@ -1505,12 +1572,13 @@ def calibrate_rig(
     Raises
     ------
     InputError
-        Sequences of different lengths, bad views (as :func:`calibrate_camera`).
+        Sequences of different lengths, bad views, bad options (as :func:`calibrate_camera`).
     CalibrationError
         Either camera has fewer than 3 usable views, or the joint fit does not meet ``max_rms``.
     """
     target = _check_target(target)
     opts = _opts(loss, outlier_k, min_points, max_rms)
+    opts.board_warp = _check_board_warp(board_warp)
     if decentering not in (True, False, "auto"):
         raise InputError(f"decentering must be True, False or 'auto', got {decentering!r}")
     if decentering is True and model == "kannala_brandt":
@@ -1534,6 +1602,8 @@ def calibrate_rig(
     dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, None, progress)
     vl = _validate(dl, names_l, src_l, target, sizes[0], "left ", skip_bad_input, notes_l)
     vr = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)
+    _check_warp_views(opts, vl, "left ")
+    _check_warp_views(opts, vr, "right ")
     rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None, auto, n_terms)
     lens = get_model(rc.rig.left.model, n_params=rc.rig.left.params.size)  # the model chosen
     rounds = 0
@@ -1686,6 +1756,8 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     free = [_stages(lens, fix)[-1], _stages(lens, fix)[-1]]
     st = core.State([lens, lens], [pl.st.intr[0].copy(), pr.st.intr[0].copy()], free,
                     np.array(Rs), np.array(ts), np.ones(len(Rs), dtype=bool), R_rig, t_rig, True)
+    if opts.board_warp:  # one board for both cameras: start from the mean of the two monocular fits
+        _start_warp(st, target, 0.5 * (pl.st.warp + pr.st.warp))
     sig = (cal_l.sigma, cal_r.sigma)
     w_cam = np.array([1.0 / max(sig[0], 1e-4) ** 2, 1.0 / max(sig[1], 1e-4) ** 2])
     prob = _Problem(st, obs, [vl.names, vr.names], opts, w_cam, sides=("left", "right"))
@@ -1757,6 +1829,8 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                "rig_std": {"rotation_deg": np.degrees(np.sqrt(np.diag(cov_rig)[:3])).tolist(),
                            "translation_mm": (1000 * np.sqrt(np.diag(cov_rig)[3:])).tolist()},
                "gauge": f"{GAUGE} held fixed in both cameras", "uncertainty": unc_rig}
+    if prob.st.warp is not None:
+        summary["board_deflection"] = left.info["board_deflection"]
     rig = StereoRig(left.camera, right.camera, prob.st.R_rig, prob.st.t_rig, covariance=cov_rig,
                     joint_covariance=cov_joint, meta=provenance(calibration=summary))
     for cal in (left, right):
@@ -1766,6 +1840,8 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     info = {"s2": s2, "rig_rotvec": rotation_vector(prob.st.R_rig), "uncertainty": unc_rig,
             "relabelled_right": {names[i]: "turned by a symmetry of the grid to agree with the left labels"
                                  for i in relabelled}}
+    if "board_deflection" in summary:
+        info["board_deflection"] = summary["board_deflection"]
     if relabelled:
         rig.meta["calibration"]["relabelled_right"] = info["relabelled_right"]
     return RigCalibration(rig, rms, left, right, cov_rig, per_view, prob.all_rejected, poses, list(names), info,

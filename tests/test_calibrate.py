@@ -789,3 +789,80 @@ def test_cli_calibrate_from_a_detections_file_with_split_halves(tmp_path, capsys
     ranked = [f["model"] for f in cam.meta["calibration"]["model_comparison"]]
     assert set(ranked[:2]) == {"kannala_brandt", "equisolid"}
     assert _projection_difference(_rig().left, cam, 85.0)["rms"] < 0.05
+
+
+def test_board_warp_jacobian_matches_finite_differences():
+    """The two shared deflection columns (and everything else, with a bent board) vs central differences."""
+    from stereo_fisheye.calibrate import _warp_frame
+
+    rig = _rig()
+    ds = _data(n=3)
+    lens = rig.left.lens
+    obs = []
+    for i in range(3):
+        for c, side in enumerate(("left", "right")):
+            q, vis = ds.true_points(i, side)
+            ids = np.flatnonzero(vis)[:10]
+            obs.append(calib_core.Observations(np.full(ids.size, c), np.full(ids.size, i), TARGET.points()[ids],
+                                               q[ids], np.full(ids.size, i), ids))
+    obs = calib_core.Observations.concat(obs)
+    free = np.array([True, True, True, False, True])
+    st = calib_core.State([lens, lens], [rig.left.params.copy(), rig.right.params.copy()], [free, free],
+                          np.array([p[0] for p in ds.poses]), np.array([p[1] for p in ds.poses]),
+                          np.ones(3, bool), rig.R.copy(), rig.t.copy(), True, np.array([0.003, -0.002]),
+                          _warp_frame(TARGET), True)
+    layout = calib_core.Layout(st)
+    assert layout.warp_col == layout.n_cam - 2
+    J = calib_core.jacobian_sparse(st, obs).toarray()
+    h = 1e-6
+    nc = layout.n_cam
+
+    def res(d):
+        s2 = calib_core.apply_step(st, d[:nc], d[nc:].reshape(-1, 6), layout)
+        return calib_core.evaluate(s2, obs, False)[0].reshape(-1)
+
+    for j in range(layout.n):
+        dx = np.zeros(layout.n)
+        dx[j] = h
+        num = (res(dx) - res(-dx)) / (2 * h)
+        assert np.allclose(J[:, j], num, rtol=1e-5, atol=1e-4 * max(1.0, np.abs(num).max())), j
+
+
+def _bent_dets(c_m, noise=NOISE, seed=0):
+    from stereo_fisheye.calibrate import _warp_frame
+
+    ds, cam = _data(), _rig().left
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, (R, t) in enumerate(ds.poses):
+        _, vis = ds.true_points(i, "left")
+        ids = np.flatnonzero(vis)
+        X = TARGET.points()[ids].copy()
+        X[:, 2] += calib_core.warp_basis(_warp_frame(TARGET), X) @ np.asarray(c_m)
+        q = cam.project(X @ R.T + t)
+        out.append(sf.Detection(q + rng.normal(0, noise, q.shape), ids, (1280, 960)))
+    return out
+
+
+@pytest.mark.parametrize("c_mm", [(0.0, 0.0), (2.0, -1.0)])
+def test_board_warp_recovers_the_true_deflection(c_mm):
+    cal = sf.calibrate_camera(_bent_dets(np.array(c_mm) / 1000), TARGET, board_warp=True)
+    d = cal.info["board_deflection"]
+    assert np.all(np.abs(np.array(d["c_mm"]) - c_mm) < 4 * np.array(d["std_mm"])), d
+    assert np.all(np.array(d["std_mm"]) < 0.02)  # mm
+    assert cal.rms == pytest.approx(NOISE * np.sqrt(2), rel=0.15)
+    assert _projection_difference(_rig().left, cal.camera, 85.0)["rms"] <= 0.05
+
+
+def test_a_bent_board_fitted_flat_biases_the_lens():
+    cal = sf.calibrate_camera(_bent_dets(np.array([0.002, -0.001])), TARGET)
+    assert "board_deflection" not in cal.info
+    assert cal.rms > 5 * NOISE * np.sqrt(2)
+    assert _projection_difference(_rig().left, cal.camera, 85.0)["rms"] > 0.5
+
+
+def test_board_warp_must_be_a_bool():
+    with pytest.raises(sf.InputError, match="board_warp"):
+        sf.calibrate_camera(_dets(_data()), TARGET, board_warp="yes")
+    with pytest.raises(sf.InputError, match="board_warp"):
+        sf.calibrate_rig(_dets(_data()), _dets(_data(), "right"), TARGET, board_warp=1)
