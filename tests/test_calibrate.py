@@ -828,18 +828,21 @@ def test_board_warp_jacobian_matches_finite_differences():
         assert np.allclose(J[:, j], num, rtol=1e-5, atol=1e-4 * max(1.0, np.abs(num).max())), j
 
 
-def _bent_dets(c_m, noise=NOISE, seed=0):
+def _bent_dets(c_m, noise=NOISE, seed=0, side="left", n=12):
+    """Detections of a board bent by (c_x, c_y) = c_m metres (poses in the left frame)."""
     from stereo_fisheye.calibrate import _warp_frame
 
-    ds, cam = _data(), _rig().left
+    ds, rig = _data(n=n), _rig()
+    cam = rig.left if side == "left" else rig.right
     rng = np.random.default_rng(seed)
     out = []
     for i, (R, t) in enumerate(ds.poses):
-        _, vis = ds.true_points(i, "left")
+        _, vis = ds.true_points(i, side)
         ids = np.flatnonzero(vis)
         X = TARGET.points()[ids].copy()
         X[:, 2] += calib_core.warp_basis(_warp_frame(TARGET), X) @ np.asarray(c_m)
-        q = cam.project(X @ R.T + t)
+        p = X @ R.T + t
+        q = cam.project(p if side == "left" else p @ rig.R.T + rig.t)
         out.append(sf.Detection(q + rng.normal(0, noise, q.shape), ids, (1280, 960)))
     return out
 
@@ -866,3 +869,66 @@ def test_board_warp_must_be_a_bool():
         sf.calibrate_camera(_dets(_data()), TARGET, board_warp="yes")
     with pytest.raises(sf.InputError, match="board_warp"):
         sf.calibrate_rig(_dets(_data()), _dets(_data(), "right"), TARGET, board_warp=1)
+
+
+def test_board_warp_needs_four_views():
+    dets = _bent_dets([0.002, -0.001])
+    with pytest.raises(sf.InputError, match="at least 4 views"):
+        sf.calibrate_camera(dets[:3], TARGET, board_warp=True)
+    with pytest.raises(sf.InputError, match="at least 4 views"):  # None entries do not count
+        sf.calibrate_camera(dets[:3] + [None, None], TARGET, board_warp=True)
+    with pytest.raises(sf.InputError, match="left board_warp=True needs at least 4 views"):
+        sf.calibrate_rig(dets[:3], _bent_dets([0.002, -0.001], side="right")[:3], TARGET, board_warp=True)
+
+
+def test_board_warp_rig_recovers_the_deflection_and_the_rig():
+    c_mm = np.array([2.0, -1.0])
+    rc = sf.calibrate_rig(_bent_dets(c_mm / 1000), _bent_dets(c_mm / 1000, side="right", seed=1), TARGET,
+                          board_warp=True)
+    d = rc.info["board_deflection"]
+    assert np.all(np.abs(np.array(d["c_mm"]) - c_mm) < 4 * np.array(d["std_mm"])), d
+    assert np.all(np.array(d["std_mm"]) < 0.02)
+    assert rc.rig.meta["calibration"]["board_deflection"] == d
+    assert rc.left.info["board_deflection"] == d == rc.right.info["board_deflection"]
+    assert rc.rms == pytest.approx(NOISE * np.sqrt(2), rel=0.15)
+    truth = _rig()
+    assert np.linalg.norm(rc.rig.t - truth.t) < 1e-3  # m
+    assert _projection_difference(truth.right, rc.rig.right, 85.0)["rms"] <= 0.05
+
+
+def test_board_deflection_metadata_round_trip(tmp_path):
+    """The fitted deflection is in the saved camera's metadata; the camera loads as an ordinary one."""
+    from stereo_fisheye.camera import load_camera, save_camera
+
+    cal = sf.calibrate_camera(_bent_dets([0.002, -0.001]), TARGET, board_warp=True)
+    d = cal.info["board_deflection"]
+    assert cal.camera.meta["calibration"]["board_deflection"] == d
+    assert d["frame_m"] == pytest.approx([0.16, 0.12, 0.16, 0.12])  # the 9 x 7 grid at 0.04 m, id 0 at 0
+    assert d["model"] == calib_core.WARP_MODEL
+    save_camera(cal.camera, tmp_path / "cam.json")
+    cam = load_camera(tmp_path / "cam.json")
+    assert cam.meta["calibration"]["board_deflection"] == pytest.approx(d)
+    rays = np.array([[0.3, -0.2, 1.0], [1.0, 0.5, -0.1]])
+    assert np.allclose(cam.project(rays)[0], cal.camera.project(rays)[0], equal_nan=True)
+    assert TARGET.points()[:, 2].max() == 0.0  # the target is not bent by the fit
+
+
+def test_cli_calibrate_board_warp_prints_the_deflection(tmp_path, capsys):
+    from stereo_fisheye import io
+    from stereo_fisheye.cli import main
+
+    io.write_json(tmp_path / "dets.json", {"format": "stereo-fisheye/detections", "version": 1,
+                                           "images": [{"image": f"im{i}.png", "detection": d.to_dict()}
+                                                      for i, d in enumerate(_bent_dets([0.002, -0.001]))]})
+    sf.save_target(TARGET, tmp_path / "t.yaml")
+    args = ["calibrate", "--detections", str(tmp_path / "dets.json"), "--target", str(tmp_path / "t.yaml")]
+    assert main([*args, "-o", str(tmp_path / "flat.json")]) == 0
+    assert "board deflection" not in capsys.readouterr().out
+    assert main([*args, "-o", str(tmp_path / "cam.json"), "--board-warp"]) == 0
+    text = capsys.readouterr().out
+    d = sf.load_camera(tmp_path / "cam.json").meta["calibration"]["board_deflection"]
+    c, s = d["c_mm"], d["std_mm"]
+    assert f"board deflection: c_x {c[0]:.3f} +- {s[0]:.3f} mm, c_y {c[1]:.3f} +- {s[1]:.3f} mm" in text
+    assert c == pytest.approx([2.0, -1.0], abs=0.05)
+    rms = [sf.load_camera(tmp_path / f).meta["calibration"]["rms_px"] for f in ("flat.json", "cam.json")]
+    assert rms[1] < rms[0] / 5

@@ -31,6 +31,10 @@ def _common(p: argparse.ArgumentParser) -> None:
                         "over the views says they help)")
     p.add_argument("--no-redetect", action="store_true",
                    help="do not detect again with the calibrated camera (bias-corrected centres)")
+    p.add_argument("--board-warp", action="store_true",
+                   help="also fit the board's deflection z = c_x (1 - u^2) + c_y (1 - v^2) (mm, shared by all "
+                        "views; u, v the board coordinates in [-1, 1]); printed and saved in the metadata, the "
+                        "target is unchanged (needs at least 4 views)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -77,7 +81,20 @@ def _options(args) -> dict:
         "loss": args.loss, "outlier_k": args.outlier_k, "max_rms": args.max_rms if args.max_rms > 0 else None,
         "redetect": not args.no_redetect,
         "decentering": {"off": False, "on": True, "auto": "auto"}[args.decentering],
+        "board_warp": bool(args.board_warp),
     }
+
+
+def _deflection_line(d: dict | None) -> str:
+    """One line on the fitted board deflection (mm) with its stated std, "" when not fitted."""
+    if not d:
+        return ""
+    c = d["c_mm"]
+    s = d.get("std_mm")
+    pm = [f" +- {x:.3f}" for x in s] if s else ["", ""]
+    return (f"board deflection: c_x {c[0]:.3f}{pm[0]} mm, c_y {c[1]:.3f}{pm[1]} mm (z = c_x (1 - u^2) + "
+            f"c_y (1 - v^2), u, v in [-1, 1] over the board, z into it: the centre lies {c[0] + c[1]:+.3f} mm "
+            f"along z from the corners)")
 
 
 def _bar(total: int, desc: str):
@@ -198,6 +215,9 @@ def run_calibrate(args: argparse.Namespace) -> int:
                            **opts)
     _report_skipped(cal.rejected, len(views))
     _print_camera(cal)
+    line = _deflection_line(cal.info.get("board_deflection"))
+    if line:
+        print(line)
     extra = {}
     if args.split_halves:
         sh = split_halves(views, target, names=names, **opts)
@@ -263,6 +283,9 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
     if line:
         print(line.replace("uncertainty:", "rig uncertainty:", 1))
     print(f"rms {rc.rms:.4f} px over both cameras, {len(rc.per_view)} pairs ({pairing.describe()})")
+    line = _deflection_line(rc.info.get("board_deflection"))
+    if line:
+        print(line)
     _print_rejected([r for r in rc.rejected if r.get("side") == "pair"])
     save_rig(rc.rig, out)
     print(f"wrote {out}")
