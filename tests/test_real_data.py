@@ -352,3 +352,55 @@ def test_cli_calibrate_rig_skips_an_unreadable_file_and_continues(tmp_path, caps
     reasons = [r["reason"] for r in rig.meta["calibration"]["rejected"] if r.get("side") == "right"]
     assert any("unreadable" in r and names[3].replace("left", "right") in r for r in reasons), reasons
     assert rig.baseline == pytest.approx(0.117, abs=0.006)
+
+
+def _write_detections(path, dets, names):
+    io.write_json(path, {"format": "stereo-fisheye/detections", "version": 1,
+                         "images": [{"image": n, "detection": None if d is None else d.to_dict()}
+                                    for d, n in zip(dets, names)]})
+
+
+def test_cli_calibrate_mono_set_with_board_warp(mono, target, tmp_path, capsys):
+    """The GMSL checkerboard is bowed by ~1 mm along its columns: fitting that lowers the rms below
+    the flat fit's and below OpenCV's on the same corners; the deflection is in the saved camera."""
+    dets, names = mono
+    _write_detections(tmp_path / "dets.json", dets, names)
+    out = tmp_path / "mono.json"
+    rc = main(["calibrate", "--detections", str(tmp_path / "dets.json"), "--target", str(TARGET), "-o", str(out),
+               "--board-warp"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    cam = sf.load_camera(out)
+    meta = cam.meta["calibration"]
+    d = meta["board_deflection"]
+    c, s = d["c_mm"], d["std_mm"]
+    assert f"board deflection: c_x {c[0]:.3f} +- {s[0]:.3f} mm, c_y {c[1]:.3f} +- {s[1]:.3f} mm" in text
+    assert -1.5 < c[1] < -0.8 and abs(c[1]) > 4 * s[1]  # mm: a real bow, well above its stated std
+    assert abs(c[0]) < 1.0
+    flat = sf.calibrate_camera(dets, target, names=names)
+    assert meta["rms_px"] < flat.rms - 0.03
+    warped = sf.calibrate_camera(dets, target, names=names, board_warp=True)
+    assert warped.rms == pytest.approx(meta["rms_px"], rel=1e-9)
+    assert meta["rms_px"] < _opencv_rms(_inliers(warped, dets), target, cam.image_size)
+    fx, fy = cam.focal_pixels()
+    assert fx == pytest.approx(288, abs=4) and fy == pytest.approx(288, abs=4)
+
+
+def test_cli_calibrate_rig_stereo_set_with_board_warp(stereo, target, tmp_path, capsys):
+    """One deflection for the board both cameras see: the mono set's bow again, lower rms per camera."""
+    out = tmp_path / "rig.json"
+    rc = main(["calibrate-rig", "--left", str(LEFT), "--right", str(RIGHT), "--target", str(TARGET), "-o", str(out),
+               "--no-redetect", "--board-warp"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    rig = sf.load_rig(out)
+    meta = rig.meta["calibration"]
+    d = meta["board_deflection"]
+    c, s = d["c_mm"], d["std_mm"]
+    assert f"board deflection: c_x {c[0]:.3f} +- {s[0]:.3f} mm, c_y {c[1]:.3f} +- {s[1]:.3f} mm" in text
+    assert -1.5 < c[1] < -0.8 and abs(c[0]) < 1.0
+    assert rig.left.meta["calibration"]["board_deflection"] == d
+    (dl, nl), (dr, _) = stereo
+    flat = sf.calibrate_rig(dl, dr, target, names=nl, redetect=False)
+    assert meta["rms_left_px"] < flat.left.rms - 0.03 and meta["rms_right_px"] < flat.right.rms - 0.03
+    assert rig.baseline == pytest.approx(flat.rig.baseline, abs=1e-3)
