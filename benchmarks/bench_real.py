@@ -123,6 +123,15 @@ def cv_fisheye_calibrate(dets, target, size, guess=None):
             "views": len(views), "time_s": dt, "K": K, "D": D.ravel(), "note": note}
 
 
+def deflection_text(info: dict) -> str:
+    """The fitted board deflection (--board-warp), "" when the board was taken flat."""
+    d = info.get("board_deflection")
+    if not d:
+        return ""
+    s = d.get("std_mm") or [float("nan")] * 2
+    return f"board deflection (ours): c_x {d['c_mm'][0]:.3f} +- {s[0]:.3f} mm, c_y {d['c_mm'][1]:.3f} +- {s[1]:.3f} mm"
+
+
 def ours_calibrate(dets, target, names):
     t0 = time.perf_counter()
     cal = sf.calibrate_camera(dets, target, names=names, **OURS)
@@ -197,6 +206,8 @@ def mono_section(label, paths, target, report, splits: int = 0):
         ["cv2.fisheye, the same points", f"{cv_same['rms']:.4f}", cv_same["n"], cv_same["views"], f"{cv_same['time_s']:.2f}"],
         ["cv2.fisheye, all our corners", f"{cv_all['rms']:.4f}", cv_all["n"], cv_all["views"], f"{cv_all['time_s']:.2f}"],
     ]
+    if deflection_text(cal.info):
+        print(deflection_text(cal.info))
     th = [d for d in theirs]
     if sum(d is not None for d in th) >= 3:
         cal_t, _ = ours_calibrate(th, target, names)
@@ -253,7 +264,7 @@ def mono_section(label, paths, target, report, splits: int = 0):
         "detect_ms": {"ours": 1000 * t_o, "opencv": 1000 * t_c}, "found": {"ours": n_o, "opencv": n_cv},
         "rms": {"ours": cal.rms, "opencv_same_points": cv_same["rms"], "opencv_all_corners": cv_all["rms"]},
         "time_s": {"ours": t_cal, "opencv": cv_same["time_s"]}, "halves": hv,
-        "rejected_views": [r["view"] for r in rej],
+        "rejected_views": [r["view"] for r in rej], "board_deflection": cal.info.get("board_deflection"),
     }
     return cal, ours, cv_same
 
@@ -317,6 +328,8 @@ def stereo_section(data, target, report, cals):
 
     print(f"ours: rms {rc.rms:.4f} px (left {rc.left.rms:.4f}, right {rc.right.rms:.4f}) over {len(rc.per_view)} pairs, "
           f"baseline {1000 * rc.rig.baseline:.2f} mm, {t_ours:.1f} s (detection not included)")
+    if deflection_text(rc.info):
+        print(deflection_text(rc.info))
     rows = []
     for k, v in runs.items():
         if "error" in v:
@@ -356,7 +369,8 @@ def stereo_section(data, target, report, cals):
           + "".join(f"\n  {r.get('side', '')} {r['view']}: {r['reason']}" for r in rej))
     report["stereo"] = {"rms": {"ours": rc.rms, "opencv": rms_cv}, "baseline_mm": {"ours": 1000 * rc.rig.baseline,
                         "opencv": float(1000 * np.linalg.norm(T_cv))}, "time_s": {"ours": t_ours, "opencv": t_cv},
-                        "flagged": [r["view"] for r in rej], "rotation_diff_deg": ang, "opencv_runs": runs}
+                        "flagged": [r["view"] for r in rej], "rotation_diff_deg": ang, "opencv_runs": runs,
+                        "board_deflection": rc.info.get("board_deflection")}
     return rc
 
 
