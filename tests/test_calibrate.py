@@ -323,8 +323,9 @@ def test_a_view_with_a_wrong_dlt_seed_is_reseeded_not_rejected():
     assert _projection_difference(cam, cal.camera, 85.0)["rms"] < 0.05
 
 
-def test_analytic_jacobian_matches_finite_differences():
-    """The chained Jacobian (intrinsics, rig, poses) of the solver vs central differences."""
+def _small_rig_problem(*warp):
+    """(state, observations) of a 3-pair rig problem, 10 points per view, at the truth; ``warp``:
+    the State's extra board-deflection arguments."""
     rig = _rig()
     ds = _data(n=3)
     lens = rig.left.lens
@@ -339,7 +340,13 @@ def test_analytic_jacobian_matches_finite_differences():
     free = np.array([True, True, True, False, True])
     st = calib_core.State([lens, lens], [rig.left.params.copy(), rig.right.params.copy()], [free, free],
                           np.array([p[0] for p in ds.poses]), np.array([p[1] for p in ds.poses]),
-                          np.ones(3, bool), rig.R.copy(), rig.t.copy(), True)
+                          np.ones(3, bool), rig.R.copy(), rig.t.copy(), True, *warp)
+    return st, obs
+
+
+def test_analytic_jacobian_matches_finite_differences():
+    """The chained Jacobian (intrinsics, rig, poses) of the solver vs central differences."""
+    st, obs = _small_rig_problem()
     J = calib_core.jacobian_sparse(st, obs).toarray()
     layout = calib_core.Layout(st)
     h = 1e-6
@@ -795,22 +802,7 @@ def test_board_warp_jacobian_matches_finite_differences():
     """The two shared deflection columns (and everything else, with a bent board) vs central differences."""
     from stereo_fisheye.calibrate import _warp_frame
 
-    rig = _rig()
-    ds = _data(n=3)
-    lens = rig.left.lens
-    obs = []
-    for i in range(3):
-        for c, side in enumerate(("left", "right")):
-            q, vis = ds.true_points(i, side)
-            ids = np.flatnonzero(vis)[:10]
-            obs.append(calib_core.Observations(np.full(ids.size, c), np.full(ids.size, i), TARGET.points()[ids],
-                                               q[ids], np.full(ids.size, i), ids))
-    obs = calib_core.Observations.concat(obs)
-    free = np.array([True, True, True, False, True])
-    st = calib_core.State([lens, lens], [rig.left.params.copy(), rig.right.params.copy()], [free, free],
-                          np.array([p[0] for p in ds.poses]), np.array([p[1] for p in ds.poses]),
-                          np.ones(3, bool), rig.R.copy(), rig.t.copy(), True, np.array([0.003, -0.002]),
-                          _warp_frame(TARGET), True)
+    st, obs = _small_rig_problem(np.array([0.003, -0.002]), _warp_frame(TARGET), True)
     layout = calib_core.Layout(st)
     assert layout.warp_col == layout.n_cam - 2
     J = calib_core.jacobian_sparse(st, obs).toarray()
