@@ -899,7 +899,10 @@ def test_board_deflection_metadata_round_trip(tmp_path):
     assert d["model"] == calib_core.WARP_MODEL
     save_camera(cal.camera, tmp_path / "cam.json")
     cam = load_camera(tmp_path / "cam.json")
-    assert cam.meta["calibration"]["board_deflection"] == pytest.approx(d)
+    back = cam.meta["calibration"]["board_deflection"]
+    assert set(back) == set(d) and back["model"] == d["model"]
+    for k in set(d) - {"model"}:  # lists of numbers (JSON round trip)
+        assert back[k] == pytest.approx(d[k], rel=1e-12), k
     rays = np.array([[0.3, -0.2, 1.0], [1.0, 0.5, -0.1]])
     assert np.allclose(cam.project(rays)[0], cal.camera.project(rays)[0], equal_nan=True)
     assert TARGET.points()[:, 2].max() == 0.0  # the target is not bent by the fit
