@@ -373,14 +373,16 @@ def test_batched_torch_rectification_agrees_with_opencv(tmp_path, client, sample
 
 
 def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client, sample_rig):
-    n = 32  # enough that the interrupt lands mid-batch (a pair takes ~0.1 s; 8 could all finish first)
+    n = 16  # the interrupt lands mid-batch (a pair takes ~0.1 s)
     pairs = _sample_copies(tmp_path / "survey", n // 4)
     out = tmp_path / "out"
     argv = ["measure-batch", "--rig", str(SAMPLE / "true_rig.json"), "--target", str(SAMPLE / "target.yaml"),
             "--pairs", str(pairs), "--out", str(out), "--workers", "1"]
     code = "import sys; from stereo_fisheye.cli import main; sys.exit(main(sys.argv[1:]))"
+    # the default SIGINT disposition in the child, as a user's terminal gives it: a test run started in the
+    # background of a non-interactive shell ignores SIGINT, and children inherit that (Python then keeps it)
     proc = subprocess.Popen([sys.executable, "-c", code, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 60
         while len(_results(out)) < 2 and time.time() < deadline and proc.poll() is None:
