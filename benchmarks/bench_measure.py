@@ -28,7 +28,6 @@ Rendering is slow (1280 x 960 with supersampling): ``--cache DIR`` keeps the ima
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from pathlib import Path
 
@@ -48,8 +47,7 @@ def dataset(rig, n, seed, cache: Path | None, name: str, opts: synthetic.RenderO
         d = cache / name
         truth = synthetic.load_truth(d / "truth.json") if (d / "truth.json").exists() else None
         # images rendered with other options (or by an older renderer) are rendered again
-        if truth is not None and truth.get("render") == {k: v for k, v in dataclasses.asdict(opts).items() if k != "decentering"} \
-                and len(sfio.list_images(d / "left")) == n:
+        if truth is not None and truth.get("render") == opts.record() and len(sfio.list_images(d / "left")) == n:
             imgs = [(sfio.read_image(d / "left" / v["name"]), sfio.read_image(d / "right" / v["name"]))
                     for v in truth["views"]]
             return truth, imgs

@@ -77,15 +77,19 @@ class Detection:
 
     def lookup(self, ids) -> np.ndarray:
         """Pixel positions of the given ids (NaN rows for ids not detected)."""
-        ids = np.asarray(ids, dtype=np.int64)
-        out = np.full((ids.size, 2), np.nan)
-        order = np.argsort(self.ids)
-        pos = np.searchsorted(self.ids[order], ids)
-        pos = np.clip(pos, 0, max(self.ids.size - 1, 0))
-        if self.ids.size:
-            hit = self.ids[order][pos] == ids
-            out[hit] = self.points[order][pos[hit]]
+        hit, row = self._rows(ids)
+        out = np.full((hit.size, 2), np.nan)
+        out[hit] = self.points[row[hit]]
         return out
+
+    def _rows(self, ids) -> tuple[np.ndarray, np.ndarray]:
+        """``(hit (n,) bool, row (n,) int)``: whether each id is detected, and its row where it is."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        if not self.ids.size:
+            return np.zeros(ids.size, bool), np.zeros(ids.size, np.int64)
+        order = np.argsort(self.ids)
+        row = order[np.clip(np.searchsorted(self.ids[order], ids), 0, self.ids.size - 1)]
+        return self.ids[row] == ids, row
 
     def centre_covariance(self, ids=None) -> np.ndarray | None:
         """Relative covariance shapes (n, 2, 2) of the centres of ``ids`` (all when None) from the
@@ -99,13 +103,9 @@ class Detection:
         C = centre_covariance(self.ellipses)
         if ids is None:
             return C
-        ids = np.asarray(ids, dtype=np.int64)
-        out = np.full((ids.size, 2, 2), np.nan)
-        order = np.argsort(self.ids)
-        pos = np.clip(np.searchsorted(self.ids[order], ids), 0, max(self.ids.size - 1, 0))
-        if self.ids.size:
-            hit = self.ids[order][pos] == ids
-            out[hit] = C[order][pos[hit]]
+        hit, row = self._rows(ids)
+        out = np.full((hit.size, 2, 2), np.nan)
+        out[hit] = C[row[hit]]
         return out
 
     def common(self, other: "Detection") -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -640,7 +640,7 @@ def _calibration_info(rig: StereoRig, calibration) -> dict:
             info["rig_std"] = {"rotation_deg": np.degrees(std[:3]).tolist(), "translation_mm": (1e3 * std[3:]).tolist()}
     info["rig_has_covariance"] = rig.covariance is not None
     # the joint one (cross-terms between the cameras and the rig transform) is what triangulation uses
-    info["rig_has_joint_covariance"] = getattr(rig, "joint_covariance", None) is not None
+    info["rig_has_joint_covariance"] = rig.joint_covariance is not None
     info["cameras_have_covariance"] = rig.left.covariance is not None and rig.right.covariance is not None
     return info
 

@@ -278,6 +278,10 @@ class RenderOptions:
     decentering: Decentering = field(default_factory=Decentering)
     bit_depth: int = 8
 
+    def record(self) -> dict:
+        """The options as a truth file records them (``"render"``; the decentring has its own key)."""
+        return {k: v for k, v in self.__dict__.items() if k != "decentering"}
+
 
 def _pattern(target: PlanarTarget, bx: np.ndarray, by: np.ndarray, opt: RenderOptions) -> np.ndarray:
     """Reflectance at board coordinates (metres); NaN off the board."""
@@ -504,7 +508,7 @@ def make_dataset(
         "version": 1,
         "target": target.to_dict(),
         "decentering": opt.decentering.to_dict(),
-        "render": {k: v for k, v in opt.__dict__.items() if k != "decentering"},
+        "render": opt.record(),
         "seed": seed,
         "views": views,
     }

@@ -153,8 +153,9 @@ class Triangulation:
         (1 when the covariances are right; each residual has 1 degree of freedom)."""
         if self.residual_variance is None:
             raise InputError("residual_scale needs triangulate(..., pixel_covariance=..., return_covariance=True)")
-        m = self.valid.copy() if index is None else np.zeros(len(self), bool)
+        m = self.valid
         if index is not None:
+            m = np.zeros(len(self), bool)
             m[np.asarray(index)] = True
             m &= self.valid
         r2 = np.sum(self.reprojection_error[m] ** 2, axis=1)

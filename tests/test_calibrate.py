@@ -344,12 +344,10 @@ def _small_rig_problem(*warp):
     return st, obs
 
 
-def test_analytic_jacobian_matches_finite_differences():
-    """The chained Jacobian (intrinsics, rig, poses) of the solver vs central differences."""
-    st, obs = _small_rig_problem()
+def _assert_jacobian_matches_finite_differences(st, obs, h=1e-6):
+    """Every column of the solver's sparse Jacobian against central differences of the residuals."""
     J = calib_core.jacobian_sparse(st, obs).toarray()
     layout = calib_core.Layout(st)
-    h = 1e-6
     nc = layout.n_cam
 
     def res(d):
@@ -361,6 +359,11 @@ def test_analytic_jacobian_matches_finite_differences():
         dx[j] = h
         num = (res(dx) - res(-dx)) / (2 * h)
         assert np.allclose(J[:, j], num, rtol=1e-5, atol=1e-4 * max(1.0, np.abs(num).max())), j
+
+
+def test_analytic_jacobian_matches_finite_differences():
+    """The chained Jacobian (intrinsics, rig, poses) of the solver vs central differences."""
+    _assert_jacobian_matches_finite_differences(*_small_rig_problem())
 
 
 def test_solver_reaches_the_same_minimum_as_scipy_least_squares():
@@ -805,19 +808,7 @@ def test_board_warp_jacobian_matches_finite_differences():
     st, obs = _small_rig_problem(np.array([0.003, -0.002]), _warp_frame(TARGET), True)
     layout = calib_core.Layout(st)
     assert layout.warp_col == layout.n_cam - 2
-    J = calib_core.jacobian_sparse(st, obs).toarray()
-    h = 1e-6
-    nc = layout.n_cam
-
-    def res(d):
-        s2 = calib_core.apply_step(st, d[:nc], d[nc:].reshape(-1, 6), layout)
-        return calib_core.evaluate(s2, obs, False)[0].reshape(-1)
-
-    for j in range(layout.n):
-        dx = np.zeros(layout.n)
-        dx[j] = h
-        num = (res(dx) - res(-dx)) / (2 * h)
-        assert np.allclose(J[:, j], num, rtol=1e-5, atol=1e-4 * max(1.0, np.abs(num).max())), j
+    _assert_jacobian_matches_finite_differences(st, obs)
 
 
 def _bent_dets(c_m, noise=NOISE, seed=0, side="left", n=12):
