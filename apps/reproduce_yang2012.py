@@ -37,18 +37,21 @@ import sys
 import time
 
 import numpy as np
+from yang2012_tables import YANG2012_COLUMN_ANGLES, YANG2012_TABLES
 
 import stereo_fisheye as sf
-from stereo_fisheye import io as sfio
-from stereo_fisheye.cli.common import table
-from stereo_fisheye.lines import extract_lines
-from stereo_fisheye.lines_synth import (
-    CORNER_ANGLE_DEG,
-    YANG2012_COLUMN_ANGLES,
-    YANG2012_TABLES,
-    render_line_grid,
-    sample_lines,
-)
+from stereo_fisheye.synthetic import CORNER_ANGLE_DEG, render_line_grid, sample_lines
+
+extract_lines = sf.lines.extract_lines
+write_json = sf.write_json
+
+
+def table(rows, header=None) -> str:
+    """Plain aligned columns (header first)."""
+    cells = [[str(c) for c in r] for r in ([header] if header else []) + list(rows)]
+    width = [max(len(r[i]) if i < len(r) else 0 for r in cells) for i in range(max(len(r) for r in cells))]
+    return "\n".join("  ".join(c.rjust(w) for c, w in zip(r, width)) for r in cells)
+
 
 # the paper's rows: (label, method, paper's parameter count, our n_terms)
 ROWS = [
@@ -252,7 +255,7 @@ def main(argv=None) -> int:
         results["levels"] = levels_section(SIZE)
     print(f"\n{SIZE[0]}x{SIZE[1]} images, {time.time() - t0:.1f} s")
     if args.json:
-        sfio.write_json(args.json, results)
+        write_json(args.json, results)
     return 0
 
 

@@ -30,16 +30,16 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     import stereo_fisheye as sf
-    from stereo_fisheye import synthetic as syn
-    from stereo_fisheye.batch import read_result
+    from stereo_fisheye import read_batch_result as read_result
+    from stereo_fisheye.synthetic import make_dataset, make_rig
 
     if args.demo:
         survey = args.demo / "survey"
         if not (survey / "rig.json").exists():
-            rig = syn.make_rig("equisolid", 185, (480, 360), 0.12, seed=4)
+            rig = make_rig("equisolid", 185, (480, 360), 0.12, seed=4)
             target = sf.CircleGridTarget(7, 9, 0.04, 0.012)
             print(f"rendering {args.n} pairs into {survey} ...", flush=True)
-            syn.make_dataset(rig, target, args.n, out_dir=survey, seed=4, distance=(0.3, 0.6))
+            make_dataset(rig, target, args.n, out_dir=survey, seed=4, distance=(0.3, 0.6))
             sf.save_rig(rig, survey / "rig.json")
             sf.save_target(target, survey / "target.yaml")
         rig_path, target_path, pairs, out = survey / "rig.json", survey / "target.yaml", survey, args.demo / "results"

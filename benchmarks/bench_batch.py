@@ -53,10 +53,10 @@ CHUNK = 20
 def _render_part(folder: str, size: tuple[int, int], seed: int, part: int, n: int) -> None:
     """Render ``n`` pairs (poses from seed ``seed + part``) into ``folder/part_NN``."""
     import stereo_fisheye as sf
-    from stereo_fisheye import synthetic as syn
+    from stereo_fisheye.synthetic.render import make_dataset, make_rig
 
-    rig = syn.make_rig("equisolid", 185, size, 0.12, seed=seed)
-    syn.make_dataset(rig, sf.CircleGridTarget(*TARGET_ARGS), n, out_dir=Path(folder) / f"part_{part:02d}",
+    rig = make_rig("equisolid", 185, size, 0.12, seed=seed)
+    make_dataset(rig, sf.CircleGridTarget(*TARGET_ARGS), n, out_dir=Path(folder) / f"part_{part:02d}",
                      seed=seed + 1 + part, distance=(0.3, 0.6))
 
 
@@ -65,12 +65,12 @@ def survey(cache: Path, n: int, size: tuple[int, int], seed: int = 11):
     from concurrent.futures import ProcessPoolExecutor
 
     import stereo_fisheye as sf
-    from stereo_fisheye import batch as B
-    from stereo_fisheye import synthetic as syn
+    from stereo_fisheye.measure.batch.cluster import default_workers
+    from stereo_fisheye.synthetic.render import make_rig
 
     folder = cache / f"{n}_{size[0]}x{size[1]}_s{seed}"
     target = sf.CircleGridTarget(*TARGET_ARGS)
-    rig = syn.make_rig("equisolid", 185, size, 0.12, seed=seed)
+    rig = make_rig("equisolid", 185, size, 0.12, seed=seed)
     done = folder / "rig.json"
     if not done.exists() or len(list((folder / "right").glob("*.png"))) != n:
         if folder.exists():
@@ -78,7 +78,7 @@ def survey(cache: Path, n: int, size: tuple[int, int], seed: int = 11):
         t0 = time.perf_counter()
         print(f"rendering {n} pairs of {size[0]}x{size[1]} into {folder} (once) ...", flush=True)
         parts = [(k, min(CHUNK, n - k * CHUNK)) for k in range((n + CHUNK - 1) // CHUNK)]
-        with ProcessPoolExecutor(B.default_workers()) as ex:
+        with ProcessPoolExecutor(default_workers()) as ex:
             list(ex.map(_render_part, *zip(*[(str(folder), size, seed, k, m) for k, m in parts])))
         i = 0
         for k, m in parts:
@@ -162,15 +162,15 @@ def main(argv: list[str] | None = None) -> int:
 
     cv2.setNumThreads(1)
     import stereo_fisheye as sf
-    from stereo_fisheye import batch as B
-    from stereo_fisheye.pairs import pair_files
-    from stereo_fisheye.synthetic import parse_size
+    from stereo_fisheye.io.pairs import pair_files
+    from stereo_fisheye.measure.batch.cluster import _cuda_available, default_workers, local_cluster
+    from stereo_fisheye.synthetic.render import parse_size
 
     size = parse_size(args.size)
     folder, rig, target = survey(args.cache, args.pairs, size)
     pairs = pair_files(folder / "left", folder / "right").pairs
     n = len(pairs)
-    ncores = B.default_workers()
+    ncores = default_workers()
     print(f"\nsurvey: {n} pairs {size[0]}x{size[1]} in {folder}; cores available: {ncores}; "
           f"load average before: {load()}")
     print("(batch figures exclude cluster start and a warm-up batch of 4 pairs per cluster: fixed costs, "
@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         for nw in (1, 2):
             wall[f"pool{nw}"] += pool_rate(nw, rig, strs)
             t0 = time.perf_counter()
-            cluster, client = B.local_cluster(nw)
+            cluster, client = local_cluster(nw)
             t_start = time.perf_counter() - t0
             try:
                 t0 = time.perf_counter()
@@ -245,9 +245,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"batch overhead per pair:     {100 * ov:+.1f} % wall, {100 * ov_cpu:+.1f} % CPU "
           f"({1e3 * (cpu[1] - cpu['direct']) / n:+.1f} ms) of the direct measure_pair, 1 worker  (target <= 10 %)")
     print(f"                             {100 * (cpu[2] / cpu['direct'] - 1):+.1f} % CPU with 2 workers")
-    if B._cuda_available():  # the rectified images, on the CPU (OpenCV) and on the GPU (torch, 8 pairs a call)
+    if _cuda_available():  # the rectified images, on the CPU (OpenCV) and on the GPU (torch, 8 pairs a call)
         sub = pairs[: min(n, 64)]
-        cluster, client = B.local_cluster(2)
+        cluster, client = local_cluster(2)
         try:
             rate = {}
             for dev in ("cpu", "cuda"):

@@ -26,9 +26,8 @@ import time
 import numpy as np
 
 import stereo_fisheye as sf
-from stereo_fisheye import synthetic
-from stereo_fisheye.calibrate import _projection_difference
-from stereo_fisheye.rig import rotation_vector
+from stereo_fisheye.geometry.so3 import rotation_vector
+from stereo_fisheye.synthetic.render import make_dataset, make_rig
 
 LENSES = (("stereographic", 160.0), ("equisolid", 185.0), ("equidistant", 200.0))
 TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.01)
@@ -43,7 +42,7 @@ def detections(rig, n_pairs, noise, seed, render=False, distance=(0.2, 0.55), fu
     """
     from pathlib import Path
 
-    from stereo_fisheye import io
+    from stereo_fisheye.imaging.read import read_image
 
     # board centres anywhere up to the rim: whole boards (every circle in view) then reach the edge of
     # the image circle too, so the field is observed, not extrapolated, up to its edge
@@ -52,10 +51,10 @@ def detections(rig, n_pairs, noise, seed, render=False, distance=(0.2, 0.55), fu
     if render and cache:
         folder = Path(cache) / f"{rig.meta['kind']}_{rig.meta['fov']:g}_{'full' if full else 'edges'}_{n_pairs}_{seed}"
     if folder is not None and (folder / "truth.json").is_file():
-        ds = synthetic.make_dataset(rig, TARGET, n_pairs, render=False, **kw)
-        ds.images = [(io.read_image(folder / "left" / n), io.read_image(folder / "right" / n)) for n in ds.names]
+        ds = make_dataset(rig, TARGET, n_pairs, render=False, **kw)
+        ds.images = [(read_image(folder / "left" / n), read_image(folder / "right" / n)) for n in ds.names]
     else:
-        ds = synthetic.make_dataset(rig, TARGET, n_pairs, render=render, out_dir=folder, **kw)
+        ds = make_dataset(rig, TARGET, n_pairs, render=render, out_dir=folder, **kw)
     rng = np.random.default_rng(seed + 1000 if noise_seed is None else noise_seed)
     L, R = [], []
     for i in range(n_pairs):
@@ -126,6 +125,23 @@ def opencv_rig(rig, ds, L, R, max_theta=None, fit_d=False):
     return {"rms": rms_s, "rms_left": out["left"][0], "left": left, "right": right, "R": R_, "t": np.ravel(t_)}
 
 
+def _projection_difference(truth, cam, theta_max_deg):
+    """Field error of ``cam`` against ``truth`` up to ``theta_max_deg`` (no rotation fitted), and the
+    rays of ``truth`` there that ``cam`` cannot project at all."""
+    try:
+        c = sf.compare_cameras(truth, cam, fit_rotation=False, theta_max_deg=theta_max_deg, step_px=8.0,
+                               uncertainty=False)
+        rms, mx = c.rms, c.max
+    except sf.InputError:
+        rms = mx = float("inf")
+    w, h = truth.image_size
+    uu, vv = np.meshgrid(np.arange(0, w, 8.0), np.arange(0, h, 8.0))
+    ray, ok = truth.unproject_valid(np.stack([uu.ravel(), vv.ravel()], -1))
+    ok &= np.degrees(np.arccos(np.clip(ray[:, 2], -1, 1))) <= theta_max_deg
+    _, ok_b = cam.project_valid(ray[ok])
+    return {"rms": rms, "max": mx, "n_invalid": int((~ok_b).sum())}
+
+
 def errors(rig, left, right, R, t):
     fl = _projection_difference(rig.left, left, 85.0)
     fr = _projection_difference(rig.right, right, 85.0)
@@ -153,7 +169,7 @@ def covariance_check(n_seeds: int, noise: float, pairs: int, seed: int) -> None:
     noise seeds (independent noise: both should be ~1; the stated one is never below the formal)."""
     print(f"\nreported std / spread over {n_seeds} noise seeds (noise {noise} px, edges data; 1 = consistent)")
     for kind, fov in LENSES:
-        rig = synthetic.make_rig(kind, fov)
+        rig = make_rig(kind, fov)
         est, std, rest, rstd, fstd, frstd = [], [], [], [], [], []
         for k in range(n_seeds):
             _, L, R = detections(rig, pairs, noise, seed, full=False, noise_seed=seed + 5000 + k)
@@ -197,10 +213,10 @@ def main(argv=None) -> int:
     print(hdr)
     print("-" * len(hdr))
     ratios = []
-    from stereo_fisheye import calib_core
+    from stereo_fisheye.calibrate.uncertainty import uncertainty
 
     unc_time = [0.0, 0]
-    plain_uncertainty = calib_core.uncertainty
+    plain_uncertainty = uncertainty
 
     def timed_uncertainty(*args, **kw):  # the share of our time the covariances take
         t0 = time.perf_counter()
@@ -209,11 +225,11 @@ def main(argv=None) -> int:
         unc_time[1] += 1
         return out
 
-    calib_core.uncertainty = timed_uncertainty
+    uncertainty = timed_uncertainty
     fulls = {"both": (True, False), "full": (True,), "edges": (False,)}[a.cases]
     cases = [(kind, fov, full) for full in fulls for kind, fov in LENSES if a.lens in (None, kind)]
     for kind, fov, full in cases:
-        rig = synthetic.make_rig(kind, fov)
+        rig = make_rig(kind, fov)
         ds, L, R = detections(rig, a.pairs, a.noise, a.seed, a.render, full=full, cache=a.cache)
         if a.render:  # ours gets the images: detection, calibration, detection again with the camera
             imgs_l, imgs_r = [im[0] for im in ds.images], [im[1] for im in ds.images]

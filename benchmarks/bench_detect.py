@@ -31,9 +31,15 @@ import cv2
 import numpy as np
 
 import stereo_fisheye as sf
-from stereo_fisheye import synthetic as syn
-from stereo_fisheye.detect import grid_symmetries
-from stereo_fisheye.synthetic import parse_size
+from stereo_fisheye.detect.labels import grid_symmetries
+from stereo_fisheye.synthetic.render import (
+    RenderOptions,
+    classic_camera,
+    parse_size,
+    random_board_poses,
+    render_view,
+    true_projections,
+)
 
 TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.012)
 LENSES = [("equidistant", 160.0), ("equisolid", 185.0), ("stereographic", 190.0), ("orthographic", 180.0),
@@ -64,13 +70,13 @@ def occlude(img, q, vis, rng):
 def make_views(size, n_full, n_partial, seed, cache: Path | None):
     views = []
     for li, (kind, fov) in enumerate(LENSES):
-        cam = syn.classic_camera(kind, fov, size)
+        cam = classic_camera(kind, fov, size)
         for full, n in ((True, n_full), (False, n_partial)):
             if n == 0:
                 continue
             rng = np.random.default_rng(seed + 100 * li + full)
             poses = []
-            for R, t in syn.random_board_poses(TARGET, 4 * n, cam, distance=(0.3, 0.8), max_tilt=60, full=full,
+            for R, t in random_board_poses(TARGET, 4 * n, cam, distance=(0.3, 0.8), max_tilt=60, full=full,
                                                seed=rng):
                 # full boards: every circle at least 3 px across (the detectability limit stated by
                 # detect_circle_grid); partial boards: anything the pose generator gives
@@ -81,12 +87,12 @@ def make_views(size, n_full, n_partial, seed, cache: Path | None):
             for j, (R, t) in enumerate(poses):
                 name = f"{kind}{fov:.0f}_{'full' if full else 'partial'}_{j}_{size[0]}x{size[1]}_{seed}"
                 f = cache / f"{name}.npz" if cache else None
-                q, vis = syn.true_projections(cam, TARGET, R, t)
+                q, vis = true_projections(cam, TARGET, R, t)
                 if f is not None and f.is_file():
                     img = np.load(f)["img"]
                 else:
-                    opt = syn.RenderOptions(noise_sigma=2.0, vignetting=0.3 * (j % 2), light_gradient=0.2 * (j % 3 == 0))
-                    img = syn.render_view(cam, TARGET, R, t, opt, seed=rng)
+                    opt = RenderOptions(noise_sigma=2.0, vignetting=0.3 * (j % 2), light_gradient=0.2 * (j % 3 == 0))
+                    img = render_view(cam, TARGET, R, t, opt, seed=rng)
                     if not full and j % 2 == 0:
                         img = occlude(img, q, vis, rng)
                     if f is not None:

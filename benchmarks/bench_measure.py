@@ -34,26 +34,27 @@ from pathlib import Path
 import numpy as np
 
 import stereo_fisheye as sf
-from stereo_fisheye import io as sfio
-from stereo_fisheye import synthetic
+from stereo_fisheye.imaging.read import read_image
+from stereo_fisheye.io.files import list_images
+from stereo_fisheye.synthetic.render import RenderOptions, load_truth, make_dataset, make_rig, parse_size
 
 TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.012)
 GOAL = {"mean": 0.1, "p95": 0.4}  # mm (issue 6)
 
 
-def dataset(rig, n, seed, cache: Path | None, name: str, opts: synthetic.RenderOptions, **pose_kw):
+def dataset(rig, n, seed, cache: Path | None, name: str, opts: RenderOptions, **pose_kw):
     """Rendered pairs (and their truth), from the cache folder when it holds them."""
     if cache is not None:
         d = cache / name
-        truth = synthetic.load_truth(d / "truth.json") if (d / "truth.json").exists() else None
+        truth = load_truth(d / "truth.json") if (d / "truth.json").exists() else None
         # images rendered with other options (or by an older renderer) are rendered again
-        if truth is not None and truth.get("render") == opts.record() and len(sfio.list_images(d / "left")) == n:
-            imgs = [(sfio.read_image(d / "left" / v["name"]), sfio.read_image(d / "right" / v["name"]))
+        if truth is not None and truth.get("render") == opts.record() and len(list_images(d / "left")) == n:
+            imgs = [(read_image(d / "left" / v["name"]), read_image(d / "right" / v["name"]))
                     for v in truth["views"]]
             return truth, imgs
-        ds = synthetic.make_dataset(rig, TARGET, n, out_dir=d, options=opts, seed=seed, **pose_kw)
+        ds = make_dataset(rig, TARGET, n, out_dir=d, options=opts, seed=seed, **pose_kw)
     else:
-        ds = synthetic.make_dataset(rig, TARGET, n, options=opts, seed=seed, **pose_kw)
+        ds = make_dataset(rig, TARGET, n, options=opts, seed=seed, **pose_kw)
     return ds.truth, ds.images
 
 
@@ -168,15 +169,15 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=0.05, help="OpenCV's centre noise (px), default 0.05")
     ap.add_argument("--cache", help="folder keeping the rendered images between runs")
     ap.add_argument("--seed", type=int, default=6)
-    ap.add_argument("--edge-supersample", type=int, default=synthetic.RenderOptions().edge_supersample,
+    ap.add_argument("--edge-supersample", type=int, default=RenderOptions().edge_supersample,
                     help="renderer's samples per axis on edge pixels (0: the regular 3 x 3 grid alone, whose "
                          "coherent edge quantisation costs ~0.02 px per centre)")
     a = ap.parse_args(argv)
-    size = synthetic.parse_size(a.size)
+    size = parse_size(a.size)
     cache = Path(a.cache) if a.cache else None
-    rig = synthetic.make_rig("equisolid", 185.0, size, 0.12, seed=a.seed)
-    opts = synthetic.RenderOptions(edge_supersample=a.edge_supersample)
-    tag = f"{size[0]}x{size[1]}_s{a.seed}" + ("" if a.edge_supersample == synthetic.RenderOptions().edge_supersample else f"_e{a.edge_supersample}")
+    rig = make_rig("equisolid", 185.0, size, 0.12, seed=a.seed)
+    opts = RenderOptions(edge_supersample=a.edge_supersample)
+    tag = f"{size[0]}x{size[1]}_s{a.seed}" + ("" if a.edge_supersample == RenderOptions().edge_supersample else f"_e{a.edge_supersample}")
     t0 = time.perf_counter()
     cal_truth, cal_imgs = dataset(rig, a.calib_pairs, a.seed + 100, cache, f"calib_{tag}_{a.calib_pairs}", opts,
                                   distance=(0.2, 0.6), full=False, max_theta=0.97 * 185 / 2)

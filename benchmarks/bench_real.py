@@ -34,7 +34,8 @@ import cv2
 import numpy as np
 
 import stereo_fisheye as sf
-from stereo_fisheye import io
+from stereo_fisheye.imaging.read import read_image
+from stereo_fisheye.io.files import list_images, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 TARGET_FILE = REPO / "calibration" / "targets" / "gmsl_checkerboard_8x6.yaml"
@@ -64,7 +65,7 @@ def relabel(cv_pts, ours):
 
 
 def detect_set(paths, target):
-    imgs = [io.read_image(p, grey=True) for p in paths]
+    imgs = [read_image(p, grey=True) for p in paths]
     t0 = time.perf_counter()
     ours = [sf.detect_checkerboard(im, target) for im in imgs]
     t_ours = (time.perf_counter() - t0) / len(imgs)
@@ -140,7 +141,7 @@ def ours_calibrate(dets, target, names):
 
 def compare_halves(a, b) -> tuple:
     """compare_cameras of two half calibrations with their stated and with their formal covariances."""
-    from stereo_fisheye.calibrate import _with_covariance
+    from stereo_fisheye.calibrate.results import _with_covariance
 
     tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
     c = sf.compare_cameras(a.camera, b.camera, theta_max_deg=tmax)
@@ -270,11 +271,11 @@ def mono_section(label, paths, target, report, splits: int = 0):
 
 
 def stereo_section(data, target, report, cals):
-    from stereo_fisheye.pairs import pair_files
+    from stereo_fisheye.io.pairs import pair_files
 
     pairing = pair_files(data / "ros_gmsl_stereo" / "left", data / "ros_gmsl_stereo" / "right")
-    by_l = dict(zip((p.name for p in io.list_images(data / "ros_gmsl_stereo" / "left")), cals["left"][1]))
-    by_r = dict(zip((p.name for p in io.list_images(data / "ros_gmsl_stereo" / "right")), cals["right"][1]))
+    by_l = dict(zip((p.name for p in list_images(data / "ros_gmsl_stereo" / "left")), cals["left"][1]))
+    by_r = dict(zip((p.name for p in list_images(data / "ros_gmsl_stereo" / "right")), cals["right"][1]))
     dl = [by_l[a.name] for a, _ in pairing.pairs]
     dr = [by_r[b.name] for _, b in pairing.pairs]
     names = [p.name for p, _ in pairing.pairs]
@@ -409,16 +410,16 @@ def main(argv=None) -> int:
     target = sf.load_target(TARGET_FILE)
     report: dict = {}
     print(f"stereo-fisheye {sf.__version__}, OpenCV {cv2.__version__}; target {target}")
-    mono_section("mono", io.list_images(data / "ros_gmsl_mono" / "images"), target, report, args.splits)
+    mono_section("mono", list_images(data / "ros_gmsl_mono" / "images"), target, report, args.splits)
     cals = {}
     for side in ("left", "right"):
-        cal, dets, cvs = mono_section(f"stereo {side} (alone)", io.list_images(data / "ros_gmsl_stereo" / side),
+        cal, dets, cvs = mono_section(f"stereo {side} (alone)", list_images(data / "ros_gmsl_stereo" / side),
                                       target, report, args.splits)
         cals[side] = (cal, dets, cvs)
     rc = stereo_section(data, target, report, cals)
     reference_section(data, report, cals, rc)
     if args.json:
-        io.write_json(args.json, report)
+        write_json(args.json, report)
         print(f"wrote {args.json}")
     return 0
 

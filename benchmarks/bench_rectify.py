@@ -23,8 +23,8 @@ import cv2
 import numpy as np
 
 import stereo_fisheye as sf
-from stereo_fisheye import rectify_maps
-from stereo_fisheye.rig import rodrigues
+from stereo_fisheye.geometry.so3 import rodrigues
+from stereo_fisheye.rectify.maps import build_map
 
 
 def best(fn, repeat: int) -> float:
@@ -82,11 +82,11 @@ def main() -> None:
 
     # -- map building ---------------------------------------------------------------------------
     cv_map = lambda: cv2.fisheye.initUndistortRectifyMap(K, D, R_cv, P, (w, h), cv2.CV_32FC1)  # noqa: E731
-    t_fast, t_cv = paired(lambda: rectify_maps.build_map(out, cam, R_cv.T), cv_map, rep)
-    t_exact, t_cv2 = paired(lambda: rectify_maps.build_map(out, cam, R_cv.T, exact=True), cv_map, max(1, rep // 3))
+    t_fast, t_cv = paired(lambda: build_map(out, cam, R_cv.T), cv_map, rep)
+    t_exact, t_cv2 = paired(lambda: build_map(out, cam, R_cv.T, exact=True), cv_map, max(1, rep // 3))
     cvx, cvy = cv2.fisheye.initUndistortRectifyMap(K, D, R_cv, P, (w, h), cv2.CV_32FC1)
-    mx, my, ok, info = rectify_maps.build_map(out, cam, R_cv.T)
-    ex, ey, _, _ = rectify_maps.build_map(out, cam, R_cv.T, exact=True)
+    mx, my, ok, info = build_map(out, cam, R_cv.T)
+    ex, ey, _, _ = build_map(out, cam, R_cv.T, exact=True)
     d_cv = float(max(np.max(np.abs(mx - cvx)), np.max(np.abs(my - cvy))))
     d_ex = float(max(np.max(np.abs(mx - ex)), np.max(np.abs(my - ey))))
     d_excv = float(max(np.max(np.abs(ex - cvx)), np.max(np.abs(ey - cvy))))

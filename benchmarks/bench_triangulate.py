@@ -26,7 +26,7 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 import stereo_fisheye as sf  # noqa: E402
-from stereo_fisheye import synthetic  # noqa: E402
+from stereo_fisheye.synthetic.render import make_rig
 
 TARGETS = {"midpoint": 5e6, "optimal": 1e6}  # point pairs per second (issue 6)
 
@@ -110,7 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--noise", type=float, default=0.1, help="pixel noise sigma (default 0.1 px)")
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args(argv)
-    base = synthetic.make_rig("equisolid", 185.0)
+    base = make_rig("equisolid", 185.0)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"{a.n} point pairs at 0.3-3 m, noise {a.noise} px, one thread; load average {load:.1f} on "
           f"{os.cpu_count()} cpus (timings on a busy machine are pessimistic; process cpu time in brackets)")

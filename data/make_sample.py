@@ -17,7 +17,7 @@ import argparse
 from pathlib import Path
 
 from stereo_fisheye import save_rig
-from stereo_fisheye.synthetic import Decentering, RenderOptions, make_dataset, make_rig
+from stereo_fisheye.synthetic.render import Decentering, RenderOptions, make_dataset, make_rig
 from stereo_fisheye.targets import load_target, save_target
 
 HERE = Path(__file__).resolve().parent

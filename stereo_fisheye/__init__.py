@@ -20,7 +20,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 # public name -> submodule that defines it
 _API: dict[str, str] = {
@@ -33,9 +33,9 @@ _API: dict[str, str] = {
     "CalibrationError": "errors",
     "MeasurementError": "errors",
     # lens models, cameras, rigs, targets
-    "get_model": "models",
-    "list_models": "models",
-    "model_variants": "models",
+    "get_model": "models.registry",
+    "list_models": "models.registry",
+    "model_variants": "models.registry",
     "CameraModel": "camera",
     "save_camera": "camera",
     "load_camera": "camera",
@@ -46,52 +46,77 @@ _API: dict[str, str] = {
     "CheckerboardTarget": "targets",
     "load_target": "targets",
     "save_target": "targets",
-    "Detection": "detection",
+    "Detection": "detect.detection",
     # detection
-    "detect_circle_grid": "detect",
-    "detect_circle_grid_pair": "detect",
-    "draw_detection": "detect",
-    "detect_checkerboard": "checkerboard",
-    "detect_checkerboard_verbose": "checkerboard",
-    "align_pair_labels": "checkerboard",
+    "detect_circle_grid": "detect.circles.detector",
+    "detect_circle_grid_pair": "detect.labels",
+    "draw_detection": "detect.draw",
+    "detect_checkerboard": "detect.checkerboard.detector",
+    "detect_checkerboard_verbose": "detect.checkerboard.detector",
+    "align_pair_labels": "detect.labels",
     # calibration
-    "calibrate_camera": "calibrate",
-    "calibrate_rig": "calibrate",
-    "CameraCalibration": "calibrate",
-    "RigCalibration": "calibrate",
-    "fit_projections": "calibrate",
-    "split_halves": "calibrate",
+    "calibrate_camera": "calibrate.camera",
+    "calibrate_rig": "calibrate.rig",
+    "CameraCalibration": "calibrate.results",
+    "RigCalibration": "calibrate.results",
+    "fit_projections": "calibrate.camera",
+    "split_halves": "compare",
     # rectification
-    "correct_image": "rectify",
-    "rectify_rig": "rectify",
-    "RectifiedRig": "rectify",
-    "collinearity": "rectify",
+    "correct_image": "rectify.correct",
+    "rectify_rig": "rectify.rig",
+    "RectifiedRig": "rectify.rig",
+    "collinearity": "rectify.collinearity",
     # measurement
-    "triangulate": "triangulation",
-    "Triangulation": "triangulation",
-    "measure_pair": "measure",
-    "Measurement": "measure",
-    "accuracy_report": "report",
-    "Report": "report",
-    "measure_batch": "batch",
+    "triangulate": "measure.triangulate",
+    "Triangulation": "measure.triangulate",
+    "measure_pair": "measure.pair",
+    "Measurement": "measure.pair",
+    "accuracy_report": "measure.report.build",
+    "Report": "measure.report.build",
+    "measure_batch": "measure.batch.run",
     # target-free line correction
-    "estimate_line_correction": "lines",
-    "line_correction_metrics": "lines",
-    "LineCorrection": "lines",
+    "estimate_line_correction": "lines.estimators",
+    "line_correction_metrics": "lines.metrics",
+    "LineCorrection": "lines.model",
     # real rigs and interoperability
     "compare_cameras": "compare",
     "CameraComparison": "compare",
-    "ExportResult": "interop",
-    "fit_opencv_fisheye": "interop",
-    "export_camera": "interop",
-    "import_camera": "interop",
+    "ExportResult": "interop.exchange",
+    "fit_opencv_fisheye": "interop.native",
+    "export_camera": "interop.exchange",
+    "import_camera": "interop.exchange",
+    # files and images (the package's own safe readers and atomic writers)
+    "read_image": "imaging.read",
+    "write_image": "imaging.read",
+    "to_grey": "imaging.read",
+    "list_images": "io.files",
+    "pair_files": "io.pairs",
+    "check_output": "io.files",
+    "read_json": "io.files",
+    "write_json": "io.files",
+    "write_text": "io.files",
+    "write_bytes": "io.files",
+    "to_json": "io.files",
+    "provenance": "camera",
+    # geometry
+    "rodrigues": "geometry.so3",
+    "rotation_vector": "geometry.so3",
+    # further detection, rectification and batch names
+    "detect_circle_grid_explain": "detect.circles.detector",
+    "check_image": "rectify.maps",
+    "BatchProgress": "measure.batch.run",
+    "read_batch_result": "measure.batch.records",
 }
+
+# subpackages reachable as attributes (``sf.synthetic``, ``sf.lines`` are public namespaces)
+_SUBPACKAGES = ("lines", "synthetic", "models", "io", "imaging", "geometry", "detect", "calibrate", "rectify",
+                "measure", "interop")
 
 __all__ = sorted(_API) + ["lines", "synthetic", "__version__"]
 
 
 def __getattr__(name: str) -> Any:
-    if name in ("lines", "synthetic", "models", "io"):
+    if name in _SUBPACKAGES:
         return importlib.import_module(f".{name}", __name__)
     try:
         module = _API[name]

@@ -8,11 +8,14 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from . import io as _io
 from .errors import FileFormatError, InputError, ModelError
-from .models import LensModel, RadialModel, as_pixels, as_points, get_model, model_variants
+from .io.files import read_json, write_json
+from .models.base import LensModel, as_pixels, as_points
+from .models.registry import get_model, model_variants
 
 CAMERA_FORMAT = "stereo-fisheye/camera"
+
+
 FORMAT_VERSION = 1
 
 
@@ -20,7 +23,7 @@ def provenance(**extra: Any) -> dict:
     """What every saved artefact records about how it was made."""
     import sys
 
-    from . import __version__
+    from ._version import __version__
 
     meta = {
         "tool": f"stereo-fisheye {__version__}",
@@ -41,7 +44,6 @@ def check_image_size(image_size, minimum: int = 1) -> tuple[int, int]:
     if wi != w or hi != h or wi < minimum or hi < minimum or wi > 100000 or hi > 100000:
         raise InputError(f"image_size must be two integers >= {minimum} (width, height), got {image_size!r}")
     return wi, hi
-
 
 
 class CameraModel:
@@ -93,13 +95,7 @@ class CameraModel:
                 candidates = list(model_variants(model).values()) or [get_model(model)]
                 keys = set(params)
                 lens = max(candidates, key=lambda m: (len(keys & set(m.param_names)), -len(m.param_names)))
-                missing = [n for n in lens.param_names if n not in params]
-                extra = [n for n in params if n not in lens.param_names]
-                if missing or extra:
-                    raise ModelError(
-                        f"model {model!r} needs parameters {lens.param_names}; missing {missing}, unknown {extra}"
-                    )
-                params = [params[n] for n in lens.param_names]
+                params = lens.from_dict(params)
             else:
                 try:
                     n = len(params)  # type: ignore[arg-type]
@@ -140,10 +136,8 @@ class CameraModel:
 
     @property
     def n_terms(self) -> int | None:
-        """Number of polynomial terms (kannala_brandt), else None."""
-        if self.model.startswith("kannala_brandt") and isinstance(self.lens, RadialModel):
-            return len(self.lens.radial_names)
-        return None
+        """Number of polynomial terms (kannala_brandt and its decentred variant), else None."""
+        return self.lens.n_terms
 
     @property
     def theta_max(self) -> float:
@@ -170,9 +164,8 @@ class CameraModel:
         return np.array([self.param("u0"), self.param("v0")])
 
     def focal_pixels(self) -> tuple[float, float]:
-        """(fx, fy) = r'(0) * (mu, mv): pixels per radian at the image centre."""
-        d0 = float(self.lens.radius_derivative(np.zeros(1), self._params)[0])  # type: ignore[attr-defined]
-        return d0 * self.param("mu"), d0 * self.param("mv")
+        """(fx, fy): pixels per radian at the optical axis (r'(0) * (mu, mv) for a radial lens)."""
+        return self.lens.focal_pixels(self._params)
 
     def _check_cov(self, cov) -> np.ndarray:
         c = np.asarray(cov, dtype=np.float64)
@@ -215,13 +208,10 @@ class CameraModel:
     def project_jacobians(self, points, nan_ok: bool = False, with_params: bool = True):
         """``(pixels (N,2), dq/dp (N,2,3), dq/dparams (N,2,P), valid (N,))``, analytic.
 
-        ``with_params=False`` skips dq/dparams (None) where the lens model supports it.
+        ``with_params=False`` skips dq/dparams (returned as None).
         """
         p = as_points(points, nan_ok=nan_ok)
-        if not with_params and isinstance(self.lens, RadialModel):
-            q, Jp, Jk, valid = self.lens.project_jacobians(p, self._params, with_params=False)
-        else:
-            q, Jp, Jk, valid = self.lens.project_jacobians(p, self._params)
+        q, Jp, Jk, valid = self.lens.project_jacobians(p, self._params, with_params=with_params)
         if self.fov is not None:
             valid = valid & self._within_fov(p)
             for a in (q, Jp, Jk):
@@ -250,8 +240,7 @@ class CameraModel:
 
     def image_circle_radius(self) -> float:
         """Radius in pixels (along u) of the image of ``theta_max``."""
-        r = float(self.lens.radius(np.array([self.theta_max]), self._params)[0])  # type: ignore[attr-defined]
-        return r * self.param("mu")
+        return self.lens.image_circle_radius(self._params, self.theta_max)
 
     # -- OpenCV fisheye conversion (exact) -------------------------------------------------------
     @classmethod
@@ -259,7 +248,7 @@ class CameraModel:
         """The kannala_brandt camera equal to OpenCV's fisheye (K, D=k1..k4).
 
         OpenCV's ``theta_d = theta (1 + D1 theta^2 + ... + D4 theta^8)`` with ``u = fx x' + cx`` is
-        our polynomial with ``k1 = 1, k_{i+1} = D_i`` and ``mu = fx, mv = fy`` (METHODS.md §1).
+        our polynomial with ``k1 = 1, k_{i+1} = D_i`` and ``mu = fx, mv = fy`` (Zhao 2019 eq 9).
         K's skew must be zero.
         """
         K = np.asarray(K, dtype=np.float64)
@@ -295,7 +284,7 @@ class CameraModel:
             "version": FORMAT_VERSION,
             "model": self.model,
             "image_size": list(self.image_size),
-            "params": {n: float(v) for n, v in zip(self.param_names, self._params)},
+            "params": self.lens.to_dict(self._params),
         }
         if self.fov is not None:
             d["fov"] = self.fov
@@ -357,12 +346,12 @@ def save_artefact(obj, cls: type, path: str | os.PathLike, provenance_extra: dic
         raise InputError(f"expected a {cls.__name__} to save, got {type(obj).__name__}")
     d = obj.to_dict()
     d["meta"] = {**provenance(**provenance_extra), **obj.meta}
-    _io.write_json(path, d)
+    write_json(path, d)
 
 
 def load_artefact(cls, path: str | os.PathLike, what: str):
     """Read a JSON file written by :func:`save_artefact` back into ``cls``."""
-    d = _io.read_json(path, what)
+    d = read_json(path, what)
     try:
         return cls.from_dict(d)
     except FileFormatError as exc:

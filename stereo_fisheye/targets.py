@@ -11,8 +11,8 @@ from typing import Mapping
 
 import numpy as np
 
-from . import io as _io
 from .errors import FileFormatError, InputError
+from .io.files import read_structured, write_text
 
 MAX_GRID = 200  # rows or cols; a larger target file is a mistake or hostile
 
@@ -141,7 +141,7 @@ def target_from_dict(d: Mapping) -> PlanarTarget:
 
 def load_target(path: str | os.PathLike) -> PlanarTarget:
     """Read a target definition from a YAML or JSON file (``yaml.safe_load``)."""
-    d = _io.read_structured(path, "target file")
+    d = read_structured(path, "target file")
     try:
         return target_from_dict(d)
     except FileFormatError as exc:
@@ -151,4 +151,4 @@ def load_target(path: str | os.PathLike) -> PlanarTarget:
 def save_target(target: PlanarTarget, path: str | os.PathLike) -> None:
     import yaml
 
-    _io.write_text(path, yaml.safe_dump(target.to_dict(), sort_keys=False))
+    write_text(path, yaml.safe_dump(target.to_dict(), sort_keys=False))

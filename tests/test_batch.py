@@ -18,11 +18,15 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import batch as B
-from stereo_fisheye import io as sio
-from stereo_fisheye import synthetic as syn
 from stereo_fisheye.cli import main as cli_main
 from stereo_fisheye.errors import InputError, MeasurementError
+from stereo_fisheye.imaging.read import read_image, write_image
+from stereo_fisheye.io.files import write_text
+from stereo_fisheye.measure.batch.cluster import connect, default_workers, local_cluster
+from stereo_fisheye.measure.batch.records import FINAL_FAILURES, LOCK, rig_fingerprint
+from stereo_fisheye.measure.batch.run import _default_chunk, measure_batch
+from stereo_fisheye.measure.batch.worker import _WORKER_INPUTS, _failure, _figures, _Job
+from stereo_fisheye.synthetic.render import make_rig
 
 distributed = pytest.importorskip("distributed")
 
@@ -44,13 +48,13 @@ class FakeMeasurement:
     def save_ply(self, path) -> None:
         pts = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]])
         body = "\n".join(" ".join(f"{v:.6f}" for v in p) for p in pts)
-        sio.write_text(path, f"ply\nformat ascii 1.0\nelement vertex {len(pts)}\nproperty float x\n"
+        write_text(path, f"ply\nformat ascii 1.0\nelement vertex {len(pts)}\nproperty float x\n"
                        f"property float y\nproperty float z\nend_header\n{body}\n")
 
 
 def expected_figures(left, right) -> dict:
-    a = sio.read_image(left, grey=True).astype(float)
-    b = sio.read_image(right, grey=True).astype(float)
+    a = read_image(left, grey=True).astype(float)
+    b = read_image(right, grey=True).astype(float)
     return {"mean_left": float(a.mean()), "mean_right": float(b.mean()),
             "distances": {"rms_mm": float(abs(a.mean() - b.mean()))}, "n_points": int(a.size)}
 
@@ -61,7 +65,7 @@ def fake_measure(rig, left, right, target, delay: float = 0.0):
         raise RuntimeError("an unexpected bug")
     if (Path(left).parent / f"CRASH-{Path(left).stem}").exists():
         os._exit(3)  # the worker process dies
-    a = sio.read_image(left, grey=True)
+    a = read_image(left, grey=True)
     if a.std() < 1:
         raise MeasurementError(f"{left}: no target in view")
     if delay:
@@ -70,7 +74,7 @@ def fake_measure(rig, left, right, target, delay: float = 0.0):
 
 
 def _rig(seed=3):
-    return syn.make_rig("equisolid", 185, SIZE, 0.12, seed=seed)
+    return make_rig("equisolid", 185, SIZE, 0.12, seed=seed)
 
 
 def _pairs(folder: Path, n: int, seed: int = 0, start: int = 0) -> Path:
@@ -78,7 +82,7 @@ def _pairs(folder: Path, n: int, seed: int = 0, start: int = 0) -> Path:
     for i in range(start, start + n):
         for side in ("left", "right"):
             img = rng.integers(0, 255, size=(SIZE[1], SIZE[0]), dtype=np.uint8)
-            sio.write_image(folder / side / f"{i:04d}.png", img)
+            write_image(folder / side / f"{i:04d}.png", img)
     return folder
 
 
@@ -89,7 +93,7 @@ def cluster_client():
     # the scheduler gives up on a task at the first death of its worker, so that a pair that kills its
     # worker ends fast (and the batch's own retry of lost pairs is what brings the others through)
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        cluster, cl = B.local_cluster(2)
+        cluster, cl = local_cluster(2)
     yield cluster, cl
     cl.close()
     cluster.close()
@@ -141,7 +145,7 @@ def test_every_pair_measured_once_with_summary_csv_and_report(tmp_path, client):
         assert rec["status"] == "ok" and _measurement(tmp_path / "out", pid) == want
         assert rec["figures"] == {"mean_left": want["mean_left"], "mean_right": want["mean_right"],
                                   "distances.rms_mm": want["distances"]["rms_mm"], "n_points": want["n_points"]}
-        assert rec["rig_fingerprint"] == B.rig_fingerprint(rig)
+        assert rec["rig_fingerprint"] == rig_fingerprint(rig)
         assert rec["inputs"]["left"]["size"] == (pairs / "left" / f"{pid}.png").stat().st_size
         ply = tmp_path / "out" / rec["outputs"]["ply"]["path"]
         assert ply.read_text().startswith("ply\n")
@@ -156,7 +160,7 @@ def test_every_pair_measured_once_with_summary_csv_and_report(tmp_path, client):
     html = (tmp_path / "out" / "report.html").read_text()
     assert "0005" in html and "distances.rms_mm" in html and html.rstrip().endswith("</html>")
     man = json.loads((tmp_path / "out" / "batch.json").read_text())
-    assert man["rig_fingerprint"] == B.rig_fingerprint(rig) and sf.StereoRig.from_dict(man["rig"]).baseline > 0
+    assert man["rig_fingerprint"] == rig_fingerprint(rig) and sf.StereoRig.from_dict(man["rig"]).baseline > 0
     # no temporary files, no lock left behind
     assert not list((tmp_path / "out").rglob(".*"))
 
@@ -165,9 +169,9 @@ def test_rig_fingerprint_ignores_provenance_but_not_numbers(tmp_path):
     rig = _rig()
     sf.save_rig(rig, tmp_path / "a.json", note="first")
     again = sf.load_rig(tmp_path / "a.json")
-    assert again.meta and B.rig_fingerprint(again) == B.rig_fingerprint(rig)
+    assert again.meta and rig_fingerprint(again) == rig_fingerprint(rig)
     other = sf.StereoRig(rig.left, rig.right, rig.R, rig.t * 1.0001)
-    assert B.rig_fingerprint(other) != B.rig_fingerprint(rig)
+    assert rig_fingerprint(other) != rig_fingerprint(rig)
 
 
 def test_rerun_reuses_complete_results_and_redoes_stale_ones(tmp_path, client):
@@ -180,8 +184,8 @@ def test_rerun_reuses_complete_results_and_redoes_stale_ones(tmp_path, client):
     assert res.counts["measured"] == 0 and res.counts["skipped"] == 6 and res.counts["ok"] == 6
     assert _results(out) == before  # not rewritten
     # a changed image, a lost PLY, a truncated result, a stray temporary from a killed write
-    img = sio.read_image(pairs / "left" / "0001.png")
-    sio.write_image(pairs / "left" / "0001.png", 255 - img)
+    img = read_image(pairs / "left" / "0001.png")
+    write_image(pairs / "left" / "0001.png", 255 - img)
     (out / "pairs" / "0002.ply").unlink()
     p3 = out / "pairs" / "0003.json"
     p3.write_text(p3.read_text()[:50])
@@ -206,7 +210,7 @@ def test_rerun_reuses_complete_results_and_redoes_stale_ones(tmp_path, client):
 def test_failing_pairs_are_recorded_and_do_not_stop_the_batch(tmp_path, client):
     pairs = _pairs(tmp_path / "survey", 5)
     (pairs / "left" / "0001.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")  # corrupt
-    sio.write_image(pairs / "left" / "0002.png", np.full((SIZE[1], SIZE[0]), 128, np.uint8))  # no target
+    write_image(pairs / "left" / "0002.png", np.full((SIZE[1], SIZE[0]), 128, np.uint8))  # no target
     (pairs / "right" / "0003.png").write_bytes(b"")  # empty
     out = tmp_path / "out"
     res = run(_rig(), pairs, out, client)
@@ -301,7 +305,7 @@ def sample_rig():
 def test_real_measure_pair_in_the_batch_equals_calling_it_directly(tmp_path, client, sample_rig):
     target = sf.load_target(SAMPLE / "target.yaml")
     blank = tmp_path / "blank.png"
-    sio.write_image(blank, np.full((600, 800), 200, np.uint8))
+    write_image(blank, np.full((600, 800), 200, np.uint8))
     corrupt = tmp_path / "corrupt.png"
     corrupt.write_bytes((SAMPLE / "right" / "0003.png").read_bytes()[:3000])  # truncated
     pairs = [(SAMPLE / "left" / "0000.png", SAMPLE / "right" / "0000.png"),
@@ -316,7 +320,7 @@ def test_real_measure_pair_in_the_batch_equals_calling_it_directly(tmp_path, cli
     for pid in ("0000", "0001"):
         m = sf.measure_pair(sample_rig, str(SAMPLE / "left" / f"{pid}.png"), str(SAMPLE / "right" / f"{pid}.png"),
                             target)
-        want = B._figures(m.to_dict())
+        want = _figures(m.to_dict())
         row = next(r for r in res.rows if r["pair"] == pid)
         for k, v in want.items():
             assert row[k] == (pytest.approx(v, rel=1e-9, abs=1e-12) if isinstance(v, float) else v), k
@@ -339,14 +343,14 @@ def test_rectified_images_are_the_rigs_rectification(tmp_path, client, sample_ri
     assert res.all_ok
     rect = sf.rectify_rig(sample_rig)
     for pid, (lp, rp) in zip(("0000", "0001"), pairs):
-        a, b = rect.remap(sio.read_image(lp), sio.read_image(rp))
-        assert np.array_equal(sio.read_image(tmp_path / "cv" / "rectified" / "left" / f"{pid}.png"), a)
-        assert np.array_equal(sio.read_image(tmp_path / "cv" / "rectified" / "right" / f"{pid}.png"), b)
+        a, b = rect.remap(read_image(lp), read_image(rp))
+        assert np.array_equal(read_image(tmp_path / "cv" / "rectified" / "left" / f"{pid}.png"), a)
+        assert np.array_equal(read_image(tmp_path / "cv" / "rectified" / "right" / f"{pid}.png"), b)
     # other rectification options make the rectified images stale, not the measurements
     assert sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "cv", **kw).counts["skipped"] == 2
     res = sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "cv", rectify_kw={"fov": 90.0}, **kw)
     assert res.counts["measured"] == 2
-    assert sio.read_image(tmp_path / "cv" / "rectified" / "left" / "0000.png").shape != a.shape
+    assert read_image(tmp_path / "cv" / "rectified" / "left" / "0000.png").shape != a.shape
     kw.pop("device")
     with pytest.raises(InputError, match="no CUDA device"):
         sf.measure_batch(sample_rig, pairs, target, client, out_dir=tmp_path / "gpu", device="cuda", **kw)
@@ -365,8 +369,8 @@ def test_batched_torch_rectification_agrees_with_opencv(tmp_path, client, sample
     assert res.all_ok
     rect = sf.rectify_rig(sample_rig)
     for pid, (lp, rp) in zip(("0000", "0001"), pairs):
-        for side, cv in zip(("left", "right"), rect.remap(sio.read_image(lp), sio.read_image(rp))):
-            th = sio.read_image(tmp_path / "torch" / "rectified" / side / f"{pid}.png").astype(int)
+        for side, cv in zip(("left", "right"), rect.remap(read_image(lp), read_image(rp))):
+            th = read_image(tmp_path / "torch" / "rectified" / side / f"{pid}.png").astype(int)
             ok = rect.valid[side]
             assert cv.shape == th.shape and np.abs(cv.astype(int) - th)[ok].max() <= 1  # interpolation tolerance
             assert np.abs(cv.astype(int) - th)[ok].mean() < 0.1
@@ -398,7 +402,7 @@ def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client, 
     first = _results(out)
     assert 2 <= len(first) < n  # stopped half-way, and what was written is there
     assert all(r["status"] == "ok" for r in first.values())
-    assert not (out / B.LOCK).exists()
+    assert not (out / LOCK).exists()
     # rerun (here through the API on another cluster): only the rest is measured
     res = sf.measure_batch(sample_rig, pairs, sf.load_target(SAMPLE / "target.yaml"), client, out_dir=out)
     assert res.counts["skipped"] == len(first) and res.counts["measured"] == n - len(first)
@@ -415,13 +419,13 @@ def test_sigint_of_the_command_mid_batch_then_rerun_completes(tmp_path, client, 
 
 @pytest.fixture
 def cli_with_fake(monkeypatch, client):
-    monkeypatch.setattr(B, "measure_batch", functools.partial(B.measure_batch, measure_fn=fake_measure,
+    monkeypatch.setattr(sf, "measure_batch", functools.partial(measure_batch, measure_fn=fake_measure,
                                                               client=client))
 
 
 def test_cli_measures_and_reports(tmp_path, cli_with_fake, capsys):
     pairs = _pairs(tmp_path / "survey", 3)
-    sio.write_image(pairs / "left" / "0002.png", np.zeros((SIZE[1], SIZE[0]), np.uint8))
+    write_image(pairs / "left" / "0002.png", np.zeros((SIZE[1], SIZE[0]), np.uint8))
     sf.save_rig(_rig(), tmp_path / "rig.json")
     sf.save_target(TARGET, tmp_path / "t.yaml")
     argv = ["measure-batch", "--rig", str(tmp_path / "rig.json"), "--target", str(tmp_path / "t.yaml"),
@@ -460,28 +464,28 @@ def test_cli_on_an_existing_scheduler_with_the_real_measurement(tmp_path, cluste
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["pairing_rule"] == "names differing only in a left/right word"
     # the batch's plugin (rig and target) left the shared cluster with the batch
-    assert not [k for k in client.run(lambda: list(B._WORKER_INPUTS)).values() if k]
+    assert not [k for k in client.run(lambda: list(_WORKER_INPUTS)).values() if k]
 
 
 def test_failure_kinds():
-    assert B._failure(sf.MeasurementError("no target"))["kind"] == "input"
-    assert B._failure(sf.FileFormatError("corrupt"))["kind"] == "input"
-    assert B._failure(PermissionError(13, "Permission denied"))["kind"] == "io"
-    f = B._failure(ZeroDivisionError("bug"))
+    assert _failure(sf.MeasurementError("no target"))["kind"] == "input"
+    assert _failure(sf.FileFormatError("corrupt"))["kind"] == "input"
+    assert _failure(PermissionError(13, "Permission denied"))["kind"] == "io"
+    f = _failure(ZeroDivisionError("bug"))
     assert f["kind"] == "error" and "ZeroDivisionError" in f["traceback"]
-    assert B.FINAL_FAILURES == ("input",)
+    assert FINAL_FAILURES == ("input",)
 
 
 def test_default_chunk_sizes():
     def job(rectified, device):
-        return B._Job(key="k", out_dir="/tmp", rig_fp="r", settings_fp="s", ply=False, full=False,
+        return _Job(key="k", out_dir="/tmp", rig_fp="r", settings_fp="s", ply=False, full=False,
                       rectified=rectified, device=device, rectify_backend=None, rectify_kw={}, rectify_fp="x",
                       measure_kw={}, measure_fn=None, made_by="t")
 
     cpu = job(True, "cpu")
-    assert B._default_chunk(10, 2, cpu) == 1 and B._default_chunk(200, 2, cpu) == 4
-    assert B._default_chunk(40, 2, cpu) == 2 and B._default_chunk(40, 1, cpu) == 4
-    assert B._default_chunk(10, 2, job(True, "cuda")) == 8 and B._default_chunk(10, 2, job(False, "cuda")) == 1
+    assert _default_chunk(10, 2, cpu) == 1 and _default_chunk(200, 2, cpu) == 4
+    assert _default_chunk(40, 2, cpu) == 2 and _default_chunk(40, 1, cpu) == 4
+    assert _default_chunk(10, 2, job(True, "cuda")) == 8 and _default_chunk(10, 2, job(False, "cuda")) == 1
 
 
 def test_cli_bad_options(tmp_path, capsys):
@@ -501,7 +505,7 @@ def test_cli_bad_options(tmp_path, capsys):
 
 def test_unmatched_names_are_refused_or_listed(tmp_path, client):
     pairs = _pairs(tmp_path / "survey", 3)
-    sio.write_image(pairs / "left" / "0099.png", np.zeros((4, 4), np.uint8))
+    write_image(pairs / "left" / "0099.png", np.zeros((4, 4), np.uint8))
     with pytest.raises(InputError, match=r"3 pairs by equal names; no partner: \['0099\.png'\] \(left\)"):
         run(_rig(), pairs, tmp_path / "out", client)
     assert not (tmp_path / "out").exists()
@@ -568,7 +572,7 @@ def test_output_folder_of_another_rig_is_refused_unless_forced(tmp_path, client)
         run(_rig(4), pairs, out, client)
     res = run(_rig(4), pairs, out, client, force=True)
     assert res.counts["measured"] == 3
-    fp = B.rig_fingerprint(_rig(4))
+    fp = rig_fingerprint(_rig(4))
     assert {r["rig_fingerprint"] for r in _results(out).values()} == {fp}
     assert not list((out / "pairs").glob("*.ply"))  # the other rig's PLYs went with its results
     (out / "batch.json").write_text("{not json")
@@ -583,12 +587,12 @@ def test_scheduler_that_does_not_answer_fails_in_bounded_time(tmp_path):
     s.close()  # nothing listens there now
     t0 = time.monotonic()
     with pytest.raises(InputError, match=f"no Dask scheduler answered at tcp://127.0.0.1:{port} within 1 s"):
-        B.connect(f"tcp://127.0.0.1:{port}", timeout=1.0)
+        connect(f"tcp://127.0.0.1:{port}", timeout=1.0)
     assert time.monotonic() - t0 < 15
     with pytest.raises(InputError, match="scheduler address"):
-        B.connect("", timeout=1.0)
+        connect("", timeout=1.0)
     with pytest.raises(InputError, match="timeout"):
-        B.connect("tcp://127.0.0.1:1", timeout=-1)
+        connect("tcp://127.0.0.1:1", timeout=-1)
 
 
 def test_scheduler_without_workers_is_refused(tmp_path):
@@ -596,7 +600,7 @@ def test_scheduler_without_workers_is_refused(tmp_path):
     with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address="127.0.0.1:0") as empty:
         with pytest.raises(InputError, match="has no workers \\(waited 1 s\\)"):
             run(_rig(), pairs, tmp_path / "out", None, scheduler=empty.scheduler_address, scheduler_timeout=1.0)
-    assert not (tmp_path / "out" / B.LOCK).exists()
+    assert not (tmp_path / "out" / LOCK).exists()
 
 
 def test_scheduler_address_that_is_not_a_scheduler(tmp_path, capsys):
@@ -637,24 +641,24 @@ def test_scheduler_address_that_is_not_a_scheduler(tmp_path, capsys):
         srv.close()
     assert rc == 2
     assert f"no Dask scheduler answered at tcp://127.0.0.1:{port}" in capsys.readouterr().err
-    assert not (tmp_path / "out" / B.LOCK).exists()
+    assert not (tmp_path / "out" / LOCK).exists()
 
 
 def test_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, client):
     pairs = _pairs(tmp_path / "survey", 2)
     out = tmp_path / "out"
     out.mkdir()
-    (out / B.LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+    (out / LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
     with pytest.raises(InputError, match=f"in use by another measure-batch run \\(pid {os.getpid()}"):
         run(_rig(), pairs, out, client)
-    (out / B.LOCK).write_text(json.dumps({"host": "some-other-host", "pid": 1}))
+    (out / LOCK).write_text(json.dumps({"host": "some-other-host", "pid": 1}))
     with pytest.raises(InputError, match="some-other-host"):
         run(_rig(), pairs, out, client)
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    (out / B.LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))
+    (out / LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))
     assert run(_rig(), pairs, out, client).all_ok
-    assert not (out / B.LOCK).exists()
+    assert not (out / LOCK).exists()
 
 
 def test_default_output_folder_and_worker_count(tmp_path, client):
@@ -666,5 +670,5 @@ def test_default_output_folder_and_worker_count(tmp_path, client):
     for bad in (0, 2.5, True):
         with pytest.raises(InputError, match="workers must be a whole number"):
             sf.measure_batch(_rig(), pairs, TARGET, workers=bad, measure_fn=fake_measure)
-    assert not (pairs / "batch" / B.LOCK).exists()
-    assert B.default_workers() >= 1
+    assert not (pairs / "batch" / LOCK).exists()
+    assert default_workers() >= 1

@@ -15,8 +15,10 @@ import pytest
 from scipy.stats import chi2
 
 import stereo_fisheye as sf
-from stereo_fisheye import calib_core as core
-from stereo_fisheye import synthetic
+from stereo_fisheye.calibrate.problem import Layout, Observations, State, evaluate, jacobian_sparse
+from stereo_fisheye.calibrate.solver import apply_step, levenberg_marquardt
+from stereo_fisheye.calibrate.uncertainty import covariance, uncertainty, view_clusters
+from stereo_fisheye.synthetic.render import make_dataset, make_rig
 
 CAM = sf.CameraModel("kannala_brandt", [1.006, -0.055, 0.014, -0.0149, 0.0044, 288.2, 288.7, 399.4, 271.8],
                      (800, 503))
@@ -27,7 +29,7 @@ CENTRE = np.array([399.5, 251.0])
 
 @lru_cache(maxsize=None)
 def _views(n: int, seed: int = 3):
-    ds = synthetic.make_dataset(CAM, TARGET, n, render=False, seed=seed, distance=(0.25, 0.8), full=False)
+    ds = make_dataset(CAM, TARGET, n, render=False, seed=seed, distance=(0.25, 0.8), full=False)
     out = []
     for i in range(n):
         q, vis = ds.true_points(i)
@@ -54,15 +56,15 @@ def _observations(n: int, rng, noise: float = 0.1, warp: float = 0.0, per_view: 
         qq = q + rng.normal(0, noise, q.shape)
         if warp:
             qq = qq + _warp(q, rng, warp)
-        parts.append(core.Observations(np.zeros(ids.size, int), np.full(ids.size, i), TARGET.points()[ids], qq,
+        parts.append(Observations(np.zeros(ids.size, int), np.full(ids.size, i), TARGET.points()[ids], qq,
                                        np.full(ids.size, i), ids))
-    return core.Observations.concat(parts)
+    return Observations.concat(parts)
 
 
-def _fit(n: int, obs: core.Observations, pose_seed: int = 3) -> core.State:
+def _fit(n: int, obs: Observations, pose_seed: int = 3) -> State:
     _, R, t = _views(n, pose_seed)
-    st = core.State([CAM.lens], [CAM.params.copy()], [FREE.copy()], np.array(R), np.array(t), np.ones(n, bool))
-    st, info = core.levenberg_marquardt(st, obs, None, 50, 1e-14)
+    st = State([CAM.lens], [CAM.params.copy()], [FREE.copy()], np.array(R), np.array(t), np.ones(n, bool))
+    st, info = levenberg_marquardt(st, obs, None, 50, 1e-14)
     assert info.converged
     return st
 
@@ -79,7 +81,7 @@ def _monte_carlo(n_views: int, n_seeds: int, warp: float, seed: int = 0, **kw) -
         ps = 1000 * seed + s
         obs = _observations(n_views, rng, warp=warp, pose_seed=ps)
         st = _fit(n_views, obs, ps)
-        u = core.uncertainty(st, obs, **kw)
+        u = uncertainty(st, obs, **kw)
         err.append((st.intr[0] - CAM.params)[FREE])
         formal.append(u.formal)
         stated.append(u.stated)
@@ -111,20 +113,20 @@ def _monte_carlo(n_views: int, n_seeds: int, warp: float, seed: int = 0, **kw) -
 
 def _dense(st, obs, w):
     """Whitened dense Jacobian, residuals and the full normal matrix (columns as Layout)."""
-    J = core.jacobian_sparse(st, obs).toarray()
-    e, _, _ = core.evaluate(st, obs, False)
+    J = jacobian_sparse(st, obs).toarray()
+    e, _, _ = evaluate(st, obs, False)
     sw = np.repeat(np.sqrt(w), 2)
     return J * sw[:, None], e.reshape(-1) * sw
 
 
 def _fd_cluster_gradients(st, obs, w, cl, n_cl, h=1e-6):
     """Gradient of each cluster's cost 0.5 sum w |e|^2 over every parameter, by central differences."""
-    layout = core.Layout(st)
+    layout = Layout(st)
     nc = layout.n_cam
 
     def costs(dx):
-        s = core.apply_step(st, dx[:nc], dx[nc:].reshape(-1, 6), layout)
-        e, _, _ = core.evaluate(s, obs, False)
+        s = apply_step(st, dx[:nc], dx[nc:].reshape(-1, 6), layout)
+        e, _, _ = evaluate(s, obs, False)
         c = 0.5 * w * np.sum(e * e, axis=1)
         return np.bincount(cl, weights=c, minlength=n_cl)
 
@@ -144,17 +146,17 @@ def test_cluster_scores_are_the_pose_marginalised_gradients():
     obs = _observations(n, np.random.default_rng(11), warp=0.4, per_view=14)
     st = _fit(n, obs)
     w = np.ones(obs.n)
-    cl, n_cl = core.view_clusters(obs)
+    cl, n_cl = view_clusters(obs)
     assert n_cl == n and np.array_equal(cl, obs.view)
     G = _fd_cluster_gradients(st, obs, w, cl, n_cl)
-    layout = core.Layout(st)
+    layout = Layout(st)
     nc = layout.n_cam
     # the pose part of every view's gradient is zero at the optimum (relative to the camera part)
     assert np.abs(G[:, nc:]).max() < 1e-6 * np.abs(G[:, :nc]).max()
     Jw, _ = _dense(st, obs, w)
     Ainv = np.linalg.inv(Jw.T @ Jw)
     brute = (Ainv @ (G.T @ G) @ Ainv)[:nc, :nc]
-    u = core.uncertainty(st, obs, min_clusters=2, leverage_max=0.0)
+    u = uncertainty(st, obs, min_clusters=2, leverage_max=0.0)
     np.testing.assert_allclose(u.clustered, brute, rtol=2e-4, atol=1e-9 * np.abs(brute).max())
     # and the formal one is the camera block of s2 A^-1
     np.testing.assert_allclose(u.formal, u.s2 * Ainv[:nc, :nc], rtol=1e-6)
@@ -175,7 +177,7 @@ def _dense_cr2(st, obs, w, cl, n_cl):
         rt = U @ ((U.T @ ew[r]) / np.sqrt(np.clip(lam, 1e-12, None)))
         s = Jw[r].T @ rt
         B += np.outer(s, s)
-    nc = core.Layout(st).n_cam
+    nc = Layout(st).n_cam
     return (Ainv @ B @ Ainv)[:nc, :nc]
 
 
@@ -183,17 +185,17 @@ def test_leverage_correction_is_cr2_in_observation_space():
     n = 6
     obs = _observations(n, np.random.default_rng(12), warp=0.4, per_view=14)
     st = _fit(n, obs)
-    cl, n_cl = core.view_clusters(obs)
+    cl, n_cl = view_clusters(obs)
     brute = _dense_cr2(st, obs, np.ones(obs.n), cl, n_cl)
-    u = core.uncertainty(st, obs, min_clusters=2, leverage_max=1.0 - 1e-9)
+    u = uncertainty(st, obs, min_clusters=2, leverage_max=1.0 - 1e-9)
     np.testing.assert_allclose(u.clustered, brute, rtol=1e-4, atol=1e-9 * np.abs(brute).max())
 
 
 def _rig_problem(rng, n_pairs: int = 5, split: int = 2, per_view: int = 10):
     """A small weighted two-camera problem: pairs share a pose, pair ``split`` has one per side."""
-    rig = synthetic.make_rig("equidistant", 190.0, image_size=(640, 480))
+    rig = make_rig("equidistant", 190.0, image_size=(640, 480))
     tgt = sf.CircleGridTarget(5, 6, 0.04, 0.01)
-    ds = synthetic.make_dataset(rig, tgt, n_pairs, render=False, seed=7, distance=(0.25, 0.6), full=True)
+    ds = make_dataset(rig, tgt, n_pairs, render=False, seed=7, distance=(0.25, 0.6), full=True)
     parts, Rs, ts = [], [], []
     for i, (R, t) in enumerate(ds.poses):
         Rs.append(R)
@@ -205,61 +207,61 @@ def _rig_problem(rng, n_pairs: int = 5, split: int = 2, per_view: int = 10):
             q, vis = ds.true_points(i, side)
             ids = np.flatnonzero(vis)[:per_view]
             qq = q[ids] + rng.normal(0, 0.1 * (1 + c), (ids.size, 2)) + rng.normal(0, 0.3, 2)
-            parts.append(core.Observations(np.full(ids.size, c), np.full(ids.size, i if c == 0 else pose_r),
+            parts.append(Observations(np.full(ids.size, c), np.full(ids.size, i if c == 0 else pose_r),
                                            tgt.points()[ids], qq, np.full(ids.size, i), ids))
     Rs.append(ds.poses[split][0])
     ts.append(ds.poses[split][1])
-    obs = core.Observations.concat(parts)
+    obs = Observations.concat(parts)
     free = np.array([n != "mu" for n in rig.left.param_names])
-    st = core.State([rig.left.lens, rig.right.lens], [rig.left.params.copy(), rig.right.params.copy()],
+    st = State([rig.left.lens, rig.right.lens], [rig.left.params.copy(), rig.right.params.copy()],
                     [free, free.copy()], np.array(Rs), np.array(ts), np.ones(n_pairs + 1, bool), rig.R.copy(),
                     rig.t.copy(), True)
     w = np.where(obs.cam == 0, 1 / 0.1**2, 1 / 0.2**2)
-    st, info = core.levenberg_marquardt(st, obs, w, 100, 1e-15)
+    st, info = levenberg_marquardt(st, obs, w, 100, 1e-15)
     assert info.converged
     return st, obs, w
 
 
 def test_rig_clusters_are_pairs_and_the_sandwich_matches_brute_force():
     st, obs, w = _rig_problem(np.random.default_rng(3))
-    cl, n_cl = core.view_clusters(obs, w)
+    cl, n_cl = view_clusters(obs, w)
     # one cluster per pair: both images of a pair, also the pair whose right view has its own pose
     assert n_cl == 5 and np.array_equal(cl, obs.view)
     G = _fd_cluster_gradients(st, obs, w, cl, n_cl)
     Jw, _ = _dense(st, obs, w)
     Ainv = np.linalg.inv(Jw.T @ Jw)
-    nc = core.Layout(st).n_cam
+    nc = Layout(st).n_cam
     assert nc == 4 + 4 + 6
     brute = (Ainv @ (G.T @ G) @ Ainv)[:nc, :nc]
-    u = core.uncertainty(st, obs, w, min_clusters=2, leverage_max=0.0)
+    u = uncertainty(st, obs, w, min_clusters=2, leverage_max=0.0)
     np.testing.assert_allclose(u.clustered, brute, rtol=2e-4, atol=1e-9 * np.abs(brute).max())
-    cr2 = core.uncertainty(st, obs, w, min_clusters=2, leverage_max=1.0 - 1e-9)
+    cr2 = uncertainty(st, obs, w, min_clusters=2, leverage_max=1.0 - 1e-9)
     np.testing.assert_allclose(cr2.clustered, _dense_cr2(st, obs, w, cl, n_cl), rtol=1e-4,
                                atol=1e-9 * np.abs(brute).max())
 
 
 def test_view_clusters_merge_views_that_share_a_pose():
     z = np.zeros(7, dtype=np.int64)
-    obs = core.Observations(z, np.array([0, 0, 1, 1, 2, 3, 3]), np.zeros((7, 3)), np.zeros((7, 2)),
+    obs = Observations(z, np.array([0, 0, 1, 1, 2, 3, 3]), np.zeros((7, 3)), np.zeros((7, 2)),
                             np.array([5, 5, 6, 7, 8, 9, 9]), z)
-    cl, n = core.view_clusters(obs)
+    cl, n = view_clusters(obs)
     # views 6 and 7 share pose 1: one cluster; numbered by first appearance
     assert n == 4 and cl.tolist() == [0, 0, 1, 1, 2, 3, 3]
-    cl, n = core.view_clusters(obs, np.array([1, 1, 1, 1, 0, 1, 1.0]))
+    cl, n = view_clusters(obs, np.array([1, 1, 1, 1, 0, 1, 1.0]))
     assert n == 3 and cl.tolist() == [0, 0, 1, 1, -1, 2, 2]
-    cl, n = core.view_clusters(obs, np.zeros(7))
+    cl, n = view_clusters(obs, np.zeros(7))
     assert n == 0 and (cl == -1).all()
 
 
 def test_stated_is_never_smaller_than_formal():
     obs = _observations(8, np.random.default_rng(5), warp=0.3)
     st = _fit(8, obs)
-    u = core.uncertainty(st, obs)
+    u = uncertainty(st, obs)
     assert u.clustered is not None and u.n_clusters == 8 and 0 <= u.shrinkage <= 1
     d = 1 / np.sqrt(np.diag(u.formal))
     assert np.linalg.eigvalsh((u.stated - u.formal) * d[:, None] * d[None, :]).min() > -1e-9
     assert u.ratios[0] > 2 and np.all(np.diff(u.ratios) <= 0)  # warped views: the excess is found
-    raw = core.uncertainty(st, obs, shrink=False)
+    raw = uncertainty(st, obs, shrink=False)
     assert raw.shrinkage == 0 and np.allclose(raw.clustered, u.clustered)
     assert np.linalg.eigvalsh((raw.stated - raw.formal) * d[:, None] * d[None, :]).min() > -1e-9
 
@@ -267,10 +269,10 @@ def test_stated_is_never_smaller_than_formal():
 def test_too_few_views_fall_back_to_the_formal_covariance():
     obs = _observations(5, np.random.default_rng(6))
     st = _fit(5, obs)
-    u = core.uncertainty(st, obs)
+    u = uncertainty(st, obs)
     assert u.clustered is None and u.ratios.size == 0 and "too few" in u.note
     np.testing.assert_array_equal(u.stated, u.formal)
-    cov, _, s2 = core.covariance(st, obs)
+    cov, _, s2 = covariance(st, obs)
     np.testing.assert_allclose(u.formal, cov, rtol=1e-9)
     assert u.s2 == pytest.approx(s2)
 
@@ -316,13 +318,13 @@ def test_degenerate_problems_say_why():
     bad.R_pose = np.concatenate([bad.R_pose, bad.R_pose[:1]])
     bad.t_pose = np.concatenate([bad.t_pose, bad.t_pose[:1]])
     bad.free_pose = np.ones(7, bool)
-    u = core.uncertainty(bad, obs)
+    u = uncertainty(bad, obs)
     assert u.note == "singular normal matrix" and np.isinf(u.stated).all() and u.clustered is None
     # nothing free in the camera block
     fixed = st.copy()
     fixed.free_intr = [np.zeros(CAM.params.size, bool)]
-    u = core.uncertainty(fixed, obs)
+    u = uncertainty(fixed, obs)
     assert u.stated.shape == (0, 0) and u.note == "no free camera parameter"
     # formal only, when asked
-    u = core.uncertainty(st, obs, clustered=False)
+    u = uncertainty(st, obs, clustered=False)
     assert u.clustered is None and "formal covariance only" in u.note and np.array_equal(u.stated, u.formal)

@@ -8,25 +8,55 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import calib_core, synthetic
-from stereo_fisheye.calibrate import _projection_difference
-from stereo_fisheye.rig import rodrigues, rotation_vector
+from stereo_fisheye.calibrate.problem import (
+    WARP_MODEL,
+    Layout,
+    Observations,
+    State,
+    evaluate,
+    jacobian_sparse,
+    warp_basis,
+)
+from stereo_fisheye.calibrate.solver import apply_step, levenberg_marquardt
+from stereo_fisheye.calibrate.uncertainty import covariance
+from stereo_fisheye.geometry.so3 import rodrigues, rotation_vector
+from stereo_fisheye.synthetic.render import (
+    Decentering,
+    RenderOptions,
+    _look_rotation,
+    classic_camera,
+    make_dataset,
+    make_rig,
+    true_projections,
+)
 
 TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.01)
 LENSES = [("stereographic", 160.0), ("equisolid", 185.0), ("equidistant", 200.0)]
 NOISE = 0.02  # px, what a good circle-centre detector achieves
 
 
+def _projection_difference(a, b, theta_max_deg):
+    """Pixel difference of two cameras over ``a``'s image up to ``theta_max_deg``, no rotation fitted."""
+    c = sf.compare_cameras(a, b, fit_rotation=False, theta_max_deg=theta_max_deg, step_px=8.0, uncertainty=False)
+    # rays of ``a`` within the angle that ``b`` cannot project at all (compare_cameras leaves them out)
+    w, h = a.image_size
+    uu, vv = np.meshgrid(np.arange(0, w, 8.0), np.arange(0, h, 8.0))
+    ray, ok = a.unproject_valid(np.stack([uu.ravel(), vv.ravel()], -1))
+    ok &= np.degrees(np.arccos(np.clip(ray[:, 2], -1, 1))) <= theta_max_deg
+    _, ok_b = b.project_valid(ray[ok])
+    return {"rms": c.rms, "max": c.max, "p95": c.p95, "n": c.n, "n_invalid": int((~ok_b).sum())}
+
+
 @lru_cache(maxsize=None)
 def _rig(kind="equisolid", fov=185.0):
-    return synthetic.make_rig(kind, fov)
+    return make_rig(kind, fov)
 
 
 @lru_cache(maxsize=None)
 def _data(kind="equisolid", fov=185.0, n=12, seed=1, full=False):
     """Board poses 0.2-0.55 m away; partial boards reaching the edge of the image circle."""
     rig = _rig(kind, fov)
-    return synthetic.make_dataset(rig, TARGET, n, render=False, seed=seed, distance=(0.2, 0.55), full=full,
+    return make_dataset(rig, TARGET, n, render=False, seed=seed, distance=(0.2, 0.55), full=full,
                                   max_theta=None if full else 0.97 * fov / 2)
 
 
@@ -127,7 +157,7 @@ def test_joint_covariance_columns_follow_the_adjustments_own_updates():
     triangulation uses: a small LM step (calib_core.apply_step, R_rig <- exp(dw) R_rig) changes a
     triangulated point by the calibration Jacobian triangulation computes, on a rig turned by 35
     degrees (where a right-multiplied rotation increment would differ)."""
-    from stereo_fisheye.calibrate import _joint_columns
+    from stereo_fisheye.calibrate.results import _joint_columns
 
     truth = _rig()
     R = rodrigues(np.radians([5.0, 35.0, -10.0])) @ truth.R
@@ -135,10 +165,10 @@ def test_joint_covariance_columns_follow_the_adjustments_own_updates():
     ds = _data(n=3)
     lens = [rig.left.lens, rig.right.lens]
     free = [np.array([n != "mu" for n in rig.left.param_names])] * 2
-    st = calib_core.State(lens, [rig.left.params.copy(), rig.right.params.copy()], free,
+    st = State(lens, [rig.left.params.copy(), rig.right.params.copy()], free,
                           np.array([p[0] for p in ds.poses]), np.array([p[1] for p in ds.poses]),
                           np.ones(3, bool), rig.R.copy(), rig.t.copy(), True)
-    layout = calib_core.Layout(st)
+    layout = Layout(st)
     cols = _joint_columns(layout)
     assert cols.size == len(rig.calibration_names) and np.all(cols[free[0].size * 2 :] >= 0)
     # points seen by both cameras, off-axis, and their exact pixels
@@ -157,7 +187,7 @@ def test_joint_covariance_columns_follow_the_adjustments_own_updates():
         dc[j] = h = 1e-6 if j >= layout.rig_col else 1e-4
         moved = []
         for sgn in (1, -1):
-            s2 = calib_core.apply_step(st, sgn * dc, np.zeros((layout.n_pose, 6)), layout)
+            s2 = apply_step(st, sgn * dc, np.zeros((layout.n_pose, 6)), layout)
             r2 = sf.StereoRig(rig.left.with_params(s2.intr[0]), rig.right.with_params(s2.intr[1]), s2.R_rig, s2.t_rig)
             moved.append(sf.triangulate(r2, ql, qr, tol=1e-10))
         fd = (moved[0] - moved[1]) / (2 * h)
@@ -246,7 +276,7 @@ def test_correlated_view_errors_enlarge_the_stated_covariance_and_it_covers_the_
     u = cal.info["uncertainty"]
     assert u["max_variance_ratio"] > 4 and min(u["std_ratio"].values()) > 1.5, u
     # the truth lies within the stated uncertainty over the image, not within the formal one
-    from stereo_fisheye.calibrate import _with_covariance
+    from stereo_fisheye.calibrate.results import _with_covariance
 
     truth = _rig().left
     t0 = _with_covariance(truth, np.zeros((truth.params.size,) * 2))  # exact: only the calibration's counts
@@ -285,9 +315,9 @@ def test_rig_states_formal_and_clustered_covariances_per_pair():
 
 
 def test_seed_follows_the_paper():
-    from stereo_fisheye import calib_seed
+    from stereo_fisheye.calibrate.seed import seed_kannala_brandt
 
-    lens, p = calib_seed.seed_kannala_brandt((1280, 960), 180.0, 5)
+    lens, p = seed_kannala_brandt((1280, 960), 180.0, 5)
     assert lens.param_names == ("k1", "k2", "k3", "k4", "k5", "mu", "mv", "u0", "v0")
     # k1, k2 fitted to r = f theta over 0-75 deg (f = 1): exactly 1 and 0
     assert p[0] == pytest.approx(1.0, abs=1e-12) and abs(p[1]) < 1e-12 and np.all(p[2:5] == 0)
@@ -298,15 +328,15 @@ def test_seed_follows_the_paper():
 
 def test_seed_pose_from_central_points_beyond_90_degrees():
     """A board seen 95 degrees off axis: the lifted rays are turned to a virtual axis first."""
-    from stereo_fisheye import calib_seed
+    from stereo_fisheye.calibrate.seed import seed_pose
 
-    cam = synthetic.classic_camera("equidistant", 220.0)
+    cam = classic_camera("equidistant", 220.0)
     th = np.radians(95)
     d = np.array([np.sin(th), 0, np.cos(th)])
-    R = synthetic._look_rotation(d, 0.3)
+    R = _look_rotation(d, 0.3)
     t = 0.4 * d - R @ TARGET.center()
     q = cam.project(TARGET.points() @ R.T + t)
-    est = calib_seed.seed_pose(q, TARGET.points(), cam.lens, cam.params)
+    est = seed_pose(q, TARGET.points(), cam.lens, cam.params)
     assert est is not None
     assert _rot_err_deg(est[0], R) < 1.0 and np.linalg.norm(est[1] - t) < 0.01
 
@@ -314,8 +344,8 @@ def test_seed_pose_from_central_points_beyond_90_degrees():
 def test_a_view_with_a_wrong_dlt_seed_is_reseeded_not_rejected():
     """Board 52 deg off axis, tilted 50 deg: its 9-centre homography gives a pose ~100 deg wrong
     (the planar tilt ambiguity).  Other seeds are tried; nothing is rejected, no point is lost."""
-    cam = synthetic.classic_camera("equisolid", 140.0)
-    ds = synthetic.make_dataset(cam, TARGET, 12, render=False, seed=2, distance=(0.2, 0.55), full=False,
+    cam = classic_camera("equisolid", 140.0)
+    ds = make_dataset(cam, TARGET, 12, render=False, seed=2, distance=(0.2, 0.55), full=False,
                                 max_theta=0.97 * 70)
     cal = sf.calibrate_camera(_dets(ds), TARGET)
     assert cal.rejected == []
@@ -334,11 +364,11 @@ def _small_rig_problem(*warp):
         for c, side in enumerate(("left", "right")):
             q, vis = ds.true_points(i, side)
             ids = np.flatnonzero(vis)[:10]
-            obs.append(calib_core.Observations(np.full(ids.size, c), np.full(ids.size, i), TARGET.points()[ids],
+            obs.append(Observations(np.full(ids.size, c), np.full(ids.size, i), TARGET.points()[ids],
                                                q[ids], np.full(ids.size, i), ids))
-    obs = calib_core.Observations.concat(obs)
+    obs = Observations.concat(obs)
     free = np.array([True, True, True, False, True])
-    st = calib_core.State([lens, lens], [rig.left.params.copy(), rig.right.params.copy()], [free, free],
+    st = State([lens, lens], [rig.left.params.copy(), rig.right.params.copy()], [free, free],
                           np.array([p[0] for p in ds.poses]), np.array([p[1] for p in ds.poses]),
                           np.ones(3, bool), rig.R.copy(), rig.t.copy(), True, *warp)
     return st, obs
@@ -346,13 +376,13 @@ def _small_rig_problem(*warp):
 
 def _assert_jacobian_matches_finite_differences(st, obs, h=1e-6):
     """Every column of the solver's sparse Jacobian against central differences of the residuals."""
-    J = calib_core.jacobian_sparse(st, obs).toarray()
-    layout = calib_core.Layout(st)
+    J = jacobian_sparse(st, obs).toarray()
+    layout = Layout(st)
     nc = layout.n_cam
 
     def res(d):
-        s2 = calib_core.apply_step(st, d[:nc], d[nc:].reshape(-1, 6), layout)
-        return calib_core.evaluate(s2, obs, False)[0].reshape(-1)
+        s2 = apply_step(st, d[:nc], d[nc:].reshape(-1, 6), layout)
+        return evaluate(s2, obs, False)[0].reshape(-1)
 
     for j in range(layout.n):
         dx = np.zeros(layout.n)
@@ -373,28 +403,28 @@ def test_solver_reaches_the_same_minimum_as_scipy_least_squares():
     rig = _rig()
     ds = _data(n=4)
     dets = _dets(ds)
-    obs = calib_core.Observations.concat([
-        calib_core.Observations(np.zeros(len(d), int), np.full(len(d), i), TARGET.points()[d.ids], d.points,
+    obs = Observations.concat([
+        Observations(np.zeros(len(d), int), np.full(len(d), i), TARGET.points()[d.ids], d.points,
                                 np.full(len(d), i), d.ids) for i, d in enumerate(dets)])
     free = np.array([n != "mu" for n in rig.left.param_names])
     rng = np.random.default_rng(5)
     p0 = rig.left.params * (1 + np.where(free, rng.normal(0, 1e-3, free.size), 0.0))  # f, mu, mv, u0, v0
     R0 = np.array([rodrigues(rng.normal(0, 0.01, 3)) @ R for R, _ in ds.poses])
     t0 = np.array([t + rng.normal(0, 0.003, 3) for _, t in ds.poses])
-    st0 = calib_core.State([rig.left.lens], [p0], [free], R0, t0, np.ones(4, bool))
-    ours, info = calib_core.levenberg_marquardt(st0, obs, None, 100, 1e-15)
-    layout = calib_core.Layout(st0)
+    st0 = State([rig.left.lens], [p0], [free], R0, t0, np.ones(4, bool))
+    ours, info = levenberg_marquardt(st0, obs, None, 100, 1e-15)
+    layout = Layout(st0)
     nc = layout.n_cam
 
     def res(x):
-        return calib_core.evaluate(calib_core.apply_step(st0, x[:nc], x[nc:].reshape(-1, 6), layout), obs, False)[0].ravel()
+        return evaluate(apply_step(st0, x[:nc], x[nc:].reshape(-1, 6), layout), obs, False)[0].ravel()
 
-    pattern = calib_core.jacobian_sparse(st0, obs) != 0
+    pattern = jacobian_sparse(st0, obs) != 0
     sol = least_squares(res, np.zeros(layout.n), jac_sparsity=pattern, method="trf", x_scale="jac",
                         xtol=1e-15, ftol=1e-15, gtol=1e-15)
-    theirs = calib_core.apply_step(st0, sol.x[:nc], sol.x[nc:].reshape(-1, 6), layout)
+    theirs = apply_step(st0, sol.x[:nc], sol.x[nc:].reshape(-1, 6), layout)
     assert info.cost == pytest.approx(2 * sol.cost, rel=1e-7)
-    cov, _, _ = calib_core.covariance(ours, obs)
+    cov, _, _ = covariance(ours, obs)
     std = np.sqrt(np.diag(cov))
     assert np.all(np.abs(ours.intr[0][free] - theirs.intr[0][free]) < 1e-3 * std)
 
@@ -427,7 +457,7 @@ def test_partial_boards_missing_views_and_user_names():
 def test_checkerboard_detections_work_the_same_way():
     board = sf.CheckerboardTarget(6, 9, 0.03)
     cam = _rig("equidistant", 200.0).left
-    ds = synthetic.make_dataset(cam, board, 10, render=False, seed=2, distance=(0.2, 0.5), full=False,
+    ds = make_dataset(cam, board, 10, render=False, seed=2, distance=(0.2, 0.5), full=False,
                                 max_theta=95.0)
     cal = sf.calibrate_camera(_dets(ds), board)
     assert _projection_difference(cam, cal.camera, 85.0)["rms"] < 0.05
@@ -454,7 +484,7 @@ def test_pair_inconsistent_with_the_rig_keeps_its_views_apart():
     Rb, tb = ds.poses[3]
     dR = rodrigues(np.radians([2.0, -1.0, 3.0]))
     Rm, tm = rig.R @ (dR @ Rb), rig.R @ (tb + [0.02, 0.01, 0.0]) + rig.t
-    q, vis = synthetic.true_projections(rig.right, TARGET, Rm, tm)
+    q, vis = true_projections(rig.right, TARGET, Rm, tm)
     ids = np.flatnonzero(vis)
     R[3] = sf.Detection(q[ids] + np.random.default_rng(9).normal(0, NOISE, (ids.size, 2)), ids, (1280, 960))
     rc = sf.calibrate_rig(L, R, TARGET)
@@ -466,7 +496,7 @@ def test_pair_inconsistent_with_the_rig_keeps_its_views_apart():
 
 def test_right_labels_turned_by_the_grid_symmetry_are_matched_to_the_left():
     """A user's detector labelled the right image of pair 2 from the other corner (180 degrees)."""
-    from stereo_fisheye.detect import grid_symmetries
+    from stereo_fisheye.detect.labels import grid_symmetries
 
     ds = _data(n=10)
     L, R = _dets(ds, "left", seed=1), _dets(ds, "right", seed=2)
@@ -543,7 +573,7 @@ def test_all_views_fronto_parallel():
     for i in range(6):
         R = rodrigues([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
         t = np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), 0.25 + 0.05 * i]) - R @ TARGET.center()
-        q, vis = synthetic.true_projections(cam, TARGET, R, t)
+        q, vis = true_projections(cam, TARGET, R, t)
         ids = np.flatnonzero(vis)
         dets.append(sf.Detection(q[ids] + rng.normal(0, NOISE, (ids.size, 2)), ids, (1280, 960)))
     with pytest.raises(sf.CalibrationError, match="fronto-parallel|not determined"):
@@ -605,7 +635,7 @@ def test_classic_projection_fitted_shows_which_the_lens_is():
 
 
 def test_fit_projections_ranks_the_true_projection_first():
-    from stereo_fisheye.calibrate import fit_projections
+    from stereo_fisheye.calibrate.camera import fit_projections
 
     ds = _data("equisolid", 185.0, n=8)
     fits = fit_projections(_dets(ds), TARGET, models=("stereographic", "equisolid", "equidistant", "perspective"))
@@ -631,9 +661,9 @@ def test_pinhole_brown_fails_on_a_fisheye_lens():
 
 def test_decentering_chosen_by_cross_validation_only_when_present():
     cam = _rig("equidistant", 200.0).left
-    dec = synthetic.Decentering(p1=6e-4, p2=-4e-4)
-    opts = synthetic.RenderOptions(decentering=dec)
-    ds = synthetic.make_dataset(cam, TARGET, 10, render=False, seed=6, options=opts, distance=(0.2, 0.55),
+    dec = Decentering(p1=6e-4, p2=-4e-4)
+    opts = RenderOptions(decentering=dec)
+    ds = make_dataset(cam, TARGET, 10, render=False, seed=6, options=opts, distance=(0.2, 0.55),
                                 full=False, max_theta=97.0)
     cal = sf.calibrate_camera(_dets(ds), TARGET, decentering="auto")
     assert cal.camera.model == "kannala_brandt_decentered"
@@ -648,8 +678,8 @@ def test_decentering_chosen_by_cross_validation_only_when_present():
 
 def test_rig_decentering_auto():
     rig = _rig("equidistant", 200.0)
-    opts = synthetic.RenderOptions(decentering=synthetic.Decentering(p1=6e-4, p2=-4e-4))
-    ds = synthetic.make_dataset(rig, TARGET, 10, render=False, seed=7, options=opts, distance=(0.2, 0.55),
+    opts = RenderOptions(decentering=Decentering(p1=6e-4, p2=-4e-4))
+    ds = make_dataset(rig, TARGET, 10, render=False, seed=7, options=opts, distance=(0.2, 0.55),
                                 full=False, max_theta=97.0)
     rc = sf.calibrate_rig(_dets(ds, "left", seed=1), _dets(ds, "right", seed=2), TARGET, decentering="auto")
     assert rc.rig.left.model == rc.rig.right.model == "kannala_brandt_decentered"
@@ -684,7 +714,7 @@ def test_results_carry_provenance_and_round_trip(tmp_path):
 
 
 def test_split_halves_cross_validation():
-    from stereo_fisheye.calibrate import split_halves
+    from stereo_fisheye.compare import split_halves
 
     out = split_halves(_dets(_data(n=12)), TARGET)
     d = out["difference"]
@@ -706,11 +736,11 @@ def test_split_halves_cross_validation():
 def rendered_rig_dir(tmp_path_factory):
     """Six rendered stereo pairs, 400 x 300, written as left/NNNN.png and right/NNNN.png."""
     d = tmp_path_factory.mktemp("rigcal")
-    rig = synthetic.make_rig("equidistant", 200.0, image_size=(400, 300))
+    rig = make_rig("equidistant", 200.0, image_size=(400, 300))
     target = sf.CircleGridTarget(5, 6, 0.05, 0.015)
     sf.save_target(target, d / "target.yaml")
-    synthetic.make_dataset(rig, target, 6, out_dir=d, seed=4, distance=(0.25, 0.5),
-                           options=synthetic.RenderOptions(supersample=2))
+    make_dataset(rig, target, 6, out_dir=d, seed=4, distance=(0.25, 0.5),
+                           options=RenderOptions(supersample=2))
     return d, rig, target
 
 
@@ -763,9 +793,9 @@ def test_cli_refuses_to_write_over_an_input_and_bad_target(tmp_path, capsys):
 
     (tmp_path / "imgs").mkdir()
     img = tmp_path / "imgs" / "a.png"
-    from stereo_fisheye import io
+    from stereo_fisheye.imaging.read import write_image
 
-    io.write_image(img, np.zeros((20, 20), np.uint8))
+    write_image(img, np.zeros((20, 20), np.uint8))
     sf.save_target(TARGET, tmp_path / "t.yaml")
     rc = main(["calibrate", "--images", str(tmp_path / "imgs"), "--target", str(tmp_path / "t.yaml"), "-o", str(img)])
     assert rc == 2 and "refusing to overwrite an input" in capsys.readouterr().err
@@ -776,11 +806,11 @@ def test_cli_refuses_to_write_over_an_input_and_bad_target(tmp_path, capsys):
 
 
 def test_cli_calibrate_from_a_detections_file_with_split_halves(tmp_path, capsys):
-    from stereo_fisheye import io
     from stereo_fisheye.cli import main
+    from stereo_fisheye.io.files import write_json
 
     dets = _dets(_data(n=12))
-    io.write_json(tmp_path / "dets.json", {"format": "stereo-fisheye/detections", "version": 1,
+    write_json(tmp_path / "dets.json", {"format": "stereo-fisheye/detections", "version": 1,
                                            "images": [{"image": f"im{i}.png", "detection": d.to_dict()}
                                                       for i, d in enumerate(dets)]})
     sf.save_target(TARGET, tmp_path / "t.yaml")
@@ -803,17 +833,17 @@ def test_cli_calibrate_from_a_detections_file_with_split_halves(tmp_path, capsys
 
 def test_board_warp_jacobian_matches_finite_differences():
     """The two shared deflection columns (and everything else, with a bent board) vs central differences."""
-    from stereo_fisheye.calibrate import _warp_frame
+    from stereo_fisheye.calibrate.options import _warp_frame
 
     st, obs = _small_rig_problem(np.array([0.003, -0.002]), _warp_frame(TARGET), True)
-    layout = calib_core.Layout(st)
+    layout = Layout(st)
     assert layout.warp_col == layout.n_cam - 2
     _assert_jacobian_matches_finite_differences(st, obs)
 
 
 def _bent_dets(c_m, noise=NOISE, seed=0, side="left", n=12):
     """Detections of a board bent by (c_x, c_y) = c_m metres (poses in the left frame)."""
-    from stereo_fisheye.calibrate import _warp_frame
+    from stereo_fisheye.calibrate.options import _warp_frame
 
     ds, rig = _data(n=n), _rig()
     cam = rig.left if side == "left" else rig.right
@@ -823,7 +853,7 @@ def _bent_dets(c_m, noise=NOISE, seed=0, side="left", n=12):
         _, vis = ds.true_points(i, side)
         ids = np.flatnonzero(vis)
         X = TARGET.points()[ids].copy()
-        X[:, 2] += calib_core.warp_basis(_warp_frame(TARGET), X) @ np.asarray(c_m)
+        X[:, 2] += warp_basis(_warp_frame(TARGET), X) @ np.asarray(c_m)
         p = X @ R.T + t
         q = cam.project(p if side == "left" else p @ rig.R.T + rig.t)
         out.append(sf.Detection(q + rng.normal(0, noise, q.shape), ids, (1280, 960)))
@@ -887,7 +917,7 @@ def test_board_deflection_metadata_round_trip(tmp_path):
     d = cal.info["board_deflection"]
     assert cal.camera.meta["calibration"]["board_deflection"] == d
     assert d["frame_m"] == pytest.approx([0.16, 0.12, 0.16, 0.12])  # the 9 x 7 grid at 0.04 m, id 0 at 0
-    assert d["model"] == calib_core.WARP_MODEL
+    assert d["model"] == WARP_MODEL
     save_camera(cal.camera, tmp_path / "cam.json")
     cam = load_camera(tmp_path / "cam.json")
     back = cam.meta["calibration"]["board_deflection"]
@@ -900,10 +930,10 @@ def test_board_deflection_metadata_round_trip(tmp_path):
 
 
 def test_cli_calibrate_board_warp_prints_the_deflection(tmp_path, capsys):
-    from stereo_fisheye import io
     from stereo_fisheye.cli import main
+    from stereo_fisheye.io.files import write_json
 
-    io.write_json(tmp_path / "dets.json", {"format": "stereo-fisheye/detections", "version": 1,
+    write_json(tmp_path / "dets.json", {"format": "stereo-fisheye/detections", "version": 1,
                                            "images": [{"image": f"im{i}.png", "detection": d.to_dict()}
                                                       for i, d in enumerate(_bent_dets([0.002, -0.001]))]})
     sf.save_target(TARGET, tmp_path / "t.yaml")

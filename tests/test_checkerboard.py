@@ -7,10 +7,12 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye.checkerboard import align_pair_labels, detect_checkerboard_verbose
-from stereo_fisheye.detection import Detection, detect
-from stereo_fisheye.rig import rodrigues
-from stereo_fisheye.synthetic import RenderOptions, render_view, true_projections
+from stereo_fisheye.detect import detect
+from stereo_fisheye.detect.checkerboard.detector import detect_checkerboard_verbose
+from stereo_fisheye.detect.detection import Detection
+from stereo_fisheye.detect.labels import align_pair_labels
+from stereo_fisheye.geometry.so3 import rodrigues
+from stereo_fisheye.synthetic.render import RenderOptions, render_view, true_projections
 
 SIZE = (400, 280)
 FAST = RenderOptions(supersample=2)
@@ -103,22 +105,23 @@ def test_camera_patch_refinement_matches_truth(cam, random_scenes):
 def test_undistorted_patches_remove_curvature_bias(cam, random_scenes):
     """The saddle fit on a camera-undistorted patch and on the board-frame patch beat the same
     fit on the raw image, where the lens bends the edges inside the window."""
-    from stereo_fisheye import checkerboard as cb
+    from stereo_fisheye.detect.checkerboard.lattice import _Lattice, _local_spacing
+    from stereo_fisheye.detect.checkerboard.refine import _CameraMap, _LatticeMap, _refine
 
     err = {"image": [], "camera": [], "board": []}
     for k, sc in enumerate(random_scenes):
         smooth = cv2.GaussianBlur(sc.image.astype(np.float32), (0, 0), 1.0)
         start = sc.q + np.random.default_rng(k).uniform(-0.4, 0.4, sc.q.shape)
         r, c = np.divmod(np.arange(BOARD.n_points), BOARD.cols)
-        lat = cb._Lattice(np.stack([c, r], 1), start, "truth")
+        lat = _Lattice(np.stack([c, r], 1), start, "truth")
         keep = sc.visible
-        lat = cb._Lattice(lat.ij[keep], lat.pts[keep], "truth")
-        sp = cb._local_spacing(lat)
+        lat = _Lattice(lat.ij[keep], lat.pts[keep], "truth")
+        sp = _local_spacing(lat)
         rad = np.clip(np.round(0.38 * sp), 2, 9).astype(int)
-        p0, ok0, _ = cb._refine(smooth, lat.pts, sp, radius=np.clip(np.round(0.28 * sp), 2, 7).astype(int))
-        lat0 = cb._Lattice(lat.ij, p0, "truth")
-        for name, mapper in (("image", None), ("camera", cb._CameraMap(cam, p0)), ("board", cb._LatticeMap(lat0))):
-            p, ok, _ = cb._refine(smooth, p0, sp, mapper, radius=rad)
+        p0, ok0, _ = _refine(smooth, lat.pts, sp, radius=np.clip(np.round(0.28 * sp), 2, 7).astype(int))
+        lat0 = _Lattice(lat.ij, p0, "truth")
+        for name, mapper in (("image", None), ("camera", _CameraMap(cam, p0)), ("board", _LatticeMap(lat0))):
+            p, ok, _ = _refine(smooth, p0, sp, mapper, radius=rad)
             assert ok.mean() > 0.9
             err[name].append((p - sc.q[keep])[ok])
     rms = {k: np.sqrt(np.mean(np.concatenate(v) ** 2) * 2) for k, v in err.items()}

@@ -7,7 +7,7 @@ import pytest
 
 import stereo_fisheye as sf
 from stereo_fisheye.compare import _difference_jacobians, _fit_rotation
-from stereo_fisheye.rig import rodrigues
+from stereo_fisheye.geometry.so3 import rodrigues
 
 SIZE = (640, 400)
 
@@ -179,7 +179,7 @@ def test_figure_png(cam):
 
 
 def test_other_models_compare(cam):
-    from stereo_fisheye.synthetic import classic_camera
+    from stereo_fisheye.synthetic.render import classic_camera
 
     eq = classic_camera("equisolid", 190.0, SIZE)
     c = sf.compare_cameras(eq, cam, fit_rotation=False)

@@ -9,10 +9,19 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import detect as D
-from stereo_fisheye import synthetic as syn
+import stereo_fisheye.detect.labels as labels_module
 from stereo_fisheye.cli import main as cli_main
-from stereo_fisheye.detect import grid_symmetries
+from stereo_fisheye.detect.circles.detector import detect_circle_grid, detect_circle_grid_explain
+from stereo_fisheye.detect.draw import draw_detection
+from stereo_fisheye.detect.labels import _relabel, detect_circle_grid_pair, grid_symmetries
+from stereo_fisheye.synthetic.render import (
+    RenderOptions,
+    classic_camera,
+    make_rig,
+    random_board_poses,
+    render_view,
+    true_projections,
+)
 
 TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.012)
 SQUARE = sf.CircleGridTarget(6, 6, 0.04, 0.012)
@@ -23,7 +32,7 @@ LENSES = [("equisolid", 185.0), ("equidistant", 200.0), ("stereographic", 160.0)
 def _render(cam, target, R, t, seed=0, **opt):
     kw = dict(noise_sigma=2.0, supersample=2)
     kw.update(opt)
-    return syn.render_view(cam, target, R, t, syn.RenderOptions(**kw), seed=seed)
+    return render_view(cam, target, R, t, RenderOptions(**kw), seed=seed)
 
 
 def _occlude(img, centre, radius, level, seed=0):
@@ -61,13 +70,13 @@ def full_views():
     """Full boards, tilted up to 60 degrees, through three fisheye lenses (640 x 480)."""
     out = []
     for k, (kind, fov) in enumerate(LENSES):
-        cam = syn.classic_camera(kind, fov, SIZE)
-        poses = syn.random_board_poses(TARGET, 6, cam, distance=(0.22, 0.45), max_tilt=60, seed=10 + k)
+        cam = classic_camera(kind, fov, SIZE)
+        poses = random_board_poses(TARGET, 6, cam, distance=(0.22, 0.45), max_tilt=60, seed=10 + k)
         # every circle at least 3 px across (the detectability limit the docstring states)
         poses = [p for p in poses if _min_minor_axis(cam, TARGET, *p) >= 3.0][:2]
         for j, (R, t) in enumerate(poses):
             img = _render(cam, TARGET, R, t, seed=j, vignetting=0.3 * j, light_gradient=0.2)
-            q, vis = syn.true_projections(cam, TARGET, R, t)
+            q, vis = true_projections(cam, TARGET, R, t)
             assert vis.all()
             out.append((cam, img, q))
     return out
@@ -76,10 +85,10 @@ def full_views():
 @pytest.fixture(scope="module")
 def edge_view():
     """A board near the rim of a 200-degree image circle, seen at a steep angle: strong bias."""
-    cam = syn.classic_camera("equidistant", 200.0, SIZE)
-    poses = syn.random_board_poses(TARGET, 1, cam, distance=(0.15, 0.2), max_tilt=50, max_theta=70, seed=1)
+    cam = classic_camera("equidistant", 200.0, SIZE)
+    poses = random_board_poses(TARGET, 1, cam, distance=(0.15, 0.2), max_tilt=50, max_theta=70, seed=1)
     R, t = poses[0]
-    return cam, _render(cam, TARGET, R, t, seed=3), syn.true_projections(cam, TARGET, R, t)[0]
+    return cam, _render(cam, TARGET, R, t, seed=3), true_projections(cam, TARGET, R, t)[0]
 
 
 def test_full_boards_every_circle_labelled_and_bias_corrected(full_views):
@@ -131,12 +140,12 @@ def test_symmetry_rule_columns_run_rightwards_and_turned_image_turns_labels(full
 
 
 def test_square_grid_has_four_labellings_and_the_rule_picks_one():
-    cam = syn.classic_camera("equisolid", 185.0, SIZE)
+    cam = classic_camera("equisolid", 185.0, SIZE)
     assert len(grid_symmetries(SQUARE)) == 4
-    R, t = syn.random_board_poses(SQUARE, 1, cam, distance=(0.25, 0.35), max_tilt=40, seed=2)[0]
+    R, t = random_board_poses(SQUARE, 1, cam, distance=(0.25, 0.35), max_tilt=40, seed=2)[0]
     img = _render(cam, SQUARE, R, t, seed=1)
     det = sf.detect_circle_grid(img, SQUARE, camera=cam)
-    q = syn.true_projections(cam, SQUARE, R, t)[0]
+    q = true_projections(cam, SQUARE, R, t)[0]
     assert det is not None and len(det) == 36
     _, e = _match(det, q, SQUARE)
     assert e.max() < 0.15
@@ -158,13 +167,13 @@ def test_grey_colour_16_bit_and_float_images_agree(full_views):
 
 
 def test_rendered_16_bit_image():
-    cam = syn.classic_camera("equisolid", 185.0, SIZE)
-    R, t = syn.random_board_poses(TARGET, 1, cam, distance=(0.25, 0.4), seed=7)[0]
+    cam = classic_camera("equisolid", 185.0, SIZE)
+    R, t = random_board_poses(TARGET, 1, cam, distance=(0.25, 0.4), seed=7)[0]
     img = _render(cam, TARGET, R, t, bit_depth=16)
     assert img.dtype == np.uint16
     det = sf.detect_circle_grid(img, TARGET, camera=cam)
     assert det is not None and len(det) == 63
-    _, e = _match(det, syn.true_projections(cam, TARGET, R, t)[0])
+    _, e = _match(det, true_projections(cam, TARGET, R, t)[0])
     assert e.max() < 0.15
 
 
@@ -173,11 +182,11 @@ def partial_views():
     """Boards cut by the image border or by the image circle, some occluded (640 x 480)."""
     out = []
     for k, (kind, fov) in enumerate(LENSES):
-        cam = syn.classic_camera(kind, fov, SIZE)
-        poses = syn.random_board_poses(TARGET, 2, cam, distance=(0.2, 0.4), max_tilt=60, full=False, seed=40 + k)
+        cam = classic_camera(kind, fov, SIZE)
+        poses = random_board_poses(TARGET, 2, cam, distance=(0.2, 0.4), max_tilt=60, full=False, seed=40 + k)
         for j, (R, t) in enumerate(poses):
             img = _render(cam, TARGET, R, t, seed=j)
-            q, vis = syn.true_projections(cam, TARGET, R, t)
+            q, vis = true_projections(cam, TARGET, R, t)
             if j == 1:  # an occluder over part of the board
                 img = _occlude(img, q[vis][len(q[vis]) // 2], 40, 90, seed=j)
             out.append((cam, img, q))
@@ -201,10 +210,10 @@ def test_partial_boards_never_get_wrong_labels(partial_views):
 def test_board_edge_evidence_labels_a_board_cut_by_the_image_border(tx):
     # a fisheye whose image circle is larger than the picture: the board runs off the right border;
     # its left edge (white margin, then background) is in view, so the columns can be counted from it
-    cam = syn.classic_camera("equidistant", 180.0, SIZE, fill=2.5)
+    cam = classic_camera("equidistant", 180.0, SIZE, fill=2.5)
     R, t = np.eye(3), np.array([tx, -0.12, 0.25])
     img = _render(cam, TARGET, R, t)
-    q, vis = syn.true_projections(cam, TARGET, R, t)
+    q, vis = true_projections(cam, TARGET, R, t)
     assert 20 < vis.sum() < 63
     for c in (None, cam):
         det = sf.detect_circle_grid(img, TARGET, camera=c)
@@ -219,10 +228,10 @@ def test_board_edge_evidence_labels_a_board_cut_by_the_image_border(tx):
 
 
 def test_occluded_outer_row_without_board_edge_evidence_gives_none():
-    cam = syn.classic_camera("equisolid", 185.0, SIZE)
+    cam = classic_camera("equisolid", 185.0, SIZE)
     R, t = np.eye(3), np.array([-0.16, -0.12, 0.3])
     img = _render(cam, TARGET, R, t)
-    q, vis = syn.true_projections(cam, TARGET, R, t)
+    q, vis = true_projections(cam, TARGET, R, t)
     assert vis.all()
     # cover the whole first and last columns: the visible grid (7 columns) could sit anywhere
     for col in (0, 8):
@@ -231,7 +240,7 @@ def test_occluded_outer_row_without_board_edge_evidence_gives_none():
     det = sf.detect_circle_grid(img, TARGET)
     assert det is None or (_match(det, q)[1].max() < 0.5)
     info: dict = {}
-    assert D.detect_circle_grid_explain(img, TARGET, None, info) is None
+    assert detect_circle_grid_explain(img, TARGET, None, info) is None
     assert "partial" in info["reason"]
 
 
@@ -240,15 +249,15 @@ def test_occluded_outer_row_without_board_edge_evidence_gives_none():
 
 @pytest.fixture(scope="module")
 def pair_views():
-    rig = syn.make_rig("equisolid", 185.0, SIZE, 0.12, seed=3)
-    poses = syn.random_board_poses(TARGET, 2, rig, distance=(0.3, 0.5), max_tilt=50, seed=5)
+    rig = make_rig("equisolid", 185.0, SIZE, 0.12, seed=3)
+    poses = random_board_poses(TARGET, 2, rig, distance=(0.3, 0.5), max_tilt=50, seed=5)
     out = []
     for j, (R, t) in enumerate(poses):
         Rr, tr = rig.R @ R, rig.R @ t + rig.t
         left = _render(rig.left, TARGET, R, t, seed=2 * j)
         right = _render(rig.right, TARGET, Rr, tr, seed=2 * j + 1)
-        out.append((left, right, syn.true_projections(rig.left, TARGET, R, t)[0],
-                    syn.true_projections(rig.right, TARGET, Rr, tr)[0]))
+        out.append((left, right, true_projections(rig.left, TARGET, R, t)[0],
+                    true_projections(rig.right, TARGET, Rr, tr)[0]))
     return rig, out
 
 
@@ -270,18 +279,18 @@ def test_pair_turns_a_right_labelling_that_disagrees(pair_views, use_rig, monkey
     rig, views = pair_views
     left, right, ql, qr = views[0]
     perm180 = grid_symmetries(TARGET)[1]
-    real = D.detect_circle_grid
+    real = detect_circle_grid
     calls = []
 
     def flipped(image, target, camera=None):
         det = real(image, target, camera)
         calls.append(1)
         if len(calls) == 2:  # the right image: force the other labelling
-            det = D._relabel(det, perm180)
+            det = _relabel(det, perm180)
         return det
 
-    monkeypatch.setattr(D, "detect_circle_grid", flipped)
-    dl, dr = D.detect_circle_grid_pair(left, right, TARGET, rig=rig if use_rig else None)
+    monkeypatch.setattr(labels_module, "detect_circle_grid", flipped)
+    dl, dr = detect_circle_grid_pair(left, right, TARGET, rig=rig if use_rig else None)
     assert dr.info["pair"]["right_turned"] is True
     assert dr.info["pair"]["matched_by"] == ("rig" if use_rig else "directions")
     assert _match(dl, ql)[0] == _match(dr, qr)[0]
@@ -350,7 +359,7 @@ def test_wrong_target_camera_or_rig_raise_input_error(full_views):
         sf.detect_circle_grid(img, sf.CheckerboardTarget(6, 9, 0.025))
     with pytest.raises(sf.InputError, match="CameraModel"):
         sf.detect_circle_grid(img, TARGET, camera="cam.json")
-    other = syn.classic_camera("equisolid", 185.0, (1280, 960))
+    other = classic_camera("equisolid", 185.0, (1280, 960))
     with pytest.raises(sf.InputError, match="1280 x 960"):
         sf.detect_circle_grid(img, TARGET, camera=other)
     with pytest.raises(sf.InputError, match="StereoRig"):
@@ -359,12 +368,12 @@ def test_wrong_target_camera_or_rig_raise_input_error(full_views):
 
 def test_explain_says_why(full_views):
     info: dict = {}
-    assert D.detect_circle_grid_explain(np.zeros((480, 640), np.uint8), TARGET, None, info) is None
+    assert detect_circle_grid_explain(np.zeros((480, 640), np.uint8), TARGET, None, info) is None
     assert "contrast" in info["reason"]
 
 
 def test_dispatch_through_detection_detect(full_views):
-    from stereo_fisheye.detection import detect
+    from stereo_fisheye.detect import detect
 
     cam, img, q = full_views[2]
     det = detect(img, TARGET, camera=cam)
@@ -376,8 +385,8 @@ def test_dispatch_through_detection_detect(full_views):
 
 def test_cli_detect_writes_json_and_a_readable_overlay(tmp_path, full_views, capsys):
     cam, img, q = full_views[0]
-    sf.io.write_image(tmp_path / "a.png", img)
-    sf.io.write_image(tmp_path / "blank.png", np.zeros_like(img))
+    sf.write_image(tmp_path / "a.png", img)
+    sf.write_image(tmp_path / "blank.png", np.zeros_like(img))
     sf.save_target(TARGET, tmp_path / "t.yaml")
     sf.save_camera(cam, tmp_path / "cam.json")
     rc = cli_main(["detect", str(tmp_path / "a.png"), "--target", str(tmp_path / "t.yaml"), "--camera",
@@ -388,7 +397,7 @@ def test_cli_detect_writes_json_and_a_readable_overlay(tmp_path, full_views, cap
     det = sf.Detection.from_dict(d["images"][0]["detection"])
     assert len(det) == 63 and det.info["bias_corrected"]
     assert _match(det, q)[1].max() < 0.15
-    ov = sf.io.read_image(tmp_path / "ov.png")
+    ov = sf.read_image(tmp_path / "ov.png")
     assert ov.ndim == 3 and ov.shape[2] == 3 and ov.shape[0] >= 200
     # several images: overlays go to a folder; an image without a grid gives exit status 1
     rc = cli_main(["detect", str(tmp_path / "a.png"), str(tmp_path / "blank.png"), "--target",
@@ -399,7 +408,7 @@ def test_cli_detect_writes_json_and_a_readable_overlay(tmp_path, full_views, cap
 
 def test_cli_detect_bad_target_and_output_over_input(tmp_path, full_views):
     _, img, _ = full_views[0]
-    sf.io.write_image(tmp_path / "a.png", img)
+    sf.write_image(tmp_path / "a.png", img)
     sf.save_target(sf.CheckerboardTarget(6, 9, 0.025), tmp_path / "cb.yaml")
     assert cli_main(["detect", str(tmp_path / "a.png"), "--target", str(tmp_path / "cb.yaml")]) == 2
     sf.save_target(TARGET, tmp_path / "t.yaml")
@@ -411,17 +420,17 @@ def test_cli_detect_bad_target_and_output_over_input(tmp_path, full_views):
 def test_draw_detection_marks_every_circle(full_views):
     cam, img, q = full_views[0]
     det = sf.detect_circle_grid(img, TARGET, camera=cam)
-    ov = D.draw_detection(img, det, TARGET)
+    ov = draw_detection(img, det, TARGET)
     assert ov.dtype == np.uint8 and ov.ndim == 3
     # red centre crosses are drawn at every circle (in the enlarged board region)
     red = (ov[..., 2] > 200) & (ov[..., 1] < 80) & (ov[..., 0] < 80)
     assert red.sum() > 63 * 4
-    none = D.draw_detection(img, None)
+    none = draw_detection(img, None)
     assert none.shape[:2] == img.shape[:2]
 
 
 def test_centre_covariance_shapes_from_the_ellipses():
-    from stereo_fisheye.detect_blobs import centre_covariance
+    from stereo_fisheye.detect.detection import centre_covariance
 
     # a circle of radius r: I / (pi r) (unit edge noise per pixel of edge)
     C = centre_covariance(np.array([[10.0, 20.0, 5.0, 5.0, 0.0], [0.0, 0.0, 20.0, 20.0, 37.0]]))

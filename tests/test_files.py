@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import synthetic
+from stereo_fisheye.synthetic.render import classic_camera, make_rig
 
 
 @pytest.fixture
@@ -57,7 +57,7 @@ def test_opencv_conversion_refuses_other_models_and_bad_k():
 
 
 def test_rig_round_trip(tmp_path):
-    rig = synthetic.make_rig("equisolid", 185, (640, 480), 0.12, seed=3)
+    rig = make_rig("equisolid", 185, (640, 480), 0.12, seed=3)
     rig.covariance = np.eye(6) * 1e-8
     path = tmp_path / "rig.json"
     sf.save_rig(rig, path)
@@ -72,7 +72,7 @@ def test_rig_round_trip(tmp_path):
 
 
 def test_rig_convention_x_right_from_x_left():
-    cam = synthetic.classic_camera("equidistant", 180, (640, 480))
+    cam = classic_camera("equidistant", 180, (640, 480))
     R = np.eye(3)
     rig = sf.StereoRig(cam, cam, R, [-0.1, 0, 0])  # right camera 10 cm to the right of the left one
     assert np.allclose(rig.right_center_in_left, [0.1, 0, 0])
@@ -91,13 +91,13 @@ def test_rig_convention_x_right_from_x_left():
     ],
 )
 def test_rig_bad_transform(R, t, match):
-    cam = synthetic.classic_camera("equidistant", 180, (640, 480))
+    cam = classic_camera("equidistant", 180, (640, 480))
     with pytest.raises(sf.InputError, match=match):
         sf.StereoRig(cam, cam, R, t)
 
 
 def test_rig_needs_cameras():
-    cam = synthetic.classic_camera("equidistant", 180, (640, 480))
+    cam = classic_camera("equidistant", 180, (640, 480))
     with pytest.raises(sf.InputError, match="CameraModel"):
         sf.StereoRig(cam, "right.json", np.eye(3), [0.1, 0, 0])
 
@@ -220,22 +220,23 @@ def test_detection_type_validates():
 
 
 def test_image_io(tmp_path):
-    from stereo_fisheye import io
+    from stereo_fisheye.imaging.read import read_image, write_image
+    from stereo_fisheye.io.files import check_output
 
     img = (np.arange(64 * 48) % 251).astype(np.uint8).reshape(48, 64)
-    io.write_image(tmp_path / "a.png", img)
-    assert np.array_equal(io.read_image(tmp_path / "a.png"), img)
+    write_image(tmp_path / "a.png", img)
+    assert np.array_equal(read_image(tmp_path / "a.png"), img)
     img16 = (np.arange(64 * 48) * 13).astype(np.uint16).reshape(48, 64)
-    io.write_image(tmp_path / "b.png", img16)
-    assert np.array_equal(io.read_image(tmp_path / "b.png"), img16)
+    write_image(tmp_path / "b.png", img16)
+    assert np.array_equal(read_image(tmp_path / "b.png"), img16)
     (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\n" + b"\x00" * 40)
     with pytest.raises(sf.FileFormatError, match="bad.png: not a readable image"):
-        io.read_image(tmp_path / "bad.png")
+        read_image(tmp_path / "bad.png")
     (tmp_path / "empty.png").write_bytes(b"")
     with pytest.raises(sf.FileFormatError, match="empty"):
-        io.read_image(tmp_path / "empty.png")
+        read_image(tmp_path / "empty.png")
     with pytest.raises(sf.InputError, match="one of the inputs"):
-        io.check_output(tmp_path / "a.png", [tmp_path / "a.png"])
+        check_output(tmp_path / "a.png", [tmp_path / "a.png"])
 
 
 def test_every_registered_model_loads_in_a_fresh_process(tmp_path):
@@ -243,10 +244,10 @@ def test_every_registered_model_loads_in_a_fresh_process(tmp_path):
     import subprocess
     import sys
 
-    from stereo_fisheye import models
+    from stereo_fisheye.models.registry import get_model, list_models
 
-    for name in models.list_models():
-        m = models.get_model(name)
+    for name in list_models():
+        m = get_model(name)
         cam = sf.CameraModel(name, m.example_params(), (1280, 960))
         sf.save_camera(cam, tmp_path / f"{name}.json")
     code = (

@@ -11,8 +11,8 @@ import yaml
 
 import stereo_fisheye as sf
 from stereo_fisheye.cli import main
-from stereo_fisheye.rig import rodrigues
-from stereo_fisheye.synthetic import classic_camera
+from stereo_fisheye.geometry.so3 import rodrigues
+from stereo_fisheye.synthetic.render import classic_camera
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 SIZE = (800, 503)
@@ -171,7 +171,9 @@ def test_classic_models_are_fitted_and_the_error_reported(kind, fov, tol):
     assert fit["from"] == kind and fit["rms_px"] < tol
     # the reported error is what the exported model really does
     path_text = res.files["cameras.txt"]
-    back = sf.interop._read_colmap(path_text, "cameras.txt", None)
+    from stereo_fisheye.interop.colmap import _read_colmap
+
+    back = _read_colmap(path_text, "cameras.txt", None)
     cmp = sf.compare_cameras(cam, back, fit_rotation=False, theta_max_deg=fit["theta_max_deg"] - 0.5,
                              step_px=800 / 47)
     assert cmp.max <= fit["max_px"] * 1.5 + 1e-6

@@ -4,15 +4,22 @@ the three estimators against known synthetic distortions and the paper's Tables 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import lines as L
-from stereo_fisheye.lines_synth import YANG2012_COLUMN_ANGLES as CALIBRATED
-from stereo_fisheye.lines_synth import YANG2012_TABLES as PAPER
-from stereo_fisheye.lines_synth import lens_params, render_line_grid, sample_lines
+from stereo_fisheye.lines.estimators import (
+    _critical_points_2d,
+    _tls_residuals,
+    _zoom_factor,
+    estimate_line_correction,
+)
+from stereo_fisheye.lines.extraction import extract_lines
+from stereo_fisheye.lines.metrics import line_correction_metrics
+from stereo_fisheye.lines.model import LineCorrection
+from stereo_fisheye.synthetic.lines import lens_params, render_line_grid, sample_lines
 
 # CALIBRATED: strengths of the paper's columns, set so that our 2nd-order gradient EA equals the
 # paper's (apps/reproduce_yang2012.py --calibrate); PAPER: the paper's Tables 2 and 3
@@ -20,16 +27,29 @@ from stereo_fisheye.lines_synth import lens_params, render_line_grid, sample_lin
 SMALL = (320, 240)
 
 
+def _paper_tables():
+    """The paper's tables live with the reproduction (apps/), not in the library."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("yang2012_tables", Path(__file__).parents[1] / "apps" / "yang2012_tables.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.YANG2012_TABLES, mod.YANG2012_COLUMN_ANGLES
+
+
+PAPER, CALIBRATED = _paper_tables()
+
+
 @pytest.fixture(scope="module")
 def paper_poly_a():
     img, truth = render_line_grid("polynomial", "medium", (640, 480), corner_angle=CALIBRATED[("polynomial", "A")])
-    return img, truth, L.extract_lines(img)
+    return img, truth, extract_lines(img)
 
 
 @pytest.fixture(scope="module")
 def paper_equi_a():
     img, truth = render_line_grid("equidistant", "medium", (640, 480), corner_angle=CALIBRATED[("equidistant", "A")])
-    return img, truth, L.extract_lines(img)
+    return img, truth, extract_lines(img)
 
 
 @pytest.fixture(scope="module")
@@ -45,13 +65,13 @@ def small_medium():
 
 
 def test_contract_names_resolve_to_lines_module():
-    assert sf.estimate_line_correction is L.estimate_line_correction
-    assert sf.line_correction_metrics is L.line_correction_metrics
-    assert sf.LineCorrection is L.LineCorrection
+    assert sf.estimate_line_correction is estimate_line_correction
+    assert sf.line_correction_metrics is line_correction_metrics
+    assert sf.LineCorrection is LineCorrection
 
 
 def test_correction_formula_and_round_trip():
-    c = L.LineCorrection([0.9, 2e-6, 3e-12], image_size=(640, 480))
+    c = LineCorrection([0.9, 2e-6, 3e-12], image_size=(640, 480))
     rng = np.random.default_rng(3)
     d = rng.uniform([0, 0], [639, 479], (500, 2))
     u = c.undistort_points(d)
@@ -66,7 +86,7 @@ def test_correction_formula_and_round_trip():
 
 def test_valid_radius_where_model_folds():
     # r C(r) = r - 1e-6 r^3 turns back at r = 1/sqrt(3e-6) = 577.35 px
-    c = L.LineCorrection([1.0, -1e-6], image_size=(640, 480))
+    c = LineCorrection([1.0, -1e-6], image_size=(640, 480))
     assert c.valid_radius == pytest.approx(1 / np.sqrt(3e-6), rel=1e-9)
     far = c.center + [[600.0, 0.0]]
     assert np.all(np.isnan(c.undistort_points(far)))
@@ -75,9 +95,9 @@ def test_valid_radius_where_model_folds():
 
 
 def test_to_dict_round_trip():
-    c = L.LineCorrection([0.95, 1e-6, 2e-12], (300.0, 200.0), (640, 480), method="slope", info={"a": np.float64(1.5)})
+    c = LineCorrection([0.95, 1e-6, 2e-12], (300.0, 200.0), (640, 480), method="slope", info={"a": np.float64(1.5)})
     d = json.loads(json.dumps(c.to_dict()))
-    c2 = L.LineCorrection.from_dict(d)
+    c2 = LineCorrection.from_dict(d)
     np.testing.assert_array_equal(c2.k, c.k)
     np.testing.assert_array_equal(c2.center, c.center)
     assert c2.image_size == (640, 480) and c2.method == "slope"
@@ -89,16 +109,16 @@ def test_to_dict_round_trip():
 )
 def test_bad_coefficients(k, err):
     with pytest.raises(err):
-        L.LineCorrection(k, image_size=(64, 48))
+        LineCorrection(k, image_size=(64, 48))
 
 
 def test_correction_needs_image_size_and_centre_inside():
     with pytest.raises(sf.InputError, match="image_size"):
-        L.LineCorrection([1.0])
+        LineCorrection([1.0])
     with pytest.raises(sf.InputError, match="outside"):
-        L.LineCorrection([1.0], center=(700.0, 10.0), image_size=(640, 480))
+        LineCorrection([1.0], center=(700.0, 10.0), image_size=(640, 480))
     with pytest.raises(sf.InputError):
-        L.LineCorrection.from_dict({"k": [1.0]})
+        LineCorrection.from_dict({"k": [1.0]})
 
 
 def test_apply_is_exact_weighted_bilinear_on_a_ramp():
@@ -107,7 +127,7 @@ def test_apply_is_exact_weighted_bilinear_on_a_ramp():
     w, h = 96, 64
     uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     ramp = 3.0 * uu - 2.0 * vv + 7.0
-    c = L.LineCorrection([1.02, 3e-5], image_size=(w, h))
+    c = LineCorrection([1.02, 3e-5], image_size=(w, h))
     out = c.apply(ramp)
     src = c.correction_map()
     expect = 3.0 * src[..., 0] - 2.0 * src[..., 1] + 7.0
@@ -123,7 +143,7 @@ def test_apply_is_exact_weighted_bilinear_on_a_ramp():
 
 def test_apply_moves_a_dot_where_undistort_points_says():
     w, h = 160, 120
-    c = L.LineCorrection([0.95, 2e-5], image_size=(w, h))
+    c = LineCorrection([0.95, 2e-5], image_size=(w, h))
     d = np.array([120.3, 30.6])
     uu, vv = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     img = np.exp(-((uu - d[0]) ** 2 + (vv - d[1]) ** 2) / (2 * 1.2**2))
@@ -136,7 +156,7 @@ def test_apply_moves_a_dot_where_undistort_points_says():
 
 
 def test_apply_rejects_wrong_image():
-    c = L.LineCorrection([1.0], image_size=(64, 48))
+    c = LineCorrection([1.0], image_size=(64, 48))
     with pytest.raises(sf.InputError, match="64x48"):
         c.apply(np.zeros((40, 64)))
     with pytest.raises(sf.InputError):
@@ -147,7 +167,7 @@ def test_zoom_minimises_the_distance_sum():
     tk = np.array([1.0, 4e-5, 1e-9])
     size = (80, 60)
     c = np.array([39.5, 29.5])
-    z = L._zoom_factor(tk, c, size)
+    z = _zoom_factor(tk, c, size)
     xs, ys = np.meshgrid(np.arange(80) - c[0], np.arange(60) - c[1])
     r = np.hypot(xs, ys).ravel()
     tc = 1 + 4e-5 * r**2 + 1e-9 * r**4
@@ -184,7 +204,7 @@ def test_truth_lines_are_straight_after_true_undistortion(small_medium):
         assert len(truth.lines) >= 15
         for pd, pu in zip(truth.lines, truth.lines_undistorted):
             np.testing.assert_allclose(truth.undistort_points(pd), pu, atol=1e-6)
-            assert np.all(np.abs(L._tls_residuals(pu)) < 1e-6)  # collinear
+            assert np.all(np.abs(_tls_residuals(pu)) < 1e-6)  # collinear
             # the lines are dark in the image where the truth says they are
             g = img[np.rint(pd[:, 1]).astype(int), np.rint(pd[:, 0]).astype(int)]
             assert np.median(g) < 60, kind
@@ -223,7 +243,7 @@ def _distance_to_polylines(P, lines):
 
 def test_extracted_samples_lie_on_the_true_lines(small_medium):
     for kind, (img, truth) in small_medium.items():
-        lines = L.extract_lines(img)
+        lines = extract_lines(img)
         lab = np.concatenate([np.full(len(p), i) for i, p in enumerate(truth.lines)])
         w, h = truth.image_size
 
@@ -244,12 +264,12 @@ def test_extracted_samples_lie_on_the_true_lines(small_medium):
         assert np.percentile(e, 99) < 0.55 and np.median(e) < 0.1, kind
         assert len(found & set(long_true)) >= 0.9 * len(long_true), kind
         # sub-pixel refinement (not in the paper) brings the samples much closer
-        es, _ = _distance_to_polylines(np.concatenate(L.extract_lines(img, subpixel=True)), truth.lines)
+        es, _ = _distance_to_polylines(np.concatenate(extract_lines(img, subpixel=True)), truth.lines)
         assert np.median(es) < 0.03 and np.median(es) < 0.5 * np.median(e), kind
 
 
 def test_no_lines_in_a_blank_image():
-    assert L.extract_lines(np.full((60, 80), 200, np.uint8)) == []
+    assert extract_lines(np.full((60, 80), 200, np.uint8)) == []
 
 
 # -- known answers from exact points ------------------------------------------------------------
@@ -328,7 +348,7 @@ def test_algebraic_critical_points_of_a_known_quartic():
     qa = 0.1 * P.polymul([-1, 1], [-1, 1])  # 0.1 (a - 1)^2
     qb = np.array([0.25, -1.0, 1.0])
     E[:3, :3] += np.outer(qa, qb)
-    sols, n = L._critical_points_2d(E)
+    sols, n = _critical_points_2d(E)
     got = sorted(tuple(np.round(s, 6)) for s in sols)
     assert (1.0, 0.5) in got and (-2.0, 0.5) in got and (-0.5, 0.5) in got
 
@@ -392,9 +412,9 @@ def test_corrected_image_has_straight_lines(small_medium):
     img, truth = small_medium["polynomial"]
     c = sf.estimate_line_correction(img, "slope")
     out = c.apply(img)
-    lines = L.extract_lines(out)
+    lines = extract_lines(out)
     assert len(lines) >= 15
-    rms = [np.sqrt(np.mean(L._tls_residuals(p) ** 2)) for p in lines]
+    rms = [np.sqrt(np.mean(_tls_residuals(p) ** 2)) for p in lines]
     # straight up to the integer sampling of the grey minima (uniform +-0.5 px: RMS 0.29)
     assert np.median(rms) < 0.35 and max(rms) < 0.5
 
@@ -508,8 +528,8 @@ def test_metrics_bad_input(small_medium):
     with pytest.raises(sf.InputError, match="LineCorrection"):
         sf.line_correction_metrics("not a correction", truth)
     with pytest.raises(sf.InputError, match="image"):
-        sf.line_correction_metrics(L.LineCorrection([1.0], image_size=(64, 48)), truth)
-    c = L.LineCorrection([1.0], image_size=SMALL)
+        sf.line_correction_metrics(LineCorrection([1.0], image_size=(64, 48)), truth)
+    c = LineCorrection([1.0], image_size=SMALL)
     with pytest.raises(sf.InputError, match="stride"):
         sf.line_correction_metrics(c, truth, stride=0)
     with pytest.raises(sf.InputError, match="scale"):
@@ -518,14 +538,14 @@ def test_metrics_bad_input(small_medium):
 
 def test_metrics_of_no_correction_measure_the_distortion(small_medium):
     _, truth = small_medium["polynomial"]
-    m = sf.line_correction_metrics(L.LineCorrection([1.0], image_size=SMALL), truth)
+    m = sf.line_correction_metrics(LineCorrection([1.0], image_size=SMALL), truth)
     rho_corner = 1.0
     p = truth.params
     c_corner = 1 + p["c2"] * rho_corner**2 + p["c4"] * rho_corner**4
     # the largest error is at the corners: |1 - C| / C
     assert m.EM == pytest.approx((c_corner - 1) / c_corner, rel=0.02)
     assert m.D > 1.0
-    best = sf.line_correction_metrics(L.LineCorrection([1.0], image_size=SMALL), truth, scale="best")
+    best = sf.line_correction_metrics(LineCorrection([1.0], image_size=SMALL), truth, scale="best")
     assert best.EA < m.EA
 
 
@@ -533,19 +553,19 @@ def test_metrics_of_no_correction_measure_the_distortion(small_medium):
 
 
 def test_cli_correct_lines(tmp_path, small_medium):
-    from stereo_fisheye import io as sfio
     from stereo_fisheye.cli import main
+    from stereo_fisheye.imaging.read import read_image, write_image
 
     img, truth = small_medium["equidistant"]
     src = tmp_path / "in.png"
-    sfio.write_image(src, img)
+    write_image(src, img)
     out = tmp_path / "out.png"
     js = tmp_path / "params.json"
     assert main(["correct-lines", str(src), "-o", str(out), "--method", "gradient", "--json", str(js), "--reject-outliers"]) == 0
-    corrected = sfio.read_image(out)
+    corrected = read_image(out)
     assert corrected.shape == img.shape and corrected.dtype == np.uint8
     d = json.loads(js.read_text())
-    c = L.LineCorrection.from_dict(d)
+    c = LineCorrection.from_dict(d)
     assert c.method == "gradient" and "provenance" in d
     assert sf.line_correction_metrics(c, truth).D < 0.5
     np.testing.assert_array_equal(corrected, c.apply(img))
@@ -554,7 +574,7 @@ def test_cli_correct_lines(tmp_path, small_medium):
     assert main(["correct-lines", str(src), "-o", str(src)]) == 2
     assert src.read_bytes() == before
     blank = tmp_path / "blank.png"
-    sfio.write_image(blank, np.full((60, 80), 210, np.uint8))
+    write_image(blank, np.full((60, 80), 210, np.uint8))
     assert main(["correct-lines", str(blank), "-o", str(tmp_path / "x.png")]) == 2
     assert not (tmp_path / "x.png").exists()
     assert main(["correct-lines", str(src), "-o", str(out), "--json", str(out)]) == 2
@@ -563,18 +583,18 @@ def test_cli_correct_lines(tmp_path, small_medium):
 @pytest.mark.parametrize("size", [(0, 10), (10.5, 20), (1, 1), "ab", (200000, 10)])
 def test_bad_image_size(size):
     with pytest.raises(sf.InputError, match="image_size"):
-        L.LineCorrection([1.0], image_size=size)
+        LineCorrection([1.0], image_size=size)
 
 
 @pytest.mark.parametrize("center", [(1.0, 2.0, 3.0), ("a", "b"), (np.nan, 2.0)])
 def test_bad_centre(center):
     with pytest.raises(sf.InputError, match="center"):
-        L.LineCorrection([1.0], center=center, image_size=(64, 48))
+        LineCorrection([1.0], center=center, image_size=(64, 48))
 
 
 def test_from_dict_needs_a_mapping():
     with pytest.raises(sf.InputError, match="mapping"):
-        L.LineCorrection.from_dict([1.0, 2.0])
+        LineCorrection.from_dict([1.0, 2.0])
 
 
 def test_symmetric_lines_cannot_fix_many_coefficients():
@@ -596,14 +616,14 @@ def test_metrics_need_truth_lines_and_pixels():
         def correction_factor(self, r):
             return np.full_like(np.asarray(r, float), np.nan)
 
-    c = L.LineCorrection([1.0], image_size=SMALL)
+    c = LineCorrection([1.0], image_size=SMALL)
     with pytest.raises(sf.InputError, match="no lines"):
         sf.line_correction_metrics(c, Fake())
     f = Fake()
     f.lines = [np.array([[10.0, 10.0], [20.0, 11.0], [30.0, 12.5]])]
     with pytest.raises(sf.InputError, match="no pixel"):
         sf.line_correction_metrics(c, f)
-    far = L.LineCorrection([1.0, -1e-4], image_size=SMALL)  # folds back at 58 px
+    far = LineCorrection([1.0, -1e-4], image_size=SMALL)  # folds back at 58 px
     f.lines = [np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])]
     with pytest.raises(sf.InputError, match="survives"):
         sf.line_correction_metrics(far, f)

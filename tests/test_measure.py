@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import io as sfio
-from stereo_fisheye import synthetic as syn
-from stereo_fisheye.rig import rodrigues
+from stereo_fisheye.geometry.so3 import rodrigues
+from stereo_fisheye.imaging.read import write_image
+from stereo_fisheye.synthetic.render import make_rig, random_board_poses, true_projections
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "data" / "sample"
@@ -20,17 +20,17 @@ TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.012)
 
 @pytest.fixture(scope="module")
 def rig():
-    return syn.make_rig("equisolid", 185, seed=1)
+    return make_rig("equisolid", 185, seed=1)
 
 
 @pytest.fixture(scope="module")
 def poses(rig):
-    return syn.random_board_poses(TARGET, 12, rig, seed=2)
+    return random_board_poses(TARGET, 12, rig, seed=2)
 
 
 def _truth(rig, R, t, target=TARGET):
-    ql, vl = syn.true_projections(rig.left, target, R, t)
-    qr, vr = syn.true_projections(rig.right, target, rig.R @ R, rig.R @ t + rig.t)
+    ql, vl = true_projections(rig.left, target, R, t)
+    qr, vr = true_projections(rig.right, target, rig.R @ R, rig.R @ t + rig.t)
     return ql, qr, vl, vr
 
 
@@ -149,7 +149,7 @@ def test_outlier_is_rejected(rig, poses):
 
 def test_partial_view_and_checkerboard(rig, poses):
     board = sf.CheckerboardTarget(6, 9, 0.025)
-    R, t = syn.random_board_poses(board, 1, rig, seed=7)[0]
+    R, t = random_board_poses(board, 1, rig, seed=7)[0]
     dl, dr = _dets(rig, R, t, target=board)
     keep = np.arange(len(dr)) % 3 != 0  # the right camera sees only some corners
     dr = dr.subset(keep)
@@ -219,9 +219,9 @@ def test_bad_input_messages_name_the_file(rig, poses, tmp_path):
     good_l, good_r = _dets(rig, *poses[0])
     # image of another size than the rig's
     small = tmp_path / "small.png"
-    sfio.write_image(small, np.zeros((480, 640), np.uint8))
+    write_image(small, np.zeros((480, 640), np.uint8))
     full = tmp_path / "full.png"
-    sfio.write_image(full, np.full((960, 1280), 90, np.uint8))
+    write_image(full, np.full((960, 1280), 90, np.uint8))
     with pytest.raises(sf.MeasurementError, match=r"small\.png.*640x480.*1280x960"):
         sf.measure_pair(rig, small, full, TARGET)
     # target not in view on one side (a plain grey image)
@@ -319,7 +319,7 @@ def test_right_labels_turned_by_the_grid_symmetry_are_matched(rig, poses):
 
 def _true_ellipses(cam, R, t, target=TARGET, k=48):
     """(n, 5) ellipses fitted to the projected rims of every circle (its true image outline)."""
-    from stereo_fisheye.detect_blobs import ellipse_params, fit_conics
+    from stereo_fisheye.detect.circles.blobs import ellipse_params, fit_conics
 
     a = np.arange(k) * 2 * np.pi / k
     rim = target.points()[:, None, :] + target.radius * np.stack([np.cos(a), np.sin(a), 0 * a], -1)[None]

@@ -6,17 +6,18 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import models
+from stereo_fisheye.models.radial import KB_MAX_TERMS, classic_unit_radius
+from stereo_fisheye.models.registry import _VARIANTS, get_model, list_models, model_variants
 
-ALL_MODELS = models.list_models()
-KB_TERMS = list(range(1, models.KB_MAX_TERMS + 1))
+ALL_MODELS = list_models()
+KB_TERMS = list(range(1, KB_MAX_TERMS + 1))
 
 
 def _entries():
     """Every registry entry, with every variant (parameter count) of the variable-size models."""
     out = []
     for name in ALL_MODELS:
-        variants = models._VARIANTS.get(name)
+        variants = _VARIANTS.get(name)
         if variants:
             out += [(name, n) for n in sorted(variants)]
         else:
@@ -29,7 +30,7 @@ IDS = [f"{n}{'' if k is None else f'-{k}p'}" for n, k in ENTRIES]
 
 
 def _model(name, n_params):
-    return models.get_model(name, n_params=n_params) if n_params else models.get_model(name)
+    return get_model(name, n_params=n_params) if n_params else get_model(name)
 
 
 def _random_rays(rng, theta_max, n=2000):
@@ -135,7 +136,7 @@ TAYLOR = {
 @pytest.mark.parametrize("name", sorted(TAYLOR))
 def test_taylor_coefficients_recovered_by_fitting_kannala_brandt(name):
     """Fit r = k1 t + ... + k5 t^9 to each classic projection: k_i / k1 are the series terms."""
-    m = models.get_model(name)
+    m = get_model(name)
     f, tm = 1.7, 0.2
     th = np.linspace(0, tm, 400)
     r = m.radius(th, np.array([f, 1, 1, 0, 0]))
@@ -187,12 +188,12 @@ def test_non_monotonic_polynomial_is_refused():
 
 def test_n_terms_selectable():
     for n in KB_TERMS:
-        m = models.get_model("kannala_brandt", n_terms=n)
+        m = get_model("kannala_brandt", n_terms=n)
         assert m.param_names == tuple(f"k{i + 1}" for i in range(n)) + ("mu", "mv", "u0", "v0")
     with pytest.raises(sf.ModelError):
-        models.get_model("kannala_brandt", n_terms=6)
+        get_model("kannala_brandt", n_terms=6)
     with pytest.raises(sf.ModelError):
-        models.get_model("equidistant", n_terms=2)
+        get_model("equidistant", n_terms=2)
 
 
 def test_unknown_model_name():
@@ -255,15 +256,15 @@ def test_nan_ok_gives_nan_rows():
 
 @pytest.mark.parametrize("name", ["kannala_brandt", "kannala_brandt_decentered"])
 def test_parameters_by_name_pick_the_variant(name):
-    for n, m in models.model_variants(name).items():
+    for n, m in model_variants(name).items():
         cam = sf.CameraModel(name, dict(zip(m.param_names, m.example_params())), (1280, 960))
         assert cam.lens is m and len(cam.params) == n
 
 
 def test_classic_unit_radius_is_the_registry_formula():
     th = np.radians([0.0, 30.0, 89.0, 120.0])
-    assert np.allclose(models.classic_unit_radius("equisolid", th), 2 * np.sin(th / 2))
-    r = models.classic_unit_radius("perspective", th)
+    assert np.allclose(classic_unit_radius("equisolid", th), 2 * np.sin(th / 2))
+    r = classic_unit_radius("perspective", th)
     assert np.allclose(r[:3], np.tan(th[:3])) and np.isnan(r[3])
     with pytest.raises(sf.ModelError):
-        models.classic_unit_radius("kannala_brandt", th)
+        classic_unit_radius("kannala_brandt", th)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import models, synthetic
+from stereo_fisheye.models.registry import get_model
+from stereo_fisheye.synthetic.render import Decentering, classic_camera
 
 
 def _rays(rng, theta_max, n=500):
@@ -17,7 +18,7 @@ def _rays(rng, theta_max, n=500):
 
 @pytest.mark.parametrize("n_terms", [1, 2, 3, 4, 5])
 def test_decentered_variants_round_trip_and_jacobians(n_terms):
-    m = models.get_model("kannala_brandt_decentered", n_params=n_terms + 6)
+    m = get_model("kannala_brandt_decentered", n_params=n_terms + 6)
     assert m.param_names == tuple(f"k{i + 1}" for i in range(n_terms)) + ("p1", "p2", "mu", "mv", "u0", "v0")
     p = np.array([1.0, -0.02, 0.002, -0.0002, 1e-5][:n_terms] + [3e-4, -2e-4, 300.0, 302.0, 640.3, 480.9])
     rng = np.random.default_rng(n_terms)
@@ -46,8 +47,8 @@ def test_decentered_without_decentring_is_kannala_brandt():
 
 def test_decentered_contains_the_renderers_decentring_exactly():
     """synthetic.Decentering(p1, p2) on a classic camera = our model with p_i / k1 on its polynomial fit."""
-    cam = synthetic.classic_camera("equidistant", 200.0)
-    d = synthetic.Decentering(p1=4e-4, p2=-3e-4)
+    cam = classic_camera("equidistant", 200.0)
+    d = Decentering(p1=4e-4, p2=-3e-4)
     f, mu, mv, u0, v0 = cam.params
     # equidistant r = f theta is kannala_brandt with k1 = f exactly
     dec = sf.CameraModel("kannala_brandt_decentered", [f, d.p1 / f, d.p2 / f, mu, mv, u0, v0], cam.image_size)
@@ -57,7 +58,7 @@ def test_decentered_contains_the_renderers_decentring_exactly():
 
 
 def test_decentered_valid_range_shrinks_with_large_decentring():
-    m = models.get_model("kannala_brandt_decentered")
+    m = get_model("kannala_brandt_decentered")
     p = m.example_params()
     p_big = p.copy()
     p_big[5], p_big[6] = 0.05, 0.0
@@ -88,7 +89,7 @@ def test_pinhole_brown_equals_opencv_with_p1_p2_swapped():
 
 
 def test_pinhole_brown_cannot_see_90_degrees():
-    cam = sf.CameraModel("pinhole_brown", models.get_model("pinhole_brown").example_params(), (1280, 960))
+    cam = sf.CameraModel("pinhole_brown", get_model("pinhole_brown").example_params(), (1280, 960))
     assert cam.theta_max < np.pi / 2
     q = cam.project([[1.0, 0.0, 0.0], [1.0, 0.0, -0.2], [0.0, 0.0, 1.0]])
     assert np.all(np.isnan(q[:2])) and np.all(np.isfinite(q[2]))
@@ -112,7 +113,7 @@ def test_decentered_bad_parameter_count():
 
 def test_pinhole_brown_strong_barrel_distortion_limits_the_range():
     # g = 1 - 0.3 r^2: d(r g)/dr = 1 - 0.9 r^2 vanishes at r = 1.054 (46.5 degrees)
-    m = models.get_model("pinhole_brown")
+    m = get_model("pinhole_brown")
     p = np.array([1.0, -0.3, 0, 0, 0, 0, 400, 400, 640, 480])
     assert np.degrees(m.theta_limit(p)) == pytest.approx(np.degrees(np.arctan(np.sqrt(1 / 0.9))), abs=0.05)
     # pixels beyond the image of the turning point unproject to NaN, never to the wrong root

@@ -15,8 +15,9 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import io
 from stereo_fisheye.cli import main
+from stereo_fisheye.imaging.read import read_image, write_image
+from stereo_fisheye.io.files import list_images, write_json
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -39,8 +40,8 @@ def target():
 
 
 def _detect_folder(folder, target):
-    paths = io.list_images(folder)
-    return [sf.detect_checkerboard(io.read_image(p, grey=True), target) for p in paths], [p.name for p in paths]
+    paths = list_images(folder)
+    return [sf.detect_checkerboard(read_image(p, grey=True), target) for p in paths], [p.name for p in paths]
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +111,7 @@ def test_mono_rms_at_or_below_opencv_on_the_same_corners(mono, target):
 
 def _halves_comparison(a, b):
     """compare_cameras of two half calibrations with their stated and with their formal covariances."""
-    from stereo_fisheye.calibrate import _with_covariance
+    from stereo_fisheye.calibrate.results import _with_covariance
 
     tmax = min(a.info["theta_max_observed_deg"], b.info["theta_max_observed_deg"])
     c = sf.compare_cameras(a.camera, b.camera, theta_max_deg=tmax)
@@ -157,7 +158,7 @@ def test_rig_halves_agree_within_their_uncertainty(stereo, target):
     91 (6 dof); stated: 1.5 and 9.8 (95 % of chi-square(6) is below 12.6)."""
     from scipy.stats import chi2
 
-    from stereo_fisheye.rig import rotation_vector
+    from stereo_fisheye.geometry.so3 import rotation_vector
 
     (dl, names), (dr, _) = stereo
     h = [sf.calibrate_rig(dl[k::2], dr[k::2], target, names=names[k::2], redetect=False) for k in (0, 1)]
@@ -257,18 +258,18 @@ def test_unsynchronised_pairs_are_flagged_as_pairs(stereo, target):
 @pytest.fixture(scope="module")
 def messy_folder(tmp_path_factory, target):
     d = tmp_path_factory.mktemp("messy")
-    for p in io.list_images(MONO)[:8]:
+    for p in list_images(MONO)[:8]:
         shutil.copy(p, d / p.name)
-    img = io.read_image(io.list_images(MONO)[8])
-    io.write_image(d / "colour-0008.png", cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))  # a colour file among grey ones
-    shutil.copy(io.list_images(MONO)[3], d / "copy-of-left-0003.png")  # a duplicated frame
+    img = read_image(list_images(MONO)[8])
+    write_image(d / "colour-0008.png", cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))  # a colour file among grey ones
+    shutil.copy(list_images(MONO)[3], d / "copy-of-left-0003.png")  # a duplicated frame
     (d / "notes.txt").write_text("not an image\n")
     # a board of another size than the target file says (9 x 5 inner corners)
-    from stereo_fisheye.synthetic import RenderOptions, render_view
+    from stereo_fisheye.synthetic.render import RenderOptions, render_view
 
     cam = sf.CameraModel("equidistant", [1.0, 290.0, 290.0, 399.5, 251.5], (800, 503), fov=190)
     other = sf.CheckerboardTarget(5, 9, 0.04)
-    io.write_image(d / "otherboard.png", render_view(cam, other, np.eye(3), np.array([-0.16, -0.08, 0.4]),
+    write_image(d / "otherboard.png", render_view(cam, other, np.eye(3), np.array([-0.16, -0.08, 0.4]),
                                                      RenderOptions(supersample=2)))
     return d
 
@@ -291,9 +292,9 @@ def test_messy_folder_calibrates_with_what_is_valid(messy_run):
 
 
 def test_wrong_board_reason_from_the_detector(messy_folder, target):
-    from stereo_fisheye.checkerboard import detect_checkerboard_verbose
+    from stereo_fisheye.detect.checkerboard.detector import detect_checkerboard_verbose
 
-    det, info = detect_checkerboard_verbose(io.read_image(messy_folder / "otherboard.png"), target)
+    det, info = detect_checkerboard_verbose(read_image(messy_folder / "otherboard.png"), target)
     assert det is None and "wrong target file" in info["reason"]
 
 
@@ -319,10 +320,10 @@ def test_messy_folder_messages_name_each_file(messy_folder, tmp_path, capsys, ta
 
 
 def test_unreadable_and_odd_sized_files_are_skipped(tmp_path, capsys):
-    for p in io.list_images(MONO)[:6]:
+    for p in list_images(MONO)[:6]:
         shutil.copy(p, tmp_path / p.name)
     (tmp_path / "broken.png").write_bytes(b"not a png at all")
-    io.write_image(tmp_path / "small.png", cv2.resize(io.read_image(io.list_images(MONO)[7]), (640, 402)))
+    write_image(tmp_path / "small.png", cv2.resize(read_image(list_images(MONO)[7]), (640, 402)))
     rc = main(["calibrate", "--images", str(tmp_path), "--target", str(TARGET), "-o", str(tmp_path / "c.json"),
                "--no-redetect"])
     err = capsys.readouterr().err
@@ -355,7 +356,7 @@ def test_cli_calibrate_rig_skips_an_unreadable_file_and_continues(tmp_path, caps
 
 
 def _write_detections(path, dets, names):
-    io.write_json(path, {"format": "stereo-fisheye/detections", "version": 1,
+    write_json(path, {"format": "stereo-fisheye/detections", "version": 1,
                          "images": [{"image": n, "detection": None if d is None else d.to_dict()}
                                     for d, n in zip(dets, names)]})
 

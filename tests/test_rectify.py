@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import rectify_maps
-from stereo_fisheye import synthetic as syn
-from stereo_fisheye.rectify_latlon import LATLON_MODEL
-from stereo_fisheye.rig import rodrigues
+from stereo_fisheye.geometry.so3 import rodrigues
+from stereo_fisheye.models.latlon import LATLON_MODEL
+from stereo_fisheye.rectify.maps import DEFAULT_TOL, build_map, splat
+from stereo_fisheye.synthetic.render import classic_camera, make_rig, random_board_poses, true_projections
 
 SIZE = (480, 360)
 TARGET = sf.CircleGridTarget(6, 8, 0.04, 0.012)
@@ -21,7 +21,7 @@ TARGET = sf.CircleGridTarget(6, 8, 0.04, 0.012)
 
 @pytest.fixture(scope="module")
 def rig():
-    return syn.make_rig("equisolid", 185, SIZE, seed=3)
+    return make_rig("equisolid", 185, SIZE, seed=3)
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +72,8 @@ def _pairs(rig, poses):
     """True centres (left, right) and 3-D points (left frame) for board poses."""
     ql, qr, P = [], [], []
     for R, t in poses:
-        ql.append(syn.true_projections(rig.left, TARGET, R, t)[0])
-        qr.append(syn.true_projections(rig.right, TARGET, rig.R @ R, rig.R @ t + rig.t)[0])
+        ql.append(true_projections(rig.left, TARGET, R, t)[0])
+        qr.append(true_projections(rig.right, TARGET, rig.R @ R, rig.R @ t + rig.t)[0])
         P.append(TARGET.points() @ R.T + t)
     return np.concatenate(ql), np.concatenate(qr), np.concatenate(P)
 
@@ -158,7 +158,7 @@ def test_rectifying_rotations_align_the_baseline(rig, rect_p):
 
 
 def test_perspective_vertical_disparity_of_true_centres(rig, rect_p):
-    poses = syn.random_board_poses(TARGET, 12, rig, distance=(0.4, 1.0), max_theta=40, seed=5)
+    poses = random_board_poses(TARGET, 12, rig, distance=(0.4, 1.0), max_theta=40, seed=5)
     ql, qr, P = _pairs(rig, poses)
     pl, pr = rect_p.rectify_points("left", ql), rect_p.rectify_points("right", qr)
     w, h = rect_p.output_camera.image_size
@@ -174,7 +174,7 @@ def test_perspective_vertical_disparity_of_true_centres(rig, rect_p):
 
 
 def test_latlon_vertical_disparity_whole_field_beyond_90_degrees(rig, rect_ll):
-    poses = syn.random_board_poses(TARGET, 10, rig, distance=(0.4, 1.0), seed=6)
+    poses = random_board_poses(TARGET, 10, rig, distance=(0.4, 1.0), seed=6)
     # boards beyond 90 degrees off the axis, up, down and towards the baseline directions
     for th, ph in ((91.0, 90.0), (91.5, -90.0), (90.5, 60.0), (91.0, 180.0 + 45.0), (89.0, 10.0), (90.5, 170.0)):
         t, p = np.radians(th), np.radians(ph)
@@ -253,12 +253,12 @@ def test_fast_maps_match_exact_maps(rig, rect_p, rect_ll, kind):
     rect = rect_p if kind == "perspective" else rect_ll
     for side in ("left", "right"):
         mx, my = rect.maps[side]
-        ex, ey, ok, _ = rectify_maps.build_map(rect.output_camera, rect.source_camera(side), rect.R_rect[side].T,
+        ex, ey, ok, _ = build_map(rect.output_camera, rect.source_camera(side), rect.R_rect[side].T,
                                                exact=True)
         assert np.array_equal(ok, rect.valid[side])
         err = np.maximum(np.abs(mx - ex), np.abs(my - ey))[ok]
-        assert err.max() <= rectify_maps.DEFAULT_TOL + 2e-4  # tolerance + float32 rounding
-        assert rect.info["maps"][side]["max_check_error"] < rectify_maps.DEFAULT_TOL
+        assert err.max() <= DEFAULT_TOL + 2e-4  # tolerance + float32 rounding
+        assert rect.info["maps"][side]["max_check_error"] < DEFAULT_TOL
 
 
 def test_maps_agree_with_unrectify_points(rect_ll):
@@ -282,7 +282,7 @@ def test_map_equals_opencv_fisheye_map():
     cam = sf.CameraModel.from_opencv_fisheye(K, D, SIZE)
     out = sf.CameraModel("perspective", [1.0, 150.0, 150.0, 239.5, 179.5], SIZE)
     R = rodrigues(np.radians([1.0, -2.0, 0.5]))  # rectified -> camera
-    mx, my, ok, _ = rectify_maps.build_map(out, cam, R)
+    mx, my, ok, _ = build_map(out, cam, R)
     P = np.array([[150.0, 0, 239.5], [0, 150.0, 179.5], [0, 0, 1]])
     cx, cy = cv2.fisheye.initUndistortRectifyMap(K, D, R.T, P, SIZE, cv2.CV_32FC1)  # OpenCV's R: camera -> rectified
     assert ok.all()
@@ -367,7 +367,7 @@ def test_torch_backend_equals_opencv_within_interpolation_tolerance(rig, rect_ll
 
 
 def test_correct_image_indirect_and_direct_against_the_truth():
-    cam = syn.classic_camera("equidistant", 190, SIZE)
+    cam = classic_camera("equidistant", 190, SIZE)
     img = _render_texture(cam, np.eye(3))
     for kind, fov in (("perspective", 120.0), ("latlon", None)):
         ind, ocam = sf.correct_image(img, cam, kind=kind, fov=fov)
@@ -381,14 +381,14 @@ def test_correct_image_indirect_and_direct_against_the_truth():
         assert np.all(np.isfinite(dirc[m]))
     # the direct method leaves holes where the view magnifies the source; they are filled
     cmap = sf.rectify.correction_map(cam, "perspective", 150.0)
-    out, holes, frac = rectify_maps.splat(img, cam, cmap.output_camera, domain=cmap.valid)
+    out, holes, frac = splat(img, cam, cmap.output_camera, domain=cmap.valid)
     assert frac > 0.01 and np.all(np.isfinite(out[cmap.valid]))
     truth = _texture(_pixel_rays(cmap.output_camera))
     assert np.abs(out - truth)[holes & _interior(cmap.valid)].mean() < 3.0
 
 
 def test_correct_image_keeps_the_centre_resolution_and_lines_straight():
-    cam = syn.classic_camera("equisolid", 185, SIZE)
+    cam = classic_camera("equisolid", 185, SIZE)
     img = np.zeros(SIZE[::-1], np.uint8)
     out, pcam = sf.correct_image(img, cam, fov=90)
     fx = cam.focal_pixels()[0]
@@ -402,7 +402,7 @@ def test_correct_image_keeps_the_centre_resolution_and_lines_straight():
 
 
 def test_default_perspective_fov_is_reduced_to_what_the_lenses_cover():
-    rig = syn.make_rig("equisolid", 110, SIZE, seed=1)
+    rig = make_rig("equisolid", 110, SIZE, seed=1)
     rect = sf.rectify_rig(rig, "perspective")
     assert rect.info["fov_deg"] < 100 and "reduced" in rect.info["fov_rule"]
     assert rect.valid["left"].all() and rect.valid["right"].all()
@@ -430,8 +430,8 @@ def _detection(cam, poses, noise_corrected=0.0, seed=0):
 
 
 def test_collinearity_of_true_centres_is_exact():
-    cam = syn.classic_camera("equisolid", 185, (640, 480))
-    poses = syn.random_board_poses(TARGET, 4, cam, max_theta=50, seed=2)
+    cam = classic_camera("equisolid", 185, (640, 480))
+    poses = random_board_poses(TARGET, 4, cam, max_theta=50, seed=2)
     for det, _, _ in _detection(cam, poses):
         c = sf.collinearity(cam, det, TARGET)
         assert c.rows <= 0.01 and c.rows < 1e-8 and c.cols < 1e-8 and c.overall < 1e-8
@@ -440,8 +440,8 @@ def test_collinearity_of_true_centres_is_exact():
 
 
 def test_collinearity_reports_the_line_fit_std():
-    cam = syn.classic_camera("equisolid", 185, (640, 480))
-    poses = syn.random_board_poses(TARGET, 3, cam, max_theta=40, seed=3)
+    cam = classic_camera("equisolid", 185, (640, 480))
+    poses = random_board_poses(TARGET, 3, cam, max_theta=40, seed=3)
     for det, qc, ids in _detection(cam, poses, noise_corrected=0.2, seed=4):
         c = sf.collinearity(cam, det, TARGET)
         # independent line fit of the noisy corrected points, row by row
@@ -453,15 +453,15 @@ def test_collinearity_reports_the_line_fit_std():
 
 
 def test_collinearity_detects_a_wrong_lens_model():
-    true = syn.classic_camera("equisolid", 185, (640, 480))
-    poses = syn.random_board_poses(TARGET, 3, true, max_theta=60, seed=4)
+    true = classic_camera("equisolid", 185, (640, 480))
+    poses = random_board_poses(TARGET, 3, true, max_theta=60, seed=4)
     wrong = sf.CameraModel("stereographic", true.params, true.image_size, fov=185)
     for det, _, _ in _detection(true, poses):
         assert sf.collinearity(wrong, det, TARGET).rows > 0.03  # a few times the 0.01 px of the target
 
 
 def test_collinearity_excludes_points_without_a_central_projection():
-    cam = syn.classic_camera("equisolid", 185, (640, 480))
+    cam = classic_camera("equisolid", 185, (640, 480))
     R, t = _facing_pose([np.sin(np.radians(89.0)), 0.0, np.cos(np.radians(89.0))], 0.5, roll=0.0)
     P = TARGET.points() @ R.T + t
     q = cam.project(P, nan_ok=True)
@@ -551,14 +551,14 @@ def test_bad_points_and_sides_raise(rect_p, rect_ll):
 
 
 def test_cameras_looking_along_the_baseline_raise():
-    cam = syn.classic_camera("equisolid", 185, SIZE)
+    cam = classic_camera("equisolid", 185, SIZE)
     rig = sf.StereoRig(cam, cam, np.eye(3), [0.0, 0.0, -0.1])  # right camera straight ahead
     with pytest.raises(sf.InputError, match="baseline"):
         sf.rectify_rig(rig)
 
 
 def test_collinearity_bad_input_raises():
-    cam = syn.classic_camera("equisolid", 185, (640, 480))
+    cam = classic_camera("equisolid", 185, (640, 480))
     det = sf.Detection([[1.0, 2.0]], [0], (640, 480))
     with pytest.raises(sf.InputError, match="3 or more"):
         sf.collinearity(cam, det, TARGET)
@@ -574,26 +574,27 @@ def test_collinearity_bad_input_raises():
 
 
 def test_cli_rectify_and_correct(tmp_path, rig, capsys):
-    from stereo_fisheye import io as sfio
     from stereo_fisheye.cli import main
+    from stereo_fisheye.imaging.read import read_image, write_image
+    from stereo_fisheye.io.files import read_json
 
     left = _render_texture(rig.left, np.eye(3)).astype(np.uint8)
     right = _render_texture(rig.right, rig.R).astype(np.uint8)
-    sfio.write_image(tmp_path / "l.png", left)
-    sfio.write_image(tmp_path / "r.png", right)
+    write_image(tmp_path / "l.png", left)
+    write_image(tmp_path / "r.png", right)
     sf.save_rig(rig, tmp_path / "rig.json")
     out = tmp_path / "out"
     rc = main(["rectify", "--rig", str(tmp_path / "rig.json"), str(tmp_path / "l.png"), str(tmp_path / "r.png"),
                "-o", str(out), "--kind", "latlon"])
     assert rc == 0
     rect = sf.rectify_rig(rig, "latlon")
-    a = sfio.read_image(out / "left_rect.png")
+    a = read_image(out / "left_rect.png")
     assert a.shape == rect.output_camera.image_size[::-1]
     assert np.array_equal(a, rect.remap(left, right)[0])
-    sbs = sfio.read_image(out / "side_by_side.png")
+    sbs = read_image(out / "side_by_side.png")
     assert sbs.shape == (a.shape[0], 2 * a.shape[1] + 4, 3)
     assert np.all(sbs[16, :, 1] == 255) and np.all(sbs[16, :, 0] == 0)  # a green guide line
-    info = sfio.read_json(out / "rectification.json")
+    info = read_json(out / "rectification.json")
     assert info["kind"] == "latlon" and info["baseline"] == pytest.approx(rig.baseline)
     # correct
     sf.save_camera(rig.left, tmp_path / "cam.json")
@@ -601,13 +602,13 @@ def test_cli_rectify_and_correct(tmp_path, rig, capsys):
                str(tmp_path / "c.png"), "--fov", "90"])
     assert rc == 0
     ocam = sf.load_camera(tmp_path / "c.camera.json")
-    assert sfio.read_image(tmp_path / "c.png").shape == ocam.image_size[::-1]
+    assert read_image(tmp_path / "c.png").shape == ocam.image_size[::-1]
     # bad input: clean error, exit status 2
     rc = main(["correct", "--camera", str(tmp_path / "cam.json"), str(tmp_path / "l.png"), "-o",
                str(tmp_path / "c.png"), "--fov", "190"])
     assert rc == 2 and "180" in capsys.readouterr().err
     small = tmp_path / "small.png"
-    sfio.write_image(small, left[:100, :100])
+    write_image(small, left[:100, :100])
     rc = main(["rectify", "--rig", str(tmp_path / "rig.json"), str(small), str(tmp_path / "r.png"), "-o", str(out)])
     assert rc == 2 and "image_size" in capsys.readouterr().err
 
@@ -618,13 +619,14 @@ def test_collinearity_of_detected_centres_with_a_calibrated_camera():
     as the true camera does; what is left is detection noise."""
     from pathlib import Path
 
-    from stereo_fisheye import io as sfio
+    from stereo_fisheye.imaging.read import read_image
+    from stereo_fisheye.io.files import list_images
 
     root = Path(__file__).resolve().parents[1] / "data" / "sample"
     if not (root / "left").is_dir():
         pytest.skip("the embedded sample data set is not present")
     target = sf.load_target(root / "target.yaml")
-    images = [sfio.read_image(p, grey=True) for p in sfio.list_images(root / "left")]
+    images = [read_image(p, grey=True) for p in list_images(root / "left")]
     cal = sf.calibrate_camera(images, target)
     true_cam = sf.load_rig(root / "true_rig.json").left
 

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import io as sfio
-from stereo_fisheye import synthetic as syn
 from stereo_fisheye.cli import main
+from stereo_fisheye.imaging.read import read_image, to_grey, write_image
+from stereo_fisheye.synthetic.render import random_board_poses, true_projections
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "data" / "sample"
@@ -35,13 +35,13 @@ def _chromium() -> str | None:
 def _fake_calibration(rig, target, n=3, seed=0):
     """A duck-typed calibration result (per view residuals and detections) for the figures."""
     rng = np.random.default_rng(seed)
-    poses = syn.random_board_poses(target, n, rig, seed=seed)
+    poses = random_board_poses(target, n, rig, seed=seed)
     sides = {}
     for side, cam in (("left", rig.left), ("right", rig.right)):
         dets, res, per_view = [], [], []
         for k, (R, t) in enumerate(poses):
             Rs, ts = (R, t) if side == "left" else (rig.R @ R, rig.R @ t + rig.t)
-            q, vis = syn.true_projections(cam, target, Rs, ts)
+            q, vis = true_projections(cam, target, Rs, ts)
             ids = np.flatnonzero(vis)
             dets.append(sf.Detection(q[vis], ids, cam.image_size))
             e = rng.normal(0, 0.05, (ids.size, 2))
@@ -63,10 +63,10 @@ def report(tmp_path_factory):
     bad = d / "corrupt.png"
     bad.write_bytes(b"not an image")
     small = d / "small.png"
-    sfio.write_image(small, np.zeros((60, 80), np.uint8))
-    R, t = syn.random_board_poses(target, 1, rig, seed=4)[0]
-    ql, vl = syn.true_projections(rig.left, target, R, t)
-    qr, vr = syn.true_projections(rig.right, target, rig.R @ R, rig.R @ t + rig.t)
+    write_image(small, np.zeros((60, 80), np.uint8))
+    R, t = random_board_poses(target, 1, rig, seed=4)[0]
+    ql, vl = true_projections(rig.left, target, R, t)
+    qr, vr = true_projections(rig.right, target, rig.R @ R, rig.R @ t + rig.t)
     ids = np.arange(target.n_points)
     m_truth = sf.measure_pair(rig, sf.Detection(ql[vl], ids[vl], rig.left.image_size),
                               sf.Detection(qr[vr], ids[vr], rig.right.image_size), target, pixel_sigma=0.05,
@@ -164,9 +164,9 @@ def test_html_in_headless_chromium(report, tmp_path):
     shot = tmp_path / "shot.png"
     r = _browser([f"--screenshot={shot}", "--window-size=1200,2600", "--hide-scrollbars", report.html.as_uri()], tmp_path)
     assert shot.exists(), r.stderr[-2000:]
-    img = sfio.read_image(shot)
+    img = read_image(shot)
     assert img.shape[:2] == (2600, 1200)
-    grey = sfio.to_grey(img)
+    grey = to_grey(img)
     # a rendered report: mostly white page, with text and plots (many distinct grey levels)
     assert np.median(grey) > 200 and len(np.unique(grey)) > 100 and grey.std() > 20
     if os.environ.get("SF_KEEP_SCREENSHOT"):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from stereo_fisheye.rig import rodrigues, rotation_vector
+from stereo_fisheye.geometry.so3 import rodrigues, rotation_vector
 
 
 def test_rotation_vector_matches_scipy_on_random_rotations():

@@ -8,8 +8,19 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import synthetic as syn
 from stereo_fisheye.cli import main as cli_main
+from stereo_fisheye.synthetic.render import (
+    TRUTH_FORMAT,
+    Decentering,
+    RenderOptions,
+    classic_camera,
+    load_truth,
+    make_dataset,
+    make_rig,
+    random_board_poses,
+    render_view,
+    true_projections,
+)
 
 TARGET = sf.CircleGridTarget(7, 9, 0.04, 0.012)
 
@@ -28,13 +39,13 @@ def _centroids(img, q, half):
 
 @pytest.mark.parametrize("kind,fov", [("equidistant", 180.0), ("perspective", 90.0), ("stereographic", 200.0)])
 def test_circle_centres_land_where_project_says(kind, fov):
-    cam = syn.classic_camera(kind, fov, (640, 480))
+    cam = classic_camera(kind, fov, (640, 480))
     # fronto-parallel board, centred on the optical axis, close enough for big circles
     R = np.eye(3)
     t = -TARGET.center() + [0, 0, 0.25]
-    img = syn.render_view(cam, TARGET, R, t, syn.RenderOptions(noise_sigma=0, blur_sigma=0.5, supersample=4, bit_depth=16))
+    img = render_view(cam, TARGET, R, t, RenderOptions(noise_sigma=0, blur_sigma=0.5, supersample=4, bit_depth=16))
     img = img / 257.0  # 16 bits: no rounding bias at the symmetric centre
-    q, vis = syn.true_projections(cam, TARGET, R, t)
+    q, vis = true_projections(cam, TARGET, R, t)
     assert vis.all()
     radius_px = TARGET.radius / 0.25 * cam.focal_pixels()[0]
     c = _centroids(img, q, int(radius_px * 1.4) + 2)
@@ -50,15 +61,15 @@ def test_pixels_integrate_light_over_their_area(supersample):
     # a perspective camera and a fronto-parallel board: every circle images as an exact circle about
     # the projection of its centre, so the darkness centroid of an area-integrating pixel grid is that
     # projection (board offset by odd fractions of a pixel: every sub-pixel phase occurs)
-    cam = syn.classic_camera("perspective", 90.0, (640, 480))
+    cam = classic_camera("perspective", 90.0, (640, 480))
     R, t = np.eye(3), -TARGET.center() + [0.0123, -0.0071, 0.45]
-    q, vis = syn.true_projections(cam, TARGET, R, t)
+    q, vis = true_projections(cam, TARGET, R, t)
     assert vis.all()
     half = int(1.4 * TARGET.radius / 0.45 * cam.focal_pixels()[0]) + 2
 
     def centroid_rms(**kw):
-        opt = syn.RenderOptions(noise_sigma=0, blur_sigma=0, supersample=supersample, bit_depth=16, **kw)
-        img = syn.render_view(cam, TARGET, R, t, opt).astype(float) / 257.0
+        opt = RenderOptions(noise_sigma=0, blur_sigma=0, supersample=supersample, bit_depth=16, **kw)
+        img = render_view(cam, TARGET, R, t, opt).astype(float) / 257.0
         return float(np.sqrt(np.mean(np.sum((_centroids(img, q, half) - q) ** 2, axis=1))))
 
     ours = centroid_rms()
@@ -68,10 +79,10 @@ def test_pixels_integrate_light_over_their_area(supersample):
 
 
 def test_stereo_truth_is_consistent_with_the_rig(tmp_path):
-    rig = syn.make_rig("equisolid", 185, (640, 480), 0.12, seed=5)
-    ds = syn.make_dataset(rig, TARGET, 3, out_dir=tmp_path, seed=9, render=False)
+    rig = make_rig("equisolid", 185, (640, 480), 0.12, seed=5)
+    ds = make_dataset(rig, TARGET, 3, out_dir=tmp_path, seed=9, render=False)
     truth = json.loads((tmp_path / "truth.json").read_text())
-    assert truth["format"] == syn.TRUTH_FORMAT
+    assert truth["format"] == TRUTH_FORMAT
     back = sf.StereoRig.from_dict(truth["rig"])
     for i, view in enumerate(truth["views"]):
         R = np.array(view["board_in_cam"]["R"])
@@ -87,36 +98,36 @@ def test_stereo_truth_is_consistent_with_the_rig(tmp_path):
 
 
 def test_decentering_is_in_the_truth_and_invertible():
-    cam = syn.classic_camera("equisolid", 185, (640, 480))
-    dec = syn.Decentering(2e-5, -1e-5)
+    cam = classic_camera("equisolid", 185, (640, 480))
+    dec = Decentering(2e-5, -1e-5)
     q = np.random.default_rng(0).uniform([50, 50], [590, 430], (200, 2))
     assert np.allclose(dec.remove(cam, dec.apply(cam, q)), q, atol=1e-9)
     shift = np.linalg.norm(dec.apply(cam, q) - q, axis=1)
     assert 0 < shift.max() < 0.5  # small, but not nothing
-    R, t = syn.random_board_poses(TARGET, 1, cam, seed=1)[0]
-    q0, _ = syn.true_projections(cam, TARGET, R, t)
-    q1, _ = syn.true_projections(cam, TARGET, R, t, dec)
+    R, t = random_board_poses(TARGET, 1, cam, seed=1)[0]
+    q0, _ = true_projections(cam, TARGET, R, t)
+    q1, _ = true_projections(cam, TARGET, R, t, dec)
     assert np.allclose(q1, dec.apply(cam, q0))
 
 
 def test_partial_boards_and_poses_in_view():
-    cam = syn.classic_camera("equidistant", 200, (640, 480))
-    poses = syn.random_board_poses(TARGET, 5, cam, full=True, seed=3)
+    cam = classic_camera("equidistant", 200, (640, 480))
+    poses = random_board_poses(TARGET, 5, cam, full=True, seed=3)
     for R, t in poses:
-        _, vis = syn.true_projections(cam, TARGET, R, t)
+        _, vis = true_projections(cam, TARGET, R, t)
         assert vis.all()
-    partial = syn.random_board_poses(TARGET, 5, cam, full=False, seed=4, max_theta=95)
-    fractions = [syn.true_projections(cam, TARGET, R, t)[1].mean() for R, t in partial]
+    partial = random_board_poses(TARGET, 5, cam, full=False, seed=4, max_theta=95)
+    fractions = [true_projections(cam, TARGET, R, t)[1].mean() for R, t in partial]
     assert min(fractions) >= 0.6
 
 
 def test_rendering_is_reproducible_and_16_bit():
-    cam = syn.classic_camera("equisolid", 185, (160, 120))
-    R, t = syn.random_board_poses(TARGET, 1, cam, seed=2, distance=(0.3, 0.4))[0]
-    a = syn.render_view(cam, TARGET, R, t, seed=11)
-    b = syn.render_view(cam, TARGET, R, t, seed=11)
+    cam = classic_camera("equisolid", 185, (160, 120))
+    R, t = random_board_poses(TARGET, 1, cam, seed=2, distance=(0.3, 0.4))[0]
+    a = render_view(cam, TARGET, R, t, seed=11)
+    b = render_view(cam, TARGET, R, t, seed=11)
     assert a.dtype == np.uint8 and np.array_equal(a, b)
-    c = syn.render_view(cam, TARGET, R, t, syn.RenderOptions(bit_depth=16, vignetting=0.3, light_gradient=0.3), seed=11)
+    c = render_view(cam, TARGET, R, t, RenderOptions(bit_depth=16, vignetting=0.3, light_gradient=0.3), seed=11)
     assert c.dtype == np.uint16 and c.max() > 255
     # outside the image circle the image is black
     assert a[0, 0] < 10 and a[-1, -1] < 10
@@ -124,11 +135,11 @@ def test_rendering_is_reproducible_and_16_bit():
 
 def test_checkerboard_renders_with_corners_at_truth():
     board = sf.CheckerboardTarget(5, 7, 0.03)
-    cam = syn.classic_camera("perspective", 70, (320, 240))
+    cam = classic_camera("perspective", 70, (320, 240))
     R = np.eye(3)
     t = -board.center() + [0, 0, 0.4]
-    img = syn.render_view(cam, board, R, t, syn.RenderOptions(noise_sigma=0, blur_sigma=0.0, supersample=4))
-    q, vis = syn.true_projections(cam, board, R, t)
+    img = render_view(cam, board, R, t, RenderOptions(noise_sigma=0, blur_sigma=0.0, supersample=4))
+    q, vis = true_projections(cam, board, R, t)
     assert vis.all()
     centre = q[2 * 7 + 3]  # the inner corner on the optical axis: four squares meet there
     u, v = int(round(centre[0])), int(round(centre[1]))
@@ -138,11 +149,11 @@ def test_checkerboard_renders_with_corners_at_truth():
 
 
 def test_unreachable_poses_are_a_clear_error():
-    cam = syn.classic_camera("perspective", 40, (320, 240))
+    cam = classic_camera("perspective", 40, (320, 240))
     with pytest.raises(sf.InputError, match="board poses in view"):
-        syn.random_board_poses(TARGET, 2, cam, distance=(0.05, 0.06), max_tries=200)
+        random_board_poses(TARGET, 2, cam, distance=(0.05, 0.06), max_tries=200)
     with pytest.raises(sf.InputError, match="cannot have"):
-        syn.classic_camera("perspective", 190, (320, 240))
+        classic_camera("perspective", 190, (320, 240))
 
 
 def test_synth_cli_writes_a_data_set_and_refuses_to_overwrite(tmp_path, capsys):
@@ -151,7 +162,7 @@ def test_synth_cli_writes_a_data_set_and_refuses_to_overwrite(tmp_path, capsys):
     assert cli_main(args) == 0
     assert sorted(p.name for p in (out / "left").iterdir()) == ["0000.png", "0001.png"]
     rig = sf.load_rig(out / "rig.json")
-    truth = syn.load_truth(out / "truth.json")
+    truth = load_truth(out / "truth.json")
     assert np.allclose(sf.StereoRig.from_dict(truth["rig"]).t, rig.t)
     assert sf.load_target(out / "target.yaml") == TARGET
     assert cli_main(args) == 2
@@ -165,19 +176,19 @@ def test_embedded_sample_data_matches_its_generator():
     from pathlib import Path
 
     root = Path(__file__).parents[1] / "data" / "sample"
-    truth = syn.load_truth(root / "truth.json")
+    truth = load_truth(root / "truth.json")
     rig = sf.StereoRig.from_dict(truth["rig"])
     assert rig.left.image_size == (800, 600)
     names = sorted(p.name for p in (root / "left").iterdir())
     assert names == sorted(p.name for p in (root / "right").iterdir()) == [v["name"] for v in truth["views"]]
-    img = sf.io.read_image(root / "left" / names[0])
+    img = sf.read_image(root / "left" / names[0])
     assert img.shape == (600, 800)
 
 
 def test_occluder_covers_part_of_the_board():
-    cam = syn.classic_camera("equisolid", 185, (320, 240))
-    R, t = syn.random_board_poses(TARGET, 1, cam, seed=2, distance=(0.3, 0.4))[0]
-    clean = syn.render_view(cam, TARGET, R, t, syn.RenderOptions(noise_sigma=0), seed=4)
-    occluded = syn.render_view(cam, TARGET, R, t, syn.RenderOptions(noise_sigma=0, occlusion=1.0), seed=4)
+    cam = classic_camera("equisolid", 185, (320, 240))
+    R, t = random_board_poses(TARGET, 1, cam, seed=2, distance=(0.3, 0.4))[0]
+    clean = render_view(cam, TARGET, R, t, RenderOptions(noise_sigma=0), seed=4)
+    occluded = render_view(cam, TARGET, R, t, RenderOptions(noise_sigma=0, occlusion=1.0), seed=4)
     changed = np.abs(occluded.astype(int) - clean.astype(int)) > 20
     assert 20 < changed.sum() < 0.2 * changed.size

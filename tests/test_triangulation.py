@@ -6,17 +6,18 @@ import numpy as np
 import pytest
 
 import stereo_fisheye as sf
-from stereo_fisheye import synthetic as syn
-from stereo_fisheye import triangulation as T  # noqa: E402
-from stereo_fisheye.rig import rodrigues
+from stereo_fisheye.geometry.so3 import rodrigues
+from stereo_fisheye.measure.solve import TriangulationStatus
+from stereo_fisheye.measure.triangulate import Triangulation
+from stereo_fisheye.synthetic.render import make_dataset, make_rig
 
 triangulate = sf.triangulate
-Status = T.TriangulationStatus
+Status = TriangulationStatus
 
 
 @pytest.fixture(scope="module")
 def rig():
-    return syn.make_rig("equisolid", 185, seed=3)
+    return make_rig("equisolid", 185, seed=3)
 
 
 def _scene(rig, n=2000, seed=0, rmin=0.3, rmax=2.0):
@@ -101,7 +102,7 @@ def test_optimal_minimises_reprojection_error(rig):
 def test_converged_to_within_tol(kind, fov):
     """Points accepted after the first step (by the second-order bound) or later are within ``tol``
     px of the fully converged optimum, at any noise level, near and far."""
-    r = syn.make_rig(kind, fov, seed=2)
+    r = make_rig(kind, fov, seed=2)
     X, ql, qr = _scene(r, n=3000, seed=15, rmin=0.2, rmax=20.0)
     rng = np.random.default_rng(16)
     for noise in (0.01, 0.3, 2.0):
@@ -124,7 +125,7 @@ def test_converged_to_within_tol(kind, fov):
 def test_full_output_fields(rig):
     X, ql, qr = _scene(rig, n=200, seed=4)
     tr = triangulate(rig, ql, qr, full_output=True)
-    assert isinstance(tr, T.Triangulation)
+    assert isinstance(tr, Triangulation)
     assert tr.valid.all() and tr.status_counts() == {"OK": 200}
     assert np.nanmax(tr.reprojection_error) < 1e-8
     # parallax against the angle between the true rays
@@ -285,7 +286,7 @@ def _bare(rig):
 
 
 def test_rig_joint_covariance_fills_the_parts_and_triangulation_uses_it(rig):
-    from stereo_fisheye.triangulation import block_diagonal_covariance
+    from stereo_fisheye.measure.triangulate import block_diagonal_covariance
 
     X, ql, qr = _scene(rig, n=6, seed=20)
     C = _random_joint(rig)
@@ -315,7 +316,7 @@ def test_rig_joint_covariance_fills_the_parts_and_triangulation_uses_it(rig):
 
 
 def test_a_joint_covariance_that_no_longer_matches_the_cameras_is_dropped(rig):
-    from stereo_fisheye.triangulation import block_diagonal_covariance
+    from stereo_fisheye.measure.triangulate import block_diagonal_covariance
 
     X, ql, qr = _scene(rig, n=4, seed=21)
     C = _random_joint(rig, seed=1)
@@ -424,11 +425,11 @@ def test_monte_carlo_calibration_error_follows_the_joint_covariance_not_the_bloc
     held-out points with each calibrated rig.  The errors are calibration error alone; their
     spread (points and, above all, distances between them) follows the joint covariance the rig
     carries, and not the block-diagonal one that drops the cross-terms."""
-    from stereo_fisheye.triangulation import block_diagonal_covariance
+    from stereo_fisheye.measure.triangulate import block_diagonal_covariance
 
     target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
-    truth = syn.make_rig("equisolid", 185.0, seed=0)
-    ds = syn.make_dataset(truth, target, 8, render=False, seed=5, distance=(0.2, 0.55), full=True)
+    truth = make_rig("equisolid", 185.0, seed=0)
+    ds = make_dataset(truth, target, 8, render=False, seed=5, distance=(0.2, 0.55), full=True)
     X, ql, qr = _held_out(truth)
     I, J = np.triu_indices(len(X), 1)
     d_true = np.linalg.norm(X[I] - X[J], axis=1)
@@ -515,7 +516,7 @@ def test_public_name_works_whatever_is_imported_first():
     import subprocess
     import sys
 
-    code = ("import stereo_fisheye.triangulation\nimport stereo_fisheye as sf, numpy as np\n"
+    code = ("import stereo_fisheye.measure.triangulate\nimport stereo_fisheye as sf, numpy as np\n"
             "rig = sf.synthetic.make_rig(perturb=False)\nX = np.array([[0.1, 0.2, 0.5]])\n"
             "Y = sf.triangulate(rig, rig.left.project(X), rig.right.project(rig.to_right(X)))\n"
             "assert np.allclose(Y, X), Y\nprint('ok')\n")

@@ -45,8 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import batch as _batch
-    from ..errors import InputError
+    from .. import BatchProgress, InputError, measure_batch
 
     if args.workers is not None and args.scheduler:
         raise InputError("--workers sizes the local cluster; it cannot be combined with --scheduler")
@@ -54,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--workers must be at least 1")
     bar = None
 
-    def on_progress(s: _batch.BatchProgress) -> None:
+    def on_progress(s: BatchProgress) -> None:
         nonlocal bar
         if bar is None:
             bar = progress(None, total=s.total, desc="pairs", disable=True if args.quiet else None)
@@ -63,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         bar.refresh()
 
     try:
-        res = _batch.measure_batch(
+        res = measure_batch(
             args.rig, args.pairs, args.target, out_dir=args.out, scheduler=args.scheduler,
             workers=args.workers, ply=args.ply, full=args.full, rectified=args.rectified, device=args.device, force=args.force,
             retry_failed=args.retry_failed, allow_unmatched=args.skip_unmatched,

@@ -152,9 +152,9 @@ def _print_rejected(rejected) -> None:
 
 def _report_folder(folder) -> None:
     """Files of an image folder that are not images: named on stderr (they are skipped)."""
-    from .. import io
+    from .. import list_images
 
-    images = {p.name for p in io.list_images(folder)}
+    images = {p.name for p in list_images(folder)}
     for f in sorted(Path(folder).iterdir()):
         if f.is_file() and f.name not in images and not f.name.startswith("."):
             print(f"{f.name}: skipped, not an image file", file=sys.stderr)
@@ -173,11 +173,9 @@ def _report_skipped(rejected, n_files: int, side: str = "") -> None:
 
 
 def _load_detections(path: Path):
-    from .. import io
-    from ..detection import Detection
-    from ..errors import FileFormatError
+    from .. import Detection, FileFormatError, read_json
 
-    d = io.read_json(path, "detections file")
+    d = read_json(path, "detections file")
     if not isinstance(d, dict) or d.get("format") != "stereo-fisheye/detections" or not isinstance(d.get("images"), list):
         raise FileFormatError(f"{path}: not a detections file (stereo-fisheye detect --json)")
     views, names = [], []
@@ -192,15 +190,20 @@ def _load_detections(path: Path):
 
 
 def run_calibrate(args: argparse.Namespace) -> int:
-    from .. import io
-    from ..calibrate import calibrate_camera, fit_projections, split_halves
-    from ..camera import save_camera
-    from ..errors import InputError
-    from ..targets import load_target
+    from .. import (
+        InputError,
+        calibrate_camera,
+        check_output,
+        fit_projections,
+        list_images,
+        load_target,
+        save_camera,
+        split_halves,
+    )
 
     target = load_target(args.target)
     if args.images:
-        views = io.list_images(args.images)
+        views = list_images(args.images)
         if not views:
             raise InputError(f"{args.images}: no images (png, jpg, tif, bmp, ...)")
         names = [p.name for p in views]
@@ -209,7 +212,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     else:
         views, names = _load_detections(Path(args.detections))
         inputs = [Path(args.detections), Path(args.target)]
-    out = io.check_output(args.output, inputs)
+    out = check_output(args.output, inputs)
     opts = _options(args)
     cal = calibrate_camera(views, target, names=names, progress=_bar(len(views), "detect"), skip_bad_input=True,
                            **opts)
@@ -249,11 +252,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
 
 
 def run_calibrate_rig(args: argparse.Namespace) -> int:
-    from .. import io
-    from ..calibrate import calibrate_rig
-    from ..pairs import pair_files
-    from ..rig import rotation_vector, save_rig
-    from ..targets import load_target
+    from .. import calibrate_rig, check_output, load_target, pair_files, rotation_vector, save_rig
 
     target = load_target(args.target)
     pairing = pair_files(args.left, args.right)
@@ -261,7 +260,7 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
         print(f"pairing: {pairing.describe()}", file=sys.stderr)
     left = [p for p, _ in pairing.pairs]
     right = [q for _, q in pairing.pairs]
-    out = io.check_output(args.output, [*left, *right, Path(args.target)])
+    out = check_output(args.output, [*left, *right, Path(args.target)])
     rc = calibrate_rig(left, right, target, names=[p.name for p in left], progress=_bar(len(left), "detect pairs"),
                        skip_bad_input=True,
                        **_options(args))

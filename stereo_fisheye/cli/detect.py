@@ -36,11 +36,18 @@ def _overlay_paths(draw: str, images: list[Path]) -> list[Path]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import io
-    from ..camera import load_camera
-    from ..detect import detect_circle_grid_explain, draw_detection
-    from ..errors import InputError
-    from ..targets import CircleGridTarget, load_target
+    from .. import (
+        CircleGridTarget,
+        InputError,
+        check_output,
+        detect_circle_grid_explain,
+        draw_detection,
+        load_camera,
+        load_target,
+        read_image,
+        write_image,
+        write_json,
+    )
 
     target = load_target(args.target)
     if not isinstance(target, CircleGridTarget):
@@ -48,14 +55,14 @@ def run(args: argparse.Namespace) -> int:
     camera = load_camera(args.camera) if args.camera else None
     images = [Path(p) for p in args.images]
     inputs = [*images, Path(args.target)] + ([Path(args.camera)] if args.camera else [])
-    json_out = io.check_output(args.json_out, inputs) if args.json_out else None
+    json_out = check_output(args.json_out, inputs) if args.json_out else None
     overlays = _overlay_paths(args.draw, images) if args.draw else []
     for o in overlays:
-        io.check_output(o, inputs)
+        check_output(o, inputs)
     rows, results = [], []
     found = 0
     for k, path in enumerate(progress(images, total=len(images), desc="detect")):
-        img = io.read_image(path)
+        img = read_image(path)
         info: dict = {}
         det = detect_circle_grid_explain(img, target, camera, info)
         if det is None:
@@ -68,10 +75,10 @@ def run(args: argparse.Namespace) -> int:
         results.append({"image": str(path), "detection": None if det is None else det.to_dict(),
                         "reason": None if det is not None else info.get("reason")})
         if overlays:
-            io.write_image(overlays[k], draw_detection(img, det, target))
+            write_image(overlays[k], draw_detection(img, det, target))
     print(table(rows, ["image", "circles", "bias-corrected", "note"]))
     if json_out is not None:
-        io.write_json(json_out, {"format": "stereo-fisheye/detections", "version": 1, "target": target.to_dict(),
+        write_json(json_out, {"format": "stereo-fisheye/detections", "version": 1, "target": target.to_dict(),
                                  "camera": args.camera, "images": results})
     if found < len(images):
         print(f"no grid in {len(images) - found} of {len(images)} images", file=sys.stderr)

@@ -56,9 +56,7 @@ def _split(spec: str) -> tuple[str, str | None]:
 
 
 def _load_any(spec: str, image_size=None):
-    from .. import import_camera
-    from ..errors import InputError
-    from ..rig import StereoRig
+    from .. import InputError, StereoRig, import_camera
 
     path, side = _split(spec)
     obj = import_camera(path, image_size=image_size)
@@ -71,7 +69,7 @@ def _load_any(spec: str, image_size=None):
 
 def _load_pair(spec_a: str, spec_b: str):
     """Both cameras; a file without an image size (OpenCV's stereo sample) takes the other's."""
-    from ..errors import FileFormatError
+    from .. import FileFormatError
 
     loaded, errors = {}, {}
     for key, spec in (("a", spec_a), ("b", spec_b)):
@@ -93,8 +91,7 @@ def _load_pair(spec_a: str, spec_b: str):
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from .. import export_camera, import_camera
-    from ..io import check_output
+    from .. import check_output, export_camera, import_camera
 
     obj = import_camera(args.input)
     check_output(args.output, [args.input])
@@ -106,8 +103,7 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from .. import compare_cameras
-    from ..io import check_output, to_json, write_bytes, write_text
+    from .. import check_output, compare_cameras, to_json, write_bytes, write_text
 
     (a, pa), (b, pb) = _load_pair(args.a, args.b)
     for out in (args.plot, args.json):

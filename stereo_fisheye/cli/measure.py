@@ -59,7 +59,7 @@ def _inputs(args):
 
 
 def _sigma(args):
-    from ..errors import InputError
+    from .. import InputError
 
     s = args.pixel_sigma
     if s is not None and not (s > 0 and s < 1e3):
@@ -68,8 +68,7 @@ def _sigma(args):
 
 
 def run_measure(args) -> int:
-    from .. import measure_pair
-    from ..io import check_output
+    from .. import check_output, measure_pair
     from .common import table
 
     sigma = _sigma(args)
@@ -93,10 +92,7 @@ def run_measure(args) -> int:
 
 
 def run_report(args) -> int:
-    from .. import accuracy_report
-    from ..errors import FileFormatError
-    from ..io import check_output
-    from ..pairs import pair_files
+    from .. import FileFormatError, accuracy_report, check_output, pair_files
     from .common import progress
 
     sigma = _sigma(args)

@@ -58,7 +58,7 @@ def side_by_side(left, right, spacing: int = GUIDE_SPACING):
     """An 8-bit BGR image of the two rectified images next to each other with horizontal guide lines."""
     import numpy as np
 
-    from ..io import to_grey
+    from .. import to_grey
 
     def to8(img):
         a = np.asarray(img)
@@ -81,30 +81,27 @@ def side_by_side(left, right, spacing: int = GUIDE_SPACING):
 def run_rectify(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from .. import io as _io
-    from ..camera import provenance
-    from ..rectify import rectify_rig
-    from ..rig import load_rig
+    from .. import check_output, load_rig, provenance, read_image, rectify_rig, write_image, write_json
 
     rig = load_rig(args.rig)
-    left = _io.read_image(args.left)
-    right = _io.read_image(args.right)
+    left = read_image(args.left)
+    right = read_image(args.right)
     out = Path(args.out)
     inputs = [args.rig, args.left, args.right]
     names = {"left": out / "left_rect.png", "right": out / "right_rect.png", "sbs": out / "side_by_side.png",
              "json": out / "rectification.json"}
     for p in names.values():
-        _io.check_output(p, inputs)
-    from ..rectify_maps import check_image
+        check_output(p, inputs)
+    from .. import check_image
 
     check_image(left, rig.left.image_size, f"left image {args.left}")
     check_image(right, rig.right.image_size, f"right image {args.right}")
     rect = rectify_rig(rig, args.kind, fov=args.fov, size=_size(args.size))
     lr, rr = rect.remap(left, right, interpolation=args.interpolation)
-    _io.write_image(names["left"], lr)
-    _io.write_image(names["right"], rr)
-    _io.write_image(names["sbs"], side_by_side(lr, rr))
-    _io.write_json(names["json"], {
+    write_image(names["left"], lr)
+    write_image(names["right"], rr)
+    write_image(names["sbs"], side_by_side(lr, rr))
+    write_json(names["json"], {
         "format": "stereo-fisheye/rectification",
         "version": 1,
         "kind": rect.kind,
@@ -124,19 +121,17 @@ def run_rectify(args: argparse.Namespace) -> int:
 
 
 def run_correct(args: argparse.Namespace) -> int:
-    from .. import io as _io
-    from ..camera import load_camera, save_camera
-    from ..rectify import correct_image
+    from .. import check_output, correct_image, load_camera, read_image, save_camera, write_image
 
     camera = load_camera(args.camera)
-    image = _io.read_image(args.image)
+    image = read_image(args.image)
     out = Path(args.out)
     cam_out = out.with_name(out.stem + ".camera.json")
     for p in (out, cam_out):
-        _io.check_output(p, [args.camera, args.image])
+        check_output(p, [args.camera, args.image])
     corrected, ocam = correct_image(image, camera, kind=args.kind, fov=args.fov, size=_size(args.size),
                                     method=args.method, interpolation=args.interpolation)
-    _io.write_image(out, corrected)
+    write_image(out, corrected)
     save_camera(ocam, cam_out, source_camera=str(args.camera), image=str(args.image), method=args.method)
     w, h = ocam.image_size
     print(f"corrected ({args.kind}, {args.method}, {w}x{h}) -> {out}, {cam_out}")

@@ -36,10 +36,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .. import save_camera, save_rig
-    from ..errors import InputError
-    from ..synthetic import Decentering, RenderOptions, classic_camera, make_dataset, make_rig, parse_size
-    from ..targets import CircleGridTarget, load_target
+    from .. import CircleGridTarget, InputError, load_target, save_camera, save_rig
+    from ..synthetic import (
+        Decentering,
+        RenderOptions,
+        classic_camera,
+        make_dataset,
+        make_rig,
+        parse_size,
+    )
 
     out = Path(args.out)
     if (out / "truth.json").exists() and not args.force:
@@ -64,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         save_camera(what, out / "camera.json", made_by="stereo-fisheye synth (ground truth)")
     else:
         save_rig(what, out / "rig.json", made_by="stereo-fisheye synth (ground truth)")
-    from ..targets import save_target
+    from .. import save_target
 
     save_target(target, out / "target.yaml")
     print(f"wrote {args.pairs} {'views' if args.mono else 'pairs'} of a {args.fov:g} degree {args.lens} "

@@ -1,0 +1,257 @@
+"""The multi-camera fit: observations of every camera and view, robust reweighting (IRLS), outlier
+rejection and the LM runs, as one problem object."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..targets import PlanarTarget
+from .options import _merge_rejected, _Opts, _sub
+from .outliers import irls_weights, residual_norms, robust_sigma
+from .problem import Observations, State
+from .seed import pose_candidates
+from .solver import LMInfo, levenberg_marquardt
+
+
+class _Problem:
+    """Observations + state + which observations are in, with the rejection bookkeeping."""
+
+    def __init__(self, st: State, obs: Observations, names: list[list[str]], opts: _Opts,
+                 cam_weight: np.ndarray | None = None, sides: tuple[str | None, ...] = (None,)):
+        self.st = st
+        self.obs = obs
+        self.base = np.ones(obs.n, dtype=bool)  # observations of views still in
+        self.active = np.ones(obs.n, dtype=bool)  # ... that are not outliers of the current fit
+        self.point_rejected: list[dict] = []  # outlier points, judged anew each round
+        self.names = names  # names[cam][view]
+        self.opts = opts
+        self.cam_weight = np.ones(st.n_cams) if cam_weight is None else np.asarray(cam_weight, float)
+        self.sides = sides
+        self.rejected: list[dict] = []
+        self.image = obs.view * 2 + obs.cam  # one key per image
+
+    def _entry(self, img: int, reason: str, ids=None) -> dict:
+        v, c = divmod(int(img), 2)
+        return {"view": self.names[c][v], "index": v, "side": self.sides[c], "reason": reason,
+                "ids": None if ids is None else [int(i) for i in ids]}
+
+    def weights(self, robust: bool) -> np.ndarray:
+        norms, valid = residual_norms(self.st, self.obs)
+        w = self.active & valid
+        base = self.cam_weight[self.obs.cam] * w
+        if not robust or self.opts.loss == "linear":
+            return base
+        z = np.full(self.obs.n, np.nan)
+        for c in range(self.st.n_cams):
+            m = w & (self.obs.cam == c)
+            if m.any():
+                s = robust_sigma(norms[m])
+                z[m] = norms[m] / max(s, 1e-6)
+        return base * irls_weights(z, 3.0, self.opts.loss)
+
+    def fit(self, free_intr: list[np.ndarray] | None = None, robust: bool = True, rounds: int = 1,
+            max_iter: int | None = None, ftol: float = 1e-10) -> LMInfo:
+        if free_intr is not None:
+            self.st.free_intr = [f.copy() for f in free_intr]
+        self._freeze_empty_poses()
+        info = None
+        for _ in range(rounds if robust and self.opts.loss != "linear" else 1):
+            w = self.weights(robust)
+            self.st, info = levenberg_marquardt(self.st, self.obs, w, max_iter or self.opts.max_iter, ftol)
+        return info  # type: ignore[return-value]
+
+    def _freeze_empty_poses(self) -> None:
+        seen = np.zeros(self.st.R_pose.shape[0], dtype=bool)
+        seen[self.obs.pose[self.active]] = True
+        self.st.free_pose = self.st.free_pose & seen
+
+    def image_stats(self) -> dict[int, tuple[int, float, float]]:
+        norms, valid = residual_norms(self.st, self.obs)
+        out = {}
+        m = self.active & valid
+        for img in np.unique(self.image[m]):
+            s = m & (self.image == img)
+            e = norms[s]
+            out[int(img)] = (int(s.sum()), float(np.sqrt(np.mean(e * e))), float(e.max()))
+        return out
+
+    def exclude(self, mask: np.ndarray) -> None:
+        """Take observations out for good (whole views)."""
+        self.base &= ~mask
+        self.active &= ~mask
+
+    @property
+    def all_rejected(self) -> list[dict]:
+        return _merge_rejected(self.rejected + self.point_rejected)
+
+    def reject(self) -> bool:
+        """k-sigma rejection against the current fit; True when the set of inliers changed.
+
+        Points are judged anew each round among all points of the views still in (a point
+        rejected while a bad view inflated sigma comes back); a view with more than a quarter of
+        its points out, too few left, or an rms far above the others is taken out for good.
+        """
+        o = self.opts
+        norms, valid = residual_norms(self.st, self.obs)
+        cand = self.base
+        thr = np.zeros(self.st.n_cams)
+        for c in range(self.st.n_cams):
+            m = cand & valid & (self.obs.cam == c)
+            s = robust_sigma(norms[m]) if m.any() else 0.0
+            thr[c] = max(o.outlier_k * s, o.outlier_floor_px)
+        bad_pt = cand & (~valid | (norms > thr[self.obs.cam]))
+        entries = []
+        for img in np.unique(self.image[cand]):
+            m = cand & (self.image == img)
+            n = int(m.sum())
+            b = bad_pt & m
+            nb = int(b.sum())
+            if nb == 0:
+                continue
+            n_inv = int((b & ~valid).sum())
+            if nb > 0.25 * n or n - nb < o.min_points:
+                med = float(np.nanmedian(np.where(m & valid, norms, np.nan))) if (m & valid).any() else float("nan")
+                self.rejected.append(self._entry(
+                    img, f"{nb} of {n} points do not fit (median error {med:.3g} px, threshold "
+                    f"{thr[img % 2]:.3g} px{f'; {n_inv} beyond the model valid range' if n_inv else ''}): "
+                    + self._why_view(img, med, thr[img % 2])))
+                self.base[m] = False
+            else:
+                parts = []
+                if nb - n_inv:
+                    parts.append(f"reprojection error above {thr[img % 2]:.3g} px "
+                                 f"({o.outlier_k:g} sigma): " + ", ".join(
+                                     f"{x:.3g}" for x in np.sort(norms[b & valid])[::-1][:5]) + " px")
+                if n_inv:
+                    parts.append(f"{n_inv} beyond the valid range of the model")
+                entries.append(self._entry(img, f"{nb} outlier points: " + "; ".join(parts), self.obs.ids[b]))
+        new_active = self.base & ~bad_pt
+        changed = bool(np.any(new_active != self.active))
+        self.active = new_active
+        self.point_rejected = entries
+        stats = self.image_stats()
+        for c in range(self.st.n_cams):
+            imgs = [k for k in stats if k % 2 == c]
+            if len(imgs) < 3:
+                continue
+            med = float(np.median([stats[k][1] for k in imgs]))
+            for k in imgs:
+                rms = stats[k][1]
+                if rms > o.view_k * med and rms > max(3 * o.outlier_floor_px, thr[c] / o.outlier_k * 2):
+                    self.rejected.append(self._entry(
+                        k, f"fits much worse than the other views (rms {rms:.3g} px vs median {med:.3g} px)"))
+                    self.exclude(self.image == k)
+                    self.point_rejected = [e for e in self.point_rejected if 2 * e["index"] + c != k]
+                    changed = True
+        return changed
+
+    def _board_distance(self, img: int) -> float:
+        v, c = divmod(int(img), 2)
+        sel = self.image == img
+        b = int(self.obs.pose[sel][0])
+        R, t = self._pose_in_cam(b, c)
+        return float(np.linalg.norm(R @ self.obs.X[sel].mean(0) + t))
+
+    def _why_view(self, img: int, med: float, thr: float) -> str:
+        """The likely cause of a view that does not fit, from how it does not fit."""
+        if not (np.isfinite(med) and med <= 2 * thr):
+            return "swapped or mislabelled ids, a wrong target or a bad detection"
+        c = int(img) % 2
+        others = np.unique(self.image[self.base & (self.obs.cam == c)])
+        dist = self._board_distance(img)
+        d_med = float(np.median([self._board_distance(k) for k in others])) if others.size else float("nan")
+        sel = self.image == img
+        span = np.ptp(self.obs.q[sel], axis=0)
+        where = (f"; the board is close, {dist:.3g} m vs a median of {d_med:.3g} m, and spans {span[0]:.0f} x "
+                 f"{span[1]:.0f} px, where blur and the board's flatness matter most" if dist < 0.6 * d_med else "")
+        return ("the errors are small but systematic over the whole board (median within twice the threshold: not "
+                f"mislabelled ids): a bent board or corners biased by blur{where}")
+
+    def refine(self, stages: list[list[np.ndarray]], max_rounds: int = 5, last_rounds: int = 2) -> None:
+        """Staged robust fits, k-sigma rejection rounds, then least squares on the inliers."""
+        for j, free in enumerate(stages):
+            last = j == len(stages) - 1
+            # the early stages only warm up the last one: a few steps are enough
+            self.fit(free, robust=True, rounds=last_rounds if last else 1, ftol=1e-7, max_iter=None if last else 8)
+        for _ in range(max_rounds):
+            if not self.reject():
+                break
+            self.fit(None, robust=True, ftol=1e-7)
+        self.fit(None, robust=False)
+        # a last check with the least-squares fit
+        if self.reject():
+            self.fit(None, robust=False)
+
+    def reject_mirrored(self, target: PlanarTarget) -> None:
+        """Drop images that see the board from behind when most see its front (mirrored ids)."""
+        for c in range(self.st.n_cams):
+            imgs = np.unique(self.image[self.active & (self.obs.cam == c)])
+            if imgs.size == 0:
+                continue
+            side = {}
+            for img in imgs:
+                b = int(self.obs.pose[self.image == img][0])
+                R, t = self._pose_in_cam(b, c)
+                centre = R @ target.center() + t
+                side[int(img)] = float(R[:, 2] @ centre) > 0
+            n_front = sum(side.values())
+            if n_front * 2 < len(side):
+                continue  # most views see the back: a consistent mirrored labelling, keep all
+            for img, front in side.items():
+                if not front:
+                    self.rejected.append(self._entry(
+                        img, "the board is seen from behind (mirrored row/column order of the ids?)"))
+                    self.exclude(self.image == img)
+
+    def _pose_in_cam(self, b: int, c: int) -> tuple[np.ndarray, np.ndarray]:
+        R, t = self.st.R_pose[b], self.st.t_pose[b]
+        if c == 1:
+            return self.st.R_rig @ R, self.st.R_rig @ t + self.st.t_rig
+        return R, t
+
+    def usable_views(self, c: int) -> dict[int, int]:
+        m = self.active & (self.obs.cam == c)
+        v, n = np.unique(self.obs.view[m], return_counts=True)
+        return {int(a): int(b) for a, b in zip(v, n) if b >= self.opts.min_points}
+
+
+def _reseed_outlier_views(prob: "_Problem", target: PlanarTarget, ratio: float = 10.0, floor_px: float = 5.0) -> bool:
+    """Views that fit far worse than the others after the pose-only stage get other pose seeds.
+
+    A wrong seed shows as a median error tens of times the others' (a merely harder view under
+    the still rough seed model: a few times).
+
+    Each candidate of :func:`calib_seed.pose_candidates` (lifted through the current camera) is
+    refined alone (pose only) and the one with the smallest median error is kept.
+    """
+    norms, valid = residual_norms(prob.st, prob.obs)
+    m = prob.active & valid
+    views = np.unique(prob.obs.pose[m])
+    if views.size < 3:
+        return False
+    med = {int(b): float(np.median(norms[m & (prob.obs.pose == b)])) for b in views}
+    overall = float(np.median(list(med.values())))
+    lens, params = prob.st.lenses[0], prob.st.intr[0]
+    changed = False
+    for b, e in med.items():
+        if not (e > ratio * overall and e > floor_px):
+            continue
+        sel = prob.active & (prob.obs.pose == b) & (prob.obs.cam == 0)
+        if sel.sum() < 4:
+            continue
+        o = _sub(prob.obs, sel)
+        o.pose = np.zeros(o.n, dtype=np.int64)
+        best = (e, None)
+        for R, t in [(prob.st.R_pose[b], prob.st.t_pose[b])] + pose_candidates(
+                o.q, o.X, lens, params, target.center()):
+            st1 = State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)], R[None].copy(),
+                             t[None].copy(), np.ones(1, dtype=bool))
+            st1, _ = levenberg_marquardt(st1, o, None, 10, 1e-8)
+            n1, v1 = residual_norms(st1, o)
+            score = float(np.median(np.where(v1, n1, np.inf)))
+            if score < best[0]:
+                best = (score, (st1.R_pose[0], st1.t_pose[0]))
+        if best[1] is not None:
+            prob.st.R_pose[b], prob.st.t_pose[b] = best[1]
+            changed = True
+    return changed

@@ -1,0 +1,207 @@
+"""Sparse Levenberg-Marquardt for the calibration problem (Zhao 2019 §4.3): normal equations by blocks,
+the board poses eliminated by a Schur complement, damped steps and convergence."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..geometry.so3 import rodrigues
+from .problem import Blocks, Layout, Observations, State, evaluate
+
+
+@dataclass
+class Normal:
+    """Normal equations ``A = J^T W J``, ``g = J^T W e`` in block form."""
+
+    U: np.ndarray  # (n_cam, n_cam)
+    W: np.ndarray  # (P, n_cam, 6)
+    V: np.ndarray  # (P, 6, 6)
+    gc: np.ndarray  # (n_cam,)
+    gp: np.ndarray  # (P, 6)
+    cost: float
+
+
+class _Plan:
+    """What stays fixed during one LM run: the rows that count, grouped by camera and board pose."""
+
+    def __init__(self, B: Blocks, w: np.ndarray, layout: Layout):
+        self.use = w > 0
+        self.groups = []
+        for sel, _, _ in B.cam_groups:
+            pidx = B.pose_idx[sel]
+            rows = np.flatnonzero((pidx >= 0) & self.use[sel])
+            order = rows[np.argsort(pidx[rows], kind="stable")]
+            k = pidx[order]
+            if k.size:
+                starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+                ends = np.r_[starts[1:], k.size]
+                segs = list(zip(k[starts].tolist(), starts.tolist(), ends.tolist()))
+            else:
+                segs = []
+            self.groups.append((order, segs))
+
+
+def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, plan: _Plan | None = None) -> Normal:
+    """``J^T W J`` and ``J^T W e`` in blocks: camera block U, pose blocks V, cross terms W.
+
+    One small matrix product per (camera, board) segment of rows: the sparse structure is used
+    without ever forming the full Jacobian.
+    """
+    plan = plan or _Plan(B, w, layout)
+    use = plan.use
+    e0 = np.where(use[:, None], e, 0.0)
+    ew = e0 * w[:, None]  # W e
+    cost = float(np.sum(e0 * ew))
+    nc, P = layout.n_cam, layout.n_pose
+    U = np.zeros((nc, nc))
+    gc = np.zeros(nc)
+    W = np.zeros((P, nc, 6))
+    V = np.zeros((P, 6, 6))
+    gp = np.zeros((P, 6))
+    for (sel, cols, J), (order, segs) in zip(B.cam_groups, plan.groups):
+        k = cols.size
+        ws = np.where(use[sel], w[sel], 0.0)
+        if k:
+            J2 = J.reshape(-1, k)
+            U[np.ix_(cols, cols)] += (J * ws[:, None, None]).reshape(-1, k).T @ J2
+            gc[cols] += J2.T @ ew[sel].reshape(-1)
+        if not segs:
+            continue
+        Jp = B.J_pose[sel][order]
+        Jpw = (Jp * ws[order][:, None, None]).reshape(-1, 6)
+        Jp = Jp.reshape(-1, 6)
+        es = ew[sel][order].reshape(-1)
+        Jc = J[order].reshape(-1, k) if k else None
+        for p, a, b in segs:
+            a2, b2 = 2 * a, 2 * b
+            V[p] += Jpw[a2:b2].T @ Jp[a2:b2]
+            gp[p] += Jp[a2:b2].T @ es[a2:b2]
+            if k:
+                W[p, cols, :] += Jc[a2:b2].T @ Jpw[a2:b2]
+    return Normal(U, W, V, gc, gp, cost)
+
+
+def solve_damped(N: Normal, lam: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Solve ``(A + lam diag(A)) dx = -g`` by the Schur complement on the pose blocks.
+
+    Returns ``(dx_cam, dx_pose (P, 6))`` or None when the system is singular.
+    """
+    dU = np.diag(N.U).copy()
+    dV = np.diagonal(N.V, axis1=1, axis2=2).copy()
+    scale = max(dU.max() if dU.size else 0.0, dV.max() if dV.size else 0.0, 1e-300)
+    dU = np.maximum(dU, 1e-12 * scale)
+    dV = np.maximum(dV, 1e-12 * scale)
+    V = N.V + lam * dV[:, :, None] * np.eye(6)
+    U = N.U + lam * np.diag(dU)
+    try:
+        Vinv = np.linalg.inv(V) if V.shape[0] else V
+        if N.U.shape[0]:
+            nc = U.shape[0]
+            WV = np.swapaxes(N.W @ Vinv, 0, 1).reshape(nc, -1)  # (nc, P * 6)
+            S = U - WV @ np.swapaxes(N.W, 0, 1).reshape(nc, -1).T
+            rhs = -(N.gc - WV @ N.gp.reshape(-1))
+            dc = np.linalg.solve(S, rhs)
+        else:
+            dc = np.zeros(0)
+        dp = -(Vinv @ (N.gp + np.swapaxes(N.W, 1, 2) @ dc)[:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:
+        return None
+    if not (np.all(np.isfinite(dc)) and np.all(np.isfinite(dp))):
+        return None
+    return dc, dp
+
+
+def apply_step(st: State, dc: np.ndarray, dp: np.ndarray, layout: Layout) -> State:
+    """A new state moved by the camera-block step ``dc`` and the pose steps ``dp`` (P, 6)."""
+    new = st.copy()
+    for c in range(st.n_cams):
+        cols = layout.intr_cols[c]
+        f = cols >= 0
+        new.intr[c][f] = st.intr[c][f] + dc[cols[f]]
+    if layout.rig_col >= 0:
+        d = dc[layout.rig_col : layout.rig_col + 6]
+        new.R_rig = rodrigues(d[:3]) @ st.R_rig
+        new.t_rig = st.t_rig + d[3:]
+    if layout.warp_col >= 0:
+        new.warp = st.warp + dc[layout.warp_col : layout.warp_col + 2]
+    idx = np.flatnonzero(layout.pose_index >= 0)
+    if idx.size:
+        d = dp[layout.pose_index[idx]]
+        new.R_pose[idx] = rodrigues(d[:, :3]) @ st.R_pose[idx]
+        new.t_pose[idx] = st.t_pose[idx] + d[:, 3:]
+    return new
+
+
+@dataclass
+class LMInfo:
+    cost: float
+    iterations: int
+    converged: bool
+    n_invalid: int
+
+
+def _params_ok(st: State) -> bool:
+    for lens, p in zip(st.lenses, st.intr):
+        try:
+            lens.check_params(p)
+        except Exception:
+            return False
+    return True
+
+
+def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None = None,
+                        max_iter: int = 50, ftol: float = 1e-10) -> tuple[State, LMInfo]:
+    """Minimise ``sum_n w_n |e_n|^2`` over the free parameters of ``st``.
+
+    Observations that do not project at the start are left out (weight 0); a step that makes any
+    of the others invalid, or a camera's parameters physically invalid, is refused like a step
+    that raises the cost.  Stops when a step lowers the cost by less than ``ftol`` (relative).
+    """
+    w = np.ones(obs.n) if weights is None else np.asarray(weights, float)
+    layout = Layout(st)
+    e, valid, B = evaluate(st, obs, True, layout)
+    w = np.where(valid, w, 0.0)
+    use = w > 0
+    if layout.n == 0 or not use.any():
+        cost = float(np.sum(w[use] * np.sum(e[use] ** 2, axis=1)))
+        return st, LMInfo(cost, 0, True, int((~valid).sum()))
+    plan = _Plan(B, w, layout)
+    Ne = normal_equations(e, B, w, layout, plan)
+    lam = 1e-4
+    it = 0
+    converged = False
+    while it < max_iter:
+        it += 1
+        improved = False
+        for _ in range(10):
+            sol = solve_damped(Ne, lam)
+            if sol is None:
+                lam *= 10
+                continue
+            cand = apply_step(st, *sol, layout)
+            if not _params_ok(cand):
+                lam *= 10
+                continue
+            # the Jacobian at the trial point too: most steps are taken, and then it is ready
+            e2, valid2, B2 = evaluate(cand, obs, True, layout)
+            if not np.all(valid2[use]):
+                lam *= 10
+                continue
+            cost2 = float(np.sum(e2[use] ** 2 * w[use][:, None]))
+            if cost2 < Ne.cost:
+                improved = True
+                break
+            lam *= 10
+        if not improved:
+            converged = True  # no step lowers the cost: at a minimum to working precision
+            break
+        rel = (Ne.cost - cost2) / max(Ne.cost, 1e-300)
+        st, e, valid, B = cand, e2, valid2, B2
+        Ne = normal_equations(e, B, w, layout, plan)
+        lam = max(lam / 10, 1e-9)
+        if rel < ftol:
+            converged = True
+            break
+    return st, LMInfo(Ne.cost, it, converged, int((~valid).sum()))

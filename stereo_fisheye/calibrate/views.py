@@ -1,0 +1,242 @@
+"""Views for calibration: loading images or detections, detecting where needed, and validating them
+(image sizes, duplicates, enough points), each rejection with its reason."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from ..detect.detection import Detection
+from ..errors import CalibrationError, InputError
+from ..rig import StereoRig
+from ..targets import PlanarTarget
+
+
+@dataclass
+class _Views:
+    dets: list  # Detection | None per view
+    names: list[str]
+    sources: list  # image array or path (for re-detection) or None
+    rejected: list[dict]
+    image_size: tuple[int, int]
+    notes: dict = field(default_factory=dict)  # view -> why it has no detection
+
+
+def _view_name(v, i: int, names: Sequence[str] | None) -> str:
+    if names is not None:
+        return str(names[i])
+    if isinstance(v, (str, os.PathLike)):
+        return Path(v).name
+    return f"view {i}"
+
+
+def _check_target(target) -> PlanarTarget:
+    if not isinstance(target, PlanarTarget):
+        raise InputError(
+            f"target must be a CircleGridTarget or CheckerboardTarget (sf.load_target), got {type(target).__name__}")
+    return target
+
+
+def _load(views, names, side: str = "", skip_bad: bool = False, notes: dict | None = None):
+    """Images read (grey) or Detections taken as they are: ``(items, names, sources)``.
+
+    With ``skip_bad`` an unreadable file becomes an empty view whose reason goes into ``notes``.
+    """
+    from ..errors import FileFormatError
+    from ..imaging.read import read_image, to_grey
+
+    if isinstance(views, (str, os.PathLike, np.ndarray, Detection)) or not isinstance(views, Iterable):
+        raise InputError(f"{side}views must be a sequence of images (arrays or paths) or Detections")
+    views = list(views)
+    if names is not None and len(names) != len(views):
+        raise InputError(f"{side}names: {len(names)} names for {len(views)} views")
+    items, nm, src = [], [], []
+    for i, v in enumerate(views):
+        name = _view_name(v, i, names)
+        nm.append(name)
+        img = None
+        if v is None or isinstance(v, Detection):
+            pass
+        elif isinstance(v, (str, os.PathLike)):
+            try:
+                img = read_image(v, grey=True)
+            except FileFormatError as exc:
+                if not skip_bad:
+                    raise
+                if notes is not None:
+                    notes[i] = f"skipped, unreadable: {exc}"
+                v = None
+        elif isinstance(v, np.ndarray):
+            if v.ndim not in (2, 3) or v.size == 0:
+                raise InputError(f"{side}{name}: an image must be an (H, W) or (H, W, 3) array, got shape {v.shape}")
+            img = to_grey(v)
+        else:
+            raise InputError(f"{side}{name}: expected an image (array or path) or a Detection, got {type(v).__name__}")
+        items.append(v if img is None else None)
+        src.append(img)
+    return items, nm, src
+
+
+def _missing(dets, names, sources, side: str, notes: dict | None = None) -> list[dict]:
+    out = []
+    notes = notes or {}
+    for i, d in enumerate(dets):
+        if d is None:
+            why = notes.get(i) or ("no target detected in the image" if sources[i] is not None
+                                   else "no detection (None): the target was not found in this view")
+            out.append({"view": names[i], "index": i, "side": side.strip() or None, "reason": why, "ids": None})
+    return out
+
+
+def _duplicates(dets, src, nm, notes: dict) -> list:
+    """Views with the same image content or the same detection as an earlier one: used once."""
+    import hashlib
+
+    seen_img: dict = {}
+    seen_det: dict = {}
+    dets = list(dets)
+    for i, d in enumerate(dets):
+        if d is None:
+            continue
+        if src[i] is not None:
+            a = np.ascontiguousarray(src[i])
+            key = (a.shape, hashlib.sha1(a.tobytes()).hexdigest())
+            if key in seen_img:
+                notes[i] = f"duplicate of {nm[seen_img[key]]} (identical image content): used once"
+                dets[i] = src[i] = None
+                continue
+            seen_img[key] = i
+        key = (d.ids.tobytes(), np.round(d.points, 6).tobytes())
+        if key in seen_det:
+            notes[i] = f"duplicate of {nm[seen_det[key]]} (identical detections): used once"
+            dets[i] = src[i] = None
+            continue
+        seen_det[key] = i
+    return dets
+
+
+def _validate(dets, nm, src, target: PlanarTarget, image_size, side: str = "", skip_bad: bool = False,
+              notes: dict | None = None) -> _Views:
+    """Image sizes agree (and with ``image_size``), ids within the target; None views listed.
+
+    With ``skip_bad`` views of another size than the majority are left out with a note instead
+    of raising.  Duplicated views (identical image or detections) are always used once.
+    """
+    notes = dict(notes or {})
+    src = list(src)
+    dets = _duplicates(dets, src, nm, notes)
+    if skip_bad and image_size is None:
+        count: dict = {}
+        for d in dets:
+            if d is not None:
+                count[tuple(d.image_size)] = count.get(tuple(d.image_size), 0) + 1
+        if len(count) > 1:
+            major = max(count, key=lambda k: count[k])
+            for i, d in enumerate(dets):
+                if d is not None and tuple(d.image_size) != major:
+                    notes[i] = (f"skipped: image size {tuple(d.image_size)} differs from the majority {major} "
+                                f"({count[major]} views)")
+                    dets[i] = src[i] = None
+    sizes: dict = {}
+    for i, d in enumerate(dets):
+        if d is not None:
+            sizes.setdefault(tuple(d.image_size), i)
+    if image_size is not None:
+        try:
+            isz = (int(image_size[0]), int(image_size[1]))
+        except Exception:
+            raise InputError(f"image_size must be (width, height), got {image_size!r}") from None
+        for i, d in enumerate(dets):
+            if d is not None and tuple(d.image_size) != isz:
+                raise InputError(f"{side}{nm[i]}: image size {d.image_size} differs from image_size={isz}")
+    elif len(sizes) > 1:
+        (s0, i0), (s1, i1) = list(sizes.items())[:2]
+        raise InputError(f"{side}views have different image sizes: {nm[i0]} is {s0}, {nm[i1]} is {s1}")
+    elif not sizes:
+        raise CalibrationError(f"{side}no view has a detection (of {len(dets)} views); nothing to calibrate")
+    else:
+        isz = next(iter(sizes))
+    for i, d in enumerate(dets):
+        if d is None or len(d) == 0:
+            continue
+        if d.ids.max() >= target.n_points:
+            raise InputError(
+                f"{side}{nm[i]}: feature ids go up to {int(d.ids.max())} but the target {target!r} has "
+                f"{target.n_points} features: wrong target (rows x cols)?")
+    return _Views(list(dets), list(nm), list(src), _missing(dets, nm, src, side, notes), isz, notes)
+
+
+def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", detector=None,
+             progress=None, skip_bad: bool = False) -> _Views:
+    """Turn images / paths / Detections into Detections, validated against the target."""
+    notes: dict = {}
+    items, nm, src = _load(views, names, side, skip_bad, notes)
+    it: Iterable = range(len(items))
+    if progress is not None and any(x is not None for x in src):
+        it = progress(it)
+    dets = []
+    for i in it:
+        if src[i] is None:
+            dets.append(items[i])
+            continue
+        d, why = _detect_explain(src[i], target, None, detector)
+        if d is None and why:
+            notes[i] = f"no target detected: {why}"
+        dets.append(d)
+    return _validate(dets, nm, src, target, image_size, side, skip_bad, notes)
+
+
+def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoRig | None, progress=None):
+    """Detections of both sides; a circle grid seen in both images is labelled consistently."""
+    from ..targets import CircleGridTarget
+
+    dl, dr = [], []
+    it: Iterable = range(len(items_l))
+    if progress is not None and any(x is not None for x in src_l + src_r):
+        it = progress(it)
+    for i in it:
+        a = items_l[i] if src_l[i] is None else None
+        b = items_r[i] if src_r[i] is None else None
+        if src_l[i] is not None and src_r[i] is not None and detector is None \
+                and isinstance(target, CircleGridTarget):
+            from ..detect.labels import detect_circle_grid_pair
+
+            a, b = detect_circle_grid_pair(src_l[i], src_r[i], target, rig)
+        else:
+            if src_l[i] is not None:
+                a = _detect(src_l[i], target, rig.left if rig is not None else None, detector)
+            if src_r[i] is not None:
+                b = _detect(src_r[i], target, rig.right if rig is not None else None, detector)
+        dl.append(a)
+        dr.append(b)
+    return dl, dr
+
+
+def _detect_explain(img, target, camera, detector):
+    """``(Detection or None, reason or None)``: the detector's own reason when nothing is found."""
+    from ..targets import CheckerboardTarget, CircleGridTarget
+
+    if detector is None and isinstance(target, CheckerboardTarget):
+        from ..detect.checkerboard.detector import detect_checkerboard_verbose
+
+        d, info = detect_checkerboard_verbose(img, target, camera)
+        return d, info.get("reason")
+    if detector is None and isinstance(target, CircleGridTarget):
+        from ..detect.circles.detector import detect_circle_grid_explain
+
+        info: dict = {}
+        d = detect_circle_grid_explain(img, target, camera, info)
+        return d, info.get("reason")
+    return _detect(img, target, camera, detector), None
+
+
+def _detect(img, target, camera, detector):
+    if detector is not None:
+        return detector(img, target, camera)
+    from ..detect import detect
+
+    return detect(img, target, camera=camera)

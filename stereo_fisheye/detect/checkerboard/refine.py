@@ -1,0 +1,307 @@
+"""Sub-pixel checkerboard corners: a saddle fit in image, camera (through the lens model) or lattice
+coordinates, and the completion of a lattice by prediction and refinement."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ...imaging.sample import sample
+from .lattice import _Lattice, _local_spacing, _ring_test
+
+
+def _window(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    r = np.arange(-radius, radius + 1, dtype=np.float64)
+    dx, dy = np.meshgrid(r, r)
+    off = np.stack([dx.ravel(), dy.ravel()], -1)
+    m = (off**2).sum(1) <= (radius + 0.5) ** 2
+    off = off[m]
+    sw = 0.6 * radius
+    wgt = np.exp(-(off**2).sum(1) / (2 * sw * sw))
+    return off, wgt
+
+
+def _quadratic_solver(off: np.ndarray, wgt: np.ndarray) -> np.ndarray:
+    x, y = off[:, 0], off[:, 1]
+    A = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], 1)
+    Aw = A * wgt[:, None]
+    return np.linalg.solve(A.T @ Aw, Aw.T)  # (6, M): coefficients = P @ samples
+
+
+class _ImageMap:
+    """Refinement windows sampled directly in the image (patch pixel = image pixel)."""
+
+    def __init__(self, pts: np.ndarray):
+        self.pts = pts
+        self.good = np.ones(len(pts), bool)
+
+    def start(self, sel: np.ndarray) -> np.ndarray:
+        return self.pts[sel].copy()
+
+    def to_image(self, sel: np.ndarray, c: np.ndarray) -> np.ndarray:
+        return c
+
+
+class _CameraMap:
+    """Windows sampled on the tangent plane of each corner's ray: a small perspective patch in which
+    the board's edges are straight (the lens's distortion is removed by the camera model)."""
+
+    def __init__(self, camera, pts: np.ndarray):
+        self.camera = camera
+        v = camera.unproject(pts, nan_ok=True)
+        a = np.where(np.abs(v[:, 1:2]) < 0.9, np.array([[0.0, 1.0, 0.0]]), np.array([[1.0, 0.0, 0.0]]))
+        e1 = np.cross(a, v)
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = np.cross(v, e1)
+        _, Jp, _, _ = camera.project_jacobians(v, nan_ok=True)
+        A = np.stack([np.einsum("nij,nj->ni", Jp, e1), np.einsum("nij,nj->ni", Jp, e2)], -1)  # (N, 2, 2)
+        det = A[:, 0, 0] * A[:, 1, 1] - A[:, 0, 1] * A[:, 1, 0]
+        self.v, self.e1, self.e2 = v, e1, e2
+        self.f = np.sqrt(np.abs(det))  # patch pixels per tangent-plane unit (area preserving)
+        self.good = np.all(np.isfinite(v), 1) & np.isfinite(self.f) & (self.f > 0)
+
+    def start(self, sel: np.ndarray) -> np.ndarray:
+        return np.zeros((sel.size, 2))
+
+    def to_image(self, sel: np.ndarray, c: np.ndarray) -> np.ndarray:
+        shp = c.shape
+        c = c.reshape(sel.size, -1, 2)
+        pp = c / self.f[sel][:, None, None]
+        rays = self.v[sel][:, None, :] + pp[..., :1] * self.e1[sel][:, None, :] + pp[..., 1:] * self.e2[sel][:, None, :]
+        return self.camera.project(rays.reshape(-1, 3), nan_ok=True).reshape(shp)
+
+
+class _LatticeMap:
+    """Windows sampled in board coordinates: a quadratic map from lattice offsets to pixels, fitted
+    to the neighbouring corners (up to two steps away), straightens the board's curved edges
+    without a lens model."""
+
+    def __init__(self, lat: "_Lattice"):
+        n = len(lat.pts)
+        self.coef = np.full((n, 6, 2), np.nan)
+        self.good = np.zeros(n, bool)
+        # neighbours within two lattice steps, as a (n, 25) index table (-1: absent)
+        lo = lat.ij.min(0) - 2
+        shape = lat.ij.max(0) - lo + 3
+        grid = np.full(tuple(shape), -1, int)
+        grid[tuple((lat.ij - lo).T)] = np.arange(n)
+        d = np.arange(-2, 3)
+        da, db = (x.ravel() for x in np.meshgrid(d, d, indexing="ij"))
+        nb = grid[(lat.ij[:, 0:1] - lo[0] + da), (lat.ij[:, 1:2] - lo[1] + db)]
+        A_full = np.stack([np.ones(25), da, db, da * da, da * db, db * db], 1).astype(float)
+        w_full = np.sqrt(np.exp(-(da * da + db * db) / 2.0))
+        # points sharing a neighbourhood pattern share one weighted pseudo-inverse
+        patterns, inverse = np.unique(nb >= 0, axis=0, return_inverse=True)
+        for g, mask in enumerate(patterns):
+            if mask.sum() < 6:
+                continue
+            A = A_full[mask] * w_full[mask, None]
+            if np.linalg.matrix_rank(A, tol=1e-6) < 6:
+                continue
+            pinv = np.linalg.pinv(A)  # (6, m)
+            members = np.nonzero(inverse.ravel() == g)[0]
+            tgt = lat.pts[nb[members][:, mask]] - lat.pts[members][:, None, :]  # (k, m, 2)
+            self.coef[members] = np.einsum("cm,kmd->kcd", pinv, tgt * w_full[mask][None, :, None])
+            self.good[members] = True
+        self.pts = lat.pts
+        J = self.coef[:, 1:3, :]  # d pixel / d (di, dj)
+        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        self.L = np.sqrt(np.abs(det))  # patch pixels per lattice step
+        self.good &= np.isfinite(self.L) & (self.L > 2)
+
+    def _board(self, sel, c):
+        return c / self.L[sel].reshape((-1,) + (1,) * (c.ndim - 1))
+
+    def start(self, sel: np.ndarray) -> np.ndarray:
+        # invert the map's linear part at the corner's own position
+        J = self.coef[sel, 1:3, :]
+        d = self.pts[sel] - self.pts[sel] - self.coef[sel, 0, :]
+        st = np.linalg.solve(np.transpose(J, (0, 2, 1)), d[..., None])[..., 0]
+        return st * self.L[sel][:, None]
+
+    def to_image(self, sel: np.ndarray, c: np.ndarray) -> np.ndarray:
+        shp = c.shape
+        c = c.reshape(sel.size, -1, 2)
+        st = c / self.L[sel][:, None, None]
+        s_, t_ = st[..., 0], st[..., 1]
+        basis = np.stack([np.ones_like(s_), s_, t_, s_ * s_, s_ * t_, t_ * t_], -1)  # (n, M, 6)
+        q = np.matmul(basis, self.coef[sel]) + self.pts[sel][:, None, :]
+        return q.reshape(shp)
+
+
+# Intensities in each window are squashed, tanh((I - median) / (SQUASH * (p90 - p10))), before the
+# quadratic fit: a pointwise map keeps the point symmetry of an X junction (so no bias), while
+# texture, glare and uneven light inside the squares no longer pull the fit (measured on the real
+# GMSL set: calibration rms on identical points 0.349 px -> 0.318 px, below cv2.cornerSubPix's
+# 0.323 px; on rendered truth 0.021 -> 0.018 px).
+SQUASH = 0.15
+
+
+def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=None, iters: int = 12,
+            radius: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Saddle-point refinement of ``pts`` (N, 2) on windows laid out by ``mapper`` (default: the
+    image itself).  Returns ``(points, ok, strength)``; points that fail keep their input value."""
+    n = len(pts)
+    out = pts.astype(np.float64).copy()
+    ok = np.zeros(n, bool)
+    strength = np.zeros(n)
+    if n == 0:
+        return out, ok, strength
+    if mapper is None:
+        mapper = _ImageMap(out)
+    if radius is None:
+        sp = np.nan_to_num(spacing, nan=float(np.nanmedian(spacing)) if np.any(np.isfinite(spacing)) else 10.0)
+        radius = np.clip(np.round(0.28 * sp), 2, 7).astype(int)
+    for R in np.unique(radius):
+        sel = np.nonzero((radius == R) & mapper.good)[0]
+        if sel.size == 0:
+            continue
+        off, wgt = _window(int(R))
+        P = _quadratic_solver(off, wgt)
+        c = mapper.start(sel)
+        done = np.zeros(sel.size, bool)
+        fail = np.zeros(sel.size, bool)
+        det = np.zeros(sel.size)
+        for _ in range(iters):
+            q = mapper.to_image(sel, c[:, None, :] + off[None])
+            val = sample(smooth, q, margin=1).astype(np.float64)
+            bad = ~np.all(np.isfinite(val), 1)
+            vv = np.nan_to_num(val)
+            srt = np.sort(vv, axis=1)
+            m = srt.shape[1]
+            mid = srt[:, m // 2: m // 2 + 1]
+            sc = SQUASH * (srt[:, (9 * m) // 10: (9 * m) // 10 + 1] - srt[:, m // 10: m // 10 + 1])
+            val = np.where(np.isfinite(val), np.tanh((vv - mid) / np.maximum(sc, 1e-6)), np.nan)
+            coef = np.nan_to_num(val) @ P.T  # (n, 6): a, b, c, d, e, g
+            a_, b_, c_, d_, e_ = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
+            det = 4 * a_ * c_ - b_ * b_
+            with np.errstate(divide="ignore", invalid="ignore"):
+                sx = (-2 * c_ * d_ + b_ * e_) / det
+                sy = (-2 * a_ * e_ + b_ * d_) / det
+            step = np.stack([sx, sy], 1)
+            sn = np.hypot(sx, sy)
+            fail |= bad | ~(det < 0) | ~np.isfinite(sn)
+            # a step beyond the window is not trusted: move half a window that way
+            big = sn > R
+            step[big] *= (R / sn[big])[:, None] * 0.5
+            step[fail | done] = 0
+            c = c + step
+            done |= sn < 1e-3
+            if np.all(done | fail):
+                break
+        final = mapper.to_image(sel, c[:, None, :])[:, 0, :]
+        moved = np.linalg.norm(final - pts[sel], axis=1)
+        good_sel = ~fail & np.all(np.isfinite(final), 1) & (moved < max(2.0, 0.8 * R))
+        out[sel[good_sel]] = final[good_sel]
+        ok[sel] = good_sel
+        strength[sel] = np.where(good_sel, np.sqrt(np.abs(det)), 0.0)
+    return out, ok, strength
+
+
+def _offsets(n: int, w: int, lo: bool, hi: bool) -> list[int]:
+    if w == n:
+        return [0]
+    if lo and hi:
+        return []  # both edges seen but fewer corners than the target: wrong size
+    if lo:
+        return [0]
+    if hi:
+        return [n - w]
+    return list(range(0, n - w + 1))
+
+
+def _complete_lattice(smooth: np.ndarray, lat: "_Lattice", max_extent: int, rounds: int = 12) -> "_Lattice":
+    """Look for corners the lattice lacks: holes inside it and the next row beyond each border.
+
+    Each missing cell is predicted from a local fit to its lattice neighbours (quadratic where
+    enough neighbours surround it, else affine), refined there and kept when it converges close
+    to the prediction and shows a clean X junction.  Growth stops at ``max_extent`` corners in
+    either direction (enough to notice a board larger than the target)."""
+    ij, pts = lat.ij.copy(), lat.pts.copy()
+    for _ in range(rounds):
+        key = {tuple(v): k for k, v in enumerate(ij.tolist())}
+        lo, hi = ij.min(0), ij.max(0)
+        cand_cells = set()
+        for a, b in key:
+            for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                c = (a + da, b + db)
+                if c in key:
+                    continue
+                span = np.maximum(hi, c) - np.minimum(lo, c) + 1
+                if max(span) > max_extent:
+                    continue
+                cand_cells.add(c)
+        preds, cells, steps = [], [], []
+        for a, b in sorted(cand_cells):
+            rows, tgt = [], []
+            for da in range(-2, 3):
+                for db in range(-2, 3):
+                    m = key.get((a + da, b + db))
+                    if m is not None:
+                        rows.append([1.0, da, db, da * da, da * db, db * db])
+                        tgt.append(pts[m])
+            if len(rows) < 4:
+                continue
+            A, B = np.array(rows), np.array(tgt)
+            ncol = 6 if len(rows) >= 9 and np.linalg.matrix_rank(A) == 6 else 3
+            if np.linalg.matrix_rank(A[:, :ncol]) < ncol:
+                continue
+            coef = np.linalg.lstsq(A[:, :ncol], B, rcond=None)[0]
+            step = float(np.sqrt(abs(np.linalg.det(coef[1:3]))))
+            if not step > 2:
+                continue
+            preds.append(coef[0])
+            steps.append(step)
+            cells.append((a, b))
+        if not preds:
+            break
+        preds, steps = np.array(preds), np.array(steps)
+        rad = np.clip(np.round(0.28 * steps), 2, 7).astype(int)
+        p, ok, _ = _refine(smooth, preds, steps, radius=rad)
+        ok &= np.linalg.norm(p - preds, axis=1) < 0.3 * steps
+        # not on top of a corner we have already
+        if np.any(ok):
+            from scipy.spatial import cKDTree
+
+            d, _ = cKDTree(pts).query(p)
+            ok &= d > 0.5 * steps
+        if np.any(ok):
+            ring_ok = np.zeros(len(p), bool)
+            rr = np.clip(0.3 * steps, 2.5, 12.0)
+            for R in np.unique(np.round(rr[ok])):
+                sel = np.nonzero(ok & (np.round(rr) == R))[0]
+                ring_ok[sel] = _ring_test(smooth, p[sel], float(R))[0]
+            ok &= ring_ok
+        if not np.any(ok):
+            break
+        ij = np.concatenate([ij, np.array([c for c, k in zip(cells, ok) if k])])
+        pts = np.concatenate([pts, p[ok]])
+    if len(pts) == len(lat.pts):
+        return lat
+    return _Lattice(ij - ij.min(0), pts, lat.method, {})
+
+
+def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
+    """Two-pass refinement: image-frame saddle fit, then a saddle fit in the board frame
+    (:class:`_LatticeMap`); corners the lattice map cannot serve (too few neighbours) use the
+    camera's undistorted patch when a camera is given, else keep the image-frame result."""
+    spacing = _local_spacing(lat)
+    r1 = np.clip(np.round(0.28 * np.nan_to_num(spacing, nan=10.0)), 2, 7).astype(int)
+    pts, ok, strength = _refine(smooth, lat.pts, spacing, radius=r1)
+    lat1 = _Lattice(lat.ij, pts, lat.method, lat.edges)
+    r2 = np.clip(np.round(0.38 * np.nan_to_num(spacing, nan=10.0)), 2, 9).astype(int)
+    lm = _LatticeMap(lat1)
+    p2, ok2, s2 = _refine(smooth, pts, spacing, lm, radius=r2)
+    use = ok & ok2 & lm.good
+    how = {"board-frame": int(use.sum())}
+    if camera is not None:
+        cm = _CameraMap(camera, pts)
+        cm.good &= ~use
+        p3, ok3, s3 = _refine(smooth, pts, spacing, cm, radius=r2)
+        use3 = ok & ok3 & cm.good
+        p2[use3], s2[use3] = p3[use3], s3[use3]
+        how["camera-patch"] = int(use3.sum())
+        use |= use3
+    pts[use] = p2[use]
+    strength[use] = s2[use]
+    how["image-frame"] = int((ok & ~use).sum())
+    return pts, ok, strength, "saddle fit: " + ", ".join(f"{k} {v}" for k, v in how.items() if v)

@@ -1,0 +1,432 @@
+"""Dark-blob candidates and sub-pixel ellipse fits for the circle-grid detector.
+
+The helpers of :mod:`stereo_fisheye.detect`: image normalisation, blob candidates from a local
+(adaptive) threshold, and sub-pixel edge points on rays across each blob's boundary, fitted by a
+conic.  Pure maths on arrays; no file I/O.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ...errors import InputError
+from ...imaging.read import to_grey
+from ...imaging.sample import remap_bicubic, sample
+
+MAX_CANDIDATES = 4000  # blobs kept for grid search; more is clutter (bounded work per image)
+
+
+CONTOUR_PIXELS = 30_000  # mask boundary pixels above which blobs are found by component labelling
+
+
+MIN_AREA = 6  # pixels; smaller blobs cannot give a trustworthy centre
+
+
+N_RAYS = 64  # edge samples per circle
+
+
+AREA_HALF_WIDTH = 1.0  # pixels either side of an edge integrated to place it (see edge_points)
+
+
+def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """``(grey, g, info)``: the grey image (input dtype) and a float32 copy scaled so that the
+    robust dark/bright levels (0.5 and 99.5 percentiles, in ``info``) are 0 and 1.
+
+    Accepts (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA arrays of uint8, uint16, float32 or
+    float64 (finite; float64 becomes float32).  ``g`` is None for an image without usable contrast
+    (all black, all white, constant).
+
+    Raises
+    ------
+    InputError
+        Not an array, empty, wrong number of dimensions or channels, unsupported dtype, non-finite
+        float values, or smaller than 16 x 16 pixels.
+    """
+
+    if image is None:
+        raise InputError("image is None (was the file read?)")
+    try:
+        img = np.asarray(image)
+    except Exception:
+        raise InputError(f"image must be an array, got {type(image).__name__}") from None
+    if img.dtype == object or img.size == 0:
+        raise InputError(f"image is empty or not numeric (shape {img.shape}, dtype {img.dtype})")
+    if img.dtype not in (np.uint8, np.uint16, np.float32, np.float64):
+        raise InputError(
+            f"image dtype {img.dtype} is not supported; give uint8, uint16 or float32/float64 (grey or colour)"
+        )
+    if img.ndim == 3 and img.shape[2] in (1, 3, 4):
+        img = to_grey(img)
+    elif img.ndim != 2:
+        raise InputError(f"image must have shape (H, W), (H, W, 3) or (H, W, 4); got {img.shape}")
+    if img.dtype == np.float64:
+        img = img.astype(np.float32)
+    h, w = img.shape
+    if h < 16 or w < 16:
+        raise InputError(f"image of {w} x {h} pixels is too small to hold a circle grid (at least 16 x 16)")
+    g = img.astype(np.float32)
+    if img.dtype.kind == "f" and not np.all(np.isfinite(g)):
+        raise InputError("image has non-finite (NaN or inf) pixel values")
+    step = max(1, int(np.sqrt(h * w / 40_000)))
+    sub = g[::step, ::step]
+    lo, hi = np.percentile(sub, [0.5, 99.5])
+    full = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(img.dtype, max(abs(hi), abs(lo), 1e-12))
+    info = {"level_low": float(lo), "level_high": float(hi), "dtype": str(img.dtype)}
+    # a grid needs contrast: at least ~3 % of the full scale (8 grey levels of an 8-bit image)
+    if not np.isfinite(hi - lo) or (hi - lo) < 0.03 * full:
+        return img, None, info
+    g -= np.float32(lo)
+    g *= np.float32(1.0 / (hi - lo))
+    return np.ascontiguousarray(img), g, info
+
+
+@dataclass
+class Blobs:
+    """Dark-blob candidates: centres (n, 2), second moments (n, 2, 2) and areas (n,), pixels."""
+
+    centres: np.ndarray
+    cov: np.ndarray
+    area: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.area.size)
+
+    def subset(self, idx) -> "Blobs":
+        return Blobs(self.centres[idx], self.cov[idx], self.area[idx])
+
+
+def _contour_moments(mask: np.ndarray, max_area: float):
+    """Pixel moments of the filled outer contours of a mask (holes filled)."""
+    import cv2
+
+    h, w = mask.shape
+    contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if hier is None or len(contours) == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros((0, 4), np.int64)
+    outer = np.flatnonzero(hier[0][:, 3] < 0)
+    rects = np.array([cv2.boundingRect(contours[i]) for i in outer], dtype=np.int64).reshape(-1, 4)
+    x, y, bw, bh = rects.T
+    ok = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (bw * bh >= MIN_AREA) & (bw * bh <= 2 * max_area)
+    keep = outer[ok]
+    rects = rects[ok]
+    if keep.size > 3 * MAX_CANDIDATES:  # clutter: keep the largest, bounded work
+        sel = np.argsort(-(rects[:, 2] * rects[:, 3]), kind="stable")[: 3 * MAX_CANDIDATES]
+        keep, rects = keep[sel], rects[sel]
+    m = keep.size
+    cen = np.zeros((m, 2))
+    cov = np.zeros((m, 2, 2))
+    area = np.zeros(m)
+    for r, (ci, (x0, y0, ww, hh)) in enumerate(zip(keep, rects)):
+        roi = np.zeros((hh, ww), np.uint8)
+        cv2.drawContours(roi, [contours[ci]], 0, 1, -1, offset=(-int(x0), -int(y0)))
+        mo = cv2.moments(roi, binaryImage=True)
+        m00 = mo["m00"]
+        if m00 <= 0:
+            continue
+        area[r] = m00
+        cen[r] = (x0 + mo["m10"] / m00, y0 + mo["m01"] / m00)
+        cov[r, 0, 0] = mo["mu20"] / m00 + 1.0 / 12
+        cov[r, 1, 1] = mo["mu02"] / m00 + 1.0 / 12
+        cov[r, 0, 1] = cov[r, 1, 0] = mo["mu11"] / m00
+    return cen, cov, area, rects
+
+
+def _component_moments(mask: np.ndarray, max_area: float):
+    """Pixel moments of the 8-connected components of a mask (vectorised; holes not filled)."""
+    import cv2
+
+    h, w = mask.shape
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    x, y, bw, bh, ar = (stats[:, i].astype(np.int64) for i in range(5))
+    ok = (ar >= MIN_AREA) & (ar <= max_area) & (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h)
+    ok[0] = False
+    keep = np.flatnonzero(ok)
+    if keep.size > 3 * MAX_CANDIDATES:
+        keep = keep[np.argsort(-ar[keep], kind="stable")[: 3 * MAX_CANDIDATES]]
+    m = keep.size
+    lut = np.full(n, -1, np.int64)
+    lut[keep] = np.arange(m)
+    ys, xs = np.nonzero(mask)
+    k = lut[labels[ys, xs]]
+    sel = k >= 0
+    k, xs, ys = k[sel], xs[sel].astype(np.float64), ys[sel].astype(np.float64)
+    s0 = np.bincount(k, minlength=m).astype(np.float64)
+    s0s = np.maximum(s0, 1)
+    cx, cy = np.bincount(k, xs, m) / s0s, np.bincount(k, ys, m) / s0s
+    dx, dy = xs - cx[k], ys - cy[k]
+    cov = np.zeros((m, 2, 2))
+    cov[:, 0, 0] = np.bincount(k, dx * dx, m) / s0s + 1.0 / 12
+    cov[:, 1, 1] = np.bincount(k, dy * dy, m) / s0s + 1.0 / 12
+    cov[:, 0, 1] = cov[:, 1, 0] = np.bincount(k, dx * dy, m) / s0s
+    return np.stack([cx, cy], -1), cov, s0, np.stack([x[keep], y[keep], bw[keep], bh[keep]], -1)
+
+
+def find_blobs(grey: np.ndarray, lo: float, hi: float, window: int, max_area: float, offset: float = 0.06) -> Blobs:
+    """Dark, filled, roughly elliptical blobs of a grey image whose robust levels are ``lo, hi``.
+
+    A pixel is dark where the 3 x 3 smoothed image is below the local mean over a ``window``
+    square less ``offset * (hi - lo)``.  Outer boundaries of the dark regions (any nesting
+    level) are traced; regions that touch the image border (cut circles), are too small or too
+    large, or do not fill their moment ellipse are dropped.  Holes are filled (a noise speck inside
+    a circle does not matter).
+    """
+    import cv2
+
+    h, w = grey.shape
+    gs = cv2.blur(grey, (3, 3))
+    win = int(window) | 1
+    mean = cv2.boxFilter(gs, -1, (win, win), borderType=cv2.BORDER_REFLECT)
+    off = offset * (hi - lo)
+    if grey.dtype == np.float32:
+        mask = ((gs < mean - np.float32(off)) * 255).astype(np.uint8)
+    else:
+        thr = cv2.subtract(mean, np.full_like(mean, max(1, int(round(off)))))
+        mask = cv2.compare(gs, thr, cv2.CMP_LT)
+    empty = Blobs(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0))
+    # tracing contours costs time in proportion to their length: for noise or clutter (a long
+    # total boundary) label connected components instead, whose cost is bounded by the pixels
+    boundary = cv2.countNonZero(cv2.subtract(mask, cv2.erode(mask, np.ones((3, 3), np.uint8))))
+    if boundary > CONTOUR_PIXELS:
+        cen, cov, area, rects = _component_moments(mask, max_area)
+    else:
+        cen, cov, area, rects = _contour_moments(mask, max_area)
+    if area.size == 0:
+        return empty
+    bw, bh = rects[:, 2], rects[:, 3]
+    # a filled ellipse's bounding box is at most ~ 4/pi ... (1/ratio) times its area: drop rags
+    ok = (area >= MIN_AREA) & (area <= max_area) & ((bw * bh) < 6.0 * area + 20)
+    cen, cov, area = cen[ok], cov[ok], area[ok]
+    s0 = area
+    cxx, cyy, cxy = cov[:, 0, 0], cov[:, 1, 1], cov[:, 0, 1]
+    det = cxx * cyy - cxy * cxy
+    with np.errstate(invalid="ignore", divide="ignore"):
+        fill = s0 / (4 * np.pi * np.sqrt(np.maximum(det, 1e-12)))
+        tr = cxx + cyy
+        disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+        ratio = np.sqrt(np.maximum(tr / 2 - disc, 0) / np.maximum(tr / 2 + disc, 1e-12))
+    good = (fill > 0.72) & (fill < 1.25) & (ratio > 0.1)
+    blobs = Blobs(cen[good], cov[good], s0[good])
+    if len(blobs) > MAX_CANDIDATES:
+        order = np.argsort(np.abs(np.log(fill[good])))[:MAX_CANDIDATES]
+        blobs = blobs.subset(np.sort(order))
+    return blobs
+
+
+def merge_blobs(sets: list[Blobs]) -> Blobs:
+    """Union of blob sets, dropping blobs that overlap a blob of an earlier set."""
+    from scipy.spatial import cKDTree
+
+    out = sets[0]
+    for b in sets[1:]:
+        if len(b) == 0:
+            continue
+        if len(out) == 0:
+            out = b
+            continue
+        d, j = cKDTree(out.centres).query(b.centres)
+        reach = 0.9 * (np.sqrt(b.area / np.pi) + np.sqrt(out.area[j] / np.pi))
+        new = d > np.maximum(reach, 1.5)
+        out = Blobs(np.concatenate([out.centres, b.centres[new]]), np.concatenate([out.cov, b.cov[new]]),
+                    np.concatenate([out.area, b.area[new]]))
+    if len(out) > MAX_CANDIDATES:
+        out = out.subset(np.arange(MAX_CANDIDATES))
+    return out
+
+
+def sqrtm_2x2(M: np.ndarray) -> np.ndarray:
+    """Symmetric square roots of symmetric positive 2 x 2 matrices (..., 2, 2)."""
+    a, b, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 1]
+    s = np.sqrt(np.maximum(a * d - b * b, 0))
+    t = np.sqrt(np.maximum(a + d + 2 * s, 1e-300))
+    out = np.empty_like(M)
+    out[..., 0, 0] = (a + s) / t
+    out[..., 1, 1] = (d + s) / t
+    out[..., 0, 1] = out[..., 1, 0] = b / t
+    return out
+
+
+def inv_2x2(M: np.ndarray) -> np.ndarray:
+    a, b, c, d = M[..., 0, 0], M[..., 0, 1], M[..., 1, 0], M[..., 1, 1]
+    det = a * d - b * c
+    out = np.empty_like(M)
+    out[..., 0, 0] = d / det
+    out[..., 0, 1] = -b / det
+    out[..., 1, 0] = -c / det
+    out[..., 1, 1] = a / det
+    return out
+
+
+def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
+                half_width: float = 2.5, step: float = 0.25, area_half_width: float | None = AREA_HALF_WIDTH):
+    """Sub-pixel edge points of dark ellipses on rays through their centres.
+
+    Parameters
+    ----------
+    g : normalised grey image (float32)
+    centres : (n, 2) approximate centres (pixels)
+    A : (n, 2, 2) maps the unit circle onto the approximate ellipse: ``x = c + A @ (cos t, sin t)``
+    half_width : pixels searched either side of the approximate edge along each ray
+    area_half_width : pixels, or None
+        With a value, each edge point is then moved to where a sharp step with the same dark area
+        would be: the integral of the normalised profile over +- ``area_half_width`` about the
+        level crossing (bicubic samples every 1/8 pixel).  It uses every sample across the
+        blurred edge, not the two beside the crossing, so it averages the pixel noise: centre
+        errors 0.0078 px RMS instead of 0.0085 on ``bench_measure``'s images (1.5 px: 0.0070, but
+        more sensitive to light that changes across a circle -- 0.0108 instead of 0.0104 on
+        ``bench_detect``'s vignetted, unevenly lit views, where 1.0 px gives 0.0103).
+
+    Returns
+    -------
+    pts : (n, K, 2) edge points (pixels), where the profile crosses the mid level between the
+        circle's dark level and the board's bright level (linear interpolation between bicubic
+        samples ``step`` pixels apart), refined by area (``area_half_width``)
+    ok : (n, K) bool, whether the ray gave an edge point
+    levels : (n, 2) dark and bright levels
+    """
+    n = centres.shape[0]
+    t = np.arange(n_rays) * (2 * np.pi / n_rays)
+    unit = np.stack([np.cos(t), np.sin(t)], 0)  # (2, K)
+    dirs = np.matmul(A, unit).transpose(0, 2, 1)  # (n, K, 2) centre -> approximate edge
+    rad = np.hypot(dirs[..., 0], dirs[..., 1])  # (n, K) pixels
+    u = dirs / rad[..., None]
+    offs = np.arange(-half_width, half_width + 1e-9, step)  # (S,)
+    S = offs.size
+    dist = np.maximum(rad[..., None] + offs, 0.15 * rad[..., None])  # (n, K, S) distance from centre
+    px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * n_rays, S)
+    py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * n_rays, S)
+    prof = remap_bicubic(g, px, py)  # (n K, S)
+    inner = sample(g, centres[:, None, :] + 0.35 * dirs, replicate=True)  # (n, K)
+    dark = np.median(inner, axis=1)
+    bright = np.median(prof.max(axis=1).reshape(n, n_rays), axis=1)
+    level = (0.5 * (dark + bright)).astype(np.float32)
+    lev = np.repeat(level, n_rays)
+    above = prof >= lev[:, None]
+    first = np.argmax(above, axis=1)  # first sample at or above the level
+    ok = above[np.arange(n * n_rays), first] & (first > 0) & (first < S - 1)
+    ok &= np.repeat((bright - dark) > 0.15, n_rays)
+    i1 = np.clip(first, 1, S - 1)
+    flat = prof.reshape(-1)
+    base = np.arange(n * n_rays) * S
+    p0 = flat[base + i1 - 1].astype(np.float64)
+    p1 = flat[base + i1].astype(np.float64)
+    dflat = dist.reshape(-1)
+    d0, d1 = dflat[base + i1 - 1], dflat[base + i1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        f = (lev - p0) / (p1 - p0)
+    f = np.clip(np.nan_to_num(f, nan=0.5), 0, 1)
+    de = (d0 + f * (d1 - d0)).reshape(n, n_rays)
+    if area_half_width is not None:
+        de = _area_edges(g, centres, u, de, dark, bright, float(area_half_width))
+    edge = centres[:, None, :] + u * de[..., None]
+    return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
+
+
+def _area_edges(g: np.ndarray, centres: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
+                bright: np.ndarray, w: float) -> np.ndarray:
+    """Edge distances (n, K) from the centres: where a sharp dark-to-bright step along each ray
+    ``u`` (n, K, 2) would leave the same dark area in ``de +- w`` as the normalised profile."""
+    offs = np.linspace(-w, w, int(round(16 * w)) + 1)  # 1/8 pixel
+    dist = np.maximum(de[..., None] + offs, 0.0)  # (n, K, S); clamped only where de <= w (not used)
+    n, k = de.shape
+    px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * k, -1)
+    py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * k, -1)
+    prof = remap_bicubic(g, px, py).reshape(n, k, -1).astype(np.float64)
+    span = np.maximum(bright - dark, 1e-6)[:, None, None]
+    p = np.clip((prof - dark[:, None, None]) / span, 0.0, 1.0)
+    h = offs[1] - offs[0]
+    dark_len = h * (np.sum(1.0 - p, axis=-1) - 0.5 * (2.0 - p[..., 0] - p[..., -1]))  # trapezoid rule
+    return np.where(de > w, de - w + dark_len, de)  # tiny circles: the window would cross the centre
+
+
+def fit_conics(pts: np.ndarray, w: np.ndarray):
+    """Weighted algebraic conic fits, one per row: ``pts`` (n, K, 2), weights ``w`` (n, K).
+
+    Returns ``(centre (n, 2), A (n, 2, 2), conic (n, 6), ok (n,))`` where the ellipse is
+    ``centre + A @ (cos t, sin t)``; ``ok`` is False where the fit is not an ellipse.
+    """
+    wsum = np.maximum(w.sum(1), 1e-12)
+    m = (pts * w[..., None]).sum(1) / wsum[:, None]
+    d = pts - m[:, None, :]
+    s = np.sqrt(np.maximum(((d**2).sum(-1) * w).sum(1) / wsum, 1e-12))
+    x = d[..., 0] / s[:, None]
+    y = d[..., 1] / s[:, None]
+    D = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], -1)  # (n, K, 6)
+    S = np.matmul((D * w[..., None]).transpose(0, 2, 1), D)
+    evals, evecs = np.linalg.eigh(S)
+    c = evecs[..., :, 0]  # smallest eigenvalue
+    a, b, cc, dd, e, f = (c[:, i] for i in range(6))
+    det = 4 * a * cc - b * b
+    ok = det > 1e-12 * (a * a + cc * cc + b * b)
+    det_s = np.where(ok, det, 1.0)
+    x0 = (b * e - 2 * cc * dd) / det_s
+    y0 = (b * dd - 2 * a * e) / det_s
+    # value of the conic at the centre; ellipse: Q(p - p0) = -F0 with Q = [[a, b/2], [b/2, c]]
+    F0 = a * x0 * x0 + b * x0 * y0 + cc * y0 * y0 + dd * x0 + e * y0 + f
+    Q = np.stack([np.stack([a, b / 2], -1), np.stack([b / 2, cc], -1)], -2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        Qn = Q / (-F0)[:, None, None]
+    # positive definite?
+    tr = Qn[:, 0, 0] + Qn[:, 1, 1]
+    dt = Qn[:, 0, 0] * Qn[:, 1, 1] - Qn[:, 0, 1] ** 2
+    ok &= np.isfinite(tr) & (tr > 0) & (dt > 0)
+    Qn = np.where(ok[:, None, None], Qn, np.eye(2))
+    # x^T Qn x = 1  ->  x = Qn^(-1/2) u
+    A = sqrtm_2x2(inv_2x2(Qn)) * s[:, None, None]
+    centre = m + np.stack([x0, y0], -1) * s[:, None]
+    conic = c
+    return centre, A, conic, ok
+
+
+def ellipse_residuals(pts: np.ndarray, centre: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """Approximate geometric distance (pixels) of points (n, K, 2) from ellipses ``centre + A u``."""
+    Ai = inv_2x2(A)
+    d = pts - centre[:, None, :]
+    zx = Ai[:, None, 0, 0] * d[..., 0] + Ai[:, None, 0, 1] * d[..., 1]
+    zy = Ai[:, None, 1, 0] * d[..., 0] + Ai[:, None, 1, 1] * d[..., 1]
+    rz = np.hypot(zx, zy)
+    ux, uy = zx / np.maximum(rz, 1e-12), zy / np.maximum(rz, 1e-12)
+    # radial distance in the normalised frame, scaled back by the local radius
+    back = np.hypot(A[:, None, 0, 0] * ux + A[:, None, 0, 1] * uy, A[:, None, 1, 0] * ux + A[:, None, 1, 1] * uy)
+    return (rz - 1.0) * back
+
+
+def ellipse_params(centre: np.ndarray, A: np.ndarray) -> np.ndarray:
+    """(n, 5) ellipses (cx, cy, a, b, angle_deg) from ``centre`` and ``A`` (major axis angle)."""
+    M = np.einsum("nij,nkj->nik", A, A)
+    a_, b_, d_ = M[:, 0, 0], M[:, 0, 1], M[:, 1, 1]
+    tr, det = a_ + d_, a_ * d_ - b_ * b_
+    disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0))
+    l1, l2 = tr / 2 + disc, np.maximum(tr / 2 - disc, 0)
+    ang = 0.5 * np.degrees(np.arctan2(2 * b_, a_ - d_))
+    return np.stack([centre[:, 0], centre[:, 1], np.sqrt(l1), np.sqrt(l2), ang], -1)
+
+
+def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iterations: int = 1):
+    """Sub-pixel ellipses fitted to edge points, with outlier rays dropped.
+
+    Returns ``(centre (n, 2), A (n, 2, 2), edge points (n, K, 2), weights (n, K), rms (n,),
+    levels (n, 2), ok (n,))``; ``levels`` are the dark and bright grey levels of each circle.
+    """
+    c, Ac = centres.astype(np.float64), A.astype(np.float64)
+    ok_all = np.ones(c.shape[0], bool)
+    pts = w = levels = None
+    for it in range(iterations):
+        pts, ok, levels = edge_points(g, c, Ac, half_width=2.5 if it == 0 else 2.0)
+        w = ok.astype(np.float64)
+        for _ in range(2):
+            cn, An, _, okf = fit_conics(pts, w)
+            res = ellipse_residuals(pts, cn, An)
+            r_abs = np.abs(np.nan_to_num(res, nan=0.0))
+            mad = (r_abs * w).sum(1) / np.maximum(w.sum(1), 1)  # mean absolute residual
+            thr = np.maximum(5.0 * mad, 0.15)
+            w = (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
+        cn, An, _, okf = fit_conics(pts, w)
+        good = okf & (w.sum(1) >= 0.6 * w.shape[1])
+        ok_all &= good
+        c = np.where(good[:, None], cn, c)
+        Ac = np.where(good[:, None, None], An, Ac)
+    res = ellipse_residuals(pts, c, Ac)
+    rms = np.sqrt((res**2 * w).sum(1) / np.maximum(w.sum(1), 1))
+    return c, Ac, pts, w, rms, levels, ok_all

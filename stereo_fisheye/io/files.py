@@ -1,0 +1,154 @@
+"""Files in and out: images, JSON, YAML — the only module that touches the file system.
+
+Every writer is atomic (write to a temporary file in the same folder, then ``os.replace``), so an
+interrupted run never leaves a half-written file, and :func:`check_output` refuses to write over
+a file that is one of the run's inputs.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from ..errors import FileFormatError, InputError
+
+MAX_TEXT_FILE_BYTES = 32 * 1024 * 1024  # camera/rig/target/truth files are small; refuse giants
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".webp")
+
+
+def list_images(folder: str | os.PathLike) -> list[Path]:
+    """Image files of a folder in natural sort order (``img2`` before ``img10``)."""
+    d = Path(folder)
+    if not d.is_dir():
+        raise FileFormatError(f"{d}: not a folder")
+    files = [f for f in d.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES]
+    return sorted(files, key=natural_key)
+
+
+def natural_key(path: str | os.PathLike) -> list:
+    import re
+
+    name = Path(path).name
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write bytes atomically: a temporary file in the same folder, then ``os.replace``."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=str(p.parent))
+    try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return p
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    return write_bytes(path, text.encode("utf-8"))
+
+
+def _json_default(o: Any):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def to_json(obj: Any) -> str:
+    """JSON text of ``obj`` (NumPy arrays as lists; NaN written as null)."""
+    return json.dumps(_nan_to_none(obj), indent=2, default=_json_default, allow_nan=False)
+
+
+def _nan_to_none(o: Any):
+    if isinstance(o, float) and not np.isfinite(o):
+        return None
+    if isinstance(o, np.ndarray):
+        if o.dtype.kind == "f":
+            return _nan_to_none(o.tolist())
+        return o.tolist()
+    if isinstance(o, dict):
+        return {k: _nan_to_none(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_nan_to_none(v) for v in o]
+    if isinstance(o, np.floating):
+        return _nan_to_none(float(o))
+    return o
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write ``obj`` as JSON, atomically."""
+    return write_text(path, to_json(obj) + "\n")
+
+
+def read_text(path: str | os.PathLike, what: str = "file") -> str:
+    p = Path(path)
+    if not p.is_file():
+        raise FileFormatError(f"{p}: no such {what}")
+    size = p.stat().st_size
+    if size > MAX_TEXT_FILE_BYTES:
+        raise FileFormatError(f"{p}: {size} bytes is far too large for a {what}")
+    try:
+        return p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise FileFormatError(f"{p}: not UTF-8 text, so not a {what} ({exc})") from exc
+
+
+def read_json(path: str | os.PathLike, what: str = "JSON file") -> Any:
+    """Parse a JSON file; malformed or hostile content raises :class:`FileFormatError`."""
+    text = read_text(path, what)
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise FileFormatError(f"{path}: not valid JSON for a {what} ({exc})") from exc
+
+
+def read_structured(path: str | os.PathLike, what: str = "file") -> Any:
+    """Parse a YAML or JSON file with ``yaml.safe_load`` (JSON is YAML)."""
+    import yaml
+
+    text = read_text(path, what)
+    if text.count("&") > 1000 or text.count("*") > 10000:
+        raise FileFormatError(f"{path}: too many YAML anchors/aliases for a {what}; refusing to expand it")
+    try:
+        return yaml.safe_load(text)
+    except (yaml.YAMLError, RecursionError) as exc:
+        raise FileFormatError(f"{path}: not valid YAML/JSON for a {what} ({exc})") from exc
+
+
+def check_output(out: str | os.PathLike, inputs: Iterable[str | os.PathLike]) -> Path:
+    """Refuse an output path that is (or resolves to) one of the inputs."""
+    o = Path(out).resolve()
+    for i in inputs:
+        if Path(i).resolve() == o:
+            raise InputError(f"output {out} is one of the inputs; refusing to overwrite an input")
+    return Path(out)

@@ -1,0 +1,16 @@
+"""Target-free correction from straight lines (Yang, Chen and Yin 2012).
+
+Owns: the correction model (``model``: ``LineCorrection``, the even polynomial of the paper's eq 3),
+line extraction (``extraction``), the estimators (``estimators``: the paper's slope method of §3.2,
+and the gradient and algebraic baselines) and the metrics of §4 (``metrics``: EA, EM).
+
+May import: errors, imaging, io, models, camera.
+"""
+
+from .estimators import estimate_line_correction
+from .extraction import extract_lines
+from .metrics import LineMetrics, LineTruth, line_correction_metrics
+from .model import METHODS, LineCorrection
+
+__all__ = ["LineCorrection", "LineMetrics", "LineTruth", "estimate_line_correction", "extract_lines",
+           "line_correction_metrics", "METHODS"]

@@ -1,0 +1,310 @@
+"""The line-based correction model of Yang, Chen and Yin (2012), §3.1 eq 3: an even polynomial in the
+distorted radius about a centre, its inverse and the image correction it defines."""
+
+from __future__ import annotations
+
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..camera import check_image_size
+from ..errors import InputError, ModelError
+from ..imaging.sample import sample
+from ..models.base import as_pixels
+
+METHODS = ("slope", "gradient", "algebraic")
+
+
+GREY_THRESHOLD = 40.0  # paper: a sample is darker than 40 (8-bit grey levels)
+
+
+PAIR_TOLERANCE = 0.3  # paper: radii of a pair differ by less than 0.3 pixel
+
+
+MAX_TERMS = 4
+
+
+_LUT_SIZE = 8193
+
+
+def _image_size(image_size) -> tuple[int, int]:
+    return check_image_size(image_size, minimum=2)
+
+
+def _default_center(image_size: tuple[int, int]) -> np.ndarray:
+    w, h = image_size
+    return np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+
+
+def _check_center(center, image_size: tuple[int, int]) -> np.ndarray:
+    if center is None:
+        return _default_center(image_size)
+    try:
+        c = np.asarray(center, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(f"center must be two numbers (u, v), got {center!r}") from None
+    if c.shape != (2,) or not np.all(np.isfinite(c)):
+        raise InputError(f"center must be two finite numbers (u, v), got {center!r}")
+    w, h = image_size
+    if not (-0.5 <= c[0] <= w - 0.5 and -0.5 <= c[1] <= h - 0.5):
+        raise InputError(
+            f"center {tuple(float(x) for x in c)} lies outside the {w}x{h} image "
+            f"(u in [-0.5, {w - 0.5}], v in [-0.5, {h - 0.5}]); the distortion centre must be inside it"
+        )
+    return c
+
+
+def _half_diagonal(image_size: tuple[int, int]) -> float:
+    w, h = image_size
+    return 0.5 * float(np.hypot(w, h))
+
+
+class LineCorrection:
+    """A radial correction ``u - c = C(r_d) (d - c)``, ``C(r) = k0 + k2 r^2 + k4 r^4 + ...``.
+
+    Parameters
+    ----------
+    k : sequence of float
+        ``(k0, k2, k4, ...)``: the coefficients of the even powers of ``r_d`` (pixels), 1 to 5 of
+        them.  ``k0 = Z`` is the zoom factor (``k0 > 0``).
+    center : (2,) array_like, optional
+        Distortion centre ``(u, v)`` in pixels; default the image centre ``((w-1)/2, (h-1)/2)``.
+    image_size : (width, height)
+        Size of the distorted image (pixels); the corrected image has the same size.
+    method, n_terms, info
+        How it was made (the estimator, the number of estimated coefficients and its diagnostics).
+
+    Attributes
+    ----------
+    k : (n_terms + 1,) ndarray
+        ``(k0, k2, k4, ...)`` with ``k0 = zoom``.
+    center : (2,) ndarray
+    zoom : float
+        The zoom factor ``Z = k0``.
+    tk : (n_terms + 1,) ndarray
+        The temporary coefficients ``k / k0`` (``tk0 = 1``) of the paper.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from stereo_fisheye.lines import LineCorrection
+    >>> c = LineCorrection([1.0, 1e-6], image_size=(640, 480))
+    >>> c.undistort_points([[419.5, 239.5]])  # r_d = 100 px -> r_u = 101 px
+    array([[420.5, 239.5]])
+    """
+
+    def __init__(
+        self,
+        k: Sequence[float] | np.ndarray,
+        center: Sequence[float] | np.ndarray | None = None,
+        image_size: tuple[int, int] = (0, 0),
+        *,
+        method: str = "",
+        n_terms: int | None = None,
+        info: Mapping[str, Any] | None = None,
+    ):
+        try:
+            kk = np.asarray(k, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise ModelError(f"k must be numbers (k0, k2, k4, ...), got {k!r}") from None
+        if not (1 <= kk.size <= MAX_TERMS + 1) or not np.all(np.isfinite(kk)):
+            raise ModelError(f"k must be 1 to {MAX_TERMS + 1} finite numbers (k0, k2, k4, ...), got {k!r}")
+        if kk[0] <= 0:
+            raise ModelError(f"k0 (the zoom factor) must be > 0, got {kk[0]}")
+        if tuple(image_size) == (0, 0):
+            raise InputError("image_size=(width, height) of the distorted image is required")
+        self.image_size = _image_size(image_size)
+        self.center = _check_center(center, self.image_size)
+        kk.setflags(write=False)
+        self.k = kk
+        self.method = str(method)
+        self.n_terms = int(n_terms) if n_terms is not None else kk.size - 1
+        self.info: dict[str, Any] = dict(info or {})
+        self.center.setflags(write=False)
+        self._lut: tuple[np.ndarray, np.ndarray] | None = None
+
+    # -- the model ---------------------------------------------------------------------------------
+    @property
+    def zoom(self) -> float:
+        """The zoom factor ``Z = k0``."""
+        return float(self.k[0])
+
+    @property
+    def tk(self) -> np.ndarray:
+        """Temporary coefficients ``k / k0`` (``tk0 = 1``), the paper's ``tk0, tk2, tk4``."""
+        return self.k / self.k[0]
+
+    def factor(self, r_d) -> np.ndarray:
+        """``C(r_d)`` for distorted radii ``r_d`` (pixels), any shape."""
+        r2 = np.square(np.asarray(r_d, dtype=np.float64))
+        return _even_poly(self.k, r2)
+
+    def radius(self, r_d) -> np.ndarray:
+        """Corrected radius ``r_u = C(r_d) r_d`` (pixels)."""
+        r = np.asarray(r_d, dtype=np.float64)
+        return self.factor(r) * r
+
+    @property
+    def valid_radius(self) -> float:
+        """Largest distorted radius (pixels) up to which ``r_u(r_d)`` is increasing (one-to-one).
+
+        Capped at 20 half-diagonals of the image (``inf`` is never returned).
+        """
+        return _monotonic_limit(self.k, 20.0 * _half_diagonal(self.image_size))
+
+    def undistort_points(self, pixels) -> np.ndarray:
+        """Corrected pixels ``c + C(r)(d - c)`` of distorted pixels ``d`` (N, 2).
+
+        NaN rows stay NaN; points beyond :attr:`valid_radius` (where the model folds back) are NaN.
+        """
+        d = as_pixels(pixels, nan_ok=True).astype(np.float64)
+        x = d - self.center
+        r = np.hypot(x[..., 0], x[..., 1])
+        out = self.center + self.factor(r)[..., None] * x
+        out[r > self.valid_radius] = np.nan
+        return out
+
+    def distort_points(self, pixels) -> np.ndarray:
+        """Inverse of :meth:`undistort_points`: distorted pixels of corrected pixels (N, 2).
+
+        Corrected points beyond the image of :attr:`valid_radius` give NaN rows.
+        """
+        u = as_pixels(pixels, nan_ok=True).astype(np.float64)
+        x = u - self.center
+        ru = np.hypot(x[..., 0], x[..., 1])
+        rd = self._inverse_radius(ru)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.where(ru > 0, rd / np.where(ru > 0, ru, 1.0), 1.0 / self.k[0])
+        return self.center + s[..., None] * x
+
+    def _inverse_radius(self, ru: np.ndarray) -> np.ndarray:
+        if self._lut is None:
+            rmax = self.valid_radius
+            rd = np.linspace(0.0, rmax, _LUT_SIZE)
+            self._lut = (self.radius(rd), rd)
+        g, rd_lut = self._lut
+        ru = np.asarray(ru, dtype=np.float64)
+        rd = np.interp(ru, g, rd_lut)
+        for _ in range(3):  # Newton polish of the interpolated start
+            f = self.radius(rd) - ru
+            df = _even_poly_derivative_of_r(self.k, rd)
+            rd = rd - f / np.where(df > 0, df, np.inf)
+        rd = np.clip(rd, 0.0, rd_lut[-1])
+        rd[~(ru <= g[-1])] = np.nan
+        return rd
+
+    # -- images ------------------------------------------------------------------------------------
+    def correction_map(self, image_size: tuple[int, int] | None = None) -> np.ndarray:
+        """Source coordinates (H, W, 2) in the distorted image of every corrected pixel.
+
+        ``image_size`` of the corrected image defaults to the distorted image's; the distortion
+        centre keeps its pixel position.  Pixels with no source are NaN.
+        """
+        w, h = self.image_size if image_size is None else _image_size(image_size)
+        uu, vv = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+        grid = np.stack([uu, vv], -1)
+        return self.distort_points(grid.reshape(-1, 2)).reshape(h, w, 2)
+
+    def apply(self, image: np.ndarray, fill: float | None = None) -> np.ndarray:
+        """The corrected image, by weighted bilinear interpolation (paper, section 2.2).
+
+        Parameters
+        ----------
+        image : (H, W) or (H, W, C) ndarray
+            The distorted image, of :attr:`image_size`; any numeric dtype.
+        fill : float, optional
+            Value of output pixels whose source lies outside the input; default 0 for integer
+            images and NaN for float images.
+
+        Returns
+        -------
+        (H, W) or (H, W, C) ndarray of the input's dtype.
+        """
+        img = np.asarray(image)
+        if img.ndim not in (2, 3) or img.dtype == object or not np.issubdtype(img.dtype, np.number):
+            raise InputError(f"image: expected a numeric (H, W) or (H, W, C) array, got {img.shape} {img.dtype}")
+        h, w = img.shape[:2]
+        if (w, h) != self.image_size:
+            raise InputError(
+                f"image is {w}x{h} but this correction was made for {self.image_size[0]}x{self.image_size[1]}"
+            )
+        src = self.correction_map()
+        return sample(img, src[..., :2], "bilinear", fill=fill)
+
+    # -- (de)serialisation -------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """JSON-ready description (coefficients, centre, zoom, image size, provenance)."""
+        return {
+            "format": "stereo-fisheye/line-correction",
+            "model": "C(r) = k0 + k2 r^2 + k4 r^4 + ..., u - c = C(|d - c|) (d - c), r in pixels",
+            "k": [float(x) for x in self.k],
+            "k_names": [f"k{2 * i}" for i in range(self.k.size)],
+            "center": [float(x) for x in self.center],
+            "zoom": self.zoom,
+            "image_size": list(self.image_size),
+            "method": self.method,
+            "n_terms": self.n_terms,
+            "info": _jsonable(self.info),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "LineCorrection":
+        """Inverse of :meth:`to_dict`; malformed input raises :class:`ModelError`/:class:`InputError`."""
+        if not isinstance(d, Mapping):
+            raise InputError(f"a line correction is a mapping, got {type(d).__name__}")
+        missing = [key for key in ("k", "image_size") if key not in d]
+        if missing:
+            raise InputError(f"line correction: missing {missing}")
+        return cls(
+            d["k"], d.get("center"), tuple(d["image_size"]), method=str(d.get("method", "")),
+            n_terms=d.get("n_terms"), info=d.get("info") or {},
+        )
+
+    def __repr__(self) -> str:
+        ks = ", ".join(f"k{2 * i}={x:.6g}" for i, x in enumerate(self.k))
+        return (
+            f"LineCorrection({ks}, center=({self.center[0]:.2f}, {self.center[1]:.2f}), "
+            f"image_size={self.image_size}, method={self.method!r})"
+        )
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        return float(o)
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    return o
+
+
+def _even_poly(k: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    """``sum_i k[i] r^(2i)`` by Horner's rule in ``r2 = r^2``."""
+    out = np.full_like(r2, k[-1], dtype=np.float64)
+    for c in k[-2::-1]:
+        out = out * r2 + c
+    return out
+
+
+def _even_poly_derivative_of_r(k: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``d/dr (r C(r)) = sum_i (2i + 1) k[i] r^(2i)``."""
+    kk = k * (2 * np.arange(k.size) + 1)
+    return _even_poly(kk, np.square(r))
+
+
+def _monotonic_limit(k: np.ndarray, cap: float) -> float:
+    """First r > 0 where ``d(r C(r))/dr`` stops being positive, or ``cap``."""
+    kk = k * (2 * np.arange(k.size) + 1)  # polynomial in s = r^2, low order first
+    if kk.size == 1:
+        return cap
+    roots = np.roots(kk[::-1])
+    s = roots[(np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))) & (roots.real > 0)].real
+    if s.size == 0:
+        return cap
+    return float(min(cap, np.sqrt(s.min())))

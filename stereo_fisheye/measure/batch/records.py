@@ -1,0 +1,336 @@
+"""Batch records: one JSON per pair with the fingerprints of its inputs and settings, their reuse on a
+rerun, the summary table (CSV) and the summary page."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import html
+import io as _stdio
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+from ...errors import FileFormatError, InputError
+from ...io.files import read_json, to_json
+from ..report.html import _table, page
+
+BATCH_FORMAT = "stereo-fisheye/batch"
+
+
+PAIR_FORMAT = "stereo-fisheye/batch-pair"
+
+
+SUMMARY_FORMAT = "stereo-fisheye/batch-summary"
+
+
+FORMAT_VERSION = 1
+
+
+MANIFEST = "batch.json"
+
+
+RESULTS = "pairs"
+
+
+RECTIFIED = "rectified"
+
+
+LOCK = ".measure-batch.lock"
+
+
+SUMMARY_JSON = "summary.json"
+
+
+SUMMARY_CSV = "summary.csv"
+
+
+REPORT_HTML = "report.html"
+
+
+# failure kinds: "input" (the pair's own fault; final for unchanged inputs), "io" (an operating-system
+# error such as a permission; retried), "error" (an unexpected exception; retried), "worker-lost"
+# (the worker died while measuring the pair, more often than the scheduler allows; retried)
+FINAL_FAILURES = ("input",)
+
+
+_SUMMARY_FIRST = ("pair", "status", "failure_kind", "failure_type", "reason", "left", "right", "elapsed_s")
+
+
+def _strip_meta(d: Any) -> Any:
+    if isinstance(d, Mapping):
+        return {k: _strip_meta(v) for k, v in d.items() if k != "meta"}
+    if isinstance(d, (list, tuple)):
+        return [_strip_meta(v) for v in d]
+    return d
+
+
+def _round(o: Any) -> Any:
+    if isinstance(o, float):
+        return float(f"{o:.12g}")  # immune to round-off (a rotation re-orthonormalised on loading)
+    if isinstance(o, dict):
+        return {k: _round(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_round(v) for v in o]
+    return o
+
+
+def _digest(obj: Any) -> str:
+    text = json.dumps(_round(json.loads(to_json(obj))), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def rig_fingerprint(rig) -> str:
+    """SHA-256 (hex) of what a rig measures with: both cameras (model, parameters, image size,
+    covariance), ``R``, ``t`` and the rig covariance, to 12 significant digits — not its provenance
+    (``meta``), so the same rig saved twice, or loaded again, has one fingerprint."""
+    return _digest(_strip_meta(rig.to_dict()))
+
+
+def _describe(v: Any) -> Any:
+    """A JSON-friendly stand-in for an option value (functions by their qualified name)."""
+    if callable(v):
+        return f"{getattr(v, '__module__', '?')}.{getattr(v, '__qualname__', type(v).__name__)}"
+    if isinstance(v, Mapping):
+        return {str(k): _describe(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_describe(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if v is None or isinstance(v, (str, int, float, bool, np.generic)):
+        return v
+    return repr(v)
+
+
+def _settings_fingerprint(target, measure_kw: Mapping, measure_fn: Callable | None) -> str:
+    return _digest({"target": target.to_dict(), "measure_kw": _describe(dict(measure_kw)),
+                    "measure_fn": None if measure_fn is None else _describe(measure_fn)})
+
+
+def file_signature(path: str | os.PathLike) -> dict | None:
+    """``{"name", "size", "mtime_ns"}`` of a file, or None if it cannot be stat'ed."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError:
+        return None
+    return {"name": p.name, "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+
+
+@dataclass(frozen=True)
+class PairTask:
+    """One pair to measure: its id (the left file's stem) and the two image paths."""
+
+    pair_id: str
+    left: str
+    right: str
+
+
+def collect_pairs(pairs, allow_unmatched: bool = False) -> tuple[list[PairTask], dict]:
+    """The pairs of a batch, with ids, and what found no partner.
+
+    Parameters
+    ----------
+    pairs : folder, :class:`stereo_fisheye.pairs.Pairing`, or sequence of (left, right) paths
+        A folder must hold ``left/`` and ``right/``; their files are paired by
+        :func:`stereo_fisheye.pairs.pair_files`.
+    allow_unmatched : bool
+        Measure the pairs found even if some files have no partner (they are listed in the summary).
+
+    Returns
+    -------
+    tasks : list of PairTask, in the pairing's order
+    info : dict with ``rule`` (how the files were paired), ``unmatched_left``, ``unmatched_right``
+        (file names)
+
+    Raises
+    ------
+    FileFormatError
+        A folder without ``left/`` and ``right/`` or without images.
+    InputError
+        Files without a partner (unless ``allow_unmatched``), no pairs at all, a malformed pair, or
+        the same pair listed twice.
+    """
+    from ...io.pairs import Pairing, pair_files
+
+    info: dict = {"rule": "given list", "unmatched_left": [], "unmatched_right": []}
+    if isinstance(pairs, (str, os.PathLike)):
+        root = Path(pairs)
+        if not root.is_dir():
+            raise FileFormatError(f"{root}: not a folder (a pairs folder holds left/ and right/)")
+        if not (root / "left").is_dir() or not (root / "right").is_dir():
+            raise FileFormatError(f"{root}: a pairs folder must hold left/ and right/ sub-folders")
+        pairs = pair_files(root / "left", root / "right")
+    if isinstance(pairs, Pairing):
+        info = {"rule": pairs.rule, "unmatched_left": [p.name for p in pairs.unmatched_left],
+                "unmatched_right": [p.name for p in pairs.unmatched_right]}
+        if (pairs.unmatched_left or pairs.unmatched_right) and not allow_unmatched:
+            raise InputError(
+                f"{pairs.describe()}; every image needs a partner — rename or remove those files, or "
+                "allow unmatched files (--skip-unmatched) to measure the pairs found")
+        pairs = pairs.pairs
+    try:
+        seq = [(Path(a), Path(b)) for a, b in pairs]
+    except (TypeError, ValueError):
+        raise InputError("pairs must be a folder, a Pairing or a sequence of (left, right) paths") from None
+    if not seq:
+        raise InputError("no pairs to measure")
+    stems: dict[str, int] = {}
+    for a, _ in seq:
+        stems[a.stem] = stems.get(a.stem, 0) + 1
+    tasks, seen = [], set()
+    for a, b in seq:
+        pid = a.stem if stems[a.stem] == 1 else a.name.replace(".", "_")
+        if pid in seen or not pid or pid.startswith("."):
+            raise InputError(f"pair {a.name} / {b.name}: listed twice or unusable name for a result file")
+        seen.add(pid)
+        tasks.append(PairTask(pid, str(a.resolve()), str(b.resolve())))
+    return tasks, info
+
+
+def read_result(path: str | os.PathLike) -> dict | None:
+    """A pair result file as a dict, or None if it is missing, unreadable or not a result file."""
+    p = Path(path)
+    if not p.is_file():
+        return None
+    try:
+        d = read_json(p, "pair result")
+    except (FileFormatError, OSError):
+        return None
+    if not isinstance(d, dict) or d.get("format") != PAIR_FORMAT or d.get("version") != FORMAT_VERSION:
+        return None
+    return d
+
+
+
+read_batch_result = read_result  # the public name (sf.read_batch_result)
+
+def _same_input(recorded: Any, current: dict | None) -> bool:
+    if not isinstance(recorded, Mapping) or current is None:
+        return False
+    return all(recorded.get(k) == current[k] for k in ("name", "size", "mtime_ns"))
+
+
+def _flatten(d: Mapping, prefix: str = "", depth: int = 0, out: dict | None = None) -> dict:
+    out = {} if out is None else out
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, bool) or isinstance(v, str) and len(v) <= 80:
+            out[name] = v
+        elif isinstance(v, (int, float)) or v is None:
+            out[name] = v
+        elif isinstance(v, Mapping) and depth < 2:
+            _flatten(v, name + ".", depth + 1, out)
+    return out
+
+
+def summary_row(rec: Mapping) -> dict:
+    """One line of the batch summary from a pair result: pair, status, reason, inputs, time and the
+    measurement's scalar figures (nested keys joined by dots, e.g. ``distances.mean_abs_mm``)."""
+    inputs = rec.get("inputs") or {}
+    f = rec.get("failure") or {}
+    row = {
+        "pair": rec.get("pair"),
+        "status": rec.get("status"),
+        "failure_kind": f.get("kind"),
+        "failure_type": f.get("type"),
+        "reason": f.get("message"),
+        "left": (inputs.get("left") or {}).get("name"),
+        "right": (inputs.get("right") or {}).get("name"),
+        "elapsed_s": rec.get("elapsed_s"),
+    }
+    figures = rec.get("figures")
+    if isinstance(figures, Mapping):
+        for k, v in figures.items():
+            if k not in row:
+                row[k] = v
+    return row
+
+
+_HEADLINE = ("n_points", "distances.mean_abs_mm", "distances.rms_mm", "distances.p95_abs_mm", "distances.max_abs_mm",
+             "distances.coverage_95", "reprojection_rms_px", "straightness.rms_mm", "planarity.rms_mm",
+             "shape.rms_mm")
+
+
+def _column_key(k: str) -> tuple:
+    """Headline figures of a measurement first, then the rest grouped by name."""
+    return (_HEADLINE.index(k), "") if k in _HEADLINE else (len(_HEADLINE), k)
+
+
+def _columns(rows: Sequence[Mapping]) -> list[str]:
+    extra = sorted({k for r in rows for k in r} - set(_SUMMARY_FIRST), key=_column_key)
+    return list(_SUMMARY_FIRST) + extra
+
+
+def _csv_text(rows: Sequence[Mapping]) -> str:
+    buf = _stdio.StringIO()
+    w = csv.DictWriter(buf, fieldnames=_columns(rows), lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    return buf.getvalue()
+
+
+def _numeric_stats(rows: Sequence[Mapping]) -> list[tuple[str, int, float, float, float, float]]:
+    """(column, n, mean, median, min, max) of every numeric measurement column over the ok pairs."""
+    ok = [r for r in rows if r.get("status") == "ok"]
+    out = []
+    for col in _columns(rows):
+        if col in _SUMMARY_FIRST and col != "elapsed_s":
+            continue
+        vals = [r.get(col) for r in ok]
+        x = np.array([v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None],
+                     dtype=float)
+        x = x[np.isfinite(x)]
+        if x.size:
+            out.append((col, int(x.size), float(x.mean()), float(np.median(x)), float(x.min()), float(x.max())))
+    return out
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.6g}" if math.isfinite(v) else "NaN"
+    return "" if v is None else str(v)
+
+
+def report_html(summary: Mapping) -> str:
+    """A self-contained HTML page over a batch summary: counts, statistics of every figure over the
+    measured pairs, the failures with their reasons, and one line per pair."""
+    rows = summary.get("pairs", [])
+    c = summary.get("counts", {})
+    e = html.escape
+    parts = [
+        "<h1>Batch measurement</h1>",
+        f"<p class='muted'>{e(str(summary.get('made_by', '')))} — {e(str(summary.get('finished', '')))}</p>",
+        _table(["pairs", "ok", "failed", "measured this run", "reused", "workers", "pairs/s this run"],
+               [[str(c.get("total", 0)), str(c.get("ok", 0)), str(c.get("failed", 0)), str(c.get("measured", 0)),
+                 str(c.get("skipped", 0)), e(_fmt(summary.get("workers"))), e(_fmt(summary.get("pairs_per_s")))]]),
+        f"<p>Rig fingerprint <code>{e(str(summary.get('rig_fingerprint', ''))[:16])}</code>; "
+        f"target {e(json.dumps(summary.get('target', {})))}; pairs by {e(str(summary.get('pairing_rule', '')))}.</p>",
+    ]
+    um = summary.get("unmatched") or {}
+    if um.get("left") or um.get("right"):
+        parts.append(f"<p><b>Without a partner</b> (not measured): left {e(', '.join(um.get('left', [])))}; "
+                     f"right {e(', '.join(um.get('right', [])))}</p>")
+    stats = _numeric_stats(rows)
+    if stats:
+        parts.append("<h2>Figures over the measured pairs</h2>")
+        parts.append(_table(["figure", "n", "mean", "median", "min", "max"],
+                            [[e(col), str(n)] + [_fmt(v) for v in (mean, med, lo, hi)]
+                             for col, n, mean, med, lo, hi in stats]))
+    failed = [r for r in rows if r.get("status") != "ok"]
+    if failed:
+        parts.append("<h2>Failed pairs</h2>")
+        parts.append(_table(["pair", "kind", "error", "reason"],
+                            [[e(_fmt(r.get(k))) for k in ("pair", "failure_kind", "failure_type", "reason")]
+                             for r in failed], ["failed"] * len(failed)))
+    cols = [k for k in _columns(rows) if k not in ("failure_kind", "failure_type", "reason")][:24]
+    parts.append("<h2>Pairs</h2>")
+    parts.append(_table(cols, [[e(_fmt(r.get(k))) for k in cols] for r in rows],
+                        ["" if r.get("status") == "ok" else "failed" for r in rows]))
+    return page("stereo-fisheye batch report", parts)

@@ -1,0 +1,196 @@
+"""The lens-model interface every registry entry implements, and the array checks at its boundary."""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+import numpy as np
+
+from ..errors import InputError, ModelError
+
+COMMON_PARAMS = ("mu", "mv", "u0", "v0")
+
+
+class LensModel:
+    """The complete interface of a registry entry; every lens model implements all of it.
+
+    A model is a set of pure, vectorised functions of raw arrays (no validation beyond
+    :meth:`check_params`: that is :class:`stereo_fisheye.CameraModel`'s job):
+
+    ``project(p (..., 3), params) -> (q (..., 2), valid (...))``
+        pixels of points or rays in the camera frame; NaN rows where ``valid`` is False.
+    ``project_jacobians(p, params, with_params=True) -> (q, dq/dp (..., 2, 3), dq/dparams (..., 2, P) | None, valid)``
+        analytic; ``with_params=False`` skips (returns None for) the parameter Jacobian.
+    ``unproject(q (..., 2), params) -> (v (..., 3) unit rays, valid)``
+    ``theta_limit(params)``
+        the largest incidence angle (rad) at which the model is valid and one-to-one.
+    ``focal_pixels(params) -> (fx, fy)``
+        pixels per radian at the optical axis.
+    ``image_circle_radius(params, theta_max) -> float``
+        pixels from the optical axis to the image of ``theta_max`` (along u).
+    ``param_names``, ``param_bounds()``, ``check_params(params)``, ``example_params()``,
+    ``to_dict(params)`` / ``from_dict(mapping)``.
+
+    Subclasses implement ``project_jacobians``, ``unproject``, ``theta_limit`` and
+    ``example_params``; the rest has generic definitions here (in terms of those), which a model may
+    replace by a closed form.  The conformance test (``tests/test_conformance.py``) runs every public
+    path over every registered model and variant.
+    """
+
+    name: str
+    param_names: tuple[str, ...]
+    doc: str = ""
+
+    @property
+    def n_params(self) -> int:
+        return len(self.param_names)
+
+    @property
+    def n_terms(self) -> int | None:
+        """Number of polynomial terms of a variable-size model (the variant's key), else None."""
+        return None
+
+    # -- parameters ------------------------------------------------------------------------------
+    def param_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lower, upper)`` open bounds of each parameter (pixel scales are positive)."""
+        lo = np.full(self.n_params, -np.inf)
+        hi = np.full(self.n_params, np.inf)
+        for i, n in enumerate(self.param_names):
+            if n in ("mu", "mv", "f"):
+                lo[i] = 0.0
+        return lo, hi
+
+    def check_params(self, params: np.ndarray) -> None:
+        """Raise :class:`ModelError` unless ``params`` is a finite vector of this model within its bounds."""
+        if params.shape != (self.n_params,):
+            raise ModelError(
+                f"model {self.name!r} takes {self.n_params} parameters {self.param_names}, "
+                f"got {params.shape[0] if params.ndim == 1 else params.shape}"
+            )
+        if not np.all(np.isfinite(params)):
+            bad = [n for n, x in zip(self.param_names, params) if not np.isfinite(x)]
+            raise ModelError(f"model {self.name!r}: parameters {bad} are not finite")
+        self._check_specific(params)
+        lo, hi = self.param_bounds()
+        out = [n for n, x, a, b in zip(self.param_names, params, lo, hi) if not (a < x < b)]
+        if out:
+            which = ", ".join(f"{n} = {params[self.param_names.index(n)]:g}" for n in out)
+            raise ModelError(f"model {self.name!r}: {which} outside the valid range "
+                             "(pixel scales mu, mv and focal lengths must be > 0)")
+
+    def _check_specific(self, params: np.ndarray) -> None:
+        """Model-specific checks (before the bounds; default: none)."""
+
+    def example_params(self) -> np.ndarray:  # pragma: no cover - interface
+        """A typical parameter vector (for a 1280x960 image), used by the generic registry tests."""
+        raise NotImplementedError
+
+    def to_dict(self, params: np.ndarray) -> dict[str, float]:
+        """``{name: value}`` in the order of :attr:`param_names`."""
+        return {n: float(v) for n, v in zip(self.param_names, np.asarray(params, float))}
+
+    def from_dict(self, d: Mapping[str, float]) -> np.ndarray:
+        """The parameter vector of a ``{name: value}`` mapping; missing or unknown names raise ModelError."""
+        missing = [n for n in self.param_names if n not in d]
+        extra = [n for n in d if n not in self.param_names]
+        if missing or extra:
+            raise ModelError(f"model {self.name!r} needs parameters {self.param_names}; missing {missing}, "
+                             f"unknown {extra}")
+        try:
+            return np.array([float(d[n]) for n in self.param_names])
+        except (TypeError, ValueError) as exc:
+            raise ModelError(f"parameters of {self.name!r} are not numbers ({exc})") from None
+
+    # -- geometry --------------------------------------------------------------------------------
+    def theta_limit(self, params: np.ndarray) -> float:  # pragma: no cover - interface
+        """Largest incidence angle (rad) at which the model is valid and one-to-one."""
+        raise NotImplementedError
+
+    def project(self, p: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q, _, _, valid = self.project_jacobians(p, params, with_params=False)
+        return q, valid
+
+    def project_jacobians(self, p: np.ndarray, params: np.ndarray, with_params: bool = True):
+        raise NotImplementedError  # pragma: no cover - interface
+
+    def unproject(self, q: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError  # pragma: no cover - interface
+
+    def focal_pixels(self, params: np.ndarray) -> tuple[float, float]:
+        """``(fx, fy)``: pixels per radian at the optical axis (d q / d p of the ray (0, 0, 1))."""
+        _, J, _, ok = self.project_jacobians(np.array([[0.0, 0.0, 1.0]]), params, with_params=False)
+        if not ok[0]:
+            raise ModelError(f"model {self.name!r}: the optical axis has no image with these parameters")
+        return float(J[0, 0, 0]), float(J[0, 1, 1])
+
+    def image_circle_radius(self, params: np.ndarray, theta_max: float) -> float:
+        """Pixels (along u) from the image of the optical axis to the image of ``theta_max``."""
+        t = min(float(theta_max), self.theta_limit(params)) * (1 - 1e-12)
+        q, ok = self.project(np.array([[0.0, 0.0, 1.0], [np.sin(t), 0.0, np.cos(t)]]), params)
+        if not ok.all():
+            raise ModelError(f"model {self.name!r}: no image of the incidence angle {np.degrees(t):.3g} deg")
+        return float(abs(q[1, 0] - q[0, 0]))
+
+    def __repr__(self) -> str:
+        return f"<LensModel {self.name} {self.param_names}>"
+
+
+def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60, tol: float = 1e-14) -> np.ndarray:
+    """Solve f(t) = target for t in [0, tmax], f increasing there; NaN where target > f(tmax).
+
+    Newton steps safeguarded by a bisection bracket, so it always converges on the monotonic range;
+    only the points not yet converged (step above ``tol`` rad) are iterated further.
+    """
+    target = np.asarray(target, float)
+    fmax = f(np.array(tmax))
+    out = np.full(target.shape, np.nan)
+    ok = np.isfinite(target) & (target >= 0) & (target <= fmax * (1 + 1e-15) + 1e-300)
+    y = target[ok]
+    lo = np.zeros_like(y)
+    hi = np.full_like(y, tmax)
+    d0 = df(np.zeros(1))[0]
+    t = np.clip(y / d0, 0.0, tmax)
+    idx = np.arange(y.size)  # the points still iterating
+    for _ in range(iters):
+        if idx.size == 0:
+            break
+        ti, yi = t[idx], y[idx]
+        fv = f(ti) - yi
+        lo_i = np.where(fv <= 0, ti, lo[idx])
+        hi_i = np.where(fv > 0, ti, hi[idx])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tn = ti - fv / df(ti)
+        bad = ~np.isfinite(tn) | (tn < lo_i) | (tn > hi_i)
+        tn = np.where(bad, 0.5 * (lo_i + hi_i), tn)
+        t[idx], lo[idx], hi[idx] = tn, lo_i, hi_i
+        idx = idx[np.abs(tn - ti) > tol]
+    out[ok] = t
+    return out
+
+
+def as_points(p, what: str = "points", nan_ok: bool = False) -> np.ndarray:
+    """Validate an (N, 3) or (..., 3) float array of points or rays."""
+    return _as_array(p, 3, what, nan_ok)
+
+
+def as_pixels(q, what: str = "pixels", nan_ok: bool = False) -> np.ndarray:
+    """Validate an (N, 2) or (..., 2) float array of pixel coordinates."""
+    return _as_array(q, 2, what, nan_ok)
+
+
+def _as_array(a, last: int, what: str, nan_ok: bool) -> np.ndarray:
+    try:
+        arr = np.asarray(a)
+    except Exception as exc:  # pragma: no cover - exotic objects
+        raise InputError(f"{what}: cannot be read as an array ({exc})") from exc
+    if arr.dtype == object or not (np.issubdtype(arr.dtype, np.number) or arr.dtype == bool):
+        raise InputError(f"{what}: expected a numeric array, got dtype {arr.dtype}")
+    if np.iscomplexobj(arr):
+        raise InputError(f"{what}: complex values are not coordinates")
+    if arr.ndim < 1 or arr.shape[-1] != last:
+        raise InputError(f"{what}: expected shape (N, {last}), got {arr.shape}")
+    arr = arr.astype(np.float64, copy=False)
+    if not nan_ok and not np.all(np.isfinite(arr)):
+        n = int(np.sum(~np.all(np.isfinite(arr), axis=-1)))
+        raise InputError(f"{what}: {n} rows are not finite (NaN or inf)")
+    return arr
