@@ -157,13 +157,8 @@ def test_rectify_correct_and_export(lens, tmp_path):
             assert res is not None
 
 
-def _measurable(lens) -> bool:
-    """Models a camera can be made of and a circle grid detected through (not the lat-lon output view)."""
-    return lens.name != "latlon"
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("lens", [e for e in ENTRIES if _measurable(e.values[0])])
+@pytest.mark.parametrize("lens", ENTRIES)
 def test_measure_pair_rendered_through_the_model(lens):
     cam = _camera(lens)
     rig = _rig(cam, baseline=0.06)
