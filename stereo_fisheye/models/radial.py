@@ -1,8 +1,7 @@
-"""Lens-model registry: pure, vectorised projection functions with analytic Jacobians.
+"""Radially symmetric lens models: the five classic projections and the Kannala-Brandt polynomial.
 
-Every lens model of the package is one entry of :data:`REGISTRY`.  A model maps a 3-D point (or a
-ray) in the camera frame to a pixel and back.  All radially symmetric models here share the same
-geometry (Zhao 2019, eqs 15-16)::
+Pure, vectorised projection functions with analytic Jacobians.  All radially symmetric models here
+share the same geometry (Zhao 2019, eqs 15-16)::
 
     theta = atan2(||(x, y)||, z)            incidence angle, works beyond 90 degrees
     phi   = atan2(y, x)                     azimuth
@@ -30,8 +29,9 @@ the focal length (the paper uses mm) and ``mu, mv`` in pixels per that unit, so 
 Functions never return sentinels: a point outside a model's valid range projects to NaN and
 ``valid`` is False; a pixel outside the image of the valid range unprojects to a NaN ray.
 
-Adding a model is adding one entry (a :class:`LensModel` instance) to :data:`REGISTRY`; the
-generic tests in ``tests/test_models.py`` run over every entry.
+Adding a model is registering one :class:`~stereo_fisheye.models.base.LensModel` instance
+(:func:`~stereo_fisheye.models.registry.register_model`); the conformance test
+(``tests/test_conformance.py``) runs every public path over every entry.
 """
 
 from __future__ import annotations
