@@ -1,5 +1,5 @@
 """Geometry on plain arrays, one copy each: rotations (``so3``: Rodrigues, rotation vectors, skew),
-rigid fits and pose algebra (``rigid``: weighted Kabsch / Umeyama) and homographies
+rigid fits (``rigid``: weighted Kabsch / Umeyama) and homographies
 (``homography``: normalised DLT, the pose of a plane from its homography).
 
 May import: :mod:`stereo_fisheye.errors` only.

@@ -1,4 +1,4 @@
-"""Rigid fits and pose algebra: the weighted Kabsch / Umeyama solution (no scale), in 2-D or 3-D."""
+"""Rigid fits: the weighted Kabsch / Umeyama solution (no scale), in 2-D or 3-D."""
 
 from __future__ import annotations
 
@@ -22,13 +22,3 @@ def rigid_fit(A: np.ndarray, B: np.ndarray, weights: np.ndarray | None = None) -
     D[-1, -1] = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
     R = Vt.T @ D @ U.T
     return R, cb - R @ ca
-
-
-def compose(R1: np.ndarray, t1: np.ndarray, R2: np.ndarray, t2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The pose ``X -> R1 (R2 X + t2) + t1``."""
-    return R1 @ R2, R1 @ t2 + t1
-
-
-def invert(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The inverse pose of ``X -> R X + t``."""
-    return R.T, -(R.T @ t)

@@ -144,8 +144,9 @@ def _min_scale(cam) -> float:
             for dv in (dv_radial, dv_tangential):
                 sp = np.linalg.norm(np.einsum("nij,nj->ni", J, dv), axis=-1)
                 scales.append(np.where(ok, sp, np.nan))
+    allv = np.stack(scales)
     with np.errstate(all="ignore"):
-        m = float(np.nanmin(np.stack(scales))) if np.isfinite(np.stack(scales)).any() else float("nan")
+        m = float(np.nanmin(allv)) if np.isfinite(allv).any() else float("nan")
     return m if np.isfinite(m) and m > 0 else 0.0
 
 
