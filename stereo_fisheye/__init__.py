@@ -53,6 +53,7 @@ _API: dict[str, str] = {
     "draw_detection": "detect.draw",
     "detect_checkerboard": "detect.checkerboard.detector",
     "detect_checkerboard_verbose": "detect.checkerboard.detector",
+    "detect_verbose": "detect",
     "align_pair_labels": "detect.labels",
     # calibration
     "calibrate_camera": "calibrate.camera",
@@ -88,10 +89,13 @@ _API: dict[str, str] = {
     # files and images (the package's own safe readers and atomic writers)
     "read_image": "imaging.read",
     "write_image": "imaging.read",
+    "check_image_format": "imaging.read",
+    "max_image_pixels": "imaging.read",
     "to_grey": "imaging.read",
     "list_images": "io.files",
     "pair_files": "io.pairs",
-    "check_output": "io.files",
+    "check_output": "io.guard",
+    "OutputGuard": "io.guard",
     "read_json": "io.files",
     "write_json": "io.files",
     "write_text": "io.files",

@@ -231,7 +231,7 @@ def test_no_board_returns_none():
 def test_bad_input_raises(cam):
     board = BOARD
     img = np.zeros((SIZE[1], SIZE[0]), np.uint8)
-    with pytest.raises(sf.DetectionError):
+    with pytest.raises(sf.InputError, match="CheckerboardTarget"):  # a wrong argument: InputError everywhere
         sf.detect_checkerboard(img, sf.CircleGridTarget(4, 5, 0.03, 0.01))
     with pytest.raises(sf.InputError, match="NumPy array"):
         sf.detect_checkerboard(img.tolist(), board)

@@ -409,7 +409,7 @@ def test_cli_detect_writes_json_and_a_readable_overlay(tmp_path, full_views, cap
 def test_cli_detect_bad_target_and_output_over_input(tmp_path, full_views):
     _, img, _ = full_views[0]
     sf.write_image(tmp_path / "a.png", img)
-    sf.save_target(sf.CheckerboardTarget(6, 9, 0.025), tmp_path / "cb.yaml")
+    (tmp_path / "cb.yaml").write_text("type: hexagons\nrows: 3\n")
     assert cli_main(["detect", str(tmp_path / "a.png"), "--target", str(tmp_path / "cb.yaml")]) == 2
     sf.save_target(TARGET, tmp_path / "t.yaml")
     assert cli_main(["detect", str(tmp_path / "a.png"), "--target", str(tmp_path / "t.yaml"),

@@ -221,7 +221,7 @@ def test_detection_type_validates():
 
 def test_image_io(tmp_path):
     from stereo_fisheye.imaging.read import read_image, write_image
-    from stereo_fisheye.io.files import check_output
+    from stereo_fisheye.io.guard import check_output
 
     img = (np.arange(64 * 48) % 251).astype(np.uint8).reshape(48, 64)
     write_image(tmp_path / "a.png", img)

@@ -605,11 +605,14 @@ def test_cli_rectify_and_correct(tmp_path, rig, capsys):
     assert read_image(tmp_path / "c.png").shape == ocam.image_size[::-1]
     # bad input: clean error, exit status 2
     rc = main(["correct", "--camera", str(tmp_path / "cam.json"), str(tmp_path / "l.png"), "-o",
-               str(tmp_path / "c.png"), "--fov", "190"])
+               str(tmp_path / "c2.png"), "--fov", "190"])
     assert rc == 2 and "180" in capsys.readouterr().err
     small = tmp_path / "small.png"
     write_image(small, left[:100, :100])
     rc = main(["rectify", "--rig", str(tmp_path / "rig.json"), str(small), str(tmp_path / "r.png"), "-o", str(out)])
+    assert rc == 2 and "already exists; pass --overwrite" in capsys.readouterr().err  # nothing replaced unasked
+    rc = main(["rectify", "--rig", str(tmp_path / "rig.json"), str(small), str(tmp_path / "r.png"), "-o", str(out),
+               "--overwrite"])
     assert rc == 2 and "image_size" in capsys.readouterr().err
 
 

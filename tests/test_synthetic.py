@@ -166,7 +166,7 @@ def test_synth_cli_writes_a_data_set_and_refuses_to_overwrite(tmp_path, capsys):
     assert np.allclose(sf.StereoRig.from_dict(truth["rig"]).t, rig.t)
     assert sf.load_target(out / "target.yaml") == TARGET
     assert cli_main(args) == 2
-    assert "already holds a data set" in capsys.readouterr().err
+    assert "0000.png already exists; pass --overwrite" in capsys.readouterr().err
     assert cli_main(["synth", "--out", str(tmp_path / "m"), "--size", "240x180", "--pairs", "1", "--mono"]) == 0
     assert sf.load_camera(tmp_path / "m" / "camera.json").model == "equisolid"
     assert cli_main(["synth", "--out", str(tmp_path / "x"), "--size", "big"]) == 2

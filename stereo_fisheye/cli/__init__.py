@@ -33,6 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+    for verb in sub.choices.values():  # every verb writes something: one flag, one meaning
+        verb.add_argument("--overwrite", action="store_true",
+                          help="replace output files that already exist (inputs are never replaced)")
     return parser
 
 
@@ -44,15 +47,62 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0 if args.verb is None else 2
+    previous = _on_sigterm()
     try:
         rc = args.func(args)
     except StereoFisheyeError as exc:
-        print(f"stereo-fisheye {args.verb}: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(args.verb, str(exc))
+    except OSError as exc:  # the file system: permissions, a full disk, a name too long, a loop
+        return _fail(args.verb, _os_message(exc))
+    except MemoryError:
+        return _fail(args.verb, "not enough memory for this input (try smaller images or a smaller --size)")
     except KeyboardInterrupt:
-        print(f"stereo-fisheye {args.verb}: interrupted", file=sys.stderr)
+        print(f"stereo-fisheye {args.verb}: interrupted; nothing partial was left behind", file=sys.stderr)
         return 130
+    except _Terminated:
+        print(f"stereo-fisheye {args.verb}: terminated; nothing partial was left behind", file=sys.stderr)
+        return 143
+    finally:
+        _restore_sigterm(previous)
     return int(rc or 0)
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised where the process is so that outputs are taken back and locks released."""
+
+
+def _on_sigterm():
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):
+        raise _Terminated()
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
+def _restore_sigterm(previous) -> None:
+    import signal
+
+    if previous is not None:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _fail(verb: str, message: str) -> int:
+    text = " ".join(message.split())  # one line, whatever the message held
+    print(f"stereo-fisheye {verb}: error: {text}", file=sys.stderr)
+    return 2
+
+
+def _os_message(exc: OSError) -> str:
+    what = exc.strerror or type(exc).__name__
+    names = [n for n in (exc.filename, exc.filename2) if n]
+    if names:
+        return f"{' -> '.join(str(n) for n in names)}: {what}"
+    return str(exc) or what
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -65,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         res = measure_batch(
             args.rig, args.pairs, args.target, out_dir=args.out, scheduler=args.scheduler,
             workers=args.workers, ply=args.ply, full=args.full, rectified=args.rectified, device=args.device, force=args.force,
+            overwrite=args.overwrite,
             retry_failed=args.retry_failed, allow_unmatched=args.skip_unmatched,
             scheduler_timeout=args.scheduler_timeout, progress=on_progress,
             made_by=f"stereo-fisheye measure-batch ({' '.join(sys.argv[1:])})" if sys.argv else None,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import progress, table
+from .common import guard, progress, table
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -193,7 +193,6 @@ def run_calibrate(args: argparse.Namespace) -> int:
     from .. import (
         InputError,
         calibrate_camera,
-        check_output,
         fit_projections,
         list_images,
         load_target,
@@ -212,7 +211,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     else:
         views, names = _load_detections(Path(args.detections))
         inputs = [Path(args.detections), Path(args.target)]
-    out = check_output(args.output, inputs)
+    g = guard(args, inputs)
+    out = g.add(args.output, "-o")
     opts = _options(args)
     cal = calibrate_camera(views, target, names=names, progress=_bar(len(views), "detect"), skip_bad_input=True,
                            **opts)
@@ -246,13 +246,14 @@ def run_calibrate(args: argparse.Namespace) -> int:
                     ["model", "rms px", "points", "rejected", "note"]))
         cal.camera.meta["calibration"]["model_comparison"] = [
             {k: v for k, v in f.items() if k != "camera"} for f in fits]
-    save_camera(cal.camera, out)
+    with g:
+        save_camera(cal.camera, out)
     print(f"wrote {out}")
     return 0
 
 
 def run_calibrate_rig(args: argparse.Namespace) -> int:
-    from .. import calibrate_rig, check_output, load_target, pair_files, rotation_vector, save_rig
+    from .. import calibrate_rig, load_target, pair_files, rotation_vector, save_rig
 
     target = load_target(args.target)
     pairing = pair_files(args.left, args.right)
@@ -260,7 +261,8 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
         print(f"pairing: {pairing.describe()}", file=sys.stderr)
     left = [p for p, _ in pairing.pairs]
     right = [q for _, q in pairing.pairs]
-    out = check_output(args.output, [*left, *right, Path(args.target)])
+    g = guard(args, [*left, *right, Path(args.target)])
+    out = g.add(args.output, "-o")
     rc = calibrate_rig(left, right, target, names=[p.name for p in left], progress=_bar(len(left), "detect pairs"),
                        skip_bad_input=True,
                        **_options(args))
@@ -286,6 +288,7 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
     if line:
         print(line)
     _print_rejected([r for r in rc.rejected if r.get("side") == "pair"])
-    save_rig(rc.rig, out)
+    with g:
+        save_rig(rc.rig, out)
     print(f"wrote {out}")
     return 0

@@ -27,3 +27,10 @@ def table(rows: Sequence[Sequence], header: Sequence[str] | None = None) -> str:
         if header and j == 0:
             lines.append("  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def guard(args, inputs: Iterable = ()):
+    """The output guard of one verb: its inputs, and ``--overwrite`` as the user gave it."""
+    from .. import OutputGuard
+
+    return OutputGuard(inputs, overwrite=bool(getattr(args, "overwrite", False)))

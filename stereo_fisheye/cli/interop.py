@@ -91,11 +91,11 @@ def _load_pair(spec_a: str, spec_b: str):
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from .. import check_output, export_camera, import_camera
+    from .. import export_camera, import_camera
 
     obj = import_camera(args.input)
-    check_output(args.output, [args.input])
-    res = export_camera(obj, args.format, args.output, name=args.name, theta_max_deg=args.theta_max)
+    res = export_camera(obj, args.format, args.output, name=args.name, theta_max_deg=args.theta_max,
+                        inputs=[args.input], overwrite=args.overwrite)  # checks every file before writing
     print(res.describe())
     for p in res.written:
         print(f"wrote {p}")
@@ -103,12 +103,14 @@ def run_export(args: argparse.Namespace) -> int:
 
 
 def run_compare(args: argparse.Namespace) -> int:
-    from .. import check_output, compare_cameras, to_json, write_bytes, write_text
+    from .. import compare_cameras, to_json, write_bytes, write_text
+    from .common import guard
 
-    (a, pa), (b, pb) = _load_pair(args.a, args.b)
-    for out in (args.plot, args.json):
+    g = guard(args, [_split(args.a)[0], _split(args.b)[0]])
+    for flag, out in (("--plot", args.plot), ("--json", args.json)):
         if out:
-            check_output(out, [pa, pb])
+            g.add(out, flag)
+    (a, pa), (b, pb) = _load_pair(args.a, args.b)
     c = compare_cameras(a, b, fit_rotation=not args.no_rotation, theta_max_deg=args.theta_max, step_px=args.step)
     rows = [["rms", f"{c.rms:.4f}"], ["median", f"{c.median:.4f}"], ["95 %", f"{c.p95:.4f}"],
             ["max", f"{c.max:.4f}"]]
@@ -123,10 +125,12 @@ def run_compare(args: argparse.Namespace) -> int:
               f"the calibrations {verdict} within their stated uncertainty")
     else:
         print("no covariance in one of the cameras: no uncertainty comparison", file=sys.stderr)
-    if args.json:
-        write_text(args.json, to_json({"a": args.a, "b": args.b, **c.summary()}) + "\n")
-        print(f"wrote {args.json}")
-    if args.plot:
-        write_bytes(args.plot, c.png(f"{Path(pa).name} vs {Path(pb).name}"))
-        print(f"wrote {args.plot}")
+    with g:
+        if args.json:
+            write_text(args.json, to_json({"a": args.a, "b": args.b, **c.summary()}) + "\n")
+        if args.plot:
+            write_bytes(args.plot, c.png(f"{Path(pa).name} vs {Path(pb).name}"))
+    for out in (args.json, args.plot):
+        if out:
+            print(f"wrote {out}")
     return 0

@@ -35,35 +35,34 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
 
     from .. import (
-        InputError,
-        check_output,
+        check_image_format,
         estimate_line_correction,
         provenance,
         read_image,
         write_image,
         write_json,
     )
-    from .common import table
+    from .common import guard, table
 
-    out = check_output(args.out, [args.image])
+    g = guard(args, [args.image])
+    out = g.add(args.out, "-o")
     if args.json:
-        check_output(args.json, [args.image])
-        if Path(args.json).resolve() == Path(args.out).resolve():
-            raise InputError("--json and -o name the same file")
+        g.add(args.json, "--json")
     img = read_image(args.image)
+    check_image_format(out, img)
     corr = estimate_line_correction(
         img, args.method, center=args.center, n_terms=args.n_terms, threshold=args.threshold,
         samples_per_line=args.samples_per_line, subpixel=args.subpixel, reject_outliers=args.reject_outliers,
     )
     corrected = corr.apply(img)
-    write_image(out, corrected)
-    if args.json:
-        d = corr.to_dict()
-        d["provenance"] = provenance(input=str(args.image), output=str(out))
-        write_json(args.json, d)
+    with g:
+        write_image(out, corrected)
+        if args.json:
+            d = corr.to_dict()
+            d["provenance"] = provenance(input=str(args.image), output=str(out))
+            write_json(args.json, d)
     info = corr.info
     rows = [[corr.method, corr.n_terms, info.get("lines", "-"), info.get("lines_through_center", 0),
              info.get("lines_rejected", 0), " ".join(f"{x:.6g}" for x in corr.k), f"{corr.zoom:.6f}"]]

@@ -68,12 +68,15 @@ def _sigma(args):
 
 
 def run_measure(args) -> int:
-    from .. import check_output, measure_pair
-    from .common import table
+    from .. import measure_pair
+    from .common import guard, table
 
     sigma = _sigma(args)
-    inputs = [args.rig, args.target, args.left, args.right]
-    outs = [check_output(o, inputs) for o in (args.ply, args.json) if o]
+    g = guard(args, [args.rig, args.target, args.left, args.right])
+    if args.ply:
+        g.add(args.ply, "--ply")
+    if args.json:
+        g.add(args.json, "--json")
     rig, target = _inputs(args)
     m = measure_pair(rig, args.left, args.right, target, method=args.method, pixel_sigma=sigma,
                      collinearity=not args.no_collinearity)
@@ -82,18 +85,20 @@ def run_measure(args) -> int:
     print(table(m.summary_rows(), ["figure", "value", "uncertainty / expected"]))
     if m.rejected:
         print("rejected: " + ", ".join(f"{r['id']} ({r['reason']})" for r in m.rejected))
-    if args.ply:
-        m.save_ply(outs.pop(0))
-        print(f"wrote {args.ply}")
-    if args.json:
-        m.save_json(outs.pop(0))
-        print(f"wrote {args.json}")
+    with g:
+        if args.ply:
+            m.save_ply(args.ply)
+        if args.json:
+            m.save_json(args.json)
+    for o in (args.ply, args.json):
+        if o:
+            print(f"wrote {o}")
     return 0
 
 
 def run_report(args) -> int:
-    from .. import FileFormatError, accuracy_report, check_output, pair_files
-    from .common import progress
+    from .. import FileFormatError, accuracy_report, pair_files
+    from .common import guard, progress
 
     sigma = _sigma(args)
     d = Path(args.pairs)
@@ -102,10 +107,12 @@ def run_report(args) -> int:
     json_out = args.json or str(Path(args.out).with_suffix(".json"))
     if Path(json_out).resolve() == Path(args.out).resolve():
         json_out = str(Path(args.out)) + ".json"
-    check_output(args.out, [args.rig, args.target])
-    check_output(json_out, [args.rig, args.target])
-    rig, target = _inputs(args)
     pairing = pair_files(d / "left", d / "right")
+    images = [p for pair in pairing.pairs for p in pair] + list(pairing.unmatched_left) + list(pairing.unmatched_right)
+    g = guard(args, [args.rig, args.target, *images])
+    g.add(args.out, "report")
+    g.add(json_out, "--json")
+    rig, target = _inputs(args)
     print(pairing.describe())
     rep = accuracy_report(rig, pairing, target, method=args.method, pixel_sigma=sigma,
                           collinearity=not args.no_collinearity, title=args.title,
@@ -120,7 +127,8 @@ def run_report(args) -> int:
               f"{100 * dd.get('coverage_95', float('nan')):.1f} % inside the reported 95 % interval")
     else:
         print(f"none of the {s['n_pairs']} pairs could be measured")
-    rep.save_html(args.out, rectified=not args.no_rectified)
-    rep.save_json(json_out)
+    with g:
+        rep.save_html(args.out, rectified=not args.no_rectified)
+        rep.save_json(json_out)
     print(f"wrote {args.out} and {json_out}")
     return 0 if s["n_measured"] else 1

@@ -79,29 +79,41 @@ def side_by_side(left, right, spacing: int = GUIDE_SPACING):
 
 
 def run_rectify(args: argparse.Namespace) -> int:
-    import numpy as np
+    from .. import load_rig, read_image, rectify_rig, write_image, write_json
+    from .common import guard
 
-    from .. import check_output, load_rig, provenance, read_image, rectify_rig, write_image, write_json
-
-    rig = load_rig(args.rig)
-    left = read_image(args.left)
-    right = read_image(args.right)
     out = Path(args.out)
-    inputs = [args.rig, args.left, args.right]
+    g = guard(args, [args.rig, args.left, args.right])
+    g.add_folder(out, "-o")
     names = {"left": out / "left_rect.png", "right": out / "right_rect.png", "sbs": out / "side_by_side.png",
              "json": out / "rectification.json"}
     for p in names.values():
-        check_output(p, inputs)
+        g.add(p)
+    rig = load_rig(args.rig)
+    left = read_image(args.left)
+    right = read_image(args.right)
     from .. import check_image
 
     check_image(left, rig.left.image_size, f"left image {args.left}")
     check_image(right, rig.right.image_size, f"right image {args.right}")
     rect = rectify_rig(rig, args.kind, fov=args.fov, size=_size(args.size))
     lr, rr = rect.remap(left, right, interpolation=args.interpolation)
-    write_image(names["left"], lr)
-    write_image(names["right"], rr)
-    write_image(names["sbs"], side_by_side(lr, rr))
-    write_json(names["json"], {
+    with g:
+        write_image(names["left"], lr)
+        write_image(names["right"], rr)
+        write_image(names["sbs"], side_by_side(lr, rr))
+        write_json(names["json"], _rectification_record(rect, args))
+    w, h = rect.output_camera.image_size
+    print(f"rectified ({rect.kind}, {w}x{h}) -> {names['left']}, {names['right']}, {names['sbs']}")
+    return 0
+
+
+def _rectification_record(rect, args) -> dict:
+    import numpy as np
+
+    from .. import provenance
+
+    return {
         "format": "stereo-fisheye/rectification",
         "version": 1,
         "kind": rect.kind,
@@ -114,25 +126,26 @@ def run_rectify(args: argparse.Namespace) -> int:
         "valid_fraction": {s: float(np.mean(rect.valid[s])) for s in ("left", "right")},
         "info": rect.info,
         "meta": provenance(rig=str(args.rig), left=str(args.left), right=str(args.right)),
-    })
-    w, h = rect.output_camera.image_size
-    print(f"rectified ({rect.kind}, {w}x{h}) -> {names['left']}, {names['right']}, {names['sbs']}")
-    return 0
+    }
 
 
 def run_correct(args: argparse.Namespace) -> int:
-    from .. import check_output, correct_image, load_camera, read_image, save_camera, write_image
+    from .. import check_image_format, correct_image, load_camera, read_image, save_camera, write_image
+    from .common import guard
 
-    camera = load_camera(args.camera)
-    image = read_image(args.image)
     out = Path(args.out)
     cam_out = out.with_name(out.stem + ".camera.json")
-    for p in (out, cam_out):
-        check_output(p, [args.camera, args.image])
+    g = guard(args, [args.camera, args.image])
+    g.add(out, "-o")
+    g.add(cam_out, "camera file of -o")
+    camera = load_camera(args.camera)
+    image = read_image(args.image)
+    check_image_format(out, image)
     corrected, ocam = correct_image(image, camera, kind=args.kind, fov=args.fov, size=_size(args.size),
                                     method=args.method, interpolation=args.interpolation)
-    write_image(out, corrected)
-    save_camera(ocam, cam_out, source_camera=str(args.camera), image=str(args.image), method=args.method)
+    with g:
+        write_image(out, corrected)
+        save_camera(ocam, cam_out, source_camera=str(args.camera), image=str(args.image), method=args.method)
     w, h = ocam.image_size
     print(f"corrected ({args.kind}, {args.method}, {w}x{h}) -> {out}, {cam_out}")
     return 0

@@ -35,11 +35,28 @@ def detect(image, target, camera=None) -> "Detection | None":
     raise InputError(f"no detector for target {target!r}")
 
 
+def detect_verbose(image, target, camera=None) -> "tuple[Detection | None, dict]":
+    """As :func:`detect`, plus the detector's diagnostics (``reason`` when nothing was found)."""
+    from ..targets import CheckerboardTarget, CircleGridTarget
+
+    if isinstance(target, CircleGridTarget):
+        from .circles.detector import detect_circle_grid_explain
+
+        info: dict = {}
+        det = detect_circle_grid_explain(image, target, camera, info)
+        return det, info
+    if isinstance(target, CheckerboardTarget):
+        from .checkerboard.detector import detect_checkerboard_verbose
+
+        return detect_checkerboard_verbose(image, target, camera=camera)
+    raise InputError(f"no detector for target {target!r}")
+
+
 from .checkerboard.detector import detect_checkerboard, detect_checkerboard_verbose  # noqa: E402
 from .circles.detector import detect_circle_grid, detect_circle_grid_explain  # noqa: E402
 from .draw import draw_detection  # noqa: E402
 from .labels import align_pair_labels, detect_circle_grid_pair, grid_symmetries  # noqa: E402
 
-__all__ = ["Detection", "detect", "detect_circle_grid", "detect_circle_grid_explain", "detect_circle_grid_pair",
+__all__ = ["Detection", "detect", "detect_verbose", "detect_circle_grid", "detect_circle_grid_explain", "detect_circle_grid_pair",
            "grid_symmetries", "draw_detection", "detect_checkerboard", "detect_checkerboard_verbose",
            "align_pair_labels"]

@@ -45,6 +45,7 @@ import numpy as np
 from ..camera import CameraModel
 from ..errors import FileFormatError, InputError
 from ..io.files import read_json, read_structured, read_text, write_text
+from ..io.guard import OutputGuard
 from ..rig import StereoRig
 from .colmap import _colmap_text, _read_colmap
 from .kalibr import _kalibr_text, _read_kalibr
@@ -98,6 +99,8 @@ def export_camera(
     *,
     name: str = "camera",
     theta_max_deg: float | None = None,
+    inputs: Sequence[str | os.PathLike] = (),
+    overwrite: bool = True,
 ) -> ExportResult:
     """Write a camera or a rig in another tool's format.
 
@@ -115,6 +118,12 @@ def export_camera(
     theta_max_deg : float, optional
         Largest incidence angle over which a model the format cannot hold is fitted (default: the
         camera's valid range).
+    inputs : paths, optional
+        Files this export was made from: no written file may be one of them (the ``-left`` /
+        ``-right`` files of a rig included).
+    overwrite : bool
+        Replace existing files (default, as Python writers do); ``False`` refuses them.  Every file
+        is checked before the first is written.
 
     Returns
     -------
@@ -183,10 +192,15 @@ def export_camera(
                          f"(R, t = {np.round(rig.R, 6).tolist()}, {np.round(rig.t, 6).tolist()})")
     else:
         texts = _ros_texts(items, rig, name)
+    guard = OutputGuard(inputs, overwrite=overwrite)
+    planned = []
     for tag, text in texts:
         p = base.with_name(base.stem + tag + base.suffix) if tag else base
         res.files[str(p) if path is not None else p.name] = text
         if path is not None:
+            planned.append((guard.add(p, f"{fmt} file"), text))
+    with guard:  # every file checked before the first is written; a failed write takes them back
+        for p, text in planned:
             res.written.append(write_text(p, text))
     return res
 

@@ -1,8 +1,8 @@
 """Files in and out: images, JSON, YAML — the only module that touches the file system.
 
 Every writer is atomic (write to a temporary file in the same folder, then ``os.replace``), so an
-interrupted run never leaves a half-written file, and :func:`check_output` refuses to write over
-a file that is one of the run's inputs.
+interrupted run never leaves a half-written file, and :mod:`.guard` (the output guard) hears of every file
+written, so that a failed call can take its outputs back.
 """
 
 from __future__ import annotations
@@ -11,11 +11,12 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
-from ..errors import FileFormatError, InputError
+from ..errors import FileFormatError
+from .guard import note_write
 
 MAX_TEXT_FILE_BYTES = 32 * 1024 * 1024  # camera/rig/target/truth files are small; refuse giants
 
@@ -42,7 +43,8 @@ def natural_key(path: str | os.PathLike) -> list:
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write bytes atomically: a temporary file in the same folder, then ``os.replace``."""
     p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
+    new_dirs = _make_parents(p)
+    existed = p.exists()
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".part", dir=str(p.parent))
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
@@ -57,7 +59,19 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
         except OSError:
             pass
         raise
+    note_write(p, existed, new_dirs)
     return p
+
+
+def _make_parents(p: Path) -> list[Path]:
+    """Create the missing folders above ``p``; returns those created, outermost first."""
+    missing = []
+    d = p.parent
+    while not d.exists() and d != d.parent:
+        missing.append(d)
+        d = d.parent
+    p.parent.mkdir(parents=True, exist_ok=True)
+    return list(reversed(missing))
 
 
 def _umask() -> int:
@@ -143,12 +157,3 @@ def read_structured(path: str | os.PathLike, what: str = "file") -> Any:
         return yaml.safe_load(text)
     except (yaml.YAMLError, RecursionError) as exc:
         raise FileFormatError(f"{path}: not valid YAML/JSON for a {what} ({exc})") from exc
-
-
-def check_output(out: str | os.PathLike, inputs: Iterable[str | os.PathLike]) -> Path:
-    """Refuse an output path that is (or resolves to) one of the inputs."""
-    o = Path(out).resolve()
-    for i in inputs:
-        if Path(i).resolve() == o:
-            raise InputError(f"output {out} is one of the inputs; refusing to overwrite an input")
-    return Path(out)

@@ -524,7 +524,9 @@ def load_truth(path: str | os.PathLike) -> dict:
 def parse_size(text: str) -> tuple[int, int]:
     """'1280x960' -> (1280, 960)."""
     try:
-        w, h = text.lower().split("x")
-        return int(w), int(h)
+        w, h = (int(x) for x in text.lower().split("x"))
     except ValueError:
         raise InputError(f"image size must look like 1280x960, got {text!r}") from None
+    if not (1 <= w <= 100_000 and 1 <= h <= 100_000):
+        raise InputError(f"image size {text!r}: width and height must be whole numbers from 1 to 100000")
+    return w, h

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from ...errors import DetectionError, InputError
+from ...errors import InputError
 from ...targets import CheckerboardTarget
 from ..detection import Detection
 from .label import _label
@@ -64,9 +64,8 @@ def detect_checkerboard(
     Raises
     ------
     InputError
-        For an image that is not an image array, or a camera whose image size differs.
-    DetectionError
-        For a target that is not a :class:`CheckerboardTarget`.
+        For an image that is not an image array, a camera whose image size differs, or a target
+        that is not a :class:`CheckerboardTarget`.
 
     Examples
     --------
@@ -96,7 +95,7 @@ def detect_checkerboard_verbose(
     import cv2
 
     if not isinstance(target, CheckerboardTarget):
-        raise DetectionError(f"detect_checkerboard needs a CheckerboardTarget, got {type(target).__name__}")
+        raise InputError(f"detect_checkerboard needs a CheckerboardTarget, got {type(target).__name__}")
     grey, g8 = _prepare(image)
     h, w = grey.shape
     if camera is not None:

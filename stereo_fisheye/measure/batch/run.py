@@ -70,6 +70,7 @@ from .records import (
     BATCH_FORMAT,
     FORMAT_VERSION,
     MANIFEST,
+    RECTIFIED,
     REPORT_HTML,
     RESULTS,
     SUMMARY_CSV,
@@ -161,6 +162,7 @@ def measure_batch(
     rectified: bool = False,
     device: str = "auto",
     force: bool = False,
+    overwrite: bool = False,
     retry_failed: bool = False,
     allow_unmatched: bool = False,
     scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT,
@@ -195,6 +197,8 @@ def measure_batch(
         ``"cuda:N"`` — where the rectified images are made
     rectify_backend : ``None`` (torch on a GPU, OpenCV on the CPU), ``"opencv"`` or ``"torch"``
     force : replace results of another rig in ``out_dir`` instead of refusing
+    overwrite : write into a folder that is not a batch folder although it holds files of the names the
+        batch writes (inputs are never replaced: an output that is an input is always refused)
     retry_failed : measure again the pairs whose earlier failure was their own (corrupt, no target)
     allow_unmatched : measure the pairs found even if some files have no partner
     scheduler_timeout : seconds to wait for the scheduler at ``scheduler``
@@ -234,6 +238,8 @@ def measure_batch(
     from ...targets import PlanarTarget, load_target
 
     t_start = time.perf_counter()
+    rig_path = rig if isinstance(rig, (str, os.PathLike)) else None
+    target_path = target if isinstance(target, (str, os.PathLike)) else None
     if isinstance(rig, (str, os.PathLike)):
         rig = load_rig(rig)
     if not isinstance(rig, StereoRig):
@@ -259,11 +265,8 @@ def measure_batch(
             raise InputError("out_dir is needed when the pairs are not given as a folder")
         out_dir = Path(pairs) / "batch"
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"output {out} exists and is not a folder")
-    inputs = {t.left for t in tasks} | {t.right for t in tasks}
-    if str(out.resolve()) in inputs:
-        raise InputError(f"output {out} is one of the inputs")
+    _check_outputs(out, tasks, rig_path, target_path, ply=ply, full=full, rectified=rectified,
+                   overwrite=overwrite or force)
     measure_kw = dict(measure_kw or {})
     rig_fp = rig_fingerprint(rig)
     settings_fp = _settings_fingerprint(target, measure_kw, measure_fn)
@@ -377,6 +380,31 @@ def measure_batch(
             except Exception:
                 pass
         lock.release()
+
+
+def _check_outputs(out: Path, tasks: list[PairTask], rig_path, target_path, *, ply: bool, full: bool,
+                   rectified: bool, overwrite: bool) -> None:
+    """Every file the batch may write, checked before any work: none may be an input (always refused),
+    and in a folder that is not a batch folder none may exist already (unless ``overwrite``)."""
+    from ...io.guard import OutputGuard
+
+    g = OutputGuard([*(p for t in tasks for p in (t.left, t.right)), rig_path, target_path], overwrite=True)
+    g.add_folder(out, "batch output folder")
+    own = (out / MANIFEST).is_file() or any(read_result(f) is not None for f in (out / RESULTS).glob("*.json"))
+    names = [out / SUMMARY_JSON, out / SUMMARY_CSV, out / REPORT_HTML, out / MANIFEST]
+    for t in tasks:
+        names.append(out / RESULTS / f"{t.pair_id}.json")
+        if ply:
+            names.append(out / RESULTS / f"{t.pair_id}.ply")
+        if full:
+            names.append(out / RESULTS / f"{t.pair_id}.measurement.json")
+        if rectified:
+            names += [out / RECTIFIED / side / f"{t.pair_id}.png" for side in ("left", "right")]
+    for p in names:
+        g.add(p, "batch output")  # refuses an input, a folder in the way, an unwritable place
+        if not own and not overwrite and p.exists():
+            raise InputError(f"{p} exists and {out} is not a batch folder (no {MANIFEST}, no results); use another output "
+                             "folder, or --overwrite to replace such files")
 
 
 def _default_chunk(n: int, nthreads: int, job: _Job) -> int:
