@@ -356,6 +356,8 @@ def load_artefact(cls, path: str | os.PathLike, what: str):
         return cls.from_dict(d)
     except FileFormatError as exc:
         raise FileFormatError(f"{path}: {exc}") from exc
+    except (OverflowError, InputError, ModelError, TypeError) as exc:  # e.g. an integer beyond float range
+        raise FileFormatError(f"{path}: not a valid {what} ({exc})") from exc
 
 
 def save_camera(camera: CameraModel, path: str | os.PathLike, **provenance_extra) -> None:

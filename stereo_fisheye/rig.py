@@ -24,6 +24,9 @@ RIG_PARAM_NAMES = ("w_x", "w_y", "w_z", "t_x", "t_y", "t_z")
 JOINT_RTOL = 1e-9  # how closely the joint covariance's diagonal blocks must equal the parts
 
 
+PLAUSIBLE_BASELINE_M = (1e-3, 100.0)  # baselines a measuring rig has; outside them a file is refused unless told
+
+
 class StereoRig:
     """Two cameras with ``X_right = R @ X_left + t`` (metres).
 
@@ -243,6 +246,18 @@ class StereoRig:
         except InputError as exc:
             raise FileFormatError(f"invalid rig: {exc}") from exc
 
+    def implausible(self) -> str | None:
+        """What makes this rig implausible for measuring, or None: a baseline outside
+        :data:`PLAUSIBLE_BASELINE_M`."""
+        lo, hi = PLAUSIBLE_BASELINE_M
+        b = self.baseline
+        if b < lo:
+            return (f"its baseline is {b:.3g} m, less than {lo * 1e3:g} mm: the two cameras are one (the same images "
+                    "calibrated as both sides?)")
+        if b > hi:
+            return (f"its baseline is {b:.4g} m, more than {hi:g} m: is t in millimetres? (rig files hold metres)")
+        return None
+
     def __repr__(self) -> str:
         return f"StereoRig(baseline={self.baseline:.4f} m, left={self.left.model}, right={self.right.model})"
 
@@ -252,6 +267,17 @@ def save_rig(rig: StereoRig, path: str | os.PathLike, **provenance_extra) -> Non
     save_artefact(rig, StereoRig, path, provenance_extra)
 
 
-def load_rig(path: str | os.PathLike) -> StereoRig:
-    """Read a rig file written by :func:`save_rig`."""
-    return load_artefact(StereoRig, path, "rig file")
+def load_rig(path: str | os.PathLike, *, check_plausible: bool = True) -> StereoRig:
+    """Read a rig file written by :func:`save_rig`.
+
+    With ``check_plausible`` (the default) a rig whose baseline lies outside
+    :data:`PLAUSIBLE_BASELINE_M` (1 mm to 100 m: a rig of one camera twice, or one in millimetres) is
+    refused with :class:`InputError` naming the file and the cause; ``check_plausible=False`` (CLI:
+    ``--allow-implausible``) takes it as it is.
+    """
+    rig = load_artefact(StereoRig, path, "rig file")
+    if check_plausible:
+        problem = rig.implausible()
+        if problem:
+            raise InputError(f"{path}: {problem} (pass --allow-implausible / check_plausible=False if it is meant)")
+    return rig

@@ -17,6 +17,9 @@ from .io.files import read_structured, write_text
 MAX_GRID = 200  # rows or cols; a larger target file is a mistake or hostile
 
 
+PLAUSIBLE_SPACING_M = (1e-3, 1.0)  # feature spacings of real targets; outside them a file is refused unless told
+
+
 class PlanarTarget:
     """Common geometry of grid targets: ``rows x cols`` features at ``spacing`` metres."""
 
@@ -139,13 +142,25 @@ def target_from_dict(d: Mapping) -> PlanarTarget:
         raise FileFormatError(str(exc)) from exc
 
 
-def load_target(path: str | os.PathLike) -> PlanarTarget:
-    """Read a target definition from a YAML or JSON file (``yaml.safe_load``)."""
+def load_target(path: str | os.PathLike, *, check_plausible: bool = True) -> PlanarTarget:
+    """Read a target definition from a YAML or JSON file (``yaml.safe_load``).
+
+    With ``check_plausible`` (the default) a target whose spacing lies outside
+    :data:`PLAUSIBLE_SPACING_M` (1 mm to 1 m: a file in millimetres, or a typo) is refused with
+    :class:`InputError` naming the file; ``check_plausible=False`` (``--allow-implausible``) takes it.
+    """
     d = read_structured(path, "target file")
     try:
-        return target_from_dict(d)
+        target = target_from_dict(d)
     except FileFormatError as exc:
         raise FileFormatError(f"{path}: {exc}") from exc
+    except (OverflowError, TypeError) as exc:
+        raise FileFormatError(f"{path}: not a valid target file ({exc})") from exc
+    lo, hi = PLAUSIBLE_SPACING_M
+    if check_plausible and not lo <= target.spacing <= hi:
+        raise InputError(f"{path}: a {target.kind} spacing of {target.spacing:g} m is outside {lo * 1e3:g} mm - {hi:g} m; "
+                         "target files hold metres (pass --allow-implausible / check_plausible=False if it is meant)")
+    return target
 
 
 def save_target(target: PlanarTarget, path: str | os.PathLike) -> None:

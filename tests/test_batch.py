@@ -645,18 +645,19 @@ def test_scheduler_address_that_is_not_a_scheduler(tmp_path, capsys):
 
 
 def test_folder_in_use_is_refused_and_a_stale_lock_taken_over(tmp_path, client):
+    from stereo_fisheye.measure.batch.lock import _FolderLock
+
     pairs = _pairs(tmp_path / "survey", 2)
     out = tmp_path / "out"
     out.mkdir()
-    (out / LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": os.getpid()}))
+    held = _FolderLock(out)
+    held.acquire()  # another run in this process holds the folder
     with pytest.raises(InputError, match=f"in use by another measure-batch run \\(pid {os.getpid()}"):
         run(_rig(), pairs, out, client)
-    (out / LOCK).write_text(json.dumps({"host": "some-other-host", "pid": 1}))
-    with pytest.raises(InputError, match="some-other-host"):
-        run(_rig(), pairs, out, client)
+    held.release()
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
-    (out / LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))
+    (out / LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))  # a crash's leftover
     assert run(_rig(), pairs, out, client).all_ok
     assert not (out / LOCK).exists()
 

@@ -166,7 +166,7 @@ def test_injected_detector(rig, poses):
         return dl, dr
 
     blank = np.zeros((960, 1280), np.uint8)
-    m = sf.measure_pair(rig, blank, blank, TARGET, detector=detector, pixel_sigma=0.05)
+    m = sf.measure_pair(rig, blank, blank + 1, TARGET, detector=detector, pixel_sigma=0.05)  # not one image twice
     assert calls == [((960, 1280), (960, 1280))] and len(m) == 63
     assert m.info["detection"] == "detector"
 
@@ -225,8 +225,15 @@ def test_bad_input_messages_name_the_file(rig, poses, tmp_path):
     with pytest.raises(sf.MeasurementError, match=r"small\.png.*640x480.*1280x960"):
         sf.measure_pair(rig, small, full, TARGET)
     # target not in view on one side (a plain grey image)
+    full2 = tmp_path / "full2.png"
+    write_image(full2, np.full((960, 1280), 91, np.uint8))
     with pytest.raises(sf.MeasurementError, match=r"full\.png: the target is not in view"):
+        sf.measure_pair(rig, full, full2, TARGET)
+    # one image given as both sides (by name, or by its pixels)
+    with pytest.raises(sf.MeasurementError, match=r"full\.png: given as both the left and the right image"):
         sf.measure_pair(rig, full, full, TARGET)
+    with pytest.raises(sf.MeasurementError, match=r"the left and right images are identical"):
+        sf.measure_pair(rig, sf.read_image(full), sf.read_image(full), TARGET)
     # a corrupt file
     bad = tmp_path / "corrupt.png"
     bad.write_bytes(b"\x89PNG\r\n\x1a\n not really")
@@ -245,7 +252,7 @@ def test_bad_input_messages_name_the_file(rig, poses, tmp_path):
 
     img = np.zeros((960, 1280), np.uint8)
     with pytest.raises(sf.MeasurementError, match="right image.*labels could not be matched"):
-        sf.measure_pair(rig, img, img, TARGET, detector=unmatched)
+        sf.measure_pair(rig, img, img + 1, TARGET, detector=unmatched)
     # Detection of another image size
     other = sf.Detection(good_l.points, good_l.ids, (640, 480))
     with pytest.raises(sf.MeasurementError, match="640x480"):

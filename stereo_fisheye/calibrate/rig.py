@@ -134,6 +134,7 @@ def calibrate_rig(
     notes_r: dict = {}
     items_l, names_l, src_l = _load(left_views, names, "left ", skip_bad_input, notes_l)
     items_r, names_r, src_r = _load(right_views, names, "right ", skip_bad_input, notes_r)
+    _refuse_same_sides(items_l, items_r, names_l)
     dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, None, progress)
     vl = _validate(dl, names_l, src_l, target, sizes[0], "left ", skip_bad_input, notes_l)
     vr = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)
@@ -156,7 +157,21 @@ def calibrate_rig(
             rc, rounds = new, rounds + 1
     rc.info["redetect_rounds"] = rounds
     rc.rig.meta["calibration"]["redetect_rounds"] = rounds
+    problem = rc.rig.implausible()
+    if problem:
+        raise CalibrationError(f"the calibrated rig is implausible: {problem}")
     return rc
+
+
+def _refuse_same_sides(items_l: list, items_r: list, names: list) -> None:
+    """The same image given for both sides of a pair: a rig of one camera twice, refused up front."""
+    same = [names[i] for i, (a, b) in enumerate(zip(items_l, items_r))
+            if isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.shape == b.shape and np.array_equal(a, b)]
+    if same and len(same) * 2 > len(items_l):
+        raise InputError(f"the left and right images of {len(same)} of {len(items_l)} pairs are identical (e.g. "
+                         f"{same[0]}): the same folder given for both sides? give the right camera's images")
+    if same:
+        raise InputError(f"pair {', '.join(same[:5])}: the left and right images are identical; remove the pair")
 
 
 def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _Opts, initial,

@@ -64,7 +64,7 @@ def _load(views, names, side: str = "", skip_bad: bool = False, notes: dict | No
         elif isinstance(v, (str, os.PathLike)):
             try:
                 img = read_image(v, grey=True)
-            except FileFormatError as exc:
+            except (FileFormatError, OSError) as exc:
                 if not skip_bad:
                     raise
                 if notes is not None:

@@ -36,6 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     for verb in sub.choices.values():  # every verb writes something: one flag, one meaning
         verb.add_argument("--overwrite", action="store_true",
                           help="replace output files that already exist (inputs are never replaced)")
+        verb.add_argument("--allow-implausible", action="store_true",
+                          help="accept a rig baseline outside 1 mm - 100 m or a target spacing outside 1 mm - 1 m "
+                          "(refused by default: usually millimetres written as metres, or one camera twice)")
     return parser
 
 

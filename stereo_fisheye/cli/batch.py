@@ -40,6 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="measure again the pairs that failed by their own fault (corrupt file, no target)")
     p.add_argument("--skip-unmatched", action="store_true",
                    help="measure the pairs found even if some images have no partner (listed in the summary)")
+    p.add_argument("--reuse-other-versions", action="store_true",
+                   help="keep results measured by another version of stereo-fisheye (default: measured again)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -65,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
         res = measure_batch(
             args.rig, args.pairs, args.target, out_dir=args.out, scheduler=args.scheduler,
             workers=args.workers, ply=args.ply, full=args.full, rectified=args.rectified, device=args.device, force=args.force,
-            overwrite=args.overwrite,
+            overwrite=args.overwrite, check_plausible=not args.allow_implausible,
+            reuse_other_versions=args.reuse_other_versions,
             retry_failed=args.retry_failed, allow_unmatched=args.skip_unmatched,
             scheduler_timeout=args.scheduler_timeout, progress=on_progress,
             made_by=f"stereo-fisheye measure-batch ({' '.join(sys.argv[1:])})" if sys.argv else None,
@@ -81,6 +84,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"failed: {r['pair']}: {r.get('failure_type')}: {r.get('reason')}")
     if len(res.failures) > 20:
         print(f"... and {len(res.failures) - 20} more failures (see {res.files['summary_csv']})")
+    flagged = [r for r in res.rows if r.get("status") == "ok" and r.get("pair_check.uncertainty_holds") is False]
+    for r in flagged[:20]:
+        print(f"flagged: {r['pair']}: {r.get('pair_check.reasons')}")
+    if len(flagged) > 20:
+        print(f"... and {len(flagged) - 20} more flagged pairs (see {res.files['summary_csv']})")
     um = res.unmatched
     if um["left"] or um["right"]:
         print(f"without a partner, not measured: left {um['left']}, right {um['right']}")

@@ -200,7 +200,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         split_halves,
     )
 
-    target = load_target(args.target)
+    target = load_target(args.target, check_plausible=not args.allow_implausible)
     if args.images:
         views = list_images(args.images)
         if not views:
@@ -255,7 +255,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
 def run_calibrate_rig(args: argparse.Namespace) -> int:
     from .. import calibrate_rig, load_target, pair_files, rotation_vector, save_rig
 
-    target = load_target(args.target)
+    target = load_target(args.target, check_plausible=not args.allow_implausible)
     pairing = pair_files(args.left, args.right)
     if pairing.unmatched_left or pairing.unmatched_right:
         print(f"pairing: {pairing.describe()}", file=sys.stderr)

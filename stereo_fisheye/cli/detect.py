@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
         g.add_folder(args.draw, "--draw")
     for o in overlays:
         g.add(o, "overlay")
-    target = load_target(args.target)
+    target = load_target(args.target, check_plausible=not args.allow_implausible)
     camera = load_camera(args.camera) if args.camera else None
     rows, results = [], []
     found = 0

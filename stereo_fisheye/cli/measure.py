@@ -53,8 +53,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 def _inputs(args):
     from .. import load_rig, load_target
 
-    rig = load_rig(args.rig)
-    target = load_target(args.target)
+    rig = load_rig(args.rig, check_plausible=not args.allow_implausible)
+    target = load_target(args.target, check_plausible=not args.allow_implausible)
     return rig, target
 
 
@@ -85,6 +85,8 @@ def run_measure(args) -> int:
     print(table(m.summary_rows(), ["figure", "value", "uncertainty / expected"]))
     if m.rejected:
         print("rejected: " + ", ".join(f"{r['id']} ({r['reason']})" for r in m.rejected))
+    for w in m.warnings:
+        print(f"stereo-fisheye measure: warning: {args.left} / {args.right}: {w}", file=sys.stderr)
     with g:
         if args.ply:
             m.save_ply(args.ply)
@@ -119,6 +121,10 @@ def run_report(args) -> int:
                           progress=lambda it: progress(it, total=len(pairing.pairs), desc="measuring"))
     for f in rep.failures:
         print(f"skipped {f['pair']}: {f['error']}", file=sys.stderr)
+    for f in rep.flagged:
+        print(f"left out {f['pair']}: {'; '.join(f['reasons'])}", file=sys.stderr)
+    for f in rep.calibration_flagged:
+        print(f"flagged by the calibration: {f['view']}: {f['reason']}", file=sys.stderr)
     s = rep.summary
     dd = s["distances"]
     if dd.get("n"):

@@ -89,7 +89,7 @@ def run_rectify(args: argparse.Namespace) -> int:
              "json": out / "rectification.json"}
     for p in names.values():
         g.add(p)
-    rig = load_rig(args.rig)
+    rig = load_rig(args.rig, check_plausible=not args.allow_implausible)
     left = read_image(args.left)
     right = read_image(args.right)
     from .. import check_image

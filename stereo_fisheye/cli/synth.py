@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
             g.add(out / side / f"{i:04d}.png", "image")
     for name in ("truth.json", "camera.json" if args.mono else "rig.json", "target.yaml"):
         g.add(out / name)
-    target = load_target(args.target) if args.target else CircleGridTarget(7, 9, 0.04, 0.012)
+    target = load_target(args.target, check_plausible=not args.allow_implausible) if args.target else CircleGridTarget(7, 9, 0.04, 0.012)
     try:
         dmin, dmax = (float(x) for x in args.distance.split(","))
     except ValueError:

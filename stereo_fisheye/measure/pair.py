@@ -56,6 +56,7 @@ from .checks import (
     _plane_check,
     _shape_check,
 )
+from .plausibility import pair_check, refuse_identical_pixels, refuse_same_image, refuse_two_boards
 from .triangulate import Triangulation, triangulate
 
 MEASUREMENT_FORMAT = "stereo-fisheye/measurement"
@@ -262,7 +263,22 @@ class Measurement:
                 rows.append((f"collinearity {side} (rows / cols)", f"{c['rows_px']:.4f} / {c['cols_px']:.4f} px",
                              f"noise alone {c.get('expected_rows_px', np.nan):.4f} / "
                              f"{c.get('expected_cols_px', np.nan):.4f} px"))
+        pc = s.get("pair_check") or {}
+        if pc:
+            ratio = pc.get("noise_ratio")
+            rows.append(("pair fits the rig", "yes" if pc.get("fits_rig") else "NO",
+                         "-" if ratio is None else f"noise {ratio:.1f}x the calibration's (limit "
+                                                   f"{pc.get('noise_ratio_limit', np.nan):g}x)"))
+            ang = pc.get("view_angle_deg") or {}
+            if ang:
+                rows.append(("uncertainty backed", "yes" if pc.get("uncertainty_holds") else "NO",
+                             f"view angle {max(ang.values()):.0f} deg (limit {pc.get('grazing_limit_deg', np.nan):g})"))
         return rows
+
+    @property
+    def warnings(self) -> list[str]:
+        """Why this pair does not fit the rig or why its uncertainty is not backed (empty when all is well)."""
+        return list((self.summary.get("pair_check") or {}).get("reasons") or [])
 
 
 def _name(x, default: str) -> str:
@@ -482,6 +498,8 @@ def measure_pair(
     right = _load(right_image, names[1])
     _check_size(left, rig.left, names[0], "left")
     _check_size(right, rig.right, names[1], "right")
+    refuse_same_image(left_image, right_image, names)
+    refuse_identical_pixels(left, right, names)
 
     # -- detection ------------------------------------------------------------------------------
     if isinstance(left, Detection) and isinstance(right, Detection):
@@ -501,6 +519,7 @@ def measure_pair(
         if dr is None:
             why = dl.info.get("pair") if isinstance(dl.info.get("pair"), str) else "no target found in the right image"
             raise MeasurementError(f"{names[1]}: the target is not in view or not matched ({why})")
+        refuse_two_boards((dl, dr), names, target.kind)
     for d_, nm in ((dl, names[0]), (dr, names[1])):
         if not isinstance(d_, Detection):
             raise InputError(f"{nm}: the detector returned {type(d_).__name__}, not a Detection")
@@ -553,6 +572,8 @@ def measure_pair(
         raise MeasurementError(
             f"{names[0]} / {names[1]}: only {n_ok} centres could be triangulated reliably "
             f"({len(rejected)} rejected); at least {min_common} are needed"
+            + ("; the images do not fit the rig's epipolar geometry: are they one pair of this rig?"
+               if n_ok == 0 and len(rejected) >= min_common else "")
         )
     index = np.flatnonzero(keep)
     ids_m = ids[index]
@@ -606,6 +627,7 @@ def measure_pair(
         "collinearity": {s: {k: v for k, v in c.items() if not isinstance(v, list)} for s, c in coll.items()
                          if isinstance(c, dict)},
     }
+    summary["pair_check"] = pair_check(rig, summary, X, planarity.get("normal"))
     info = {"method": method, "detection": how, "rig": {"baseline_m": rig.baseline, "left_model": rig.left.model,
                                                         "right_model": rig.right.model, "meta": rig.meta},
             "status": tri.status_counts(), "labels": label_info, "left_info": _jsonable(dl.info),

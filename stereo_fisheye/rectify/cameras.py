@@ -3,6 +3,7 @@ longitude view sized to cover the calibrated field of both cameras."""
 
 from __future__ import annotations
 
+import os
 from typing import Sequence
 
 import numpy as np
@@ -64,7 +65,32 @@ def _check_size(size) -> tuple[int, int] | None:
         raise InputError(f"size must be (width, height) in pixels, got {size!r}") from None
     if wi != w or hi != h or not (2 <= wi <= MAX_OUTPUT_PIXELS and 2 <= hi <= MAX_OUTPUT_PIXELS):
         raise InputError(f"size must be two integers in 2..{MAX_OUTPUT_PIXELS} (width, height), got {size!r}")
+    need = wi * hi * BYTES_PER_OUTPUT_PIXEL
+    have = available_memory()
+    if have is not None and need > 0.8 * have:
+        raise InputError(f"size {wi}x{hi}: its maps and images need about {need / 2**30:.1f} GiB and this machine "
+                         f"has {have / 2**30:.1f} GiB available; choose a smaller size")
     return wi, hi
+
+
+# peak bytes per output pixel of a rectification: rays and maps in float64 while they are built, two
+# float32 maps and a mask per side, the two resampled images
+BYTES_PER_OUTPUT_PIXEL = 96
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux ``MemAvailable``), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
 
 
 def _check_camera(camera, what: str = "camera") -> CameraModel:

@@ -204,6 +204,17 @@ def _assign_ids(g, ab, centres, A, levels, target: CircleGridTarget):
     return best[1], len(feasible)
 
 
+def _other_boards(blobs, used: np.ndarray, ratio: float, target: CircleGridTarget) -> int:
+    """How many more grids of at least half the target's circles the blobs outside the labelled
+    lattice hold (0 or 1 is what is looked for: a second board in view makes pairing ambiguous)."""
+    rest = np.ones(len(blobs), bool)
+    rest[used] = False
+    if rest.sum() < max(MIN_POINTS, target.n_points // 2):
+        return 0
+    other = label_lattice(blobs.subset(np.flatnonzero(rest)), ratio, target.n_points, min_points=MIN_POINTS)
+    return int(other is not None and other.index.size >= target.n_points // 2)
+
+
 def _detect(grey: np.ndarray, g: np.ndarray, target: CircleGridTarget, camera: CameraModel | None,
             info: dict) -> Detection | None:
     h, w = g.shape
@@ -230,6 +241,7 @@ def _detect(grey: np.ndarray, g: np.ndarray, target: CircleGridTarget, camera: C
     if lat is None:
         info["reason"] = "no consistent grid among the blobs"
         return None
+    info["other_boards"] = _other_boards(blobs, lat.index, ratio, target)
     cen0 = blobs.centres[lat.index]
     good = check_smoothness(cen0, lat.ab)
     good &= cell_support(cen0, lat.ab)

@@ -8,7 +8,7 @@ import json
 import os
 import socket
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Mapping
 
 from ...errors import FileFormatError, InputError
 from ...io.files import read_json
@@ -16,39 +16,59 @@ from .records import BATCH_FORMAT, LOCK, MANIFEST, RECTIFIED, RESULTS, read_resu
 
 
 class _FolderLock:
-    """An exclusive lock on an output folder (a file created with O_EXCL naming host and pid).
+    """An exclusive lock on an output folder, correct under races and crashes.
 
-    A lock left by a process of this host that no longer runs is taken over; one held by a live
-    process, or by another host, is refused.
+    The lock is an advisory ``flock`` on the file ``.measure-batch.lock`` in the folder, which also
+    names its holder (host, pid, start).  The kernel drops the lock when its process ends, however
+    it ends (SIGKILL included), so a lock left by a dead process is no lock: the next run takes it,
+    and when several race for it exactly one wins.  The holder removes the file on release (only
+    the file it locked: a waiter that opened the old file sees it is gone and tries again), and a
+    lock object that does not hold the lock releases nothing.
     """
 
     def __init__(self, out: Path):
         self.path = out / LOCK
-        self.held = False
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
 
     def acquire(self) -> None:
+        import fcntl
+
         me = {"host": socket.gethostname(), "pid": os.getpid(),
               "started": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")}
-        for _ in range(2):
+        for _ in range(1000):  # each retry means the holder released in between: bounded in practice
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
                 other = self._holder()
-                if other and other.get("host") == me["host"] and not _pid_alive(other.get("pid")):
-                    try:
-                        os.unlink(self.path)  # stale: its process is gone
-                    except FileNotFoundError:
-                        pass
-                    continue
-                who = f"pid {other.get('pid')} on {other.get('host')}" if other else "an unknown process"
+                who = f"pid {other.get('pid')} on {other.get('host')}" if other else "another process"
                 raise InputError(
-                    f"{self.path.parent} is in use by another measure-batch run ({who}); wait for it, or if "
-                    f"it is no longer running remove {self.path}") from None
-            with os.fdopen(fd, "w") as fh:
-                fh.write(json.dumps(me))
-            self.held = True
+                    f"{self.path.parent} is in use by another measure-batch run ({who}); wait for it to "
+                    "finish") from None
+            except OSError:
+                os.close(fd)
+                raise
+            if not self._is_our_file(fd):  # released (and removed) between our open and our lock
+                os.close(fd)
+                continue
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(me).encode("utf-8"), 0)
+            self._fd = fd
             return
-        raise InputError(f"cannot lock {self.path.parent}")  # pragma: no cover - lost a race twice
+        raise InputError(f"cannot lock {self.path.parent}: its lock file keeps changing")  # pragma: no cover
+
+    def _is_our_file(self, fd: int) -> bool:
+        try:
+            st = os.stat(self.path)
+        except FileNotFoundError:
+            return False
+        mine = os.fstat(fd)
+        return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)
 
     def _holder(self) -> dict | None:
         try:
@@ -58,24 +78,16 @@ class _FolderLock:
             return None
 
     def release(self) -> None:
-        if self.held:
-            try:
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            if self._is_our_file(fd):
                 os.unlink(self.path)
-            except FileNotFoundError:
-                pass
-            self.held = False
-
-
-def _pid_alive(pid: Any) -> bool:
-    if not isinstance(pid, int) or pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+        except OSError:
+            pass
+        finally:
+            os.close(fd)  # drops the flock
 
 
 def _remove_partial_writes(out: Path) -> int:

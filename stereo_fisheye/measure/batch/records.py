@@ -112,14 +112,52 @@ def _settings_fingerprint(target, measure_kw: Mapping, measure_fn: Callable | No
                     "measure_fn": None if measure_fn is None else _describe(measure_fn)})
 
 
-def file_signature(path: str | os.PathLike) -> dict | None:
-    """``{"name", "size", "mtime_ns"}`` of a file, or None if it cannot be stat'ed."""
+def file_signature(path: str | os.PathLike, content: bool = True) -> dict | None:
+    """``{"name", "size", "mtime_ns", "sha256"}`` of a file (``sha256`` of its bytes with ``content``),
+    or None if it cannot be read."""
     p = Path(path)
     try:
         st = p.stat()
+        sig = {"name": p.name, "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+        if content:
+            h = hashlib.sha256()
+            with open(p, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+            sig["sha256"] = h.hexdigest()
     except OSError:
         return None
-    return {"name": p.name, "size": int(st.st_size), "mtime_ns": int(st.st_mtime_ns)}
+    return sig
+
+
+_CODE: list[str] = []
+
+
+def code_fingerprint() -> str:
+    """``<version>+<sha256 of the package's source files>[:16]``: what measured a result.  Results of
+    another version of the code are measured again on a rerun (the same version number with edited
+    sources counts as another version)."""
+    if not _CODE:
+        from ..._version import __version__
+
+        root = Path(__file__).resolve().parents[2]
+        h = hashlib.sha256()
+        for f in sorted(root.rglob("*.py")):
+            h.update(str(f.relative_to(root)).encode())
+            try:
+                h.update(f.read_bytes())
+            except OSError:
+                pass
+        _CODE.append(f"{__version__}+{h.hexdigest()[:16]}")
+    return _CODE[0]
+
+
+def record_digest(rec: Mapping) -> str:
+    """SHA-256 of a result's content (everything but the digest itself): a result edited by hand, or
+    damaged, no longer matches and is measured again."""
+    body = {k: v for k, v in rec.items() if k != "integrity"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False)
+                          .encode("utf-8")).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -213,7 +251,7 @@ read_batch_result = read_result  # the public name (sf.read_batch_result)
 def _same_input(recorded: Any, current: dict | None) -> bool:
     if not isinstance(recorded, Mapping) or current is None:
         return False
-    return all(recorded.get(k) == current[k] for k in ("name", "size", "mtime_ns"))
+    return all(recorded.get(k) == current[k] for k in ("name", "size", "mtime_ns", "sha256") if k in current)
 
 
 def _flatten(d: Mapping, prefix: str = "", depth: int = 0, out: dict | None = None) -> dict:

@@ -81,6 +81,7 @@ from .records import (
     _describe,
     _digest,
     _settings_fingerprint,
+    code_fingerprint,
     collect_pairs,
     read_result,
     report_html,
@@ -163,6 +164,8 @@ def measure_batch(
     device: str = "auto",
     force: bool = False,
     overwrite: bool = False,
+    check_plausible: bool = True,
+    reuse_other_versions: bool = False,
     retry_failed: bool = False,
     allow_unmatched: bool = False,
     scheduler_timeout: float = DEFAULT_SCHEDULER_TIMEOUT,
@@ -199,6 +202,9 @@ def measure_batch(
     force : replace results of another rig in ``out_dir`` instead of refusing
     overwrite : write into a folder that is not a batch folder although it holds files of the names the
         batch writes (inputs are never replaced: an output that is an input is always refused)
+    check_plausible : refuse rig and target files of implausible size (see :func:`stereo_fisheye.load_rig`)
+    reuse_other_versions : keep results written by another version of the code (default: measured again;
+        every result records the code that made it, and its own content digest)
     retry_failed : measure again the pairs whose earlier failure was their own (corrupt, no target)
     allow_unmatched : measure the pairs found even if some files have no partner
     scheduler_timeout : seconds to wait for the scheduler at ``scheduler``
@@ -241,11 +247,11 @@ def measure_batch(
     rig_path = rig if isinstance(rig, (str, os.PathLike)) else None
     target_path = target if isinstance(target, (str, os.PathLike)) else None
     if isinstance(rig, (str, os.PathLike)):
-        rig = load_rig(rig)
+        rig = load_rig(rig, check_plausible=check_plausible)
     if not isinstance(rig, StereoRig):
         raise InputError(f"rig must be a StereoRig or a rig file, got {type(rig).__name__}")
     if isinstance(target, (str, os.PathLike)):
-        target = load_target(target)
+        target = load_target(target, check_plausible=check_plausible)
     if not isinstance(target, PlanarTarget):
         raise InputError(f"target must be a target or a target file, got {type(target).__name__}")
     if measure_fn is not None and not callable(measure_fn):
@@ -295,7 +301,8 @@ def measure_batch(
                    full=bool(full), rectified=bool(rectified), device=dev, rectify_backend=rectify_backend,
                    rectify_kw=rectify_kw,
                    rectify_fp=_digest({"kw": _describe(rectify_kw), "backend": rectify_backend}),
-                   measure_kw=measure_kw, measure_fn=measure_fn, made_by=made)
+                   measure_kw=measure_kw, measure_fn=measure_fn, made_by=made, code=code_fingerprint(),
+                   reuse_other_versions=bool(reuse_other_versions))
         manifest = {
             "format": BATCH_FORMAT, "version": FORMAT_VERSION, "rig_fingerprint": rig_fp,
             "settings_fingerprint": settings_fp, "rig": rig.to_dict(), "target": target.to_dict(),

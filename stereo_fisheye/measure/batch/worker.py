@@ -27,7 +27,9 @@ from .records import (
     PairTask,
     _flatten,
     _same_input,
+    code_fingerprint,
     file_signature,
+    record_digest,
     read_result,
     summary_row,
 )
@@ -49,6 +51,8 @@ class _Job:
     measure_kw: dict
     measure_fn: Callable | None
     made_by: str
+    code: str = ""  # records.code_fingerprint() of the client
+    reuse_other_versions: bool = False
 
 
 _WORKER_INPUTS: dict[str, tuple[Any, Any]] = {}  # plugin key -> (rig, target), per worker process
@@ -118,7 +122,11 @@ def _figures(d: Mapping) -> dict:
     """The scalar figures of a measurement's dictionary: its ``summary`` block (all of it when there
     is none), nested keys joined by dots (``distances.mean_abs_mm``)."""
     src = d.get("summary") if isinstance(d.get("summary"), Mapping) else d
-    return json.loads(to_json(_flatten(src)))
+    out = json.loads(to_json(_flatten(src)))
+    check = src.get("pair_check") if isinstance(src.get("pair_check"), Mapping) else None
+    if check is not None:  # why a pair does not fit the rig, in full (the flattening drops lists)
+        out["pair_check.reasons"] = "; ".join(str(r) for r in check.get("reasons") or [])
+    return out
 
 
 def _new_record(task: PairTask, job: _Job) -> dict:
@@ -130,6 +138,7 @@ def _new_record(task: PairTask, job: _Job) -> dict:
         "status": None,
         "rig_fingerprint": job.rig_fp,
         "settings_fingerprint": job.settings_fp,
+        "code": code_fingerprint(),
         "inputs": {"left": dict(file_signature(task.left) or {}, path=task.left),
                    "right": dict(file_signature(task.right) or {}, path=task.right)},
         "outputs": {},
@@ -169,6 +178,7 @@ def _points(d: Mapping) -> dict | None:
 def _write_record(path: Path, rec: dict) -> None:
     """A pair record as one line of compact JSON, atomically (the C encoder: a fraction of a
     millisecond, where indented JSON goes through Python's slow path)."""
+    rec["integrity"] = record_digest(rec)
     write_text(path, json.dumps(rec, separators=(",", ":"), allow_nan=False) + "\n")
 
 
@@ -316,6 +326,10 @@ def _reusable(rec: dict | None, task: PairTask, job: _Job, retry_failed: bool) -
         return False
     if rec.get("rig_fingerprint") != job.rig_fp or rec.get("settings_fingerprint") != job.settings_fp:
         return False
+    if rec.get("integrity") != record_digest(rec):
+        return False  # edited or damaged: measured again
+    if rec.get("code") != job.code and not job.reuse_other_versions:
+        return False  # measured by another version of the code
     inputs = rec.get("inputs")
     if not isinstance(inputs, Mapping):
         return False

@@ -74,6 +74,11 @@ class Report:
         What is known about the calibration (from the result given or the rig file's meta).
     figures : dict
         Name -> (PNG bytes, caption), filled by :meth:`build_figures` (``save_html`` calls it).
+    flagged : list of dict
+        Pairs measured but left out of the summary and the figures: ``pair``, ``reasons`` (they do
+        not fit the rig, or the stated uncertainty is not backed for them), ``mean_abs_mm``.
+    calibration_flagged : list of dict
+        Pairs the calibration itself flagged (``view``, ``reason``), when the rig file records them.
     """
 
     rig: StereoRig
@@ -90,6 +95,8 @@ class Report:
     _cal: Any = field(default=None, repr=False)
     _example: Any = field(default=None, repr=False)
     title: str = "Stereo accuracy report"
+    flagged: list = field(default_factory=list)
+    calibration_flagged: list = field(default_factory=list)
 
     def __repr__(self) -> str:
         d = self.summary.get("distances", {})
@@ -174,6 +181,8 @@ class Report:
             "summary": self.summary,
             "per_pair": [{"pair": n, **p} for n, p in zip(self.names, self.per_pair)],
             "failures": self.failures,
+            "flagged": self.flagged,
+            "calibration_flagged": self.calibration_flagged,
             "calibration": self.calibration,
             "figures": sorted(self.figures),
         }
@@ -205,7 +214,8 @@ def _render_html(rep: Report) -> str:
         verdict = "honest" if 0.90 <= cov <= 0.98 else ("too optimistic" if cov < 0.90 else "conservative")
         parts.append(
             f"<p class='lead'>Over <b>{len(rep.measurements)}</b> measured pairs ({len(rep.failures)} could not be "
-            f"measured) and <b>{d['n']}</b> distances between target centres, the mean absolute distance error is "
+            f"measured, {len(rep.flagged)} left out because they do not fit the rig or lie beyond what the uncertainty "
+            f"covers) and <b>{d['n']}</b> distances between target centres, the mean absolute distance error is "
             f"<b>{d['mean_abs_mm']:.3f} mm</b> ({d['mean_abs_pct']:.3f} % of the length), 95 % of the errors are below "
             f"<b>{d['p95_abs_mm']:.3f} mm</b> and the largest is {d['max_abs_mm']:.3f} mm. The reported uncertainties "
             f"put {100 * cov:.1f} % of the errors inside their 95 % interval (ideal 95 %): they are "
@@ -271,6 +281,17 @@ def _render_html(rep: Report) -> str:
         parts.append(f"<p class='muted'>Pairing rule: {html.escape(str(pr.get('rule', '')))}."
                      + (f" No partner: {html.escape(', '.join(pr.get('unmatched_left', []) + pr.get('unmatched_right', [])))}."
                         if pr.get("unmatched_left") or pr.get("unmatched_right") else "") + "</p>")
+    parts.append("<h2>Pairs left out of the summary</h2>")
+    if rep.flagged:
+        parts.append(_table(["pair", "mean |err| mm", "why"], [
+            (html.escape(Path(f["pair"]).name), _fmt(f.get("mean_abs_mm")),
+             f"<span class='bad'>{html.escape('; '.join(f['reasons']))}</span>") for f in rep.flagged]))
+    else:
+        parts.append("<p>None: every measured pair fits the rig and is seen at angles the uncertainty covers.</p>")
+    if rep.calibration_flagged:
+        parts.append("<h3>Pairs the calibration flagged</h3>")
+        parts.append(_table(["pair", "reason"], [(html.escape(f["view"]), html.escape(f["reason"]))
+                                                 for f in rep.calibration_flagged]))
     parts.append("<h2>Pairs that could not be measured</h2>")
     if rep.failures:
         parts.append(_table(["pair", "reason"], [(html.escape(Path(f["pair"]).name), f"<span class='bad'>{html.escape(f['error'])}</span>")
@@ -453,6 +474,16 @@ def accuracy_report(
         if example is None and isinstance(li, np.ndarray) and isinstance(ri, np.ndarray) and not isinstance(li, Detection):
             example = (li, ri)
 
+    # a pair that does not fit the rig, or whose uncertainty is not backed, is listed, not pooled
+    flagged = []
+    kept = [k for k, m in enumerate(measurements) if (m.summary.get("pair_check") or {}).get("uncertainty_holds", True)]
+    for k, m in enumerate(measurements):
+        if k not in kept:
+            flagged.append({"pair": got_names[k], "reasons": m.warnings,
+                            "mean_abs_mm": m.summary["distances"].get("mean_abs_mm"),
+                            "pixel_sigma_px": m.summary.get("pixel_sigma_px")})
+    measurements = [measurements[k] for k in kept]
+    got_names = [got_names[k] for k in kept]
     tabs = [m.distances for m in measurements]
     if tabs:
         allt = {k: np.concatenate([t[k] for t in tabs]) for k in ("measured_m", "true_m", "error_m")}
@@ -462,7 +493,7 @@ def accuracy_report(
     else:
         dsum = {"n": 0}
     summary: dict = {
-        "n_pairs": len(items), "n_measured": len(measurements), "n_failed": len(failures),
+        "n_pairs": len(items), "n_measured": len(measurements), "n_failed": len(failures), "n_flagged": len(flagged),
         "n_points": int(sum(len(m) for m in measurements)),
         "distances": dsum,
         "straightness": _pool(measurements, "straightness"),
@@ -484,5 +515,15 @@ def accuracy_report(
         rig=rig, target=target, measurements=measurements, names=got_names, failures=failures, summary=summary,
         per_pair=[_pair_summary(m) for m in measurements], calibration=_calibration_info(rig, calibration),
         pairing=pairing, meta=provenance(), _cal=calibration, _example=example,
-        title=title or "Stereo accuracy report",
+        title=title or "Stereo accuracy report", flagged=flagged, calibration_flagged=_calibration_flagged(rig),
     )
+
+
+def _calibration_flagged(rig: StereoRig) -> list[dict]:
+    """The pairs the rig's calibration left out as a pair (not exposed together, mislabelled), from its file."""
+    cal = rig.meta.get("calibration") if isinstance(rig.meta, dict) else None
+    rej = cal.get("rejected") if isinstance(cal, dict) else None
+    if not isinstance(rej, list):
+        return []
+    return [{"view": str(r.get("view")), "reason": str(r.get("reason"))} for r in rej
+            if isinstance(r, dict) and r.get("side") == "pair"]

@@ -1,0 +1,108 @@
+"""Is this pair one the rig can measure, and does the stated uncertainty hold for it?
+
+Refused before measuring (:class:`MeasurementError`, naming the image): the same image given for
+both sides, a second board in view (the two sides may have picked different boards).
+
+Checked after triangulating, and reported in ``summary["pair_check"]`` (never silently): whether
+the pair fits the rig — its pixel noise, estimated from its own reprojection (epipolar) residuals,
+against the noise the rig's calibration had (a pair moved between exposures, not synchronised, of
+another rig or paired with the wrong image has residuals far above it) — and whether the board is
+seen at a grazing angle, where the uncertainty model no longer covers the errors.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ..detect.detection import Detection
+from ..errors import MeasurementError
+from ..rig import StereoRig
+
+# A pair's noise estimate may exceed the calibration's for legitimate reasons (blur, viewing angle,
+# exposure: on real captures the good pairs of one rig spread over about 2x); beyond this ratio the
+# residuals are not noise of this rig but a pair that does not fit it.
+NOISE_RATIO_LIMIT = 3.0
+
+# Median angle between the board's normal and the lines of sight beyond which the stated uncertainty
+# is not backed: rendered pairs with the true rig keep 93-97 % of distance errors inside the 95 %
+# interval up to a median view angle of ~70 degrees and fall to 77-89 % at ~73 degrees
+# (benchmarks/coverage_by_tilt.py).
+GRAZING_LIMIT_DEG = 70.0
+
+
+def refuse_same_image(left, right, names: tuple[str, str]) -> None:
+    """The same file, or identical pixels, given as left and right."""
+    if isinstance(left, (str, os.PathLike)) and isinstance(right, (str, os.PathLike)):
+        try:
+            same = Path(left).resolve() == Path(right).resolve() or os.path.samefile(left, right)
+        except OSError:
+            same = False
+        if same:
+            raise MeasurementError(f"{names[0]}: given as both the left and the right image; a pair needs "
+                                   "one image of each camera")
+
+
+def refuse_identical_pixels(left, right, names: tuple[str, str]) -> None:
+    if isinstance(left, np.ndarray) and isinstance(right, np.ndarray) and left.shape == right.shape \
+            and np.array_equal(left, right):
+        raise MeasurementError(f"{names[0]} / {names[1]}: the left and right images are identical; a pair needs "
+                               "one image of each camera")
+
+
+def refuse_two_boards(dets: tuple[Detection, Detection], names: tuple[str, str], kind: str) -> None:
+    for d, name in zip(dets, names):
+        if int(d.info.get("other_boards", 0) or 0) > 0:
+            raise MeasurementError(f"{name}: more than one {kind} is in view, so the two images may show different "
+                                   "boards; cover or crop all but one")
+
+
+def calibration_sigma(rig: StereoRig) -> float | None:
+    """Per-axis pixel noise of the rig's calibration (its residual RMS / sqrt 2), if the file says."""
+    cal = (rig.meta or {}).get("calibration") if isinstance(rig.meta, dict) else None
+    if not isinstance(cal, dict):
+        return None
+    rms = cal.get("rms_px")
+    if not isinstance(rms, (int, float)) or not np.isfinite(rms) or rms <= 0:
+        return None
+    return float(rms) / np.sqrt(2.0)
+
+
+def view_angles_deg(rig: StereoRig, X: np.ndarray, normal: np.ndarray) -> dict:
+    """Median angle (degrees) between the board normal and the lines of sight of each camera."""
+    out = {}
+    n = np.asarray(normal, float) / np.linalg.norm(normal)
+    for side, centre in (("left", np.zeros(3)), ("right", rig.right_center_in_left)):
+        v = X - centre
+        v = v / np.linalg.norm(v, axis=1, keepdims=True)
+        out[side] = float(np.degrees(np.median(np.arccos(np.clip(np.abs(v @ n), 0.0, 1.0)))))
+    return out
+
+
+def pair_check(rig: StereoRig, summary: dict, X: np.ndarray, normal: np.ndarray | None) -> dict:
+    """``{"fits_rig", "uncertainty_holds", "reasons", "noise_ratio", "calibration_sigma_px",
+    "view_angle_deg"}`` for one measured pair."""
+    reasons: list[str] = []
+    fits = True
+    holds = True
+    cal = calibration_sigma(rig)
+    sigma = summary.get("pixel_sigma_px")
+    ratio = None
+    if cal is not None and summary.get("pixel_sigma_estimated") and isinstance(sigma, float) and np.isfinite(sigma):
+        ratio = sigma / cal
+        if ratio > NOISE_RATIO_LIMIT:
+            fits = False
+            reasons.append(f"pixel noise {sigma:.3g} px is {ratio:.0f}x the rig's calibration noise ({cal:.3g} px): "
+                           "the images do not fit the rig (moved between exposures, not synchronised, another "
+                           "rig, or wrongly paired)")
+    angles = view_angles_deg(rig, X, normal) if normal is not None and len(X) else {}
+    if angles and max(angles.values()) > GRAZING_LIMIT_DEG:
+        holds = False
+        side = max(angles, key=angles.get)
+        reasons.append(f"the board is seen at {angles[side]:.0f} degrees from its normal by the {side} camera: beyond "
+                       f"{GRAZING_LIMIT_DEG:.0f} degrees the stated uncertainty is not backed (too optimistic)")
+    return {"fits_rig": fits, "uncertainty_holds": holds and fits, "reasons": reasons,
+            "noise_ratio": ratio, "calibration_sigma_px": cal, "view_angle_deg": angles,
+            "noise_ratio_limit": NOISE_RATIO_LIMIT, "grazing_limit_deg": GRAZING_LIMIT_DEG}

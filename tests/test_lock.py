@@ -1,0 +1,108 @@
+"""The batch folder's lock under races and crashes: concurrent processes, a killed holder, a stale
+file, release by a non-owner."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from stereo_fisheye.errors import InputError
+from stereo_fisheye.measure.batch.lock import _FolderLock
+from stereo_fisheye.measure.batch.records import LOCK
+
+
+def _contender(folder: str, start: float, results) -> None:
+    """Try to take the lock once at ``start``; inside it, claim a marker that only one may hold."""
+    from pathlib import Path
+
+    lock = _FolderLock(Path(folder))
+    while time.time() < start:
+        pass
+    try:
+        lock.acquire()
+    except InputError:
+        results.put("refused")
+        return
+    marker = os.path.join(folder, "inside")
+    try:
+        fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+    except FileExistsError:
+        results.put("TWO HOLDERS")
+        lock.release()
+        return
+    time.sleep(0.01)
+    os.close(fd)
+    os.unlink(marker)
+    lock.release()
+    results.put("held")
+
+
+def test_concurrent_processes_take_a_stale_lock_one_at_a_time(tmp_path):
+    ctx = mp.get_context("spawn")
+    outcomes = []
+    for trial in range(6):
+        folder = tmp_path / f"t{trial}"
+        folder.mkdir()
+        dead = subprocess.Popen([sys.executable, "-c", "pass"])
+        dead.wait()
+        (folder / LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))  # stale
+        q = ctx.Queue()
+        start = time.time() + 1.5
+        procs = [ctx.Process(target=_contender, args=(str(folder), start, q)) for _ in range(8)]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join(30)
+        got = [q.get(timeout=5) for _ in procs]
+        outcomes += got
+        assert "TWO HOLDERS" not in got
+        assert "held" in got  # the stale lock was taken over
+        assert not (folder / LOCK).exists()  # the last holder removed it
+    assert outcomes.count("held") >= 6
+
+
+def test_a_live_holder_is_refused_by_name_and_a_killed_one_leaves_no_lock(tmp_path):
+    code = ("import sys, time; from pathlib import Path; from stereo_fisheye.measure.batch.lock import _FolderLock; "
+            "l = _FolderLock(Path(sys.argv[1])); l.acquire(); print('locked', flush=True); time.sleep(60)")
+    holder = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        mine = _FolderLock(tmp_path)
+        with pytest.raises(InputError, match=f"in use by another measure-batch run \\(pid {holder.pid} on "):
+            mine.acquire()
+        mine.release()  # not the owner: releases nothing
+        assert (tmp_path / LOCK).exists()
+        with pytest.raises(InputError):
+            _FolderLock(tmp_path).acquire()  # still held
+        holder.send_signal(signal.SIGKILL)
+        holder.wait(10)
+        mine.acquire()  # the kernel dropped the dead process's lock
+        assert json.loads((tmp_path / LOCK).read_text())["pid"] == os.getpid()
+        mine.release()
+        assert not (tmp_path / LOCK).exists()
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+
+
+def test_release_is_idempotent_and_never_removes_a_newer_lock(tmp_path):
+    a = _FolderLock(tmp_path)
+    a.acquire()
+    a.release()
+    b = _FolderLock(tmp_path)
+    b.acquire()
+    a.release()  # a second release of an old holder
+    assert (tmp_path / LOCK).exists() and b.held
+    with pytest.raises(InputError):
+        _FolderLock(tmp_path).acquire()
+    b.release()
+    assert not (tmp_path / LOCK).exists()
