@@ -272,7 +272,7 @@ def test_bad_input_messages_name_the_file(rig, poses, tmp_path):
     with pytest.raises(sf.InputError, match="expected an image array"):
         sf.measure_pair(rig, 3, good_r, TARGET)
     with pytest.raises(sf.InputError, match="not a Detection"):
-        sf.measure_pair(rig, img, img, TARGET, detector=lambda *a: ([1], [2]))
+        sf.measure_pair(rig, img, img + 1, TARGET, detector=lambda *a: ([1], [2]))
 
 
 def test_max_pairs_subset(rig, poses):
