@@ -519,12 +519,12 @@ def measure_pair(
         if dr is None:
             why = dl.info.get("pair") if isinstance(dl.info.get("pair"), str) else "no target found in the right image"
             raise MeasurementError(f"{names[1]}: the target is not in view or not matched ({why})")
-        refuse_two_boards((dl, dr), names, target.kind)
     for d_, nm in ((dl, names[0]), (dr, names[1])):
         if not isinstance(d_, Detection):
             raise InputError(f"{nm}: the detector returned {type(d_).__name__}, not a Detection")
         if d_.ids.size and d_.ids.max() >= target.n_points:
             raise MeasurementError(f"{nm}: detected ids up to {d_.ids.max()} but the target has {target.n_points} features")
+    refuse_two_boards((dl, dr), names, target.kind)
     label_info: dict = {}
     if check_labels:
         dr, label_info = match_labels(rig, dl, dr, target)
