@@ -38,7 +38,7 @@ def _contender(folder: str, start: float, results) -> None:
         results.put("TWO HOLDERS")
         lock.release()
         return
-    time.sleep(0.01)
+    time.sleep(0.2)
     os.close(fd)
     os.unlink(marker)
     lock.release()
@@ -48,7 +48,7 @@ def _contender(folder: str, start: float, results) -> None:
 def test_concurrent_processes_take_a_stale_lock_one_at_a_time(tmp_path):
     ctx = mp.get_context("spawn")
     outcomes = []
-    for trial in range(6):
+    for trial in range(10):
         folder = tmp_path / f"t{trial}"
         folder.mkdir()
         dead = subprocess.Popen([sys.executable, "-c", "pass"])

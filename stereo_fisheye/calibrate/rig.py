@@ -134,7 +134,7 @@ def calibrate_rig(
     notes_r: dict = {}
     items_l, names_l, src_l = _load(left_views, names, "left ", skip_bad_input, notes_l)
     items_r, names_r, src_r = _load(right_views, names, "right ", skip_bad_input, notes_r)
-    _refuse_same_sides(items_l, items_r, names_l)
+    _refuse_same_sides(src_l, src_r, names_l)
     dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, None, progress)
     vl = _validate(dl, names_l, src_l, target, sizes[0], "left ", skip_bad_input, notes_l)
     vr = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)

@@ -40,7 +40,10 @@ def read_image(path: str | os.PathLike, grey: bool = False) -> np.ndarray:
         raise FileFormatError(
             f"{p}: its header says {size[0]} x {size[1]} pixels, more than the limit of {limit:,} pixels "
             f"(raise it with the environment variable {MAX_PIXELS_ENV})")
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # OpenCV's own limits (CV_IO_MAX_IMAGE_PIXELS), a codec's refusal
+        raise FileFormatError(f"{p}: OpenCV cannot decode it ({' '.join(str(exc).split())[-160:]})") from None
     if img is None:
         raise FileFormatError(f"{p}: not a readable image (corrupt, truncated or an unknown format)")
     if grey and img.ndim == 3:

@@ -16,7 +16,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ..errors import FileFormatError
+from ..errors import FileFormatError, InputError
 from .files import list_images
 
 _WORDS = [("left", "right"), ("Left", "Right"), ("LEFT", "RIGHT"), ("l", "r"), ("L", "R")]
@@ -54,7 +54,17 @@ def _neutral(name: str, side: int) -> str:
 
 
 def pair_files(left_dir: str | os.PathLike, right_dir: str | os.PathLike) -> Pairing:
-    """Pair the images of two folders (see the module docstring for the rules)."""
+    """Pair the images of two folders (see the module docstring for the rules).
+
+    One folder given as both sides is refused (:class:`InputError`): a rig is two cameras.
+    """
+    try:
+        same = Path(left_dir).resolve() == Path(right_dir).resolve()
+    except (OSError, RuntimeError):
+        same = False
+    if same:
+        raise InputError(f"{left_dir}: given as both the left and the right folder; the same folder cannot hold "
+                         "both cameras' images")
     left = list_images(left_dir)
     right = list_images(right_dir)
     if not left or not right:
