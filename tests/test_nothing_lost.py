@@ -428,3 +428,15 @@ def test_an_edited_batch_result_is_measured_again(tmp_path, S):
     os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns))
     res = sf.measure_batch(RIG, S, TARGET, **kw)
     assert res.counts["measured"] == 1
+
+
+def test_api_writers_never_write_over_their_inputs(S):
+    m = sf.measure_pair(sf.load_rig(RIG), S / "left" / "0000.png", S / "right" / "0000.png", sf.load_target(TARGET))
+    before = _digest(S)
+    for write in (m.save_json, m.save_ply):
+        with pytest.raises(sf.InputError, match="one of the inputs"):
+            write(S / "right" / "0000.png")
+    rep = sf.accuracy_report(sf.load_rig(RIG), sf.pair_files(S / "left", S / "right"), sf.load_target(TARGET))
+    with pytest.raises(sf.InputError, match="one of the inputs"):
+        rep.save_json(S / "left" / "0001.png")
+    assert _digest(S) == before

@@ -178,3 +178,10 @@ def check_output(out: str | os.PathLike, inputs: Iterable[str | os.PathLike], *,
     """Refuse an output path that is (or resolves to) one of the inputs, is a folder, or lies where
     nothing can be written; with ``overwrite=False`` also one that exists."""
     return OutputGuard(inputs, overwrite=overwrite).add(out)
+
+
+def guard_write(path: str | os.PathLike, inputs: Iterable = ()) -> Path:
+    """What an API writer calls before writing: ``path`` may replace an existing file (as Python
+    writers do) but never one of ``inputs`` (those that are files), a folder, or a path under a file."""
+    files = [i for i in inputs if isinstance(i, (str, os.PathLike)) and Path(i).is_file()]
+    return OutputGuard(files, overwrite=True).add(path)

@@ -42,6 +42,7 @@ from ..detect.detection import Detection
 from ..errors import DetectionError, InputError, MeasurementError
 from ..imaging.read import read_image
 from ..io.files import to_json, write_bytes, write_json
+from ..io.guard import guard_write
 from ..rig import StereoRig
 from ..targets import CircleGridTarget, PlanarTarget
 from .checks import (
@@ -186,8 +187,9 @@ class Measurement:
         return header.encode("ascii") + rec.tobytes()
 
     def save_ply(self, path: str | os.PathLike, vmax: float | None = None, cmap: str = "viridis") -> Path:
-        """Write the point cloud as PLY (atomically); open3d, MeshLab and CloudCompare read it."""
-        return write_bytes(path, self.ply_bytes(vmax, cmap))
+        """Write the point cloud as PLY (atomically); open3d, MeshLab and CloudCompare read it.  Never
+        over the measured images."""
+        return write_bytes(guard_write(path, self.names), self.ply_bytes(vmax, cmap))
 
     def to_dict(self) -> dict:
         """Everything as JSON-friendly values (NaN becomes null when written)."""
@@ -223,8 +225,8 @@ class Measurement:
         return d
 
     def save_json(self, path: str | os.PathLike) -> Path:
-        """Write :meth:`to_dict` as JSON (atomically)."""
-        return write_json(path, self.to_dict())
+        """Write :meth:`to_dict` as JSON (atomically), never over the measured images."""
+        return write_json(guard_write(path, self.names), self.to_dict())
 
     def summary_rows(self) -> list[tuple[str, str, str]]:
         """(figure, value, uncertainty / expected) rows for a printed table."""

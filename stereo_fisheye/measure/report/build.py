@@ -32,6 +32,7 @@ from ...detect.detection import Detection
 from ...errors import InputError, StereoFisheyeError
 from ...imaging.read import read_image
 from ...io.files import to_json, write_json, write_text
+from ...io.guard import guard_write
 from ...io.pairs import Pairing
 from ...rig import StereoRig
 from ...targets import PlanarTarget
@@ -188,8 +189,13 @@ class Report:
         }
 
     def save_json(self, path: str | os.PathLike) -> Path:
-        """The numbers (no images) as JSON, atomically."""
-        return write_json(path, self.to_dict())
+        """The numbers (no images) as JSON, atomically; never over an image of the report."""
+        return write_json(guard_write(path, self._inputs()), self.to_dict())
+
+    def _inputs(self) -> list:
+        paths = [n for m in self.measurements for n in m.names] + [f.get(k) for f in self.failures
+                                                                   for k in ("left", "right")]
+        return [p for p in paths + [f.get("pair") for f in self.flagged] if p]
 
     def html(self, rectified: bool = True) -> str:
         """The report as one self-contained HTML document."""
@@ -197,8 +203,9 @@ class Report:
         return _render_html(self)
 
     def save_html(self, path: str | os.PathLike, rectified: bool = True) -> Path:
-        """Write the self-contained HTML report (figures embedded as PNG), atomically."""
-        return write_text(path, self.html(rectified))
+        """Write the self-contained HTML report (figures embedded as PNG), atomically; never over an image
+        of the report."""
+        return write_text(guard_write(path, self._inputs()), self.html(rectified))
 
 
 def _render_html(rep: Report) -> str:
