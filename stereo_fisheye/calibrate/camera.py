@@ -283,6 +283,7 @@ def _camera_result(prob: _Problem, c: int, unc: Uncertainty, views: _Views,
     sigma = robust_sigma(norms[m]) if m.any() else float("nan")
     rejected = [r for r in prob.all_rejected if r.get("side") == prob.sides[c]]
     info = {"theta_max_observed_deg": _observed_theta_max(prob, c), "s2": unc.s2,
+            "convergence": getattr(prob, "convergence", None),
             "uncertainty": _inflation(cov_formal, cov, lens.param_names, unc), **extra_info}
     if prob.st.warp is not None:
         info["board_deflection"] = _deflection_info(prob.st, unc)
@@ -427,6 +428,7 @@ def _finish_mono(mono: _Mono, target: PlanarTarget, opts: _Opts, side: str | Non
     prob = mono.prob
     _check_observable(prob, 0, side)
     # a side of a rig: the joint fit states the covariances, this one's formal part is enough
+    prob.require_convergence(f"{side} camera" if side else "camera")
     unc = uncertainty(prob.st, prob.obs, prob.active.astype(float), clustered=side is None)
     info = {"seed_fov_deg": mono.seed_fov, **(extra or {})}
     cal = _camera_result(prob, 0, unc, mono.views, target, mono.image_size, info)

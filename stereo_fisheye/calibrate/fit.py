@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import CalibrationError
 from ..targets import PlanarTarget
 from .options import _merge_rejected, _Opts, _sub
 from .outliers import irls_weights, residual_norms, robust_sigma
@@ -58,7 +59,30 @@ class _Problem:
         for _ in range(rounds if robust and self.opts.loss != "linear" else 1):
             w = self.weights(robust)
             self.st, info = levenberg_marquardt(self.st, self.obs, w, max_iter or self.opts.max_iter, ftol)
+        self.last_fit = info
         return info  # type: ignore[return-value]
+
+    def require_convergence(self, what: str) -> dict:
+        """The last (least-squares) fit must have reached its minimum: given more iterations once, then
+        :class:`CalibrationError`; the stated covariance assumes an optimum.  Returns the record."""
+        info = getattr(self, "last_fit", None)
+        if info is None:
+            return {}
+        if not info.converged and info.reason != "boundary":
+            info = self.fit(None, robust=False, max_iter=4 * self.opts.max_iter)
+        self.convergence = info.to_dict()
+        if not info.converged and info.reason == "boundary":
+            # a legitimate end (the model's valid range stops it, e.g. a pinhole model on a fisheye lens),
+            # said plainly: the rms check decides whether the result is usable
+            self.convergence["note"] = ("stopped at the edge of the model's valid range: the model cannot "
+                                        "represent the data there; the covariance is not that of an optimum")
+            return self.convergence
+        if not info.converged:
+            raise CalibrationError(
+                f"{what}: the least-squares fit did not converge ({info.reason} after {info.iterations} iterations; "
+                f"a Gauss-Newton step would still lower the cost by {100 * info.predicted_decrease:.3g} %); the "
+                "uncertainty would assume an optimum that was not reached")
+        return self.convergence
 
     def _freeze_empty_poses(self) -> None:
         seen = np.zeros(self.st.R_pose.shape[0], dtype=bool)

@@ -95,7 +95,7 @@ class CameraCalibration:
             "gauge": f"{GAUGE} held fixed (only k_i * mu is observable)",
             **{k: v for k, v in self.info.items() if k in ("seed_fov_deg", "theta_max_observed_deg",
                                                                "redetect_rounds", "model_choice", "uncertainty",
-                                                               "board_deflection")},
+                                                               "board_deflection", "convergence")},
         }
 
 

@@ -340,6 +340,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     for c, side in ((0, "left"), (1, "right")):
         _require_views(len(prob.usable_views(c)), names, prob.rejected, side)
         _check_observable(prob, c, side)
+    prob.require_convergence("rig")
     unc = uncertainty(prob.st, prob.obs, prob.active * w_cam[prob.obs.cam])
     s2 = unc.s2
     left = _camera_result(prob, 0, unc, vl, target, vl.image_size, {"seed_fov_deg": cal_l.info.get("seed_fov_deg")})
@@ -378,7 +379,8 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                "per_view": per_view, "rejected": prob.all_rejected, "target": target.to_dict(), "model": lens.name,
                "rig_std": {"rotation_deg": np.degrees(np.sqrt(np.diag(cov_rig)[:3])).tolist(),
                            "translation_mm": (1000 * np.sqrt(np.diag(cov_rig)[3:])).tolist()},
-               "gauge": f"{GAUGE} held fixed in both cameras", "uncertainty": unc_rig}
+               "gauge": f"{GAUGE} held fixed in both cameras", "uncertainty": unc_rig,
+               "convergence": getattr(prob, "convergence", None)}
     if prob.st.warp is not None:
         summary["board_deflection"] = left.info["board_deflection"]
     rig = StereoRig(left.camera, right.camera, prob.st.R_rig, prob.st.t_rig, covariance=cov_rig,

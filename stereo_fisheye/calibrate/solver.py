@@ -134,21 +134,57 @@ def apply_step(st: State, dc: np.ndarray, dp: np.ndarray, layout: Layout) -> Sta
     return new
 
 
+# a fit has converged when the Gauss-Newton step would lower the cost by less than this share of it
+CONVERGED_DECREASE = 1e-8
+
+
 @dataclass
 class LMInfo:
+    """How a Levenberg-Marquardt run ended.
+
+    ``reason``: ``"ftol"`` (a step lowered the cost by less than ``ftol``, relative), ``"no_descent"``
+    (no damped step lowers the cost), ``"boundary"`` (every step tried would take a parameter or an
+    observation out of the model's valid range: the model cannot follow the data there),
+    ``"max_iter"`` or ``"nothing_to_fit"``.  ``predicted_decrease``:
+    what a Gauss-Newton step would still gain, relative to the cost (0 at a minimum); ``grad_norm``:
+    the norm of ``J^T W e``.  ``converged``: at a minimum to working precision (the predicted decrease
+    below :data:`CONVERGED_DECREASE`), whatever the reason the loop stopped.
+    """
+
     cost: float
     iterations: int
     converged: bool
     n_invalid: int
+    reason: str = ""
+    grad_norm: float = 0.0
+    predicted_decrease: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {"converged": bool(self.converged), "reason": self.reason, "iterations": int(self.iterations),
+                "cost": float(self.cost), "grad_norm": float(self.grad_norm),
+                "predicted_decrease": float(self.predicted_decrease)}
 
 
 def _params_ok(st: State) -> bool:
+    from ..errors import InputError, ModelError
+
     for lens, p in zip(st.lenses, st.intr):
         try:
             lens.check_params(p)
-        except Exception:
+        except (ModelError, InputError):  # the model's own verdict; anything else is a bug and raises
             return False
     return True
+
+
+def _at_minimum(Ne: Normal) -> tuple[float, float]:
+    """(gradient norm, Gauss-Newton predicted decrease relative to the cost) at the current point."""
+    g = float(np.sqrt(np.sum(Ne.gc**2) + np.sum(Ne.gp**2)))
+    sol = solve_damped(Ne, 1e-12)
+    if sol is None:
+        return g, float("inf")
+    dc, dp = sol
+    dec = -(float(Ne.gc @ dc) + float(np.sum(Ne.gp * dp)))
+    return g, max(dec, 0.0) / max(Ne.cost, 1e-300)
 
 
 def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None = None,
@@ -166,15 +202,16 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
     use = w > 0
     if layout.n == 0 or not use.any():
         cost = float(np.sum(w[use] * np.sum(e[use] ** 2, axis=1)))
-        return st, LMInfo(cost, 0, True, int((~valid).sum()))
+        return st, LMInfo(cost, 0, True, int((~valid).sum()), "nothing_to_fit")
     plan = _Plan(B, w, layout)
     Ne = normal_equations(e, B, w, layout, plan)
     lam = 1e-4
     it = 0
-    converged = False
+    reason = "max_iter"
     while it < max_iter:
         it += 1
         improved = False
+        blocked = True  # every refused step left the model's valid range (none merely raised the cost)
         for _ in range(10):
             sol = solve_damped(Ne, lam)
             if sol is None:
@@ -190,18 +227,22 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
                 lam *= 10
                 continue
             cost2 = float(np.sum(e2[use] ** 2 * w[use][:, None]))
+            blocked = False
             if cost2 < Ne.cost:
                 improved = True
                 break
             lam *= 10
         if not improved:
-            converged = True  # no step lowers the cost: at a minimum to working precision
+            # no damped step lowers the cost; "boundary": the steps that would all leave the valid range
+            reason = "boundary" if blocked else "no_descent"
             break
         rel = (Ne.cost - cost2) / max(Ne.cost, 1e-300)
         st, e, valid, B = cand, e2, valid2, B2
         Ne = normal_equations(e, B, w, layout, plan)
         lam = max(lam / 10, 1e-9)
         if rel < ftol:
-            converged = True
+            reason = "ftol"
             break
-    return st, LMInfo(Ne.cost, it, converged, int((~valid).sum()))
+    g, dec = _at_minimum(Ne)
+    converged = dec < CONVERGED_DECREASE or (reason == "ftol" and dec < 1e3 * max(ftol, CONVERGED_DECREASE))
+    return st, LMInfo(Ne.cost, it, bool(converged), int((~valid).sum()), reason, g, dec)
