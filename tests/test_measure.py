@@ -369,3 +369,40 @@ def test_anisotropic_centre_noise_is_modelled_from_the_ellipses(rig, poses):
     assert 0.9 < z < 1.1, z  # 1.02
     # one isotropic sigma per pair misses it (z 1.24, 89 % inside the 95 % interval)
     assert abs(z - 1) < abs(z_iso - 1), (z, z_iso)
+
+
+def test_collinearity_reference_uses_each_centres_own_covariance():
+    """Unequal per-centre noise (a quarter of the centres 4x noisier): the 'noise alone' reference
+    matches a Monte Carlo of the collinearity figure within its sampling error; one sigma for all
+    (the first centre's, as before) misses it by far."""
+    from stereo_fisheye.geometry.so3 import rodrigues
+    from stereo_fisheye.measure.checks import _collinearity_expected
+    from stereo_fisheye.rectify.collinearity import collinearity
+    from stereo_fisheye.synthetic import classic_camera, true_projections
+
+    cam = classic_camera("equisolid", 185.0, (1280, 960))
+    R = rodrigues(np.radians([20.0, -15.0, 5.0]))
+    t = np.array([0.0, 0.0, 0.45]) - R @ np.array([0.16, 0.12, 0.0])
+    q, vis = true_projections(cam, TARGET, R, t)
+    ids = np.flatnonzero(vis)
+    q = q[vis]
+    rng = np.random.default_rng(4)
+    sig = np.where(rng.random(len(q)) < 0.25, 0.4, 0.1)
+    sig[0] = 0.1
+    ang = rng.uniform(0, np.pi, len(q))
+    Rk = np.stack([np.stack([np.cos(ang), -np.sin(ang)], 1), np.stack([np.sin(ang), np.cos(ang)], 1)], 1)
+    C = Rk @ (np.eye(2) * np.stack([sig**2, (0.5 * sig) ** 2], 1)[:, None, :]) @ np.swapaxes(Rk, 1, 2)
+    det = sf.Detection(q, ids, cam.image_size)
+    out_cam = collinearity(cam, det, TARGET).output_camera
+    rows_exp, _, _ = _collinearity_expected(cam, out_cam, det, TARGET, C)
+    rows_one, _, _ = _collinearity_expected(cam, out_cam, det, TARGET, float(sig[0]))
+    L = np.linalg.cholesky(C)
+    trials = 300
+    r2 = []
+    for _ in range(trials):
+        noisy = q + np.einsum("kij,kj->ki", L, rng.normal(size=q.shape))
+        r2.append(collinearity(cam, sf.Detection(noisy, ids, cam.image_size), TARGET, out_cam).rows ** 2)
+    dof = sum(len([i for i in line if i in set(ids.tolist())]) - 2 for line in TARGET.lines()[: TARGET.rows])
+    tol = 4 * np.sqrt(2.0 / (dof * trials))  # 4 standard errors of a mean of chi-square / dof
+    assert abs(np.mean(r2) / rows_exp**2 - 1) < tol + 0.03  # + the linearisation
+    assert abs(np.mean(r2) / rows_one**2 - 1) > 0.5  # the first centre's sigma for all: far off

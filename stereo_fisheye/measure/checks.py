@@ -208,18 +208,19 @@ def _collinearity(rig: StereoRig, dets: tuple, target: PlanarTarget, cov: dict) 
             "max_px": float(c.max_distance), "n_points": int(c.n_points), "n_excluded": int(c.n_excluded),
             "row_std_px": np.asarray(c.row_std).tolist(), "col_std_px": np.asarray(c.col_std).tolist(),
         }
-        sig = cov.get(side)
-        if sig is not None and np.isfinite(sig):
-            exp = _collinearity_expected(cam, c.output_camera, det, target, float(sig))
+        C = cov.get(side)
+        if C is not None and np.all(np.isfinite(C)):
+            exp = _collinearity_expected(cam, c.output_camera, det, target, np.asarray(C, float))
             out[side].update({"expected_rows_px": exp[0], "expected_cols_px": exp[1], "expected_px": exp[2]})
     return out
 
 
-def _collinearity_expected(cam, out_cam, det: Detection, target: PlanarTarget, sigma: float):
+def _collinearity_expected(cam, out_cam, det: Detection, target: PlanarTarget, cov):
     """What the pooled line-fit standard deviations of :func:`stereo_fisheye.collinearity` would
-    be from detection noise alone (``sigma`` px per axis), by linear propagation: each centre's
-    noise carried into the corrected image (central-difference Jacobian of the correction), its
-    component across the fitted line, and the line fit's own two parameters.
+    be from detection noise alone, by linear propagation: each centre's own noise (``cov``: (N, 2, 2)
+    px^2 in the order of ``det``'s points, or one sigma in px per axis for all) carried into the
+    corrected image (central-difference Jacobian of the correction), its component across the fitted
+    line, and the line fit's own two parameters.
 
     Returns (rows, cols, overall) in corrected-image pixels.
     """
@@ -227,6 +228,9 @@ def _collinearity_expected(cam, out_cam, det: Detection, target: PlanarTarget, s
         return out_cam.project(cam.unproject(q, nan_ok=True), nan_ok=True)
 
     q = det.points
+    C = np.asarray(cov, float)
+    if C.ndim == 0:
+        C = np.broadcast_to(float(C) ** 2 * np.eye(2), (len(q), 2, 2))
     c = correct(q)
     h = 0.25
     Ju = (correct(q + [h, 0.0]) - correct(q - [h, 0.0])) / (2 * h)
@@ -244,7 +248,8 @@ def _collinearity_expected(cam, out_cam, det: Detection, target: PlanarTarget, s
             ck = c[k] - c[k].mean(axis=0)
             _, _, vt = np.linalg.svd(ck, full_matrices=False)
             d, nrm = vt[0], vt[1]
-            var = sigma**2 * ((Ju[k] @ nrm) ** 2 + (Jv[k] @ nrm) ** 2)
+            a = np.stack([Ju[k] @ nrm, Jv[k] @ nrm], axis=1)  # d(across-line offset) / d(u, v)
+            var = np.einsum("ki,kij,kj->k", a, C[k], a)
             design = np.stack([np.ones(k.size), ck @ d], 1)
             Q, _ = np.linalg.qr(design)
             lev = np.sum(Q * Q, axis=1)

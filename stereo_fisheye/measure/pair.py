@@ -566,9 +566,11 @@ def measure_pair(
                               pixel_sigma=None if pixel_sigma is None else _subset_sigma(pixel_sigma, keep),
                               pixel_covariance=pcov, calibration_covariance=calibration_covariance)
             keep = tri.valid.copy()
+    pscale = 1.0
     if pcov is not None and keep.sum() >= 2:
         # the centres' covariance shapes are known, their common scale (edge noise) is not
-        tri = tri.with_pixel_scale(tri.residual_scale())
+        pscale = tri.residual_scale()
+        tri = tri.with_pixel_scale(pscale)
     n_ok = int(keep.sum())
     if n_ok < min_common:
         raise MeasurementError(
@@ -610,7 +612,9 @@ def measure_pair(
     coll = {}
     if collinearity:
         dets = (Detection(ql[index], ids_m, dl.image_size), Detection(qr[index], ids_m, dr.image_size))
-        coll = _collinearity(rig, dets, target, {"left": float(sig[0, 0]), "right": float(sig[0, 1])})
+        # each centre's own covariance (px^2): the ellipse-fit shape times the pair's scale, or sigma^2 I
+        C = pcov * pscale if pcov is not None else sig[:, :, None, None] ** 2 * np.eye(2)
+        coll = _collinearity(rig, dets, target, {"left": C[index, 0], "right": C[index, 1]})
     rep = tri.reprojection_error[index]
     std = np.sqrt(np.clip(np.diagonal(tri.covariance[index], axis1=1, axis2=2), 0, None))  # type: ignore[index]
     summary = {
