@@ -265,3 +265,23 @@ def test_every_public_name_resolves():
         assert getattr(sf, name) is not None, name
     with pytest.raises(AttributeError):
         sf.no_such_function  # noqa: B018
+
+
+def test_one_error_type_per_fault():
+    """The same fault raises the same type in every module (the table in stereo_fisheye.errors)."""
+    img = np.zeros((480, 640), np.uint8)
+    for call in (lambda: sf.detect_checkerboard(img, sf.CircleGridTarget(4, 5, 0.03, 0.01)),
+                 lambda: sf.detect_circle_grid(img, sf.CheckerboardTarget(6, 9, 0.025))):
+        with pytest.raises(sf.InputError):  # the wrong target type
+            call()
+    for bad in ({}, {"points": [[1, 2]], "ids": [0]}, {"points": "x", "ids": [0], "image_size": [640, 480]}, 3):
+        with pytest.raises(sf.FileFormatError):
+            sf.Detection.from_dict(bad)
+    from stereo_fisheye.synthetic import make_rig
+
+    rig = make_rig("equisolid", 185, (1280, 960), 0.12)
+    small = np.zeros((60, 80), np.uint8)
+    with pytest.raises(sf.InputError, match="80x60"):  # an image of another size: measure and rectify alike
+        sf.measure_pair(rig, small, small + 1, sf.CircleGridTarget(7, 9, 0.04, 0.012))
+    with pytest.raises(sf.InputError):
+        sf.rectify_rig(rig, "perspective").remap(small, small)

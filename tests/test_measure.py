@@ -222,7 +222,7 @@ def test_bad_input_messages_name_the_file(rig, poses, tmp_path):
     write_image(small, np.zeros((480, 640), np.uint8))
     full = tmp_path / "full.png"
     write_image(full, np.full((960, 1280), 90, np.uint8))
-    with pytest.raises(sf.MeasurementError, match=r"small\.png.*640x480.*1280x960"):
+    with pytest.raises(sf.InputError, match=r"small\.png.*640x480.*1280x960"):
         sf.measure_pair(rig, small, full, TARGET)
     # target not in view on one side (a plain grey image)
     full2 = tmp_path / "full2.png"
@@ -255,7 +255,7 @@ def test_bad_input_messages_name_the_file(rig, poses, tmp_path):
         sf.measure_pair(rig, img, img + 1, TARGET, detector=unmatched)
     # Detection of another image size
     other = sf.Detection(good_l.points, good_l.ids, (640, 480))
-    with pytest.raises(sf.MeasurementError, match="640x480"):
+    with pytest.raises(sf.InputError, match="640x480"):
         sf.measure_pair(rig, other, good_r, TARGET)
     with pytest.raises(sf.MeasurementError, match="ids up to"):
         sf.measure_pair(rig, good_l, good_r, sf.CircleGridTarget(3, 3, 0.04, 0.012))

@@ -85,7 +85,7 @@ def test_aggregation_and_failures(report):
     assert rep.summary["n_pairs"] == 4 and rep.summary["n_measured"] == 2 and rep.summary["n_failed"] == 2
     assert [Path(f["pair"]).name for f in rep.failures] == ["corrupt.png", "small.png"]
     assert "corrupt.png" in rep.failures[0]["error"] and rep.failures[0]["type"] == "FileFormatError"
-    assert "80x60" in rep.failures[1]["error"] and rep.failures[1]["type"] == "MeasurementError"
+    assert "80x60" in rep.failures[1]["error"] and rep.failures[1]["type"] == "InputError"
     # the overall figures are those of the pooled distances
     err = np.concatenate([m.distances["error_m"] for m in rep.measurements])
     d = rep.summary["distances"]

@@ -6,7 +6,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from ..errors import InputError
+from ..errors import FileFormatError, InputError
 
 
 class Detection:
@@ -127,8 +127,17 @@ class Detection:
 
     @classmethod
     def from_dict(cls, d: Mapping) -> "Detection":
-        return cls(d["points"], d["ids"], tuple(d["image_size"]), quality=d.get("quality"),
-                   ellipses=d.get("ellipses"), info=d.get("info"))
+        """A detection from :meth:`to_dict`'s dictionary; a malformed one raises :class:`FileFormatError`."""
+        if not isinstance(d, Mapping):
+            raise FileFormatError(f"a detection must be a mapping, got {type(d).__name__}")
+        missing = [k for k in ("points", "ids", "image_size") if k not in d]
+        if missing:
+            raise FileFormatError(f"a detection needs points, ids and image_size; missing {missing}")
+        try:
+            return cls(d["points"], d["ids"], tuple(d["image_size"]), quality=d.get("quality"),
+                       ellipses=d.get("ellipses"), info=d.get("info"))
+        except (InputError, TypeError, ValueError, OverflowError) as exc:
+            raise FileFormatError(f"a malformed detection ({exc})") from exc
 
     def __repr__(self) -> str:
         return f"Detection({len(self)} points, image_size={self.image_size})"

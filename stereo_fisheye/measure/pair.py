@@ -305,10 +305,10 @@ def _check_size(x, cam, name: str, side: str) -> None:
         size = tuple(x.image_size)
     else:
         if x.ndim not in (2, 3) or x.size == 0:
-            raise MeasurementError(f"{name}: not an image (array of shape {x.shape})")
+            raise InputError(f"{name}: not an image (array of shape {x.shape})")
         size = (x.shape[1], x.shape[0])
     if size != tuple(cam.image_size):
-        raise MeasurementError(
+        raise InputError(
             f"{name}: the image is {size[0]}x{size[1]} but the rig's {side} camera was calibrated at "
             f"{cam.image_size[0]}x{cam.image_size[1]}; measure with images of the calibrated size"
         )
