@@ -4,6 +4,7 @@ covariance."""
 
 from __future__ import annotations
 
+import os
 from typing import Callable, Sequence
 
 import numpy as np
@@ -133,7 +134,9 @@ def calibrate_rig(
     notes_l: dict = {}
     notes_r: dict = {}
     items_l, names_l, src_l = _load(left_views, names, "left ", skip_bad_input, notes_l)
-    items_r, names_r, src_r = _load(right_views, names, "right ", skip_bad_input, notes_r)
+    # the right camera's results carry the right files' names when the views are files
+    right_is_files = all(isinstance(v, (str, os.PathLike)) for v in right_views) if isinstance(right_views, Sequence) else False
+    items_r, names_r, src_r = _load(right_views, None if right_is_files else names, "right ", skip_bad_input, notes_r)
     _refuse_same_sides(src_l, src_r, names_l)
     dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, None, progress)
     vl = _validate(dl, names_l, src_l, target, sizes[0], "left ", skip_bad_input, notes_l)
@@ -271,7 +274,8 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     rejected: list[dict] = []
     names = vl.names
     for i in sorted(bad):
-        rejected.append({"view": names[i], "index": i, "side": "pair", "ids": None, "reason": _pair_reason(*bad[i])})
+        rejected.append({"view": names[i], "right": vr.names[i], "index": i, "side": "pair", "ids": None,
+                         "reason": _pair_reason(*bad[i])})
     # board poses in the left frame: one per pair, two for a split pair
     n = len(names)
     pose_l: dict[int, int] = {}
@@ -322,7 +326,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
             prob.st.free_pose = np.concatenate([prob.st.free_pose, [True]])
             prob.obs.pose[(prob.obs.view == i) & (prob.obs.cam == 1)] = b_new
             pose_r[i] = b_new
-            prob.rejected.append({"view": names[i], "index": i, "side": "pair", "ids": None,
+            prob.rejected.append({"view": names[i], "right": vr.names[i], "index": i, "side": "pair", "ids": None,
                                   "reason": _pair_reason(da, dt, ns, " after refitting the rig")})
 
     # refit the rig on the agreeing pairs and test the pairs again until none is left over
@@ -361,7 +365,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     rms = float(np.sqrt(np.mean(norms[m] ** 2)))
     per_view, poses = [], [None] * n
     for i in range(n):
-        row = {"view": names[i], "index": i}
+        row = {"view": names[i], "right": vr.names[i], "index": i}
         any_ = False
         for c, side in ((0, "left"), (1, "right")):
             s = m & (prob.obs.view == i) & (prob.obs.cam == c)

@@ -147,7 +147,8 @@ def _print_rejected(rejected) -> None:
     for r in rejected:
         side = f"{r['side']} " if r.get("side") else ""
         what = "whole view" if r.get("ids") is None else f"ids {r['ids']}"
-        print(f"  {side}{r['view']}: {what}: {r['reason']}")
+        view = f"{r['view']} / {r['right']}" if r.get("right") and r.get("side") == "pair" else r["view"]
+        print(f"  {side}{view}: {what}: {r['reason']}")
 
 
 def _report_folder(folder) -> None:

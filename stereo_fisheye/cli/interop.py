@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "fit error is printed.",
     )
     e.add_argument("input", help="camera or rig file (ours, or opencv / kalibr / colmap / ros)")
-    e.add_argument("--format", required=True, choices=("opencv", "kalibr", "colmap", "ros"))
+    e.add_argument("--format", required=True, choices=("opencv", "kalibr", "colmap", "ros"),
+                   help="opencv (FileStorage YAML), kalibr (camchain), colmap (cameras.txt) or ros (camera_info)")
     e.add_argument("-o", "--output", required=True, help="file to write (atomically; never over the input)")
     e.add_argument("--name", default="camera", help="camera name where the format has one (ROS)")
     e.add_argument("--theta-max", type=float, metavar="DEG",

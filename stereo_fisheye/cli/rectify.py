@@ -21,11 +21,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("left", help="left image")
     p.add_argument("right", help="right image")
     p.add_argument("-o", "--out", required=True, help="output folder (created)")
-    p.add_argument("--kind", choices=["perspective", "latlon"], default="perspective")
+    p.add_argument("--kind", choices=["perspective", "latlon"], default="perspective",
+                   help="perspective: pinhole views (< 180 deg, the OpenCV way); latlon: latitude-longitude views "
+                   "that keep the whole field (default perspective)")
     p.add_argument("--fov", type=float, help="degrees: perspective horizontal field (< 180, default 100 or what "
                    "both cameras cover); lat-lon: the part of each lens's field to keep (default all)")
     p.add_argument("--size", help="output size WxH (default: the source's centre resolution)")
-    p.add_argument("--interpolation", choices=["bicubic", "bilinear", "nearest", "lanczos"], default="bicubic")
+    p.add_argument("--interpolation", choices=["bicubic", "bilinear", "nearest", "lanczos"], default="bicubic",
+                   help="resampling kernel (default bicubic)")
     p.set_defaults(func=run_rectify)
 
     c = sub.add_parser(
@@ -38,11 +41,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--camera", required=True, help="camera file")
     c.add_argument("image", help="input image")
     c.add_argument("-o", "--out", required=True, help="output image file (.png, .tif, ...)")
-    c.add_argument("--kind", choices=["perspective", "latlon"], default="perspective")
+    c.add_argument("--kind", choices=["perspective", "latlon"], default="perspective",
+                   help="perspective (< 180 deg) or latlon (the whole field) output view (default perspective)")
     c.add_argument("--fov", type=float, help="degrees (as for rectify)")
     c.add_argument("--size", help="output size WxH")
-    c.add_argument("--method", choices=["indirect", "direct"], default="indirect")
-    c.add_argument("--interpolation", choices=["bicubic", "bilinear", "nearest", "lanczos"], default="bicubic")
+    c.add_argument("--method", choices=["indirect", "direct"], default="indirect",
+                   help="indirect: inverse map + interpolation (default); direct: forward splatting + hole filling")
+    c.add_argument("--interpolation", choices=["bicubic", "bilinear", "nearest", "lanczos"], default="bicubic",
+                   help="resampling kernel of the indirect method (default bicubic)")
     c.set_defaults(func=run_correct)
 
 

@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", required=True, help="output folder (created; files of an earlier data set are replaced only with --overwrite)")
     p.add_argument("--lens", default="equisolid",
-                   choices=["perspective", "stereographic", "equidistant", "equisolid", "orthographic"])
+                   choices=["perspective", "stereographic", "equidistant", "equisolid", "orthographic"],
+                   help="the classic projection of the rendered lens (default equisolid)")
     p.add_argument("--fov", type=float, default=185.0, help="full field of view in degrees (default 185)")
     p.add_argument("--size", default="1280x960", help="image size WxH (default 1280x960)")
     p.add_argument("--baseline", type=float, default=0.12, help="stereo baseline in metres (default 0.12)")

@@ -1,0 +1,51 @@
+"""Trust on real captures: the items of the 'trust' issue that are not about uncertainty — names that
+say which file a result is about, progress on long phases, help on every option, readable reports."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import stereo_fisheye as sf
+from stereo_fisheye.cli import build_parser, main
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "data" / "sample"
+RIG = ROOT / "calibration" / "rigs" / "sample_rig.json"
+TARGET = ROOT / "calibration" / "targets" / "circle_grid_9x7_40mm.yaml"
+
+
+@pytest.fixture(scope="module")
+def renamed_pairs(tmp_path_factory):
+    """The sample pairs with left and right files of different names (L-0000.png / R-0000.png)."""
+    d = tmp_path_factory.mktemp("named")
+    for side, tag in (("left", "L"), ("right", "R")):
+        (d / side).mkdir()
+        for p in sorted((SAMPLE / side).glob("*.png")):
+            shutil.copy(p, d / side / f"{tag}-{p.name}")
+    return d
+
+
+def test_right_camera_results_carry_right_file_names(renamed_pairs):
+    left = sorted((renamed_pairs / "left").iterdir())
+    right = sorted((renamed_pairs / "right").iterdir())
+    rc = sf.calibrate_rig(left, right, sf.load_target(TARGET), names=[p.name for p in left], redetect=False)
+    assert [v["view"] for v in rc.right.per_view] == [p.name for p in right]
+    assert [v["view"] for v in rc.left.per_view] == [p.name for p in left]
+    assert all(v["right"].startswith("R-") for v in rc.per_view)
+
+
+def test_every_cli_option_has_help():
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    missing = []
+    for verb, p in sub.choices.items():
+        for a in p._actions:
+            if a.option_strings and a.help in (None, "") and "-h" not in a.option_strings:
+                missing.append(f"{verb} {a.option_strings[0]}")
+            if not a.option_strings and a.dest != "help" and not a.help:
+                missing.append(f"{verb} {a.dest}")
+    assert not missing, missing
