@@ -71,6 +71,9 @@ class PlanarTarget:
     def to_dict(self) -> dict:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def describe(self) -> str:  # pragma: no cover - interface
+        raise NotImplementedError
+
 
 class CircleGridTarget(PlanarTarget):
     """A symmetric grid of ``rows x cols`` circles, centres at ``(col * pitch, row * pitch, 0)``.
@@ -95,6 +98,11 @@ class CircleGridTarget(PlanarTarget):
     def to_dict(self) -> dict:
         return {"type": self.kind, "rows": self.rows, "cols": self.cols, "pitch": self.pitch, "radius": self.radius}
 
+    def describe(self) -> str:
+        """For a person: ``circle grid 7 x 9, pitch 40 mm, radius 12 mm``."""
+        return (f"circle grid {self.rows} x {self.cols}, pitch {self.pitch * 1e3:g} mm, "
+                f"radius {self.radius * 1e3:g} mm")
+
     def __repr__(self) -> str:
         return f"CircleGridTarget(rows={self.rows}, cols={self.cols}, pitch={self.pitch}, radius={self.radius})"
 
@@ -111,6 +119,10 @@ class CheckerboardTarget(PlanarTarget):
 
     def to_dict(self) -> dict:
         return {"type": self.kind, "rows": self.rows, "cols": self.cols, "square": self.square}
+
+    def describe(self) -> str:
+        """For a person: ``checkerboard 6 x 9 inner corners, squares of 25 mm``."""
+        return f"checkerboard {self.rows} x {self.cols} inner corners, squares of {self.square * 1e3:g} mm"
 
     def __repr__(self) -> str:
         return f"CheckerboardTarget(rows={self.rows}, cols={self.cols}, square={self.square})"

@@ -49,3 +49,32 @@ def test_every_cli_option_has_help():
             if not a.option_strings and a.dest != "help" and not a.help:
                 missing.append(f"{verb} {a.dest}")
     assert not missing, missing
+
+
+def test_swapped_images_get_a_hint(capsys):
+    rc = main(["measure", "--rig", str(RIG), "--target", str(TARGET), str(SAMPLE / "right" / "0000.png"),
+               str(SAMPLE / "left" / "0000.png")])
+    assert rc == 2
+    assert "left and right look swapped" in capsys.readouterr().err
+    # the right order gives no such hint
+    rc = main(["measure", "--rig", str(RIG), "--target", str(TARGET), str(SAMPLE / "left" / "0000.png"),
+               str(SAMPLE / "right" / "0000.png")])
+    assert rc == 0 and "swapped" not in capsys.readouterr().err
+
+
+def test_cli_errors_name_flags_not_api_keywords():
+    from stereo_fisheye.cli import cli_words
+
+    assert cli_words("the rig does not fit (rms 3.1 px > max_rms=2 px)") == "the rig does not fit (rms 3.1 px > --max-rms 2 px)"
+    assert cli_words("x: (pass --allow-implausible / check_plausible=False if it is meant)") == \
+        "x: (pass --allow-implausible if it is meant)"
+    assert cli_words("n_terms=7 is too many") == "--n-terms 7 is too many"
+
+
+def test_report_header_is_for_people(tmp_path):
+    rep = sf.accuracy_report(sf.load_rig(RIG), [(SAMPLE / "left" / "0000.png", SAMPLE / "right" / "0000.png")],
+                             sf.load_target(TARGET))
+    page = rep.html(rectified=False)
+    head = page[page.index("<h1>"): page.index("<h2>")]
+    assert "CircleGridTarget(" not in head and "circle grid 7 x 9, pitch 40 mm, radius 12 mm" in head
+    assert "Pairs left out of the summary" in page

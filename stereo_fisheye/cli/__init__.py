@@ -94,8 +94,27 @@ def _restore_sigterm(previous) -> None:
         signal.signal(signal.SIGTERM, previous)
 
 
+# API keywords that errors of the library name, and the flags a command-line user knows them by
+_FLAGS = {"max_rms": "--max-rms", "n_terms": "--n-terms", "fov_guess": "--fov-guess", "outlier_k": "--outlier-k",
+          "pixel_sigma": "--pixel-sigma", "board_warp": "--board-warp",
+          "theta_max_deg": "--theta-max", "step_px": "--step", "allow_unmatched": "--skip-unmatched",
+          "retry_failed": "--retry-failed", "scheduler_timeout": "--scheduler-timeout", "out_dir": "--out"}
+
+
+def cli_words(message: str) -> str:
+    """An error message in the command line's words: API keywords become the flags (``max_rms=2`` ->
+    ``--max-rms 2``), and "CLI flag / API keyword" alternatives keep the flag."""
+    import re
+
+    text = re.sub(r"(--[a-z-]+) / [a-z_]+=\w+", r"\1", message)
+    for kw, flag in _FLAGS.items():
+        text = re.sub(rf"(?<![\w-]){kw}=", f"{flag} ", text)
+        text = re.sub(rf"(?<![\w.-]){kw}(?![\w(])", flag, text)
+    return text
+
+
 def _fail(verb: str, message: str) -> int:
-    text = " ".join(message.split())  # one line, whatever the message held
+    text = " ".join(cli_words(message).split())  # one line, in the command line's words
     print(f"stereo-fisheye {verb}: error: {text}", file=sys.stderr)
     return 2
 

@@ -57,7 +57,14 @@ from .checks import (
     _plane_check,
     _shape_check,
 )
-from .plausibility import pair_check, refuse_identical_pixels, refuse_same_image, refuse_two_boards
+from .plausibility import (
+    SWAPPED_HINT,
+    looks_swapped,
+    pair_check,
+    refuse_identical_pixels,
+    refuse_same_image,
+    refuse_two_boards,
+)
 from .triangulate import Triangulation, triangulate
 
 MEASUREMENT_FORMAT = "stereo-fisheye/measurement"
@@ -576,7 +583,8 @@ def measure_pair(
         raise MeasurementError(
             f"{names[0]} / {names[1]}: only {n_ok} centres could be triangulated reliably "
             f"({len(rejected)} rejected); at least {min_common} are needed"
-            + ("; the images do not fit the rig's epipolar geometry: are they one pair of this rig?"
+            + (f"; {SWAPPED_HINT}" if looks_swapped(rig, ql, qr) else
+               "; the images do not fit the rig's epipolar geometry: are they one pair of this rig?"
                if n_ok == 0 and len(rejected) >= min_common else "")
         )
     index = np.flatnonzero(keep)
@@ -634,6 +642,8 @@ def measure_pair(
                          if isinstance(c, dict)},
     }
     summary["pair_check"] = pair_check(rig, summary, X, planarity.get("normal"))
+    if not summary["pair_check"]["fits_rig"] and looks_swapped(rig, ql[index], qr[index]):
+        summary["pair_check"]["reasons"].append(SWAPPED_HINT)
     info = {"method": method, "detection": how, "rig": {"baseline_m": rig.baseline, "left_model": rig.left.model,
                                                         "right_model": rig.right.model, "meta": rig.meta},
             "status": tri.status_counts(), "labels": label_info, "left_info": _jsonable(dl.info),

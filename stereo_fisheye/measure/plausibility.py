@@ -59,6 +59,27 @@ def refuse_two_boards(dets: tuple[Detection, Detection], names: tuple[str, str],
                                    "boards; cover or crop all but one")
 
 
+def looks_swapped(rig: StereoRig, ql: np.ndarray, qr: np.ndarray) -> bool:
+    """Whether the pair fits the rig far better with left and right exchanged (median reprojection
+    residual of a midpoint triangulation at most a fifth, most points triangulated)."""
+    from .triangulate import triangulate
+
+    if len(ql) < 3:
+        return False
+
+    def median_residual(a, b):
+        t = triangulate(rig, a, b, method="midpoint", full_output=True)
+        if t.valid.mean() < 0.8:
+            return np.inf
+        return float(np.median(np.hypot(*t.reprojection_error[t.valid].T)))
+
+    straight, swapped = median_residual(ql, qr), median_residual(qr, ql)
+    return bool(np.isfinite(swapped) and swapped < 0.2 * straight)
+
+
+SWAPPED_HINT = "left and right look swapped: the pair fits the rig with the two images exchanged"
+
+
 def calibration_sigma(rig: StereoRig) -> float | None:
     """Per-axis pixel noise of the rig's calibration (its residual RMS / sqrt 2), if the file says."""
     cal = (rig.meta or {}).get("calibration") if isinstance(rig.meta, dict) else None

@@ -213,7 +213,7 @@ def _render_html(rep: Report) -> str:
     d = s.get("distances", {})
     parts = [f"<h1>{html.escape(rep.title)}</h1>"]
     parts.append(f"<p class='muted'>{html.escape(rep.meta.get('tool', ''))} &middot; {html.escape(rep.meta.get('created', ''))}"
-                 f" &middot; target {html.escape(str(rep.target))} &middot; rig baseline {1e3 * rep.rig.baseline:.2f} mm,"
+                 f" &middot; target: {html.escape(rep.target.describe())} &middot; rig baseline {1e3 * rep.rig.baseline:.2f} mm,"
                  f" {html.escape(rep.rig.left.model)} / {html.escape(rep.rig.right.model)},"
                  f" {rep.rig.left.image_size[0]}x{rep.rig.left.image_size[1]} px</p>")
     if d.get("n"):

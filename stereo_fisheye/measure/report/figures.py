@@ -41,10 +41,14 @@ def _png(fig) -> bytes:
 def _fig_histogram(err_mm: np.ndarray, sig_mm: np.ndarray | None) -> bytes:
     fig = _figure()
     ax = fig.add_subplot()
-    lim = float(np.percentile(np.abs(err_mm), 99.5)) * 1.15 if err_mm.size else 1.0
+    # the whole range, counts on a log scale: the tails (a bad pair, a mislabelled centre) stay visible
+    lim = float(np.max(np.abs(err_mm))) * 1.05 if err_mm.size else 1.0
     lim = max(lim, 1e-6)
-    bins = np.linspace(-lim, lim, 61)
-    ax.hist(np.clip(err_mm, -lim, lim), bins=bins, density=True, color="#4c72b0", alpha=0.8, label="observed")
+    bins = np.linspace(-lim, lim, 81)
+    ax.hist(err_mm, bins=bins, density=True, color="#4c72b0", alpha=0.8, label="observed")
+    ax.set_yscale("log")
+    if err_mm.size:
+        ax.set_ylim(0.5 / (err_mm.size * (bins[1] - bins[0])), None)  # half a count per bin
     if sig_mm is not None and sig_mm.size:
         x = np.linspace(-lim, lim, 400)
         s = sig_mm[np.isfinite(sig_mm) & (sig_mm > 0)]
@@ -53,7 +57,7 @@ def _fig_histogram(err_mm: np.ndarray, sig_mm: np.ndarray | None) -> bytes:
             dens = np.mean(np.exp(-0.5 * (x[:, None] / sub[None]) ** 2) / (np.sqrt(2 * np.pi) * sub[None]), axis=1)
             ax.plot(x, dens, color="#dd8452", lw=2, label="predicted (from the reported uncertainties)")
     ax.set_xlabel("distance error (mm)")
-    ax.set_ylabel("density")
+    ax.set_ylabel("density (log scale)")
     ax.set_title("Distance errors over all pairs")
     ax.legend(loc="upper right", fontsize=8)
     return _png(fig)
