@@ -6,7 +6,6 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import stereo_fisheye as sf
@@ -78,3 +77,23 @@ def test_report_header_is_for_people(tmp_path):
     head = page[page.index("<h1>"): page.index("<h2>")]
     assert "CircleGridTarget(" not in head and "circle grid 7 x 9, pitch 40 mm, radius 12 mm" in head
     assert "Pairs left out of the summary" in page
+
+
+def test_long_phases_say_so_in_lines_when_not_on_a_terminal(tmp_path, capsys):
+    rc = main(["calibrate", "--images", str(SAMPLE / "left"), "--target", str(TARGET), "-o", str(tmp_path / "c.json"),
+               "--no-redetect"])
+    err = capsys.readouterr().err
+    assert rc == 0
+    assert "detect: 4/4 done" in err and "fitting the camera" in err  # no silent phase, no bar in a log
+    assert "\r" not in err
+
+
+def test_progress_lines_every_few_seconds(monkeypatch, capsys):
+    from stereo_fisheye.cli import common
+
+    monkeypatch.setattr(common, "LINE_EVERY_S", 0.0)
+    assert list(common.progress(range(3), total=3, desc="work", then="next phase")) == [0, 1, 2]
+    err = capsys.readouterr().err.splitlines()
+    assert err[:3] == [e for e in err[:3] if e.startswith("work: ")] and "work: 3/3 done" in err[3]
+    assert err[-1] == "next phase ..."
+    assert list(common.progress(range(2), disable=True)) == [0, 1] and capsys.readouterr().err == ""

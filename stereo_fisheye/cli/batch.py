@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 
-from .common import progress, table
+from .common import LINE_EVERY_S, phase, table
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -54,15 +55,30 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.workers < 1:
         raise InputError("--workers must be at least 1")
     bar = None
+    last = [0.0]
 
     def on_progress(s: BatchProgress) -> None:
         nonlocal bar
+        if args.quiet:
+            return
+        if not sys.stderr.isatty():  # a log: one line every few seconds and at the end
+            now = time.monotonic()
+            if now - last[0] >= LINE_EVERY_S or s.remaining == 0:
+                last[0] = now
+                print(f"pairs: {s.done + s.failed}/{s.total} (done {s.done}, failed {s.failed}, reused {s.skipped})",
+                      file=sys.stderr, flush=True)
+            return
         if bar is None:
-            bar = progress(None, total=s.total, desc="pairs", disable=True if args.quiet else None)
+            from tqdm import tqdm
+
+            bar = tqdm(total=s.total, desc="pairs", file=sys.stderr, leave=False)
         bar.n = s.done + s.failed
         bar.set_postfix(done=s.done, failed=s.failed, remaining=s.remaining, refresh=False)
         bar.refresh()
 
+    if not args.quiet:
+        phase("looking at earlier results and " + ("connecting to the scheduler" if args.scheduler
+                                                    else "starting a local Dask cluster"))
     try:
         res = measure_batch(
             args.rig, args.pairs, args.target, out_dir=args.out, scheduler=args.scheduler,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import guard, progress, table
+from .common import guard, phase, progress, table
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -97,8 +97,8 @@ def _deflection_line(d: dict | None) -> str:
             f"along z from the corners)")
 
 
-def _bar(total: int, desc: str):
-    return lambda it: progress(it, total=total, desc=desc)
+def _bar(total: int, desc: str, then: str | None = None):
+    return lambda it: progress(it, total=total, desc=desc, then=then)
 
 
 def _param_rows(cal) -> list[list[str]]:
@@ -215,7 +215,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     g = guard(args, inputs)
     out = g.add(args.output, "-o")
     opts = _options(args)
-    cal = calibrate_camera(views, target, names=names, progress=_bar(len(views), "detect"), skip_bad_input=True,
+    cal = calibrate_camera(views, target, names=names, skip_bad_input=True,
+                           progress=_bar(len(views), "detect", "fitting the camera (seed, Levenberg-Marquardt, outliers)"),
                            **opts)
     _report_skipped(cal.rejected, len(views))
     _print_camera(cal)
@@ -224,6 +225,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         print(line)
     extra = {}
     if args.split_halves:
+        phase("calibrating the even and the odd views apart")
         sh = split_halves(views, target, names=names, **opts)
         d = sh["difference"]
         print(f"split halves (even / odd views, {sh['a'].n_views} + {sh['b'].n_views}): the two cameras project "
@@ -240,6 +242,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         extra = {"split_halves": {k: v for k, v in d.items()}}
         cal.camera.meta["calibration"].update(extra)
     if args.compare_models:
+        phase("fitting the classic projections")
         fits = fit_projections(cal.detections, target, names=cal.names, fov_guess=args.fov_guess, loss=args.loss,
                                outlier_k=args.outlier_k)
         print(table([[f["model"], f"{f['rms']:.4f}" if np.isfinite(f["rms"]) else "-",
@@ -264,7 +267,9 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
     right = [q for _, q in pairing.pairs]
     g = guard(args, [*left, *right, Path(args.target)])
     out = g.add(args.output, "-o")
-    rc = calibrate_rig(left, right, target, names=[p.name for p in left], progress=_bar(len(left), "detect pairs"),
+    rc = calibrate_rig(left, right, target, names=[p.name for p in left],
+                       progress=_bar(len(left), "detect pairs", "fitting each camera, then both cameras and the rig "
+                                     "jointly (and detecting again with the calibrated lenses)"),
                        skip_bad_input=True,
                        **_options(args))
     _print_camera(rc.left, "left camera")

@@ -6,13 +6,48 @@ import sys
 from typing import Iterable, Sequence
 
 
-def progress(iterable: Iterable, total: int | None = None, desc: str = "", disable: bool | None = None):
-    """A progress bar on stderr (tqdm), silent when stderr is not a terminal unless forced."""
-    from tqdm import tqdm
+def progress(iterable: Iterable, total: int | None = None, desc: str = "", disable: bool | None = None,
+             then: str | None = None):
+    """Progress on stderr: a tqdm bar on a terminal, otherwise a line every few seconds (``desc: k/n``)
+    and one at the end, so that logs of long runs show where they are.  ``then``: a line printed
+    when the loop is done (the next, silent phase: "fitting ...").  ``disable=True``: nothing."""
+    if disable is True:
+        return _then(iterable, None)
+    if sys.stderr.isatty() and disable is None:
+        from tqdm import tqdm
 
-    if disable is None:
-        disable = not sys.stderr.isatty()
-    return tqdm(iterable, total=total, desc=desc, file=sys.stderr, disable=disable, leave=False)
+        return _then(tqdm(iterable, total=total, desc=desc, file=sys.stderr, leave=False), then)
+    return _then(_lines(iterable, total, desc), then)
+
+
+LINE_EVERY_S = 5.0  # seconds between progress lines when stderr is not a terminal
+
+
+def _lines(iterable, total, desc):
+    import time
+
+    t0 = last = time.monotonic()
+    k = 0
+    for k, item in enumerate(iterable, 1):
+        yield item
+        now = time.monotonic()
+        if now - last >= LINE_EVERY_S:
+            last = now
+            print(f"{desc}: {k}/{total if total is not None else '?'} ({now - t0:.0f} s)", file=sys.stderr, flush=True)
+    if time.monotonic() - t0 >= 2.0 or total is None or k >= 1:
+        print(f"{desc}: {k}/{total if total is not None else k} done ({time.monotonic() - t0:.1f} s)",
+              file=sys.stderr, flush=True)
+
+
+def _then(iterable, then):
+    yield from iterable
+    if then:
+        phase(then)
+
+
+def phase(text: str) -> None:
+    """One line on stderr announcing a phase that prints nothing else while it runs."""
+    print(f"{text} ...", file=sys.stderr, flush=True)
 
 
 def table(rows: Sequence[Sequence], header: Sequence[str] | None = None) -> str:

@@ -100,7 +100,7 @@ def run_measure(args) -> int:
 
 def run_report(args) -> int:
     from .. import FileFormatError, accuracy_report, pair_files
-    from .common import guard, progress
+    from .common import guard, phase, progress
 
     sigma = _sigma(args)
     d = Path(args.pairs)
@@ -133,6 +133,7 @@ def run_report(args) -> int:
               f"{100 * dd.get('coverage_95', float('nan')):.1f} % inside the reported 95 % interval")
     else:
         print(f"none of the {s['n_pairs']} pairs could be measured")
+    phase("drawing the report's figures")
     with g:
         rep.save_html(args.out, rectified=not args.no_rectified)
         rep.save_json(json_out)
