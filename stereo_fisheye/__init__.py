@@ -65,6 +65,8 @@ _API: dict[str, str] = {
     # rectification
     "correct_image": "rectify.correct",
     "rectify_rig": "rectify.rig",
+    "calibrated_fov_deg": "rectify.cameras",
+    "field_choice": "rectify.cameras",
     "RectifiedRig": "rectify.rig",
     "collinearity": "rectify.collinearity",
     # measurement

@@ -97,3 +97,27 @@ def test_progress_lines_every_few_seconds(monkeypatch, capsys):
     assert err[:3] == [e for e in err[:3] if e.startswith("work: ")] and "work: 3/3 done" in err[3]
     assert err[-1] == "next phase ..."
     assert list(common.progress(range(2), disable=True)) == [0, 1] and capsys.readouterr().err == ""
+
+
+def test_rectify_correct_and_compare_default_to_the_calibrated_field(tmp_path, capsys):
+    rig = sf.load_rig(RIG)
+    for cam in (rig.left, rig.right):
+        cam.meta["calibration"]["theta_max_observed_deg"] = 60.0  # calibrated to 60 deg off axis only
+    sf.save_rig(rig, tmp_path / "rig.json")
+    rect = sf.rectify_rig(rig, "latlon")
+    assert rect.info["field_rule"].startswith("the calibrated field (120.0 deg)")
+    lat0, lat1 = rect.info["lat_range_deg"]
+    assert -62 < lat0 < -50 and 50 < lat1 < 62  # not the +-89 deg of the whole lens
+    full = sf.rectify_rig(rig, "latlon", fov=180)
+    assert "beyond the calibrated field" in full.info["beyond_calibrated_field"]
+    rc = main(["rectify", "--rig", str(tmp_path / "rig.json"), str(SAMPLE / "left" / "0000.png"),
+               str(SAMPLE / "right" / "0000.png"), "-o", str(tmp_path / "r"), "--kind", "latlon", "--fov", "170"])
+    out = capsys.readouterr()
+    assert rc == 0 and "beyond the calibrated field (120.0 deg)" in out.err
+    sf.save_camera(rig.left, tmp_path / "a.json")
+    rc = main(["correct", "--camera", str(tmp_path / "a.json"), str(SAMPLE / "left" / "0000.png"), "-o",
+               str(tmp_path / "c.png"), "--kind", "latlon"])
+    out = capsys.readouterr()
+    assert rc == 0 and "field: the calibrated field (120.0 deg)" in out.out
+    rc = main(["compare", str(tmp_path / "a.json"), str(tmp_path / "a.json"), "--theta-max", "80"])
+    assert rc == 0 and "beyond the calibrated field" in capsys.readouterr().err

@@ -113,6 +113,13 @@ def run_compare(args: argparse.Namespace) -> int:
             g.add(out, flag)
     (a, pa), (b, pb) = _load_pair(args.a, args.b)
     c = compare_cameras(a, b, fit_rotation=not args.no_rotation, theta_max_deg=args.theta_max, step_px=args.step)
+    from .. import field_choice
+
+    beyond = field_choice([a, b], None if args.theta_max is None else 2 * args.theta_max, "compare")[1]
+    if beyond.get("beyond_calibrated_field"):
+        print(f"stereo-fisheye compare: warning: --theta-max {args.theta_max:g} deg reaches beyond the calibrated "
+              f"field ({beyond['calibrated_fov_deg'] / 2:.1f} deg off axis): there both models are extrapolated",
+              file=sys.stderr)
     rows = [["rms", f"{c.rms:.4f}"], ["median", f"{c.median:.4f}"], ["95 %", f"{c.p95:.4f}"],
             ["max", f"{c.max:.4f}"]]
     print(f"projection difference {args.a} -> {args.b} over {c.n} grid points up to {c.theta_max_deg:.1f} deg"

@@ -52,6 +52,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.set_defaults(func=run_correct)
 
 
+def _field_note(verb: str, info: dict) -> None:
+    """Say which field was used when it was the calibrated one, and warn beyond it."""
+    import sys
+
+    if info.get("field_rule"):
+        print(f"field: {info['field_rule']} (--fov to choose another)")
+    if info.get("beyond_calibrated_field"):
+        print(f"stereo-fisheye {verb}: warning: {info['beyond_calibrated_field']}", file=sys.stderr)
+
+
 def _size(text):
     if text is None:
         return None
@@ -111,6 +121,7 @@ def run_rectify(args: argparse.Namespace) -> int:
         write_json(names["json"], _rectification_record(rect, args))
     w, h = rect.output_camera.image_size
     print(f"rectified ({rect.kind}, {w}x{h}) -> {names['left']}, {names['right']}, {names['sbs']}")
+    _field_note("rectify", rect.info)
     return 0
 
 
@@ -149,6 +160,9 @@ def run_correct(args: argparse.Namespace) -> int:
     check_image_format(out, image)
     corrected, ocam = correct_image(image, camera, kind=args.kind, fov=args.fov, size=_size(args.size),
                                     method=args.method, interpolation=args.interpolation)
+    from .. import field_choice
+
+    _field_note("correct", field_choice([camera], args.fov, args.kind)[1])
     with g:
         write_image(out, corrected)
         save_camera(ocam, cam_out, source_camera=str(args.camera), image=str(args.image), method=args.method)

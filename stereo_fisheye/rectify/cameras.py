@@ -122,6 +122,31 @@ def _centre_pixel(camera: CameraModel) -> np.ndarray:
     return q
 
 
+def calibrated_fov_deg(camera: CameraModel) -> float | None:
+    """The full field (degrees) the camera's calibration data covered — twice the largest incidence
+    angle observed, recorded in ``meta["calibration"]["theta_max_observed_deg"]`` — or None."""
+    cal = camera.meta.get("calibration") if isinstance(camera.meta, dict) else None
+    t = cal.get("theta_max_observed_deg") if isinstance(cal, dict) else None
+    if isinstance(t, (int, float)) and np.isfinite(t) and t > 0:
+        return float(2.0 * t)
+    return None
+
+
+def field_choice(cameras, fov: float | None, kind: str) -> tuple[float | None, dict]:
+    """The field to use and what was said about it: by default the calibrated field of the cameras
+    (lat-lon), and a note when ``fov`` reaches beyond it (the lens model is extrapolated there)."""
+    cal = [calibrated_fov_deg(c) for c in cameras]
+    known = [c for c in cal if c is not None]
+    calibrated = min(known) if known else None
+    note: dict = {"calibrated_fov_deg": calibrated}
+    if fov is None and kind == "latlon" and calibrated is not None:
+        return calibrated, {**note, "field_rule": f"the calibrated field ({calibrated:.1f} deg)"}
+    if fov is not None and calibrated is not None and fov > calibrated + 1e-6:
+        note["beyond_calibrated_field"] = (f"the field asked for ({fov:g} deg) reaches beyond the calibrated field "
+                                           f"({calibrated:.1f} deg): there the lens model is extrapolated")
+    return fov, note
+
+
 def _field_camera(camera: CameraModel, fov: float | None) -> CameraModel:
     """The camera limited to rays within fov / 2 of its axis (unchanged when fov is None or wider)."""
     if fov is None or (camera.fov is not None and fov >= camera.fov):

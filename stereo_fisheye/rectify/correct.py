@@ -18,6 +18,7 @@ from .cameras import (
     _choose_latlon,
     _choose_perspective,
     _field_camera,
+    field_choice,
 )
 from .maps import (
     DEFAULT_STEP,
@@ -98,6 +99,7 @@ def correction_map(
     kind = _check_kind(kind)
     fov = _check_fov(fov, kind)
     size = _check_size(size)
+    fov, field = field_choice([camera], fov, kind)
     fx, fy = _centre_focal(camera)
     eye = np.eye(3)
     if kind == "perspective":
@@ -106,6 +108,7 @@ def correction_map(
     else:
         src = _field_camera(camera, fov)
         out, choice = _choose_latlon(size, [(src, eye)], max(fx, fy))
+    choice.update(field)
     mx, my, valid, info = build_map(out, src, eye, step=step, tol=tol, exact=exact)
     if kind == "perspective" and not valid.all():
         raise InputError(

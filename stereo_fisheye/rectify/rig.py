@@ -69,6 +69,7 @@ from .cameras import (
     _choose_latlon,
     _choose_perspective,
     _field_camera,
+    field_choice,
 )
 from .maps import (
     DEFAULT_STEP,
@@ -330,6 +331,7 @@ def rectify_rig(
     size = _check_size(size)
     R_left, R_right = rectifying_rotation(rig)
     focal = max(max(_centre_focal(rig.left)), max(_centre_focal(rig.right)))
+    fov, field = field_choice([rig.left, rig.right], fov, kind)
     cams = {"left": rig.left, "right": rig.right}
     if kind == "latlon":
         cams = {s: _field_camera(c, fov) for s, c in cams.items()}
@@ -349,5 +351,6 @@ def rectify_rig(
             )
         maps[s], valid[s], infos[s] = (mx, my), ok, info
     B = float(np.linalg.norm(rig.right_center_in_left))
+    choice.update(field)
     choice["maps"] = {s: infos[s].__dict__ for s in SIDES}
     return RectifiedRig(rig, kind, R_rect, out, B, maps, valid, choice)
