@@ -6,6 +6,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import stereo_fisheye as sf
@@ -121,3 +122,30 @@ def test_rectify_correct_and_compare_default_to_the_calibrated_field(tmp_path, c
     assert rc == 0 and "field: the calibrated field (120.0 deg)" in out.out
     rc = main(["compare", str(tmp_path / "a.json"), str(tmp_path / "a.json"), "--theta-max", "80"])
     assert rc == 0 and "beyond the calibrated field" in capsys.readouterr().err
+
+
+def test_decentring_is_chosen_by_default_and_the_pipeline_works_on_it():
+    """A 190 deg lens with decentring: the default calibration keeps p1, p2 (cross-validation says so),
+    fits to the noise, and measuring with the result works."""
+    from stereo_fisheye.synthetic import Decentering, RenderOptions, make_dataset, make_rig
+
+    target = sf.CircleGridTarget(7, 9, 0.04, 0.012)
+    rig = make_rig("equidistant", 190.0, (1280, 960), 0.12, seed=1)
+    opts = RenderOptions(decentering=Decentering(p1=6e-4, p2=-4e-4))
+    ds = make_dataset(rig, target, 12, render=False, seed=6, options=opts, distance=(0.2, 0.55), full=False,
+                      max_theta=95.0)
+    rng = np.random.default_rng(1)
+    sides = {"left": [], "right": []}
+    for i in range(len(ds.poses)):
+        for side in sides:
+            q, vis = ds.true_points(i, side)
+            sides[side].append(sf.Detection(q[vis] + rng.normal(0, 0.05, (vis.sum(), 2)), np.flatnonzero(vis),
+                                            rig.left.image_size))
+    rc = sf.calibrate_rig(sides["left"], sides["right"], target)
+    plain = sf.calibrate_rig(sides["left"], sides["right"], target, decentering=False)
+    assert rc.rig.left.model == "kannala_brandt_decentered" and "model_choice" in rc.info
+    # the noise (0.05 px per axis: 0.0707 px rms over both axes), not the lens's decentring
+    assert rc.rms < 0.075 and plain.rms > 1.2 * rc.rms
+    m = sf.measure_pair(rc.rig, sides["left"][0], sides["right"][0], target)
+    assert m.summary["distances"]["mean_abs_mm"] < 0.5
+    assert sf.rectify_rig(rc.rig, "latlon").output_camera.image_size[0] > 100

@@ -326,7 +326,7 @@ def calibrate_camera(
     outlier_k: float = 5.0,
     min_points: int = 6,
     max_rms: float | None = 2.0,
-    decentering: bool | str = False,
+    decentering: bool | str = "auto",
     redetect: bool = True,
     detector: Callable | None = None,
     progress: Callable | None = None,
@@ -370,8 +370,10 @@ def calibrate_camera(
         raises :class:`CalibrationError`.  None turns these quality gates off (e.g. to look at
         how a wrong model fails).
     decentering : bool or "auto"
-        Use ``kannala_brandt_decentered`` (True), or let cross-validation over the views decide
-        ("auto": kept only when it lowers the held-out error by more than 2 %).
+        Use ``kannala_brandt_decentered`` (True), plain ``kannala_brandt`` (False), or let
+        cross-validation over the views decide ("auto", the default: kept only when it lowers the
+        held-out error by more than 2 %; the choice and the held-out errors are in
+        ``info["model_choice"]`` and the camera file).  Only for ``model="kannala_brandt"``.
     redetect : bool
         With images: detect again with the calibrated camera and refine while the error drops.
     detector : callable (image, target, camera) -> Detection or None, optional

@@ -64,7 +64,7 @@ def calibrate_rig(
     names: Sequence[str] | None = None,
     fix: Sequence[str] = (),
     fov_guess: float | Sequence[float] | None = None,
-    decentering: bool | str = False,
+    decentering: bool | str = "auto",
     board_warp: bool = False,
     loss: str = "huber",
     outlier_k: float = 5.0,
@@ -96,7 +96,7 @@ def calibrate_rig(
         unreadable file or an image of a minority size loses only its own side of the pair, with
         the reason in ``.rejected``).
     decentering : bool or "auto"
-        As :func:`calibrate_camera`; with "auto" each camera's cross-validation is run and the
+        As :func:`calibrate_camera` (default "auto"): each camera's cross-validation is run and the
         decentred model is used for both cameras when either needs it.
     image_size : (width, height) or ((w, h), (w, h)), optional
         Checked against the detections.

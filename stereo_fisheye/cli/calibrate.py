@@ -26,9 +26,9 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--outlier-k", type=float, default=5.0, help="reject points beyond k robust sigmas (default 5)")
     p.add_argument("--max-rms", type=float, default=2.0,
                    help="fail when the final rms exceeds this many pixels (default 2; 0 = no limit)")
-    p.add_argument("--decentering", default="off", choices=("off", "on", "auto"),
-                   help="decentring terms p1, p2: off (default), on, or auto (kept only when cross-validation "
-                        "over the views says they help)")
+    p.add_argument("--decentering", default="auto", choices=("off", "on", "auto"),
+                   help="decentring terms p1, p2: auto (default: kept only when cross-validation over the views "
+                        "says they help), on, or off")
     p.add_argument("--no-redetect", action="store_true",
                    help="do not detect again with the calibrated camera (bias-corrected centres)")
     p.add_argument("--board-warp", action="store_true",

@@ -60,8 +60,9 @@ def refuse_two_boards(dets: tuple[Detection, Detection], names: tuple[str, str],
 
 
 def looks_swapped(rig: StereoRig, ql: np.ndarray, qr: np.ndarray) -> bool:
-    """Whether the pair fits the rig far better with left and right exchanged (median reprojection
-    residual of a midpoint triangulation at most a fifth, most points triangulated)."""
+    """Whether the pair fits the rig with left and right exchanged: the median reprojection residual
+    of a midpoint triangulation at most a fifth of the given order's and at the level of the rig's
+    calibration noise (at most 5x), most points triangulated."""
     from .triangulate import triangulate
 
     if len(ql) < 3:
@@ -74,7 +75,8 @@ def looks_swapped(rig: StereoRig, ql: np.ndarray, qr: np.ndarray) -> bool:
         return float(np.median(np.hypot(*t.reprojection_error[t.valid].T)))
 
     straight, swapped = median_residual(ql, qr), median_residual(qr, ql)
-    return bool(np.isfinite(swapped) and swapped < 0.2 * straight)
+    noise = calibration_sigma(rig) or 0.2  # px; a swapped pair fits at the level of noise, a wrong pair does not
+    return bool(np.isfinite(swapped) and swapped < 0.2 * straight and swapped < 5.0 * noise)
 
 
 SWAPPED_HINT = "left and right look swapped: the pair fits the rig with the two images exchanged"
