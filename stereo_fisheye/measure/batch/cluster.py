@@ -3,6 +3,7 @@ device (CPU / CUDA) the workers use."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -63,6 +64,25 @@ def _wait_for_a_worker(client, scheduler: str, timeout: float) -> None:
                          f"some (dask worker {scheduler}) or run without --scheduler") from None
 
 
+@contextlib.contextmanager
+def _sigint_ignored_by_children():
+    """Start worker processes with SIGINT ignored (an ignored signal stays ignored in a new Python
+    process): Ctrl-C reaches the whole process group, and only the client should act on it.  The
+    client itself only ignores it for the moment the processes are started (a Ctrl-C in that second
+    is not seen; the next one is)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 def local_cluster(workers: int | None = None):
     """A local ``dask.distributed`` cluster of ``workers`` processes (default: one per core), one
     thread each, its HTTP server on a free loopback port, quiet logs; returns ``(cluster, client)``."""
@@ -78,7 +98,7 @@ def local_cluster(workers: int | None = None):
     # CPU for the measurements rather than for the cluster's self-observation: the workers' statistical
     # profiler (samples the running task every 10 ms) is off, and the event-loop tick (20 ms) and the
     # system monitor (0.5 s) run less often — 5 % of a core idle becomes 2 %; and no malloc trimming
-    with dask.config.set(_QUIET_CLUSTER):
+    with dask.config.set(_QUIET_CLUSTER), _sigint_ignored_by_children():
         cluster = LocalCluster(n_workers=int(n), threads_per_worker=1, processes=True,
                                dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR)
     try:

@@ -29,8 +29,8 @@ from .records import (
     _same_input,
     code_fingerprint,
     file_signature,
-    record_digest,
     read_result,
+    record_digest,
     summary_row,
 )
 
@@ -61,6 +61,16 @@ _WORKER_INPUTS: dict[str, tuple[Any, Any]] = {}  # plugin key -> (rig, target), 
 _RECTIFIERS: dict[str, Any] = {}  # plugin key -> RectifiedRig, per worker process
 
 
+def _ignore_sigint() -> None:
+    """In a worker process: leave Ctrl-C (sent to the whole process group) to the client, which
+    shuts the cluster down; otherwise every worker prints its own KeyboardInterrupt traceback."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _worker_plugin_class():
     from distributed import WorkerPlugin
 
@@ -75,6 +85,7 @@ def _worker_plugin_class():
             from .worker import _WORKER_INPUTS
 
             _WORKER_INPUTS[self.key] = (self.rig, self.target)
+            _ignore_sigint()  # Ctrl-C is the client's to handle: a worker that a nanny restarted ignores it too
             if getattr(getattr(worker, "state", None), "nthreads", None) == 1:
                 import cv2
 

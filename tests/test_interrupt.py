@@ -1,0 +1,38 @@
+"""Ctrl-C anywhere ends with one line and exit status 130 — measure-batch too, whose worker processes
+receive the same SIGINT (it goes to the whole process group)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="process groups")
+def test_ctrl_c_during_measure_batch_is_one_line_and_130(tmp_path):
+    code = "import sys; from stereo_fisheye.cli import main; sys.exit(main())"
+    subprocess.run([sys.executable, "-c", code, "synth", "--out", str(tmp_path / "ds"), "--size", "320x240",
+                    "--pairs", "24"], check=True, capture_output=True)
+    p = subprocess.Popen([sys.executable, "-c", code, "measure-batch", "--rig", str(tmp_path / "ds" / "rig.json"),
+                          "--target", str(tmp_path / "ds" / "target.yaml"), "--pairs", str(tmp_path / "ds"),
+                          "--out", str(tmp_path / "out"), "--workers", "2"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    # wait until the batch is measuring (its first progress line), then Ctrl-C the whole group
+    t0 = time.monotonic()
+    line = ""
+    while "pairs:" not in line and time.monotonic() - t0 < 60:
+        line = p.stderr.readline()
+    os.killpg(p.pid, signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert err.strip().splitlines()[-1] == "stereo-fisheye measure-batch: interrupted; nothing partial was left behind"
+    assert not (tmp_path / "out" / ".measure-batch.lock").exists()
+    assert not list((tmp_path / "out").rglob("*.part"))
