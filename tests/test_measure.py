@@ -406,3 +406,22 @@ def test_collinearity_reference_uses_each_centres_own_covariance():
     tol = 4 * np.sqrt(2.0 / (dof * trials))  # 4 standard errors of a mean of chi-square / dof
     assert abs(np.mean(r2) / rows_exp**2 - 1) < tol + 0.03  # + the linearisation
     assert abs(np.mean(r2) / rows_one**2 - 1) > 0.5  # the first centre's sigma for all: far off
+
+
+def test_model_accuracy_floor_from_the_calibration_residuals():
+    """No point is known better in pixels than the rig's calibration reproduced real features: with a
+    calibration residual of 0.5 px per axis the stated uncertainty grows to match; without one in the
+    file (or with model_error=False) the pair's own noise is used."""
+    rig = sf.load_rig(ROOT / "calibration" / "rigs" / "sample_rig.json")
+    target = sf.load_target(SAMPLE / "target.yaml")
+    pair = (SAMPLE / "left" / "0000.png", SAMPLE / "right" / "0000.png")
+    own = sf.measure_pair(rig, *pair, target, model_error=False)
+    rig.meta["calibration"].update(rms_left_px=0.5 * np.sqrt(2), rms_right_px=0.5 * np.sqrt(2))
+    floored = sf.measure_pair(rig, *pair, target)
+    assert floored.summary["model_sigma_px"] == pytest.approx([0.5, 0.5])
+    assert floored.summary["pixel_sigma_used_px"] == pytest.approx(0.5, rel=0.02)
+    assert own.summary["pixel_sigma_used_px"] < 0.05
+    # the pair's own noise estimate (what the pair check uses) is unchanged
+    assert floored.summary["pixel_sigma_px"] == pytest.approx(own.summary["pixel_sigma_px"])
+    ratio = np.median(floored.point_std() / own.point_std())
+    assert 5 < ratio < 100  # the stated uncertainty follows the pixel floor (0.5 px vs ~0.01 px)

@@ -60,10 +60,12 @@ from .checks import (
 from .plausibility import (
     SWAPPED_HINT,
     looks_swapped,
+    model_sigma,
     pair_check,
     refuse_identical_pixels,
     refuse_same_image,
     refuse_two_boards,
+    with_model_floor,
 )
 from .triangulate import Triangulation, triangulate
 
@@ -424,6 +426,7 @@ def measure_pair(
     collinearity: bool = True,
     check_labels: bool = True,
     names: tuple[str, str] | None = None,
+    model_error: bool = True,
 ) -> Measurement:
     """Measure a known target with a calibrated rig from one image pair.
 
@@ -467,6 +470,13 @@ def measure_pair(
     names : (str, str), optional
         How to call the two images in messages (default: their paths, or "left image" /
         "right image").
+    model_error : bool
+        With an estimated pixel noise (no ``pixel_sigma``) and a rig file that records its
+        calibration residuals: no point is taken as known better, in pixels, than each camera's
+        calibration showed its model reproduces real features (residual RMS / sqrt 2 per axis) —
+        the model's own error, the board's flatness and blur, which a pair's epipolar residuals do
+        not show.  Where a pair's noise is below that, isotropic variance is added to reach it
+        (``summary["model_sigma_px"]``, ``summary["pixel_sigma_used_px"]``).  Default True.
 
     Returns
     -------
@@ -578,6 +588,16 @@ def measure_pair(
         # the centres' covariance shapes are known, their common scale (edge noise) is not
         pscale = tri.residual_scale()
         tri = tri.with_pixel_scale(pscale)
+    pair_sigma = tri.pixel_sigma.copy()  # the pair's own noise (the pair check compares it with the rig's)
+    # each centre's detection covariance (px^2): the ellipse-fit shape times the pair's scale, or sigma^2 I
+    C_detect = pcov * pscale if pcov is not None else pair_sigma[:, :, None, None] ** 2 * np.eye(2)
+    floor = model_sigma(rig) if (pixel_sigma is None and model_error) else None
+    if floor is not None and keep.any():
+        # model error, board flatness, blur: what the calibration's residual shows the model reproduces
+        tri = triangulate(rig, ql, qr, method=method, return_covariance=True, full_output=True,
+                          pixel_covariance=with_model_floor(C_detect, floor),
+                          calibration_covariance=calibration_covariance)
+        keep &= tri.valid
     n_ok = int(keep.sum())
     if n_ok < min_common:
         raise MeasurementError(
@@ -616,13 +636,12 @@ def measure_pair(
                     "worst_mm": float(rms.max()), "expected_rms_mm": float(np.sqrt(np.sum(ns * exp**2) / ns.sum()))}
     else:
         straight = {"n_lines": 0}
-    sig = tri.pixel_sigma
+    sig = pair_sigma
     coll = {}
     if collinearity:
         dets = (Detection(ql[index], ids_m, dl.image_size), Detection(qr[index], ids_m, dr.image_size))
-        # each centre's own covariance (px^2): the ellipse-fit shape times the pair's scale, or sigma^2 I
-        C = pcov * pscale if pcov is not None else sig[:, :, None, None] ** 2 * np.eye(2)
-        coll = _collinearity(rig, dets, target, {"left": C[index, 0], "right": C[index, 1]})
+        # the reference is detection noise alone: each centre's own covariance
+        coll = _collinearity(rig, dets, target, {"left": C_detect[index, 0], "right": C_detect[index, 1]})
     rep = tri.reprojection_error[index]
     std = np.sqrt(np.clip(np.diagonal(tri.covariance[index], axis1=1, axis2=2), 0, None))  # type: ignore[index]
     summary = {
@@ -630,7 +649,9 @@ def measure_pair(
         "n_left": len(dl), "n_right": len(dr), "n_common": n_common,
         "reprojection_rms_px": float(np.sqrt(np.mean(np.sum(rep**2, axis=1)))),
         "pixel_sigma_px": float(sig[0, 0]) if np.allclose(sig, sig[0, 0]) else float(np.sqrt(np.mean(sig**2))),
-        "pixel_sigma_estimated": bool(tri.sigma_estimated),
+        "pixel_sigma_estimated": bool(pixel_sigma is None),
+        "model_sigma_px": None if floor is None else [float(floor[0]), float(floor[1])],
+        "pixel_sigma_used_px": float(np.sqrt(np.mean(tri.pixel_sigma[index] ** 2))),
         "calibration_covariance": tri.calibration_jacobian is not None,
         "point_std_median_mm": 1e3 * float(np.median(np.sqrt(np.mean(std**2, axis=1)))),
         "range_m": [float(np.linalg.norm(X, axis=1).min()), float(np.linalg.norm(X, axis=1).max())],

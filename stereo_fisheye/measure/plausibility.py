@@ -93,6 +93,33 @@ def calibration_sigma(rig: StereoRig) -> float | None:
     return float(rms) / np.sqrt(2.0)
 
 
+def model_sigma(rig: StereoRig) -> tuple[float, float] | None:
+    """Per-axis pixel accuracy of each camera's model as its calibration measured it (residual RMS /
+    sqrt 2 of the left and of the right camera), or None when the rig file does not say."""
+    cal = (rig.meta or {}).get("calibration") if isinstance(rig.meta, dict) else None
+    if not isinstance(cal, dict):
+        return None
+    out = []
+    for key in ("rms_left_px", "rms_right_px"):
+        v = cal.get(key, cal.get("rms_px"))
+        if not isinstance(v, (int, float)) or not np.isfinite(v) or v <= 0:
+            return None
+        out.append(float(v) / np.sqrt(2.0))
+    return out[0], out[1]
+
+
+def with_model_floor(C: np.ndarray, floor: tuple[float, float]) -> np.ndarray:
+    """Pixel covariances (N, 2, 2, 2: point, side, 2 x 2) raised, where their mean per-axis variance is
+    below it, to each camera's model accuracy (isotropic variance added): a point measured with a model
+    is not known better than the calibration showed the model reproduces real features."""
+    C = np.array(C, float, copy=True)
+    for s in (0, 1):
+        var = 0.5 * (C[:, s, 0, 0] + C[:, s, 1, 1])
+        add = np.clip(floor[s] ** 2 - var, 0.0, None)
+        C[:, s] += add[:, None, None] * np.eye(2)
+    return C
+
+
 def view_angles_deg(rig: StereoRig, X: np.ndarray, normal: np.ndarray) -> dict:
     """Median angle (degrees) between the board normal and the lines of sight of each camera."""
     out = {}
