@@ -405,3 +405,31 @@ def test_cli_calibrate_rig_stereo_set_with_board_warp(stereo, target, tmp_path, 
     flat = sf.calibrate_rig(dl, dr, target, names=nl, redetect=False)
     assert meta["rms_left_px"] < flat.left.rms - 0.03 and meta["rms_right_px"] < flat.right.rms - 0.03
     assert rig.baseline == pytest.approx(flat.rig.baseline, abs=1e-3)
+
+
+@pytest.fixture(scope="module")
+def gmsl_rig(stereo, target):
+    (dl, nl), (dr, nr) = stereo
+    return sf.calibrate_rig(dl, dr, target, names=nl).rig, (dl, nl), (dr, nr)
+
+
+def test_report_on_real_pairs_leaves_out_pairs_that_do_not_fit_and_its_uncertainty_holds(gmsl_rig, target):
+    """The report over the real GMSL pairs with the rig calibrated from them: the pairs whose two images
+    are not one exposure (pixel noise many times the calibration's) are left out and named, the pairs the
+    calibration flagged are listed, and on the pairs kept the stated 95 % intervals cover the errors.
+
+    Bound: distances of one pair share one board and one detection, so the independent samples are the
+    pairs, not the ~1100 distances each; with n kept pairs of true coverage 0.95 the pooled share stays
+    above the binomial 0.1 % quantile of n trials (computed, not tuned), and below 0.995 (not inflated)."""
+    from scipy.stats import binom
+
+    rig, (dl, nl), (dr, nr) = gmsl_rig
+    rep = sf.accuracy_report(rig, list(zip(dl, dr)), target, names=nl)
+    left_out = {f["pair"] for f in rep.flagged}
+    assert {"left-0035.png", "left-0042.png", "left-0004.png", "left-0024.png"} <= left_out  # 2-6 px noise
+    assert all("do not fit the rig" in " ".join(f["reasons"]) for f in rep.flagged)
+    assert {"left-0015.png", "left-0019.png"} <= {f["view"] for f in rep.calibration_flagged}
+    n = rep.summary["n_measured"]
+    cov = rep.summary["distances"]["coverage_95"]
+    assert n >= 30
+    assert binom.ppf(0.001, n, 0.95) / n <= cov <= 0.995, cov

@@ -128,7 +128,8 @@ def run_report(args) -> int:
     s = rep.summary
     dd = s["distances"]
     if dd.get("n"):
-        print(f"{s['n_measured']} of {s['n_pairs']} pairs measured, {dd['n']} distances: mean |error| "
+        print(f"{s['n_measured']} of {s['n_pairs']} pairs measured and kept ({s.get('n_flagged', 0)} left out as not "
+              f"fitting the rig, {s['n_failed']} could not be measured), {dd['n']} distances: mean |error| "
               f"{dd['mean_abs_mm']:.3f} mm, 95th pct {dd['p95_abs_mm']:.3f} mm, max {dd['max_abs_mm']:.3f} mm; "
               f"{100 * dd.get('coverage_95', float('nan')):.1f} % inside the reported 95 % interval")
     else:
