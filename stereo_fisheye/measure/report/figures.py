@@ -125,8 +125,9 @@ def _fig_per_pair(names: list[str], rows: list[dict]) -> bytes:
     ax.bar(x - 0.2, mean, 0.4, label="mean |error|", color="#4c72b0")
     ax.bar(x + 0.2, p95, 0.4, label="95th percentile |error|", color="#8172b2")
     ax.plot(x, pred, "o", color="#dd8452", label="predicted RMS")
-    ax.set_xticks(x)
-    ax.set_xticklabels([Path(n).name for n in names], rotation=60, ha="right", fontsize=7)
+    step = max(1, int(np.ceil(len(names) / 40)))  # at most ~40 labels: readable, not overlapping
+    ax.set_xticks(x[::step])
+    ax.set_xticklabels([Path(n).name for n in names][::step], rotation=60, ha="right", fontsize=7)
     ax.set_ylabel("mm")
     ax.set_title("Distance errors per pair")
     ax.legend(fontsize=8)
