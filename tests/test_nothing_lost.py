@@ -440,3 +440,16 @@ def test_api_writers_never_write_over_their_inputs(S):
     with pytest.raises(sf.InputError, match="one of the inputs"):
         rep.save_json(S / "left" / "0001.png")
     assert _digest(S) == before
+
+
+def test_a_float_tiff_through_rectify_keeps_its_grey_levels(tmp_path):
+    """Before: PNGs of 0 and 1 (only an OpenCV warning).  Now the float image is scaled explicitly."""
+    for side in ("left", "right"):
+        img = sf.read_image(SAMPLE / side / "0000.png").astype(np.float32) / 255.0
+        sf.write_image(tmp_path / f"{side}.tif", img)
+        assert sf.read_image(tmp_path / f"{side}.tif").dtype == np.float32
+    rc = main(["rectify", "--rig", str(RIG), str(tmp_path / "left.tif"), str(tmp_path / "right.tif"), "-o",
+               str(tmp_path / "r")])
+    assert rc == 0
+    out = sf.read_image(tmp_path / "r" / "left_rect.png")
+    assert out.dtype == np.uint16 and len(np.unique(out)) > 200  # grey levels, not {0, 1}
