@@ -149,3 +149,12 @@ def test_decentring_is_chosen_by_default_and_the_pipeline_works_on_it():
     m = sf.measure_pair(rc.rig, sides["left"][0], sides["right"][0], target)
     assert m.summary["distances"]["mean_abs_mm"] < 0.5
     assert sf.rectify_rig(rc.rig, "latlon").output_camera.image_size[0] > 100
+
+
+def test_calibrate_says_whether_the_residuals_show_structure_and_draws_them(tmp_path, capsys):
+    rc = main(["calibrate", "--images", str(SAMPLE / "left"), "--target", str(TARGET), "-o", str(tmp_path / "c.json"),
+               "--no-redetect", "--residual-plot", str(tmp_path / "rf.png")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "residual field:" in out and "p = " in out
+    assert (tmp_path / "rf.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "residual_field" in sf.load_camera(tmp_path / "c.json").meta["calibration"]

@@ -292,6 +292,10 @@ def _camera_result(prob: _Problem, c: int, unc: Uncertainty, views: _Views,
     cal = CameraCalibration(cam, rms, per_view, cov, std, rejected, poses, list(views.names), sigma,
                             list(views.dets), resid, info, cov_formal)
     cam.meta = provenance(calibration={**cal.summary(), "target": target.to_dict(), "model": lens.name})
+    try:
+        cam.meta["calibration"]["residual_field"] = cal.residual_field().summary()
+    except InputError:
+        pass
     return cal
 
 

@@ -78,6 +78,15 @@ class CameraCalibration:
     def n_views(self) -> int:
         return len(self.per_view)
 
+    def residual_field(self, cells: tuple[int, int] = (8, 6), min_points: int = 10):
+        """The inlier residuals binned over the image with their standard errors, split into radial and
+        tangential parts, and a chi-square test of "no structure"
+        (:class:`stereo_fisheye.calibrate.diagnostics.ResidualField`; ``.png()`` draws it)."""
+        from .diagnostics import residual_field
+
+        pp = tuple(self.camera.project([[0.0, 0.0, 1.0]])[0])
+        return residual_field(self.detections, self.residuals, self.camera.image_size, pp, cells, min_points)
+
     def worst_view(self) -> dict | None:
         return max(self.per_view, key=lambda v: v["rms"]) if self.per_view else None
 

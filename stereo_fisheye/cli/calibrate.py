@@ -31,6 +31,9 @@ def _common(p: argparse.ArgumentParser) -> None:
                         "says they help), on, or off")
     p.add_argument("--no-redetect", action="store_true",
                    help="do not detect again with the calibrated camera (bias-corrected centres)")
+    p.add_argument("--residual-plot", metavar="PNG",
+                   help="write the residual field (binned mean residual vectors over the image) as a PNG figure; "
+                   "for a rig, PNG-left and PNG-right")
     p.add_argument("--board-warp", action="store_true",
                    help="also fit the board's deflection z = c_x (1 - u^2) + c_y (1 - v^2) (mm, shared by all "
                         "views; u, v the board coordinates in [-1, 1]); printed and saved in the metadata, the "
@@ -137,7 +140,24 @@ def _print_camera(cal, title: str = "") -> None:
     line = _uncertainty_line(cal.info.get("uncertainty"), "pairs" if title else "views")
     if line:
         print(line)
+    field = _field(cal)
+    if field is not None:
+        print(field.line(cal.camera.model))
     _print_rejected(cal.rejected)
+
+
+def _field(cal):
+    from .. import InputError
+
+    try:
+        return cal.residual_field()
+    except InputError:
+        return None
+
+
+def _side_name(path: str, side: str) -> Path:
+    p = Path(path)
+    return p.with_name(f"{p.stem}-{side}{p.suffix or '.png'}")
 
 
 def _print_rejected(rejected) -> None:
@@ -198,6 +218,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
         list_images,
         load_target,
         save_camera,
+        write_bytes,
         split_halves,
     )
 
@@ -214,6 +235,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
         inputs = [Path(args.detections), Path(args.target)]
     g = guard(args, inputs)
     out = g.add(args.output, "-o")
+    if args.residual_plot:
+        g.add(args.residual_plot, "--residual-plot")
     opts = _options(args)
     cal = calibrate_camera(views, target, names=names, skip_bad_input=True,
                            progress=_bar(len(views), "detect", "fitting the camera (seed, Levenberg-Marquardt, outliers)"),
@@ -252,12 +275,15 @@ def run_calibrate(args: argparse.Namespace) -> int:
             {k: v for k, v in f.items() if k != "camera"} for f in fits]
     with g:
         save_camera(cal.camera, out)
-    print(f"wrote {out}")
+        field = _field(cal) if args.residual_plot else None
+        if field is not None:
+            write_bytes(args.residual_plot, field.png(f"{Path(args.images or args.detections).name}: residual field"))
+    print(f"wrote {out}" + (f" and {args.residual_plot}" if args.residual_plot else ""))
     return 0
 
 
 def run_calibrate_rig(args: argparse.Namespace) -> int:
-    from .. import calibrate_rig, load_target, pair_files, rotation_vector, save_rig
+    from .. import calibrate_rig, load_target, pair_files, rotation_vector, save_rig, write_bytes
 
     target = load_target(args.target, check_plausible=not args.allow_implausible)
     pairing = pair_files(args.left, args.right)
@@ -267,6 +293,8 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
     right = [q for _, q in pairing.pairs]
     g = guard(args, [*left, *right, Path(args.target)])
     out = g.add(args.output, "-o")
+    plots = {s: g.add(_side_name(args.residual_plot, s), "--residual-plot") for s in ("left", "right")} \
+        if args.residual_plot else {}
     rc = calibrate_rig(left, right, target, names=[p.name for p in left],
                        progress=_bar(len(left), "detect pairs", "fitting each camera, then both cameras and the rig "
                                      "jointly (and detecting again with the calibrated lenses)"),
@@ -296,5 +324,9 @@ def run_calibrate_rig(args: argparse.Namespace) -> int:
     _print_rejected([r for r in rc.rejected if r.get("side") == "pair"])
     with g:
         save_rig(rc.rig, out)
-    print(f"wrote {out}")
+        for side, path in plots.items():
+            field = _field(getattr(rc, side))
+            if field is not None:
+                write_bytes(path, field.png(f"{side} camera: residual field"))
+    print(f"wrote {out}" + "".join(f" and {p}" for p in plots.values()))
     return 0
