@@ -433,3 +433,30 @@ def test_report_on_real_pairs_leaves_out_pairs_that_do_not_fit_and_its_uncertain
     cov = rep.summary["distances"]["coverage_95"]
     assert n >= 30
     assert binom.ppf(0.001, n, 0.95) / n <= cov <= 0.995, cov
+
+
+@pytest.mark.parametrize("cal_half", [0, 1])
+def test_uncertainty_holds_on_real_pairs_held_out_from_the_calibration(stereo, target, cal_half):
+    """The rig calibrated on one half of the GMSL pairs (even or odd), the report on the other half:
+    the pairs that do not fit the rig (noise, or board poses that disagree with the rig as the
+    calibration's own pairs did not) are left out, and on the pairs kept the stated 95 % intervals cover
+    the errors.  Bound as above: the independent samples are the pairs; with n kept pairs of true
+    coverage 0.95 the pooled share stays above the binomial 0.1 % quantile of n trials and below 0.995.
+    Before the pose test, two pairs whose board moved between the exposures (2 % and 19 % inside)
+    took the held-out coverage to 87 %."""
+    from scipy.stats import binom
+
+    (dl, nl), (dr, nr) = stereo
+    rig = sf.calibrate_rig(dl[cal_half::2], dr[cal_half::2], target, names=nl[cal_half::2]).rig
+    k = 1 - cal_half
+    rep = sf.accuracy_report(rig, list(zip(dl[k::2], dr[k::2])), target, names=nl[k::2])
+    n = rep.summary["n_measured"]
+    cov = rep.summary["distances"]["coverage_95"]
+    assert n >= 12
+    assert binom.ppf(0.001, n, 0.95) / n <= cov <= 0.995, (n, cov)
+    if cal_half == 0:  # the two moved boards are named with the pose reason
+        moved = {f["pair"]: " ".join(f["reasons"]) for f in rep.flagged}
+        assert all("board poses the two cameras see alone differ" in moved.get(p, "")
+                   for p in ("left-0041.png", "left-0045.png")), moved
+    print(f"held out (calibrated on the {'even' if cal_half == 0 else 'odd'} pairs): {n} kept, "
+          f"coverage {cov:.4f}")

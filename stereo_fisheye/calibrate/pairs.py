@@ -246,3 +246,62 @@ def _inconsistent_pairs(prob: _Problem, cal_l, cal_r, pose_l, pose_r, ratio_max:
         if worst:
             out[i] = worst
     return out
+
+
+def pair_pose_test(rig, X_board: np.ndarray, q_left: np.ndarray, q_right: np.ndarray, board_in_left) -> dict | None:
+    """One new pair held against a calibrated rig: the calibration's pair test, applied later.
+
+    The board pose is fitted alone in each camera (the rig's intrinsics fixed); their relative pose
+    is compared with the rig's ``(R, t)`` through its covariance -- the pair's own, scaled by the
+    factor the calibration's pairs showed (``rig.meta["calibration"]["pair_test"]``), plus the
+    rig transform's covariance (a new pair is independent of the rig estimate) -- as a squared
+    Mahalanobis distance against the 1e-4 tail of chi-square(6).  A board that moved between the
+    two exposures (along the baseline it leaves the epipolar residuals small but shifts the depth),
+    two images not taken together, or another rig's pair fails it.
+
+    Parameters
+    ----------
+    rig : StereoRig
+    X_board : (N, 3)
+        Board coordinates (m) of the points seen in both images.
+    q_left, q_right : (N, 2)
+        Their pixels.
+    board_in_left : (R (3, 3), t (3,))
+        A start for the left pose (e.g. the rigid fit of the triangulated points).
+
+    Returns
+    -------
+    dict or None
+        ``{"sigmas", "threshold_sigmas", "fits", "rotation_deg", "translation_mm", "covariance_scale"}``;
+        None when the rig file does not record its calibration's pair test (a rig from elsewhere or
+        from an older version) or the poses are not fixed by the points.
+    """
+    cal = (rig.meta or {}).get("calibration") if isinstance(rig.meta, dict) else None
+    pt = cal.get("pair_test") if isinstance(cal, dict) else None
+    if not isinstance(pt, dict):
+        return None
+    try:
+        scale = float(pt["covariance_scale"])
+        sig = [float(s) for s in pt["pixel_sigma_px"]]
+    except (KeyError, TypeError, ValueError):
+        return None
+    if not (np.isfinite(scale) and scale > 0 and len(sig) == 2 and all(np.isfinite(sig))) or len(X_board) < 4:
+        return None
+    Rb, tb = (np.asarray(board_in_left[0], float), np.asarray(board_in_left[1], float))
+    n = len(X_board)
+    z = np.zeros(n, dtype=np.int64)
+    ids = np.arange(n, dtype=np.int64)
+    fitted = []
+    for cam, q, init, s in ((rig.left, q_left, (Rb, tb), sig[0]),
+                            (rig.right, q_right, (rig.R @ Rb, rig.R @ tb + rig.t), sig[1])):
+        obs = Observations(z, z, np.asarray(X_board, float), np.asarray(q, float), z, ids)
+        fitted.append(_poses_alone(cam.lens, cam.params, [obs], [init], s)[0])
+    if fitted[0][2] is None or fitted[1][2] is None:
+        return None
+    R, t, C = _relative_with_cov(*fitted)
+    C = scale * C + (rig.covariance if rig.covariance is not None else 0.0)
+    d2 = _pair_distances({0: (R, t, C)}, rig.R, rig.t)[0]
+    sigmas = float(np.sqrt(d2)) if np.isfinite(d2) else float("inf")
+    return {"sigmas": sigmas, "threshold_sigmas": float(np.sqrt(CHI2_6_PAIR)), "fits": bool(d2 <= CHI2_6_PAIR),
+            "rotation_deg": float(np.degrees(np.linalg.norm(rotation_vector(R @ rig.R.T)))),
+            "translation_mm": float(1000 * np.linalg.norm(t - rig.t)), "covariance_scale": scale}

@@ -39,6 +39,7 @@ from .options import (
 )
 from .outliers import residual_norms
 from .pairs import (
+    CHI2_6_PAIR,
     _pair_reason,
     _pair_test,
     _poses_alone,
@@ -384,7 +385,11 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                "rig_std": {"rotation_deg": np.degrees(np.sqrt(np.diag(cov_rig)[:3])).tolist(),
                            "translation_mm": (1000 * np.sqrt(np.diag(cov_rig)[3:])).tolist()},
                "gauge": f"{GAUGE} held fixed in both cameras", "uncertainty": unc_rig,
-               "convergence": getattr(prob, "convergence", None)}
+               "convergence": getattr(prob, "convergence", None),
+               # what a later pair is held against (measure's pose test): the same chi-square(6) test
+               # with the covariance scale these pairs showed and the pixel noise their poses assumed
+               "pair_test": {"covariance_scale": float(scale), "pixel_sigma_px": [float(sig[0]), float(sig[1])],
+                             "threshold_chi2_6": CHI2_6_PAIR, "n_pairs": len(relc)}}
     if prob.st.warp is not None:
         summary["board_deflection"] = left.info["board_deflection"]
     rig = StereoRig(left.camera, right.camera, prob.st.R_rig, prob.st.t_rig, covariance=cov_rig,

@@ -5,5 +5,6 @@ one pair against the target's geometry (``pair``: ``measure_pair`` / ``Measureme
 distances, straightness, planarity and shape in ``checks``), the accuracy report (``report/``) and
 the distributed batch (``batch/``).
 
-May import: errors, geometry, imaging, io, models, camera, rig, targets, detect, rectify.
+May import: errors, geometry, imaging, io, models, camera, rig, targets, detect, calibrate (the pair
+test a calibration applied, held against a new pair), rectify.
 """

@@ -38,6 +38,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..calibrate.pairs import pair_pose_test
 from ..detect.detection import Detection
 from ..errors import DetectionError, InputError, MeasurementError
 from ..imaging.read import read_image
@@ -280,6 +281,10 @@ class Measurement:
             rows.append(("pair fits the rig", "yes" if pc.get("fits_rig") else "NO",
                          "-" if ratio is None else f"noise {ratio:.1f}x the calibration's (limit "
                                                    f"{pc.get('noise_ratio_limit', np.nan):g}x)"))
+            pt = pc.get("pose_test")
+            rows.append(("board poses agree with the rig", "-" if pt is None else "yes" if pt["fits"] else "NO",
+                         "not recorded in the rig file" if pt is None else
+                         f"{pt['sigmas']:.1f} sigmas (limit {pt['threshold_sigmas']:.1f})"))
             ang = pc.get("view_angle_deg") or {}
             if ang:
                 rows.append(("uncertainty backed", "yes" if pc.get("uncertainty_holds") else "NO",
@@ -662,7 +667,9 @@ def measure_pair(
         "collinearity": {s: {k: v for k, v in c.items() if not isinstance(v, list)} for s, c in coll.items()
                          if isinstance(c, dict)},
     }
-    summary["pair_check"] = pair_check(rig, summary, X, planarity.get("normal"))
+    board = shape["board_in_left"]
+    pose = pair_pose_test(rig, P_board, ql[index], qr[index], (np.array(board["R"]), np.array(board["t"])))
+    summary["pair_check"] = pair_check(rig, summary, X, planarity.get("normal"), pose)
     if not summary["pair_check"]["fits_rig"] and looks_swapped(rig, ql[index], qr[index]):
         summary["pair_check"]["reasons"].append(SWAPPED_HINT)
     info = {"method": method, "detection": how, "rig": {"baseline_m": rig.baseline, "left_model": rig.left.model,

@@ -6,8 +6,11 @@ both sides, a second board in view (the two sides may have picked different boar
 Checked after triangulating, and reported in ``summary["pair_check"]`` (never silently): whether
 the pair fits the rig — its pixel noise, estimated from its own reprojection (epipolar) residuals,
 against the noise the rig's calibration had (a pair moved between exposures, not synchronised, of
-another rig or paired with the wrong image has residuals far above it) — and whether the board is
-seen at a grazing angle, where the uncertainty model no longer covers the errors.
+another rig or paired with the wrong image has residuals far above it); whether the board poses each
+camera sees alone agree with the rig as the calibration's own pairs did (the calibration's pair test,
+:func:`stereo_fisheye.calibrate.pairs.pair_pose_test`: a board moved along the baseline between the
+exposures leaves the epipolar residuals small but not the poses); and whether the board is seen at a
+grazing angle, where the uncertainty model no longer covers the errors.
 """
 
 from __future__ import annotations
@@ -131,9 +134,11 @@ def view_angles_deg(rig: StereoRig, X: np.ndarray, normal: np.ndarray) -> dict:
     return out
 
 
-def pair_check(rig: StereoRig, summary: dict, X: np.ndarray, normal: np.ndarray | None) -> dict:
+def pair_check(rig: StereoRig, summary: dict, X: np.ndarray, normal: np.ndarray | None,
+               pose_test: dict | None = None) -> dict:
     """``{"fits_rig", "uncertainty_holds", "reasons", "noise_ratio", "calibration_sigma_px",
-    "view_angle_deg"}`` for one measured pair."""
+    "view_angle_deg", "pose_test"}`` for one measured pair (``pose_test``: the result of
+    :func:`~stereo_fisheye.calibrate.pairs.pair_pose_test`, None where the rig file cannot say)."""
     reasons: list[str] = []
     fits = True
     holds = True
@@ -147,6 +152,12 @@ def pair_check(rig: StereoRig, summary: dict, X: np.ndarray, normal: np.ndarray 
             reasons.append(f"pixel noise {sigma:.3g} px is {ratio:.0f}x the rig's calibration noise ({cal:.3g} px): "
                            "the images do not fit the rig (moved between exposures, not synchronised, another "
                            "rig, or wrongly paired)")
+    if pose_test is not None and not pose_test["fits"]:
+        fits = False
+        reasons.append(f"the board poses the two cameras see alone differ from the rig by {pose_test['rotation_deg']:.2g} "
+                       f"deg / {pose_test['translation_mm']:.2g} mm, {pose_test['sigmas']:.1f} sigmas where the "
+                       f"calibration's pairs stay within {pose_test['threshold_sigmas']:.1f}: the images do not fit the "
+                       "rig (the board moved between the exposures, not synchronised, or another rig)")
     angles = view_angles_deg(rig, X, normal) if normal is not None and len(X) else {}
     if angles and max(angles.values()) > GRAZING_LIMIT_DEG:
         holds = False
@@ -155,4 +166,4 @@ def pair_check(rig: StereoRig, summary: dict, X: np.ndarray, normal: np.ndarray 
                        f"{GRAZING_LIMIT_DEG:.0f} degrees the stated uncertainty is not backed (too optimistic)")
     return {"fits_rig": fits, "uncertainty_holds": holds and fits, "reasons": reasons,
             "noise_ratio": ratio, "calibration_sigma_px": cal, "view_angle_deg": angles,
-            "noise_ratio_limit": NOISE_RATIO_LIMIT, "grazing_limit_deg": GRAZING_LIMIT_DEG}
+            "noise_ratio_limit": NOISE_RATIO_LIMIT, "grazing_limit_deg": GRAZING_LIMIT_DEG, "pose_test": pose_test}
