@@ -168,6 +168,47 @@ def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60, t
     return out
 
 
+def inverse_table(f, df, tmax: float, nodes: int = 1024) -> tuple[float, np.ndarray]:
+    """``(f(tmax), theta)``: the inverse of an increasing ``f`` on [0, tmax] at ``nodes`` equally
+    spaced values of f -- a start for :func:`tabulated_newton` (built once per parameter vector)."""
+    fmax = float(f(np.array(tmax)))
+    return fmax, _bracketed_newton(f, df, np.linspace(0.0, fmax, nodes), tmax)
+
+
+def tabulated_newton(f, df, target: np.ndarray, tmax: float, table: tuple[float, np.ndarray],
+                     steps: int = 2, tol: float = 1e-12, fdf=None) -> np.ndarray:
+    """Solve f(t) = target on [0, tmax] as :func:`_bracketed_newton` does, for many points at once.
+
+    Start from linear interpolation in ``table`` (:func:`inverse_table`: uniform in f, so the cell
+    is found by arithmetic, no search), then ``steps`` Newton steps on the whole array; points whose
+    last step is still above ``tol`` rad (near a flat end of the range), or that left [0, tmax],
+    are solved again by the safeguarded :func:`_bracketed_newton`.  NaN where target > f(tmax).
+    ``fdf(t) -> (f(t), df(t))``: both at once, where that is cheaper than two calls.
+    """
+    fmax, th = table
+    target = np.asarray(target, float)
+    nodes = th.size
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(target) & (target >= 0) & (target <= fmax * (1 + 1e-15) + 1e-300)
+    x = np.where(ok, target, 0.0) * ((nodes - 1) / fmax)
+    i = np.minimum(x.astype(np.intp), nodes - 2)
+    t = th[i]
+    t += (x - i) * (th[i + 1] - t)
+    step = np.zeros_like(t)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for _ in range(steps):
+            fv, dv = fdf(t) if fdf is not None else (f(t), df(t))
+            fv -= target
+            fv /= dv
+            step = fv
+            t -= step
+    redo = ok & ~((np.abs(step) <= tol) & (t >= 0) & (t <= tmax))
+    if redo.any():
+        t[redo] = _bracketed_newton(f, df, target[redo], tmax)
+    t[~ok] = np.nan
+    return t
+
+
 def as_points(p, what: str = "points", nan_ok: bool = False) -> np.ndarray:
     """Validate an (N, 3) or (..., 3) float array of points or rays."""
     return _as_array(p, 3, what, nan_ok)

@@ -43,7 +43,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import ModelError
-from .base import COMMON_PARAMS, LensModel, _bracketed_newton
+from .base import COMMON_PARAMS, LensModel, _bracketed_newton, inverse_table, tabulated_newton
 from .registry import REGISTRY, register_model
 
 KB_MAX_TERMS = 5
@@ -58,6 +58,7 @@ class _Radial:
     dr_dparams: Callable[[np.ndarray, np.ndarray], np.ndarray]  # -> (..., n_radial)
     inverse: Callable[[np.ndarray, np.ndarray, float], np.ndarray] | None  # (r, params, theta_max)
     limit: Callable[[np.ndarray], float]
+    r_and_dr: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None  # both at once
 
 
 class RadialModel(LensModel):
@@ -217,12 +218,35 @@ class RadialModel(LensModel):
             with np.errstate(invalid="ignore", divide="ignore"):
                 th = self._radial.inverse(rd, kr, tmax)
         else:
-            th = _bracketed_newton(lambda t: self._radial.r(t, kr), lambda t: self._radial.dr_dtheta(t, kr), rd, tmax)
+            f = functools.partial(self._radial.r, k=kr)
+            df = functools.partial(self._radial.dr_dtheta, k=kr)
+            if rd.size >= TABLE_MIN_POINTS:  # many points: a tabulated start and two Newton steps
+                both = self._radial.r_and_dr
+                fdf = functools.partial(both, k=kr) if both is not None else (lambda t: (f(t), df(t)))
+                th = tabulated_newton(f, df, rd, tmax, self._table(kr, tmax, f, df), fdf=fdf)
+            else:
+                th = _bracketed_newton(f, df, rd, tmax)
         with np.errstate(invalid="ignore"):
             bad = ~(th <= tmax + 1e-12) | ~(rd >= 0)  # NaN compares False: NaN rd or theta is bad
         th = np.minimum(th, tmax)
         th[bad] = np.nan
         return th
+
+
+    def _table(self, kr: np.ndarray, tmax: float, f, df) -> tuple[float, np.ndarray]:
+        key = (self.name, kr.tobytes(), tmax)
+        table = _TABLES.get(key)
+        if table is None:
+            if len(_TABLES) >= 32:
+                _TABLES.clear()
+            table = _TABLES[key] = inverse_table(f, df, tmax)
+        return table
+
+
+# inverse tables of r(theta), per (model, radial parameters, theta limit): one is built the first
+# time an unprojection has at least TABLE_MIN_POINTS pixels (a map, a triangulation), then reused
+TABLE_MIN_POINTS = 4096
+_TABLES: dict[tuple, tuple[float, np.ndarray]] = {}
 
 
 def _const(v: float) -> Callable[[np.ndarray], float]:
@@ -326,6 +350,18 @@ def _kb_model(n: int) -> RadialModel:
             out = out * t * t + pw * ki
         return out
 
+    def r_and_dr(t, k):  # one Horner pass in t^2 for r and dr/dtheta (the Newton step's pair)
+        t2 = t * t
+        r_ = np.full_like(t, k[-1])
+        d_ = np.full_like(t, powers[len(k) - 1] * k[-1])
+        for j in range(len(k) - 2, -1, -1):
+            r_ *= t2
+            r_ += k[j]
+            d_ *= t2
+            d_ += powers[j] * k[j]
+        r_ *= t
+        return r_, d_
+
     def drdk(t, k):
         t = np.asarray(t, float)
         return np.stack([t**pw for pw in powers], axis=-1)
@@ -333,7 +369,7 @@ def _kb_model(n: int) -> RadialModel:
     return RadialModel(
         "kannala_brandt",
         tuple(f"k{i + 1}" for i in range(n)),
-        _Radial(r=r, dr_dtheta=drdt, dr_dparams=drdk, inverse=None, limit=kb_monotonic_limit),
+        _Radial(r=r, dr_dtheta=drdt, dr_dparams=drdk, inverse=None, limit=kb_monotonic_limit, r_and_dr=r_and_dr),
         f"r = k1 theta + ... + k{n} theta^{2 * n - 1} (eq 9), valid on its monotonic range",
     )
 
