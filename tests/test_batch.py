@@ -207,6 +207,30 @@ def test_rerun_reuses_complete_results_and_redoes_stale_ones(tmp_path, client):
     assert run(rig, pairs, tmp_path / "out2", client, measure_kw={"delay": 0.0}).counts["measured"] == 6
 
 
+def test_a_finished_batch_run_again_starts_no_cluster(tmp_path, client, monkeypatch):
+    """A rerun with nothing to do decides from the result files alone: no cluster is started (it
+    used to cost ~3 s), no scheduler contacted, and the results are reused."""
+    from stereo_fisheye.measure.batch import run as batch_run
+
+    pairs = _pairs(tmp_path / "survey", 3)
+    out = tmp_path / "out"
+    rig = _rig()
+    run(rig, pairs, out, client)
+
+    def no_cluster(*a, **k):
+        raise AssertionError("a cluster was started for a batch with nothing to do")
+
+    monkeypatch.setattr(batch_run, "local_cluster", no_cluster)
+    monkeypatch.setattr(batch_run, "connect", no_cluster)
+    res = sf.measure_batch(rig, pairs, TARGET, out_dir=out, measure_fn=fake_measure)
+    assert res.counts["measured"] == 0 and res.counts["skipped"] == 3 and res.workers == 0
+    res = sf.measure_batch(rig, pairs, TARGET, out_dir=out, measure_fn=fake_measure, scheduler="tcp://127.0.0.1:1")
+    assert res.counts["skipped"] == 3
+    write_image(pairs / "left" / "0001.png", 255 - read_image(pairs / "left" / "0001.png"))  # now there is work
+    with pytest.raises(AssertionError, match="a cluster was started"):
+        sf.measure_batch(rig, pairs, TARGET, out_dir=out, measure_fn=fake_measure)
+
+
 def test_failing_pairs_are_recorded_and_do_not_stop_the_batch(tmp_path, client):
     pairs = _pairs(tmp_path / "survey", 5)
     (pairs / "left" / "0001.png").write_bytes(b"\x89PNG\r\n\x1a\n not really")  # corrupt

@@ -77,8 +77,8 @@ def run(args: argparse.Namespace) -> int:
         bar.refresh()
 
     if not args.quiet:
-        phase("looking at earlier results and " + ("connecting to the scheduler" if args.scheduler
-                                                    else "starting a local Dask cluster"))
+        phase("looking at earlier results; then, for the pairs left to measure, " +
+              ("connecting to the scheduler" if args.scheduler else "starting a local Dask cluster"))
     try:
         res = measure_batch(
             args.rig, args.pairs, args.target, out_dir=args.out, scheduler=args.scheduler,

@@ -83,6 +83,14 @@ def _sigint_ignored_by_children():
         signal.signal(signal.SIGINT, old)
 
 
+def check_workers(workers) -> int:
+    """The local cluster's process count: ``workers``, or one per core; a bad value is InputError."""
+    n = default_workers() if workers is None else workers
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 1024:
+        raise InputError(f"workers must be a whole number from 1 to 1024, got {workers!r}")
+    return int(n)
+
+
 def local_cluster(workers: int | None = None):
     """A local ``dask.distributed`` cluster of ``workers`` processes (default: one per core), one
     thread each, its HTTP server on a free loopback port, quiet logs; returns ``(cluster, client)``."""
@@ -90,9 +98,7 @@ def local_cluster(workers: int | None = None):
 
     from distributed import Client, LocalCluster
 
-    n = default_workers() if workers is None else workers
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= 1024:
-        raise InputError(f"workers must be a whole number from 1 to 1024, got {workers!r}")
+    n = check_workers(workers)
     import dask
 
     # CPU for the measurements rather than for the cluster's self-observation: the workers' statistical

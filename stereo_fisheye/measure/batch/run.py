@@ -51,13 +51,14 @@ import datetime as _dt
 import os
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterable, Mapping
 
 from ...errors import InputError
 from ...io.files import write_json, write_text
 from .cluster import (
+    check_workers,
     DEFAULT_SCHEDULER_TIMEOUT,
     _check_device,
     _device_name,
@@ -265,6 +266,8 @@ def measure_batch(
     rectify_kw = dict(rectify_kw or {})
     if client is not None and scheduler is not None:
         raise InputError("give either a client or a scheduler address, not both")
+    if client is None and scheduler is None:
+        check_workers(workers)  # before any work, even where no cluster turns out to be needed
     tasks, pairing = collect_pairs(pairs, allow_unmatched=allow_unmatched)
     if out_dir is None:
         if not isinstance(pairs, (str, os.PathLike)):
@@ -288,32 +291,16 @@ def measure_batch(
         (out / RESULTS).mkdir(exist_ok=True)
         made = made_by or f"stereo-fisheye {__version__} measure-batch"
 
-        if client is None:
-            if scheduler is not None:
-                client = own_client = connect(scheduler, scheduler_timeout)
-                _wait_for_a_worker(client, scheduler, scheduler_timeout)
-            else:
-                own_cluster, client = local_cluster(workers)
-                own_client = client
-        dev = _check_device(client, device) if rectified else _device_name(device)
         key = f"stereo-fisheye-batch-{rig_fp[:12]}-{uuid.uuid4().hex[:8]}"
         job = _Job(key=key, out_dir=str(out.resolve()), rig_fp=rig_fp, settings_fp=settings_fp, ply=bool(ply),
-                   full=bool(full), rectified=bool(rectified), device=dev, rectify_backend=rectify_backend,
-                   rectify_kw=rectify_kw,
+                   full=bool(full), rectified=bool(rectified), device=_device_name(device),
+                   rectify_backend=rectify_backend, rectify_kw=rectify_kw,
                    rectify_fp=_digest({"kw": _describe(rectify_kw), "backend": rectify_backend}),
                    measure_kw=measure_kw, measure_fn=measure_fn, made_by=made, code=code_fingerprint(),
                    reuse_other_versions=bool(reuse_other_versions))
-        manifest = {
-            "format": BATCH_FORMAT, "version": FORMAT_VERSION, "rig_fingerprint": rig_fp,
-            "settings_fingerprint": settings_fp, "rig": rig.to_dict(), "target": target.to_dict(),
-            "settings": {"ply": job.ply, "full": job.full, "rectified": job.rectified, "device": dev,
-                         "measure_kw": _describe(measure_kw), "measure_fn": _describe(measure_fn),
-                         "rectify_kw": _describe(job.rectify_kw), "rectify_backend": rectify_backend},
-            "made_by": made, "started": _now(),
-        }
-        write_json(out / MANIFEST, manifest)
 
-        # what earlier runs left that is still good
+        # what earlier runs left that is still good (read before any cluster: a finished batch
+        # run again starts none)
         rows: dict[str, dict] = {}
         todo: list[PairTask] = []
         for t in tasks:
@@ -323,12 +310,32 @@ def measure_batch(
             else:
                 todo.append(t)
         skipped = len(rows)
+
+        if todo and client is None:
+            if scheduler is not None:
+                client = own_client = connect(scheduler, scheduler_timeout)
+                _wait_for_a_worker(client, scheduler, scheduler_timeout)
+            else:
+                own_cluster, client = local_cluster(workers)
+                own_client = client
+        if todo and rectified:
+            job = replace(job, device=_check_device(client, device))
+        dev = job.device
+        manifest = {
+            "format": BATCH_FORMAT, "version": FORMAT_VERSION, "rig_fingerprint": rig_fp,
+            "settings_fingerprint": settings_fp, "rig": rig.to_dict(), "target": target.to_dict(),
+            "settings": {"ply": job.ply, "full": job.full, "rectified": job.rectified, "device": dev,
+                         "measure_kw": _describe(measure_kw), "measure_fn": _describe(measure_fn),
+                         "rectify_kw": _describe(job.rectify_kw), "rectify_backend": rectify_backend},
+            "made_by": made, "started": _now(),
+        }
+        write_json(out / MANIFEST, manifest)
         state = BatchProgress(total=len(tasks), done=sum(r["status"] == "ok" for r in rows.values()),
                               failed=sum(r["status"] != "ok" for r in rows.values()), skipped=skipped)
         if progress:
             progress(state)
 
-        nthreads = max(1, sum(client.nthreads().values()))
+        nthreads = max(1, sum(client.nthreads().values())) if client is not None else 0
         t_run = time.perf_counter()
         if todo:
             plugin_name = key
