@@ -77,6 +77,10 @@ _API: dict[str, str] = {
     "accuracy_report": "measure.report.build",
     "Report": "measure.report.build",
     "measure_batch": "measure.batch.run",
+    "measure_points": "measure.scene.points",
+    "PointMeasurement": "measure.scene.points",
+    "dense_depth": "measure.scene.depth",
+    "DepthMap": "measure.scene.depth",
     # target-free line correction
     "estimate_line_correction": "lines.estimators",
     "line_correction_metrics": "lines.metrics",

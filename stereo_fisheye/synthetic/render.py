@@ -331,10 +331,29 @@ def render_view(
     opt = options or RenderOptions()
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     w, h = camera.image_size
-    s = max(1, int(opt.supersample))
-    offs = (np.arange(s) + 0.5) / s - 0.5
     R = np.asarray(R, float)
     t = np.asarray(t, float)
+    img = integrate_pixels(camera, lambda q: _radiance(camera, target, R, t, q, opt), opt, rng)
+    img = shade(img, camera, opt, rng)
+    if opt.occlusion > 0 and rng.uniform() < opt.occlusion:
+        # a random convex blob in the image over part of the board
+        p_occ = (target.center() + rng.uniform(-0.5, 0.5, 3) * [*target.extent, 0]) @ R.T + t
+        q_c = camera.project(p_occ[None], nan_ok=True)[0]
+        if np.all(np.isfinite(q_c)):
+            rad = rng.uniform(0.03, 0.08) * min(w, h)
+            cv2.circle(img, (int(q_c[0]), int(q_c[1])), int(rad), float(rng.uniform(0.2, 0.6)), -1)
+    return quantise(img, opt, rng)
+
+
+def integrate_pixels(camera: CameraModel, radiance, opt: RenderOptions, rng: np.random.Generator) -> np.ndarray:
+    """(H, W) float image: each pixel the mean of ``radiance(q (n, 2)) -> (n,)`` over its area -- a
+    regular ``opt.supersample`` grid, then (``opt.edge_supersample > 0``) a stratified, jittered grid
+    in the pixels whose samples disagree and their neighbours."""
+    import cv2
+
+    w, h = camera.image_size
+    s = max(1, int(opt.supersample))
+    offs = (np.arange(s) + 0.5) / s - 0.5
     acc = np.zeros((h, w))
     first = np.zeros((h, w))
     mixed = np.zeros((h, w), bool)
@@ -346,7 +365,7 @@ def render_view(
         for dy in offs:
             for dx in offs:
                 q = np.stack([uu + dx, vv + dy], -1).reshape(-1, 2)
-                val = _radiance(camera, target, R, t, q, opt).reshape(r1 - r0, w)
+                val = radiance(q).reshape(r1 - r0, w)
                 acc[r0:r1] += val
                 if k == 0:
                     first[r0:r1] = val
@@ -373,7 +392,15 @@ def render_view(
             n = sy.size
             jit = rng.uniform(0.0, 1.0 / e, (n, e * e, 2))
             q = np.stack([sx[:, None] + gx + jit[..., 0], sy[:, None] + gy + jit[..., 1]], -1).reshape(-1, 2)
-            img[sy, sx] = _radiance(camera, target, R, t, q, opt).reshape(n, e * e).mean(1)
+            img[sy, sx] = radiance(q).reshape(n, e * e).mean(1)
+    return img
+
+
+def shade(img: np.ndarray, camera: CameraModel, opt: RenderOptions, rng: np.random.Generator) -> np.ndarray:
+    """Optical blur, vignetting and uneven light (``opt``) applied to a float image (0..1)."""
+    import cv2
+
+    h, w = img.shape
     if opt.blur_sigma > 0:
         img = cv2.GaussianBlur(img, (0, 0), opt.blur_sigma)
     if opt.vignetting > 0 or opt.light_gradient > 0:
@@ -387,13 +414,11 @@ def render_view(
             proj = ((uu - w / 2) * np.cos(ang) + (vv - h / 2) * np.sin(ang)) / max(w, h)
             gain *= 1 + opt.light_gradient * proj
         img = img * gain
-    if opt.occlusion > 0 and rng.uniform() < opt.occlusion:
-        # a random convex blob in the image over part of the board
-        p_occ = (target.center() + rng.uniform(-0.5, 0.5, 3) * [*target.extent, 0]) @ R.T + t
-        q_c = camera.project(p_occ[None], nan_ok=True)[0]
-        if np.all(np.isfinite(q_c)):
-            rad = rng.uniform(0.03, 0.08) * min(w, h)
-            cv2.circle(img, (int(q_c[0]), int(q_c[1])), int(rad), float(rng.uniform(0.2, 0.6)), -1)
+    return img
+
+
+def quantise(img: np.ndarray, opt: RenderOptions, rng: np.random.Generator) -> np.ndarray:
+    """Sensor noise (``opt.noise_sigma`` grey levels of 8 bits) and quantisation to ``opt.bit_depth``."""
     scale = 255.0 if opt.bit_depth == 8 else 65535.0
     img = img * scale
     if opt.noise_sigma > 0:
