@@ -12,7 +12,7 @@ import importlib
 import sys
 
 # verb modules, in the order ``--help`` lists them
-VERB_MODULES = ("measure", "detect", "calibrate", "rectify", "lines", "interop", "batch", "synth")
+VERB_MODULES = ("measure", "detect", "calibrate", "rectify", "lines", "interop", "batch", "synth", "scene")
 
 
 def build_parser() -> argparse.ArgumentParser:
