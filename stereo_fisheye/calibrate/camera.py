@@ -87,7 +87,7 @@ from .results import CameraCalibration, _block, _deflection_info, _inflation
 from .seed import SEED_FOVS, seed_kannala_brandt, seed_poses
 from .solver import levenberg_marquardt
 from .uncertainty import Uncertainty, uncertainty
-from .views import _check_target, _detect, _prepare, _validate, _Views
+from .views import _check_target, _prepare, _redetect, _validate, _Views
 
 
 @dataclass
@@ -447,13 +447,14 @@ def _redetect_loop(cal: CameraCalibration, vw: _Views, target, lens, fix, opts, 
                    rounds: int = 2) -> CameraCalibration:
     """Detect again with the current camera (bias-corrected centres) while that lowers the error."""
     n_done = 0
+    raw = list(vw.dets)  # the first, camera-free detections: later rounds correct them through the camera
     for _ in range(rounds):
         dets = []
         for i, src in enumerate(vw.sources):
             if src is None:
                 dets.append(vw.dets[i])
                 continue
-            dets.append(_detect(src, target, cal.camera, detector))
+            dets.append(_redetect(raw[i], src, target, cal.camera, detector))
         try:
             vw2 = _validate(dets, vw.names, vw.sources, target, vw.image_size, side + " " if side else "",
                             notes=vw.notes)
@@ -468,6 +469,9 @@ def _redetect_loop(cal: CameraCalibration, vw: _Views, target, lens, fix, opts, 
     cal.info["redetect_rounds"] = n_done
     cal.camera.meta["calibration"]["redetect_rounds"] = n_done
     return cal
+
+
+CV_FTOL = 1e-6  # relative cost change that ends a cross-validation fold's fit
 
 
 def _holdout_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _Opts, k: int = 5) -> float:
@@ -487,7 +491,8 @@ def _holdout_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _O
                         prob.st.t_pose.copy(), prob.st.free_pose.copy())
         if prob.st.warp is not None:  # the held-out views see the same (fitted) board
             st.warp, st.warp_frame, st.free_warp = prob.st.warp.copy(), prob.st.warp_frame, True
-        st_tr, _ = levenberg_marquardt(st, _sub(prob.obs, train), None, opts.max_iter)
+        # warm-started from the fit on every view; a held-out rms needs no more than 1e-6 of the cost
+        st_tr, _ = levenberg_marquardt(st, _sub(prob.obs, train), None, opts.max_iter, CV_FTOL)
         st_te = st_tr.copy()
         st_te.free_intr = [np.zeros(lens.n_params, dtype=bool)]
         st_te.free_warp = False

@@ -140,6 +140,7 @@ def calibrate_rig(
     items_r, names_r, src_r = _load(right_views, None if right_is_files else names, "right ", skip_bad_input, notes_r)
     _refuse_same_sides(src_l, src_r, names_l)
     dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, None, progress)
+    raw = (list(dl), list(dr))  # camera-free: each later round corrects these through the refined rig
     vl = _validate(dl, names_l, src_l, target, sizes[0], "left ", skip_bad_input, notes_l)
     vr = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)
     _check_warp_views(opts, vl, "left ")
@@ -149,7 +150,7 @@ def calibrate_rig(
     rounds = 0
     if redetect and any(s is not None for s in src_l + src_r):
         for _ in range(2):
-            dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rc.rig)
+            dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rc.rig, raw=raw)
             try:
                 vl2 = _validate(dl, names_l, src_l, target, sizes[0], "left ", skip_bad_input, notes_l)
                 vr2 = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)

@@ -190,8 +190,26 @@ def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", det
     return _validate(dets, nm, src, target, image_size, side, skip_bad, notes)
 
 
-def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoRig | None, progress=None):
-    """Detections of both sides; a circle grid seen in both images is labelled consistently."""
+def _redetect(raw: Detection | None, src, target, camera, detector):
+    """One view detected with ``camera`` (bias-corrected centres): the first detection's correction
+    redone on its kept edges where it has them (the same result without the image work:
+    :func:`~stereo_fisheye.detect.circles.detector.bias_correct`), else the image detected again."""
+    from ..targets import CircleGridTarget
+
+    if detector is None and raw is not None and raw.edges is not None and not raw.info.get("bias_corrected") \
+            and isinstance(target, CircleGridTarget):
+        from ..detect.circles.detector import bias_correct
+
+        return bias_correct(raw, target, camera)
+    return _detect(src, target, camera, detector)
+
+
+def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoRig | None, progress=None,
+                  raw: tuple[list, list] | None = None):
+    """Detections of both sides; a circle grid seen in both images is labelled consistently.
+
+    ``raw``: the first, camera-free detections of every pair; with a rig, each is then corrected
+    through it (:func:`_redetect`) instead of detected again."""
     from ..targets import CircleGridTarget
 
     dl, dr = [], []
@@ -203,14 +221,20 @@ def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoR
         b = items_r[i] if src_r[i] is None else None
         if src_l[i] is not None and src_r[i] is not None and detector is None \
                 and isinstance(target, CircleGridTarget):
-            from ..detect.labels import detect_circle_grid_pair
+            from ..detect.labels import detect_circle_grid_pair, match_circle_labels
 
-            a, b = detect_circle_grid_pair(src_l[i], src_r[i], target, rig)
+            if rig is not None and raw is not None and raw[0][i] is not None and raw[1][i] is not None:
+                a, b = match_circle_labels(_redetect(raw[0][i], src_l[i], target, rig.left, detector),
+                                           _redetect(raw[1][i], src_r[i], target, rig.right, detector), target, rig)
+            else:
+                a, b = detect_circle_grid_pair(src_l[i], src_r[i], target, rig)
         else:
             if src_l[i] is not None:
-                a = _detect(src_l[i], target, rig.left if rig is not None else None, detector)
+                a = (_redetect(raw[0][i], src_l[i], target, rig.left, detector) if rig is not None and raw is not None
+                     else _detect(src_l[i], target, rig.left if rig is not None else None, detector))
             if src_r[i] is not None:
-                b = _detect(src_r[i], target, rig.right if rig is not None else None, detector)
+                b = (_redetect(raw[1][i], src_r[i], target, rig.right, detector) if rig is not None and raw is not None
+                     else _detect(src_r[i], target, rig.right if rig is not None else None, detector))
         dl.append(a)
         dr.append(b)
     return dl, dr

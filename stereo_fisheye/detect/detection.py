@@ -25,9 +25,14 @@ class Detection:
         Fitted ellipses (cx, cy, a, b, angle_deg) for circle targets.
     info : dict, optional
         Anything else the detector wants to say (method, bias correction applied, timings, ...).
+    edges : ((N, K, 2), (N, K)), optional
+        The edge points of each circle and their weights, kept in memory (never saved) by the
+        circle detector so that its bias correction can be redone with another camera without
+        the image (:func:`~stereo_fisheye.detect.circles.detector.bias_correct`).
     """
 
-    def __init__(self, points, ids, image_size, *, quality=None, ellipses=None, info: Mapping | None = None):
+    def __init__(self, points, ids, image_size, *, quality=None, ellipses=None, info: Mapping | None = None,
+                 edges=None):
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] != 2:
             if pts.size == 0:
@@ -62,6 +67,12 @@ class Detection:
             if a is not None and a.shape[0] != pts.shape[0]:
                 raise InputError(f"Detection {name} must have one row per point")
         self.info: dict[str, Any] = dict(info or {})
+        self.edges = None
+        if edges is not None:
+            e, w_ = np.asarray(edges[0], np.float64), np.asarray(edges[1], np.float64)
+            if e.ndim != 3 or e.shape[0] != pts.shape[0] or e.shape[2] != 2 or w_.shape != e.shape[:2]:
+                raise InputError("Detection edges must be ((N, K, 2), (N, K)) arrays, one row per point")
+            self.edges = (e, w_)
 
     def __len__(self) -> int:
         return int(self.ids.size)
@@ -73,6 +84,7 @@ class Detection:
             self.points[m], self.ids[m], self.image_size,
             quality=None if self.quality is None else self.quality[m],
             ellipses=None if self.ellipses is None else self.ellipses[m], info=self.info,
+            edges=None if self.edges is None else (self.edges[0][m], self.edges[1][m]),
         )
 
     def lookup(self, ids) -> np.ndarray:

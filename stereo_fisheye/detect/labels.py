@@ -35,7 +35,8 @@ def _relabel(det: Detection, perm: np.ndarray) -> Detection:
     new = perm[det.ids]
     order = np.argsort(new)
     d = det.subset(order)
-    return Detection(d.points, new[order], d.image_size, quality=d.quality, ellipses=d.ellipses, info=dict(det.info))
+    return Detection(d.points, new[order], d.image_size, quality=d.quality, ellipses=d.ellipses, info=dict(det.info),
+                     edges=d.edges)
 
 
 def _colrow(det: Detection, target: CircleGridTarget) -> np.ndarray:
@@ -72,6 +73,13 @@ def detect_circle_grid_pair(left, right, target: CircleGridTarget, rig: StereoRi
     target = _check_target(target)
     dl = detect_circle_grid(left, target, rig.left if rig is not None else None)
     dr = detect_circle_grid(right, target, rig.right if rig is not None else None)
+    return match_circle_labels(dl, dr, target, rig)
+
+
+def match_circle_labels(dl: Detection | None, dr: Detection | None, target: CircleGridTarget,
+                        rig: StereoRig | None = None) -> tuple[Detection | None, Detection | None]:
+    """The right detection's labels turned to agree with the left's (:func:`detect_circle_grid_pair`'s
+    rule, on detections already made); ``(left, None)`` when they cannot be matched with certainty."""
     if dl is None or dr is None:
         return dl, dr
     syms = grid_symmetries(target)

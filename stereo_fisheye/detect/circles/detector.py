@@ -269,33 +269,65 @@ def _detect(grey: np.ndarray, g: np.ndarray, target: CircleGridTarget, camera: C
     info["label_options"] = int(n_options)
     order = np.argsort(ids)
     ids, c, A, edges, wts, rms = ids[order], c[order], A[order], edges[order], wts[order], rms[order]
+    quality = 1.0 / (1.0 + rms / 0.05)
+    info["edge_rms_px_median"] = float(np.median(rms))
+    info["bias_corrected"] = False
+    raw = Detection(c, ids, (w, h), quality=quality, ellipses=ellipse_params(c, A), info=info, edges=(edges, wts))
+    if camera is None:
+        return raw
+    return _corrected(raw, target, camera, info)
+
+
+def _corrected(raw: Detection, target: CircleGridTarget, camera: CameraModel, info: dict) -> Detection | None:
+    """The bias-corrected detection of ``raw`` (ellipse centres with their edges) through ``camera``
+    (module docstring); None, with ``info["reason"]``, when too few circles survive."""
+    c, ids, ellipses = raw.points, raw.ids, raw.ellipses
+    edges, wts = raw.edges
     points = c.copy()
-    ellipses = ellipse_params(c, A)
     keep = np.ones(len(ids), bool)
     info["bias_corrected"] = False
-    if camera is not None:
-        bp = target.points()[ids]
-        pose = board_pose(camera, bp, c, edges, wts, target.radius)
-        if pose is None:
-            info["bias_note"] = "board pose fit failed; centres are ellipse centres"
-        else:
-            R, t, prms = pose
-            C, okc = fit_circles_in_space(camera, edges, wts, bp @ R.T + t, R[:, 2], target.radius)
-            q = camera.project(np.where(okc[:, None], C, 1.0), nan_ok=True)
-            okc &= np.all(np.isfinite(q), axis=1)
-            okc &= np.linalg.norm(np.nan_to_num(q, nan=1e9) - c, axis=1) < 0.2 * ellipses[:, 3] + 0.5
-            points = np.where(okc[:, None], q, c)
-            keep = okc
-            info["bias_corrected"] = True
-            info["board_in_cam"] = {"R": R.tolist(), "t": t.tolist()}
-            info["pose_rms_px"] = prms
-    quality = 1.0 / (1.0 + rms / 0.05)
-    info["edge_rms_px_median"] = float(np.median(rms[keep])) if keep.any() else float("nan")
-    det = Detection(points[keep], ids[keep], (w, h), quality=quality[keep], ellipses=ellipses[keep], info=info)
+    info.pop("bias_note", None)
+    bp = target.points()[ids]
+    pose = board_pose(camera, bp, c, edges, wts, target.radius)
+    if pose is None:
+        info["bias_note"] = "board pose fit failed; centres are ellipse centres"
+    else:
+        R, t, prms = pose
+        C, okc = fit_circles_in_space(camera, edges, wts, bp @ R.T + t, R[:, 2], target.radius)
+        q = camera.project(np.where(okc[:, None], C, 1.0), nan_ok=True)
+        okc &= np.all(np.isfinite(q), axis=1)
+        okc &= np.linalg.norm(np.nan_to_num(q, nan=1e9) - c, axis=1) < 0.2 * ellipses[:, 3] + 0.5
+        points = np.where(okc[:, None], q, c)
+        keep = okc
+        info["bias_corrected"] = True
+        info["board_in_cam"] = {"R": R.tolist(), "t": t.tolist()}
+        info["pose_rms_px"] = prms
+    if keep.any():
+        info["edge_rms_px_median"] = float(np.median(0.05 * (1.0 / raw.quality[keep] - 1.0)))
+    det = Detection(points[keep], ids[keep], raw.image_size, quality=raw.quality[keep], ellipses=ellipses[keep],
+                    info=info, edges=(edges[keep], wts[keep]))
     if len(det) < MIN_POINTS:
         info["reason"] = "too few circles after bias correction"
         return None
     return det
+
+
+def bias_correct(raw: Detection, target: CircleGridTarget, camera: CameraModel) -> Detection | None:
+    """Redo the bias correction of a circle-grid detection with another camera, without the image.
+
+    ``raw``: a detection made without a camera (its centres are the ellipse centres and it carries
+    the circles' edges, :attr:`Detection.edges`) -- e.g. the first detection of a calibration,
+    corrected again with each refined camera.  Same result as detecting the image again with
+    ``camera``, at a fraction of the cost (no image processing).  None when too few circles survive.
+
+    Raises
+    ------
+    InputError
+        ``raw`` carries no edges or was already bias-corrected.
+    """
+    if raw.edges is None or raw.info.get("bias_corrected") or raw.ellipses is None or raw.quality is None:
+        raise InputError("bias_correct needs a circle-grid detection made without a camera (with its edges)")
+    return _corrected(raw, target, camera, dict(raw.info))
 
 
 def detect_circle_grid(image, target: CircleGridTarget, camera: CameraModel | None = None) -> Detection | None:
