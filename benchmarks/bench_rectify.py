@@ -8,7 +8,8 @@ rectifying rotation and the same perspective output camera and size:
   between the two maps;
 * remapping a uint8 image (bicubic): ``RectifiedRig.remap`` against ``cv2.remap`` with OpenCV's maps;
 * whole-rig rectification (both maps, output camera choice), perspective and lat-lon;
-* the batched torch/kornia path: pairs per second for a batch, against the OpenCV loop.
+* the batched torch/kornia path (``kernel='auto'``: OpenCV's kernel on the CPU, ``grid_sample`` on a
+  GPU; and ``kernel='grid_sample'`` everywhere): pairs per second for a batch, against the OpenCV loop.
 
 Run:  python benchmarks/bench_rectify.py [--size 1280x960] [--repeat 7] [--batch 8] [--device cpu]
 Times are the best of ``--repeat`` runs (the machine may be shared).
@@ -133,20 +134,23 @@ def main() -> None:
     lefts = np.stack([img] * n)
     tl = torch.from_numpy(lefts)[:, None].to(device)
 
-    def run_torch():
-        a, b = rect.remap(tl, tl, backend="torch")
+    def run_torch(kernel):
+        a, b = rect.remap(tl, tl, backend="torch", kernel=kernel)
         if device.startswith("cuda"):
             torch.cuda.synchronize()
 
-    t_torch, t_loop = paired(run_torch, lambda: [rect.remap(im, im) for im in lefts], max(1, rep // 2))
     a_cv, _ = rect.remap(img, img)
-    a_t, _ = rect.remap(tl[:1], tl[:1], backend="torch")
-    diff = int(np.max(np.abs(a_t[0, 0].cpu().numpy().astype(int) - a_cv.astype(int))))
     print()
-    print(f"batched remap, {n} pairs of {w}x{h} uint8, bicubic:")
-    print(f"  torch/kornia on {device} ({torch.get_num_threads()} threads): {n / t_torch:8.1f} pairs/s")
-    print(f"  OpenCV loop:                        {n / t_loop:8.1f} pairs/s   (torch/OpenCV {t_loop / t_torch:.2f})")
-    print(f"  max |torch - OpenCV| = {diff} grey levels")
+    print(f"batched remap, {n} pairs of {w}x{h} uint8, bicubic, torch on {device} "
+          f"({torch.cuda.get_device_name() if device.startswith('cuda') else f'{torch.get_num_threads()} threads'}):")
+    # kernel auto: OpenCV's remap on the CPU (grid_sample on a GPU); grid_sample: torch's kernel everywhere
+    for kernel in ("auto", "grid_sample"):
+        t_torch, t_loop = paired(lambda k=kernel: run_torch(k), lambda: [rect.remap(im, im) for im in lefts],
+                                 max(1, rep // 2))
+        a_t, _ = rect.remap(tl[:1], tl[:1], backend="torch", kernel=kernel)
+        diff = int(np.max(np.abs(a_t[0, 0].cpu().numpy().astype(int) - a_cv.astype(int))))
+        print(f"  torch path, kernel={kernel:<12} {n / t_torch:8.1f} pairs/s   OpenCV loop {n / t_loop:8.1f} pairs/s   "
+              f"(torch/OpenCV {t_loop / t_torch:.2f}; max |torch - OpenCV| = {diff} grey levels)")
 
 
 if __name__ == "__main__":

@@ -337,7 +337,27 @@ def test_remap_keeps_channels_and_batches(rig, rect_p):
     assert batch.shape == (2,) + a.shape and np.array_equal(batch[1], a)
 
 
-def test_torch_backend_equals_opencv_within_interpolation_tolerance(rig, rect_ll):
+def test_torch_backend_on_the_cpu_uses_opencvs_kernel_with_the_same_results(rig, rect_ll):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("kornia")
+    left = _render_texture(rig.left, np.eye(3))
+    right = _render_texture(rig.right, rig.R)
+    a, b = rect_ll.remap(left, right)
+    ta, tb = rect_ll.remap(np.stack([left, left]), right, backend="torch")
+    assert np.array_equal(ta[1], a, equal_nan=True) and np.array_equal(tb, b, equal_nan=True)
+    l8 = left.astype(np.uint8)
+    a8, _ = rect_ll.remap(l8, l8)
+    for t in (torch.from_numpy(l8), torch.from_numpy(np.stack([l8, l8])), torch.from_numpy(np.stack([l8, l8]))[:, None]):
+        out, _ = rect_ll.remap(t, torch.from_numpy(right), backend="torch")
+        assert isinstance(out, torch.Tensor) and out.dtype == torch.uint8 and out.shape[-2:] == a8.shape
+        assert np.array_equal(out.reshape(-1, *a8.shape)[-1].numpy(), a8)
+    with pytest.raises(sf.InputError, match="kernel"):
+        rect_ll.remap(left, right, backend="torch", kernel="fast")
+
+
+@pytest.mark.parametrize("kernel", ["grid_sample", "auto"])
+def test_torch_backend_equals_opencv_within_interpolation_tolerance(rig, rect_ll, kernel):
+    """``grid_sample`` is the kernel a GPU runs: tested here on the CPU against OpenCV's."""
     torch = pytest.importorskip("torch")
     pytest.importorskip("kornia")
     left = _render_texture(rig.left, np.eye(3))
@@ -345,7 +365,7 @@ def test_torch_backend_equals_opencv_within_interpolation_tolerance(rig, rect_ll
     for interp, tol in (("bicubic", 0.06), ("bilinear", 0.06)):
         a, b = rect_ll.remap(left, right, interpolation=interp)
         ta, tb = rect_ll.remap(np.stack([left, left * 0.5, left]), np.stack([right, right, right]),
-                               interpolation=interp, backend="torch")
+                               interpolation=interp, backend="torch", kernel=kernel)
         assert ta.shape == (3,) + a.shape and ta.dtype == np.float32
         ok = rect_ll.valid["left"]
         assert np.array_equal(np.isnan(ta[0]), np.isnan(a))
@@ -357,10 +377,10 @@ def test_torch_backend_equals_opencv_within_interpolation_tolerance(rig, rect_ll
     # uint8 in, uint8 out; torch tensors in, tensors out (N, C, H, W)
     l8, r8 = left.astype(np.uint8), right.astype(np.uint8)
     a8, _ = rect_ll.remap(l8, r8)
-    t8, _ = rect_ll.remap(l8, r8, backend="torch")
+    t8, _ = rect_ll.remap(l8, r8, backend="torch", kernel=kernel)
     assert t8.dtype == np.uint8 and np.max(np.abs(t8.astype(int) - a8)) <= 1
     tt, _ = rect_ll.remap(torch.from_numpy(np.stack([left, left]))[:, None], torch.from_numpy(right)[None, None],
-                          backend="torch", device="cpu")
+                          backend="torch", device="cpu", kernel=kernel)
     a, _ = rect_ll.remap(left, right)  # bicubic
     assert isinstance(tt, torch.Tensor) and tuple(tt.shape) == (2, 1) + a.shape
     assert np.max(np.abs(tt[1, 0].numpy() - a)[rect_ll.valid["left"]]) < 0.06

@@ -48,6 +48,7 @@ def test_bias_correct_refuses_what_it_cannot_redo():
 
 
 def test_calibration_rounds_process_each_image_once(monkeypatch):
+    monkeypatch.setenv("STEREO_FISHEYE_WORKERS", "1")  # counted in this process
     calls = []
     orig = circ.find_blobs
 
@@ -60,6 +61,7 @@ def test_calibration_rounds_process_each_image_once(monkeypatch):
     R = sorted((SAMPLE / "right").glob("*.png"))
     rc = sf.calibrate_rig(L, R, T, decentering=False, max_rms=None)
     first = len(calls)
+    assert first >= len(L) + len(R)
     assert rc.rig.meta["calibration"]["redetect_rounds"] >= 1
     # one pass over the images (a second window only where the first does not label every circle)
     assert first <= 2 * (len(L) + len(R))
@@ -71,3 +73,39 @@ def test_calibration_rounds_process_each_image_once(monkeypatch):
     assert len(calls) > first
     assert again.rms == pytest.approx(rc.rms, rel=1e-9)
     assert np.allclose(again.rig.left.params, rc.rig.left.params, rtol=1e-9, atol=1e-9)
+
+
+def test_detection_over_the_cores_gives_what_one_process_gives(monkeypatch):
+    """The first detection of a calibration runs in forked workers (one per core): same detections, in
+    order, progress per view, and a worker's error reaches the caller as its own type."""
+    from stereo_fisheye.calibrate import views
+
+    L = sorted((SAMPLE / "left").glob("*.png"))
+    R = sorted((SAMPLE / "right").glob("*.png"))
+    imgs_l = [sf.read_image(p) for p in L]
+    imgs_r = [sf.read_image(p) for p in R]
+    out = {}
+    for workers in ("1", "2"):
+        monkeypatch.setenv("STEREO_FISHEYE_WORKERS", workers)
+        seen = []
+
+        def progress(it):
+            for i in it:
+                seen.append(i)
+                yield i
+
+        out[workers] = views._detect_pairs(imgs_l, imgs_r, imgs_l, imgs_r, T, None, None, progress)
+        assert sorted(seen) == list(range(len(L)))
+    for a, b in zip(out["1"][0] + out["1"][1], out["2"][0] + out["2"][1]):
+        assert np.array_equal(a.ids, b.ids) and np.array_equal(a.points, b.points)
+        assert a.edges is not None and np.array_equal(a.edges[0], b.edges[0])
+
+    def boom(i):
+        raise sf.InputError(f"view {i}: refused")
+
+    monkeypatch.setenv("STEREO_FISHEYE_WORKERS", "2")
+    with pytest.raises(sf.InputError, match="refused"):
+        views._map_views(boom, 6)
+    monkeypatch.setenv("STEREO_FISHEYE_WORKERS", "two")
+    with pytest.raises(sf.InputError, match="STEREO_FISHEYE_WORKERS"):
+        views.detection_workers()

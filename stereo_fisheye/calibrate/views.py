@@ -175,19 +175,79 @@ def _prepare(views, target: PlanarTarget, image_size, names, side: str = "", det
     """Turn images / paths / Detections into Detections, validated against the target."""
     notes: dict = {}
     items, nm, src = _load(views, names, side, skip_bad, notes)
-    it: Iterable = range(len(items))
-    if progress is not None and any(x is not None for x in src):
-        it = progress(it)
+
+    def one(i):
+        return (items[i], None) if src[i] is None else _detect_explain(src[i], target, None, detector)
+
+    found = _map_views(one, len(items), progress if any(x is not None for x in src) else None,
+                       parallel=detector is None and sum(x is not None for x in src) >= PARALLEL_MIN)
     dets = []
-    for i in it:
-        if src[i] is None:
-            dets.append(items[i])
-            continue
-        d, why = _detect_explain(src[i], target, None, detector)
+    for i, (d, why) in enumerate(found):
         if d is None and why:
             notes[i] = f"no target detected: {why}"
         dets.append(d)
     return _validate(dets, nm, src, target, image_size, side, skip_bad, notes)
+
+
+# images detected in forked worker processes, one per core, when there are at least this many
+PARALLEL_MIN = 4
+_JOB: list = []  # the per-view function, inherited by the forked workers (never pickled)
+
+
+def detection_workers() -> int:
+    """Processes that detect a calibration's images: ``STEREO_FISHEYE_WORKERS`` if set, else the
+    cores this process may run on (1: everything in this process)."""
+    env = os.environ.get("STEREO_FISHEYE_WORKERS", "").strip()
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise InputError(f"STEREO_FISHEYE_WORKERS must be a whole number, got {env!r}") from None
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _worker_init() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent hears Ctrl-C and ends the pool
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _run_job(i: int):
+    return _JOB[0](i)
+
+
+def _map_views(fn, n: int, progress=None, parallel: bool = True) -> list:
+    """``[fn(i) for i in range(n)]`` in order; over the cores in forked processes where it pays
+    (image detection: each view is independent), ``progress`` wrapping the views as they finish.
+    An exception of ``fn`` reaches the caller as it is."""
+    import multiprocessing as mp
+
+    workers = min(detection_workers(), n) if parallel else 1
+    out: list = [None] * n
+    # serial: one core, no fork on this platform, inside a worker already, or in a daemonic process
+    # (a Dask or multiprocessing worker, which may not have children)
+    if workers < 2 or "fork" not in mp.get_all_start_methods() or _JOB or mp.current_process().daemon:
+        it: Iterable = range(n) if progress is None else progress(range(n))
+        for i in it:
+            out[i] = fn(i)
+        return out
+    _JOB.append(fn)
+    try:
+        with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
+            def finished():
+                for i, r in enumerate(pool.imap(_run_job, range(n))):
+                    out[i] = r
+                    yield i
+
+            for _ in (finished() if progress is None else progress(finished())):
+                pass
+    finally:
+        _JOB.clear()
+    return out
 
 
 def _redetect(raw: Detection | None, src, target, camera, detector):
@@ -212,11 +272,7 @@ def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoR
     through it (:func:`_redetect`) instead of detected again."""
     from ..targets import CircleGridTarget
 
-    dl, dr = [], []
-    it: Iterable = range(len(items_l))
-    if progress is not None and any(x is not None for x in src_l + src_r):
-        it = progress(it)
-    for i in it:
+    def one(i):
         a = items_l[i] if src_l[i] is None else None
         b = items_r[i] if src_r[i] is None else None
         if src_l[i] is not None and src_r[i] is not None and detector is None \
@@ -235,9 +291,13 @@ def _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rig: StereoR
             if src_r[i] is not None:
                 b = (_redetect(raw[1][i], src_r[i], target, rig.right, detector) if rig is not None and raw is not None
                      else _detect(src_r[i], target, rig.right if rig is not None else None, detector))
-        dl.append(a)
-        dr.append(b)
-    return dl, dr
+        return a, b
+
+    n_img = sum(x is not None for x in src_l + src_r)
+    # image work over the cores; a round that only corrects kept edges (raw) is cheap where it is
+    found = _map_views(one, len(items_l), progress if n_img else None,
+                       parallel=detector is None and raw is None and n_img >= PARALLEL_MIN)
+    return [a for a, _ in found], [b for _, b in found]
 
 
 def _detect_explain(img, target, camera, detector):

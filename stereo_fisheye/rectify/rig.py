@@ -179,7 +179,8 @@ class RectifiedRig:
             self._cv[side] = opencv_maps(*self.maps[side])
         return self._cv[side]
 
-    def remap(self, left, right, interpolation: str = "bicubic", backend: str = "opencv", device: Any = None):
+    def remap(self, left, right, interpolation: str = "bicubic", backend: str = "opencv", device: Any = None,
+              kernel: str = "auto"):
         """The rectified pair.
 
         Parameters
@@ -191,6 +192,9 @@ class RectifiedRig:
             The size must be the rig cameras' ``image_size``.
         interpolation : {'bicubic', 'bilinear', 'nearest'} (+ 'lanczos' with opencv)
         backend : {'opencv', 'torch'}
+        kernel : {'auto', 'grid_sample'}
+            ``torch`` only: on the CPU, ``auto`` resamples with OpenCV's faster kernel (same results as
+            the OpenCV backend, tensors in, tensors out); ``grid_sample`` always uses torch's.
 
         Returns
         -------
@@ -205,22 +209,21 @@ class RectifiedRig:
         if backend == "torch":
             from .torch_backend import remap_pair
 
-            return remap_pair(self, left, right, interpolation, device)
+            return remap_pair(self, left, right, interpolation, device, kernel)
         if backend != "opencv":
             raise InputError(f"backend must be 'opencv' or 'torch', got {backend!r}")
         check_interpolation(interpolation)
-        out = []
-        for side, img in (("left", left), ("right", right)):
-            cam = self.source_camera(side)
-            cx, cy = self.cv_maps(side)
-            if isinstance(img, np.ndarray) and img.ndim >= 3 and img.shape[1:3] == cam.image_size[::-1] \
-                    and img.shape[:2] != cam.image_size[::-1]:
-                out.append(np.stack([remap(check_image(im, cam.image_size, f"{side} image {i}"), cx, cy,
-                                           self.valid[side], interpolation) for i, im in enumerate(img)]))
-            else:
-                out.append(remap(check_image(img, cam.image_size, f"{side} image"), cx, cy, self.valid[side],
-                                 interpolation))
-        return out[0], out[1]
+        return self._remap_side("left", left, interpolation), self._remap_side("right", right, interpolation)
+
+    def _remap_side(self, side: str, img, interpolation: str):
+        """One side through OpenCV's remap: an image, or a batch (N, H, W[, C]) looped."""
+        cam = self.source_camera(side)
+        cx, cy = self.cv_maps(side)
+        if isinstance(img, np.ndarray) and img.ndim >= 3 and img.shape[1:3] == cam.image_size[::-1] \
+                and img.shape[:2] != cam.image_size[::-1]:
+            return np.stack([remap(check_image(im, cam.image_size, f"{side} image {i}"), cx, cy,
+                                   self.valid[side], interpolation) for i, im in enumerate(img)])
+        return remap(check_image(img, cam.image_size, f"{side} image"), cx, cy, self.valid[side], interpolation)
 
     # -- points ------------------------------------------------------------------------------------
     def rectify_points(self, side: str, pixels) -> np.ndarray:

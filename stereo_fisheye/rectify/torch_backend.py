@@ -7,6 +7,11 @@ interpolation there uses the same kernel as OpenCV's ``INTER_CUBIC`` (Keys, a = 
 padding like ``BORDER_REPLICATE``, so the two paths agree to interpolation tolerance (OpenCV
 rounds coordinates to 1/32 px and 8-bit weights to fixed point).
 
+On the CPU the batch is resampled by OpenCV's kernel instead (``kernel="auto"``): ``grid_sample``'s
+bicubic runs at about a quarter of ``cv2.remap``'s speed there (``benchmarks/bench_rectify.py``), so
+a CPU batch gets the faster kernel and the same results as the OpenCV backend, in the layout and
+type it came in; ``kernel="grid_sample"`` forces torch's kernel (what runs on a GPU), e.g. to test it.
+
 torch and kornia are optional: they are imported here only, when this path is used.
 """
 
@@ -115,11 +120,50 @@ def _maps(rect, side: str, device, dtype, torch):
     return rect._torch_cache[key]
 
 
-def remap_pair(rect, left, right, interpolation: str = "bicubic", device: Any = None):
+KERNELS = ("auto", "grid_sample")
+
+
+def _on_cpu(img, device, torch) -> bool:
+    if device is not None:
+        return torch.device(device).type == "cpu"
+    return not isinstance(img, torch.Tensor) or img.device.type == "cpu"
+
+
+def _opencv_side(rect, side: str, img, interpolation: str, torch):
+    """One side of a CPU batch through OpenCV's kernel, returned in the layout and type it came in;
+    None where a tensor's type or layout has no OpenCV equivalent (then grid_sample does it)."""
+    if not isinstance(img, torch.Tensor):
+        return rect._remap_side(side, img, interpolation)
+    w, h = rect.source_camera(side).image_size
+    if img.dtype not in (torch.uint8, torch.int16, torch.float32, torch.float64) or img.ndim not in (2, 3, 4) \
+            or tuple(img.shape[-2:]) != (h, w) or (img.ndim == 4 and img.shape[1] not in (1, 3, 4)):
+        return None
+    a = img.detach().cpu().contiguous().numpy()
+    if img.ndim == 4:  # (N, C, H, W) -> (N, H, W, C)
+        a = np.ascontiguousarray(a.transpose(0, 2, 3, 1))
+        a = a[..., 0] if a.shape[-1] == 1 else a
+    elif img.ndim == 2:
+        a = a[None]
+    out = rect._remap_side(side, a, interpolation)
+    if img.ndim == 4:
+        out = out[..., None] if out.ndim == 3 else out
+        out = np.ascontiguousarray(out.transpose(0, 3, 1, 2))
+    elif img.ndim == 2:
+        out = out[0]
+    return torch.from_numpy(out)
+
+
+def remap_pair(rect, left, right, interpolation: str = "bicubic", device: Any = None, kernel: str = "auto"):
     """Resample batches of left and right images through a RectifiedRig's maps (see its ``remap``)."""
     if interpolation not in MODES:
         raise InputError(f"backend='torch' supports interpolation {tuple(MODES)}, got {interpolation!r}")
+    if kernel not in KERNELS:
+        raise InputError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     torch, kgt = _import()
+    if kernel == "auto" and _on_cpu(left, device, torch) and _on_cpu(right, device, torch):
+        got = [_opencv_side(rect, s, im, interpolation, torch) for s, im in (("left", left), ("right", right))]
+        if all(g is not None for g in got):
+            return got[0], got[1]
     outs = []
     with torch.no_grad():
         for side, img in (("left", left), ("right", right)):
