@@ -148,6 +148,53 @@ def load() -> str:
     return f"{la[0]:.2f} / {la[1]:.2f} / {la[2]:.2f}"
 
 
+def memory_run(n: int, cache: Path) -> int:
+    """The client's memory over a batch of ``n`` small pairs (the same rendered pair, hard-linked)."""
+    import resource
+
+    import psutil
+
+    import stereo_fisheye as sf
+    from stereo_fisheye.synthetic.render import make_dataset, make_rig
+
+    size = (320, 240)
+    src = cache / "memory_pair"
+    rig = make_rig("equisolid", 185, size, 0.12, seed=5)
+    target = sf.CircleGridTarget(*TARGET_ARGS)
+    if not (src / "right" / "0000.png").is_file():
+        make_dataset(rig, target, 1, out_dir=src, seed=6, distance=(0.3, 0.45))
+    work = Path(tempfile.mkdtemp(prefix="bench_batch_mem_"))
+    try:
+        for side in ("left", "right"):
+            (work / "survey" / side).mkdir(parents=True)
+            for i in range(n):
+                os.link(src / side / "0000.png", work / "survey" / side / f"{i:05d}.png")
+        me = psutil.Process()
+        samples: list[tuple[int, float]] = []
+        marks = {max(1, round(n * f)) for f in (0.1, 0.25, 0.5, 0.75, 1.0)}
+
+        def progress(state):
+            k = state.done + state.failed
+            if k in marks and (not samples or samples[-1][0] != k):
+                samples.append((k, me.memory_info().rss / 2**20))
+
+        t0 = time.perf_counter()
+        res = sf.measure_batch(rig, work / "survey", target, out_dir=work / "out", workers=2, progress=progress)
+        wall = time.perf_counter() - t0
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(f"{n} pairs of {size[0]}x{size[1]}, 2 workers: {res.counts['ok']} ok, {res.counts['failed']} failed, "
+              f"{wall:.1f} s ({n / wall:.1f} pairs/s); load {load()}")
+        print("client resident memory as the batch goes: " +
+              ", ".join(f"{k} pairs {mb:.0f} MiB" for k, mb in samples))
+        if len(samples) >= 2:
+            print(f"growth from {samples[0][0]} to {samples[-1][0]} pairs: {samples[-1][1] - samples[0][1]:+.1f} MiB "
+                  f"({1024 * (samples[-1][1] - samples[0][1]) / max(samples[-1][0] - samples[0][0], 1):+.1f} KiB/pair); "
+                  f"peak RSS of the client {peak:.0f} MiB")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--pairs", type=int, default=200, help="pairs in the survey (default 200)")
@@ -156,7 +203,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=4,
                     help="the survey is measured in this many interleaved rounds (direct, 1 worker, 2 workers "
                     "on every round-th pair), so that a change of load hits all three alike (default 4)")
+    ap.add_argument("--memory", type=int, metavar="N",
+                    help="instead: measure N small pairs (links to one rendered 320x240 pair) with 2 workers and "
+                    "print the client's resident memory as the batch goes (results are streamed to disk: it "
+                    "should stay flat) and its peak")
     args = ap.parse_args(argv)
+    if args.memory:
+        return memory_run(args.memory, args.cache)
 
     import cv2
 
