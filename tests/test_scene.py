@@ -273,6 +273,36 @@ def test_dense_depth_against_truth(depth, room):
     assert _coverage_ok(int(np.sum(np.abs(z) < Z95)), int(s.sum())), np.mean(np.abs(z) < Z95)
 
 
+def test_calibration_covariance_enters_the_dense_sigma(rig, pair, rect, depth):
+    """With a rig that carries a calibration covariance, each valid pixel's range variance gains the
+    calibration's share, as the exact propagation at that pixel's match gives it (within the variation
+    over one grid cell), and nothing else changes."""
+    from stereo_fisheye.measure.scene.depth import CAL_GRID_PX
+
+    pl, pr = len(rig.left.params), len(rig.right.params)
+    sd = np.concatenate([[2e-4, 0, 0.05, 0.1, 0.1], [2e-4, 0, 0.05, 0.1, 0.1], [1e-4] * 3, [1e-4] * 3])
+    assert sd.size == pl + pr + 6
+    cov_rig = sf.StereoRig(rig.left, rig.right, rig.R, rig.t, joint_covariance=np.diag(sd**2))
+    d1 = sf.dense_depth(cov_rig, *pair, rectified=sf.rectify_rig(cov_rig, "latlon"))
+    assert not depth.info["calibration_covariance"] and d1.info["calibration_covariance"]
+    assert np.array_equal(d1.valid, depth.valid)
+    np.testing.assert_allclose(d1.range[d1.valid], depth.range[depth.valid], rtol=1e-12)
+    extra = d1.range_std**2 - depth.range_std**2
+    assert np.all(extra[d1.valid] > 0)
+    # at grid pixels the calibration share is exact: check it against triangulate at their matches
+    vv, uu = np.mgrid[CAL_GRID_PX // 2:d1.valid.shape[0]:CAL_GRID_PX, CAL_GRID_PX // 2:d1.valid.shape[1]:CAL_GRID_PX]
+    sel = d1.valid[vv, uu]
+    v, u = vv[sel][::7], uu[sel][::7]
+    q = np.stack([u, v], -1).astype(float)
+    ql = rect.unrectify_points("left", q)
+    qr = rect.unrectify_points("right", np.stack([q[:, 0] - d1.disparity[v, u], q[:, 1]], -1))
+    tri = sf.triangulate(cov_rig, ql, qr, "optimal", return_covariance=True, full_output=True, pixel_sigma=1e-9)
+    X = d1.points[v, u]
+    e = X / np.linalg.norm(X, axis=1, keepdims=True)
+    want = np.einsum("ni,nij,nj->n", e, tri.covariance_calibration, e)
+    np.testing.assert_allclose(extra[v, u], want, rtol=1e-6)
+
+
 def test_latlon_keeps_at_least_twice_the_perspective_field(rig, pair, depth):
     persp = sf.dense_depth(rig, *pair, kind="perspective")
     c_ll, c_p = depth.coverage()["of_field"], persp.coverage()["of_field"]

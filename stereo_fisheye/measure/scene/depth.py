@@ -10,8 +10,9 @@
 4. Disparity to 3-D with the exact geometry of the rectified view
    (:meth:`~stereo_fisheye.RectifiedRig.points_from_disparity`: the two rays intersected in their
    epipolar plane), back in the left camera frame; the range sigma is ``|d range / d disparity|``
-   times the disparity sigma (pixel noise; the calibration covariance is not propagated per pixel
-   -- :func:`~stereo_fisheye.measure_points` does that for chosen points).
+   times the disparity sigma (pixel noise), and, where the rig carries a calibration covariance, its
+   share added in quadrature (propagated exactly on a 16-pixel grid, each pixel taking its nearest
+   grid value: the calibration error varies slowly and is shared by neighbouring pixels).
 
 A pixel is valid when SGBM found a disparity there, the refinement converged, both its left pixel
 and its right match are inside the two lenses' fields, and its point lies in front of both cameras.
@@ -29,6 +30,7 @@ from ...errors import InputError, MeasurementError
 from ...io.files import write_bytes, write_json
 from ...io.guard import guard_write
 from ...rectify.rig import RectifiedRig
+from ..triangulate import triangulate
 from .match import refine_disparity
 from .rectified import max_disparity, rectified_pair
 
@@ -229,6 +231,49 @@ def _to8(a: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return np.clip(np.round((np.nan_to_num(a, nan=0.0) - lo) * (255.0 / max(hi - lo, 1e-6))), 0, 255).astype(np.uint8)
 
 
+CAL_GRID_PX = 16  # the calibration's share of each pixel's sigma is computed on this grid, then interpolated
+
+
+def _calibration_range_std(rig, rect, disparity: np.ndarray, valid: np.ndarray, points: np.ndarray):
+    """Per-pixel range std (m) from the rig's calibration covariance alone, or None without one.
+
+    The calibration error moves neighbouring points alike, and varies slowly over the view: it is
+    propagated exactly (:func:`~stereo_fisheye.triangulate` with the calibration covariance and a
+    negligible pixel noise) at the valid pixels of a ``CAL_GRID_PX`` grid, and each valid pixel takes
+    the value of its nearest grid pixel with one."""
+    if rig.joint_covariance is None and rig.covariance is None and rig.left.covariance is None \
+            and rig.right.covariance is None:
+        return None
+    H, W = valid.shape
+    vv, uu = np.mgrid[CAL_GRID_PX // 2:H:CAL_GRID_PX, CAL_GRID_PX // 2:W:CAL_GRID_PX]
+    sel = valid[vv, uu]
+    if not sel.any():
+        return None
+    q = np.stack([uu[sel], vv[sel]], -1).astype(np.float64)
+    ql = rect.unrectify_points("left", q)
+    qr = rect.unrectify_points("right", np.stack([q[:, 0] - disparity[vv[sel], uu[sel]], q[:, 1]], -1))
+    tri = triangulate(rig, ql, qr, "optimal", return_covariance=True, full_output=True, pixel_sigma=1e-9)
+    if tri.covariance_calibration is None:
+        return None
+    X = points[vv[sel], uu[sel]]
+    e = X / np.linalg.norm(X, axis=1, keepdims=True)
+    s = np.sqrt(np.clip(np.einsum("ni,nij,nj->n", e, tri.covariance_calibration, e), 0, None))
+    coarse = np.full(vv.shape, np.nan)
+    coarse[sel] = np.where(np.isfinite(s), s, np.nan)
+    # nearest grid pixel with a value: fill the grid's holes from their neighbours, then expand
+    from scipy import ndimage
+
+    hole = ~np.isfinite(coarse)
+    if hole.all():
+        return None
+    _, (iy, ix) = ndimage.distance_transform_edt(hole, return_indices=True)
+    coarse = coarse[iy, ix]
+    gy = np.clip(np.arange(H) // CAL_GRID_PX, 0, coarse.shape[0] - 1)  # the nearest grid row / column
+    gx = np.clip(np.arange(W) // CAL_GRID_PX, 0, coarse.shape[1] - 1)
+    out = coarse[gy[:, None], gx[None, :]]
+    return np.where(valid, out, np.nan)
+
+
 def dense_depth(rig, left_image, right_image, kind: str = "latlon", *, min_range: float = 0.3, block: int = 5,
                 window: int = 11, min_score: float = 0.8, refine: bool = True, sigma_floor: float = DENSE_SIGMA_FLOOR, fov: float | None = None, size=None,
                 rectified: RectifiedRig | None = None) -> DepthMap:
@@ -329,9 +374,13 @@ def dense_depth(rig, left_image, right_image, kind: str = "latlon", *, min_range
     rng[valid] = r[good]
     rstd = np.full((H, W), np.nan)
     rstd[valid] = (dr * sd[ok])[good]
+    cal_std = _calibration_range_std(rig, rect, d, valid, points)
+    if cal_std is not None:  # the calibration's error: shared by neighbouring pixels, added in quadrature
+        rstd = np.sqrt(rstd**2 + cal_std**2)
     disp = np.where(valid, d, np.nan)
     dstd = np.where(valid, sd, np.nan)
     info = {"kind": kind, "size": [W, H], "min_range_m": min_range, "num_disparities": num, "block_px": int(block),
             "refined": bool(refine), "sigma_floor_px": sigma_floor, "noise_grey": pair.noise,
+            "calibration_covariance": cal_std is not None,
             "baseline_m": rect.baseline, "rectification": {k: v for k, v in rect.info.items() if k != "maps"}}
     return DepthMap(points, rng, rstd, valid, disp, dstd, rect, L, info, pair.names)
