@@ -60,18 +60,19 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from .algebraic import _critical_points_2d, _fit_algebraic, _model_ok  # noqa: F401 (re-exported)
 from .extraction import _grey_float, extract_lines
 from .model import (
     GREY_THRESHOLD,
     MAX_TERMS,
     METHODS,
     PAIR_TOLERANCE,
+    MODELS,
     LineCorrection,
     _check_center,
     _even_poly,
     _half_diagonal,
     _image_size,
-    _monotonic_limit,
 )
 
 
@@ -239,175 +240,7 @@ def _fit_gradient(xs: list[np.ndarray], n_terms: int):
     return kappa, info
 
 
-def _energy_poly(xs: list[np.ndarray], n_terms: int) -> np.ndarray:
-    """Coefficients of E(kappa) = sum_lines det(cov(corrected points)), a quartic.
-
-    One coefficient: a (5,) array, low order first.  Two: a (5, 5) array ``E[i, j]`` of
-    ``kappa2^i kappa4^j``.
-    """
-    shape = (5,) if n_terms == 1 else (5, 5)
-    E = np.zeros(shape)
-    for x in xs:
-        r2 = np.sum(x * x, axis=1)
-        # corrected point = x + sum_j kappa_j r^(2j) x : columns 0 (constant), 1.. (per kappa_j)
-        terms = [x] + [x * (r2**j)[:, None] for j in range(1, n_terms + 1)]
-        terms = [t - t.mean(axis=0) for t in terms]
-
-        sxx, syy, sxy = (_moment(terms, n_terms, a, b) for a, b in ((0, 0), (1, 1), (0, 1)))
-        if n_terms == 1:
-            E += np.convolve(sxx, syy) - np.convolve(sxy, sxy)
-        else:
-            E += _polymul2(sxx, syy) - _polymul2(sxy, sxy)
-    return E
-
-
-def _moment(terms: list[np.ndarray], n_terms: int, a: int, b: int) -> np.ndarray:
-    """Mean over points of (sum_i kappa_i T_i[:, a]) (sum_j kappa_j T_j[:, b]), kappa_0 = 1, as a polynomial."""
-    if n_terms == 1:
-        out = np.zeros(3)
-        for i in range(2):
-            for j in range(2):
-                out[i + j] += np.mean(terms[i][:, a] * terms[j][:, b])
-        return out
-    out = np.zeros((3, 3))
-    expo = [(0, 0), (1, 0), (0, 1)]
-    for i in range(3):
-        for j in range(3):
-            out[expo[i][0] + expo[j][0], expo[i][1] + expo[j][1]] += np.mean(terms[i][:, a] * terms[j][:, b])
-    return out
-
-
-def _polymul2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Product of two bivariate polynomials given as coefficient arrays ``a[i, j] x^i y^j``."""
-    out = np.zeros((a.shape[0] + b.shape[0] - 1, a.shape[1] + b.shape[1] - 1))
-    for i in range(a.shape[0]):
-        for j in range(a.shape[1]):
-            if a[i, j] != 0:
-                out[i:i + b.shape[0], j:j + b.shape[1]] += a[i, j] * b
-    return out
-
-
-def _model_ok(kappa: np.ndarray, rho_max: float) -> bool:
-    """The correction is one-to-one (r C(r) increasing) and positive on [0, rho_max]."""
-    k = np.concatenate([[1.0], kappa])
-    return _monotonic_limit(k, np.inf) > rho_max and bool(np.all(_even_poly(k, np.linspace(0, rho_max, 64) ** 2) > 0))
-
-
-def _eval2(E: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.polynomial.polynomial.polyval2d(a, b, E)
-
-
-def _fit_algebraic(xs: list[np.ndarray], n_terms: int, rho_max: float):
-    P = np.polynomial.polynomial
-    E = _energy_poly(xs, n_terms)
-    if n_terms == 1:
-        roots = np.roots(P.polyder(E)[::-1])
-        cands = [np.array([z.real]) for z in roots if abs(z.imag) <= 1e-8 * max(1.0, abs(z))]
-        energies = [float(P.polyval(c[0], E)) for c in cands]
-        n_crit = len(cands)
-    else:
-        cands, n_crit = _critical_points_2d(E)
-        energies = [float(_eval2(E, c[0], c[1])) for c in cands]
-    best, best_e = None, np.inf
-    for c, e in zip(cands, energies):
-        if e < best_e and _model_ok(c, rho_max):
-            best, best_e = c, e
-    if best is None:
-        raise InputError(
-            "algebraic method: no critical point of the energy gives a one-to-one correction on the image; "
-            "the lines do not constrain the distortion"
-        )
-    info = {"critical_points": int(n_crit), "energy": float(best_e), "polynomial_degree": 4}
-    return best, info
-
-
-def _critical_points_2d(E: np.ndarray) -> tuple[list[np.ndarray], int]:
-    """Real solutions of grad E = 0 for a bivariate quartic ``E[i, j] a^i b^j``.
-
-    The two cubic gradient equations are written as polynomials in ``b`` with coefficients in
-    ``a``; their resultant vanishes where they share a root, i.e. where the 6x6 Sylvester matrix
-    ``S(a) = S0 + a S1 + a^2 S2 + a^3 S3`` is singular: a polynomial eigenvalue problem, solved by
-    linearisation (an 18 x 18 generalised eigenproblem).  For every real eigenvalue ``a`` the
-    common root ``b`` follows from the cubics; two Newton steps polish each solution.
-    """
-    from scipy.linalg import eig
-
-    Ea = np.zeros((5, 5))
-    Eb = np.zeros((5, 5))
-    for i in range(5):
-        for j in range(5):
-            if i > 0:
-                Ea[i - 1, j] += i * E[i, j]
-            if j > 0:
-                Eb[i, j - 1] += j * E[i, j]
-    Ea, Eb = Ea[:4, :4], Eb[:4, :4]
-    # coefficient of b^j in each equation, as a polynomial in a (cubic): C[eq][j] = Ea[:, j]
-    n = 3  # degree in b of each equation
-    S = np.zeros((4, 2 * n, 2 * n))  # S[d] multiplies a^d
-    for row in range(n):  # rows of the first equation, shifted
-        for j in range(n + 1):
-            S[:, row, row + (n - j)] = Ea[:, j]
-    for row in range(n):
-        for j in range(n + 1):
-            S[:, n + row, row + (n - j)] = Eb[:, j]
-    m = 2 * n
-    # companion linearisation of S0 + a S1 + a^2 S2 + a^3 S3
-    A = np.zeros((3 * m, 3 * m))
-    B = np.eye(3 * m)
-    A[:m, m:2 * m] = np.eye(m)
-    A[m:2 * m, 2 * m:] = np.eye(m)
-    A[2 * m:, :m] = -S[0]
-    A[2 * m:, m:2 * m] = -S[1]
-    A[2 * m:, 2 * m:] = -S[2]
-    B[2 * m:, 2 * m:] = S[3]
-    w = eig(A, B, right=False)
-    PP = np.polynomial.polynomial
-    sols = []
-    for z in w:
-        if not np.isfinite(z) or abs(z.imag) > 1e-6 * max(1.0, abs(z)):
-            continue
-        a = float(z.real)
-        pa = [float(PP.polyval(a, Ea[:, j])) for j in range(4)]
-        pb = [float(PP.polyval(a, Eb[:, j])) for j in range(4)]
-        rb = np.concatenate([np.roots(pa[::-1]) if np.any(pa) else [], np.roots(pb[::-1]) if np.any(pb) else []])
-        for zb in rb:
-            if abs(zb.imag) > 1e-6 * max(1.0, abs(zb)):
-                continue
-            x = np.array([a, float(zb.real)])
-            for _ in range(3):  # Newton on grad E = 0
-                g = np.array([_eval2(Ea, *x), _eval2(Eb, *x)])
-                H = np.array([
-                    [_eval2(_pd(Ea, 0), *x), _eval2(_pd(Ea, 1), *x)],
-                    [_eval2(_pd(Eb, 0), *x), _eval2(_pd(Eb, 1), *x)],
-                ])
-                try:
-                    x = x - np.linalg.solve(H, g)
-                except np.linalg.LinAlgError:
-                    break
-            g = np.array([_eval2(Ea, *x), _eval2(Eb, *x)])
-            scale = np.abs(E).max() * (1 + np.abs(x).max()) ** 3
-            if np.all(np.isfinite(x)) and np.abs(g).max() <= 1e-6 * scale:
-                sols.append(x)
-    uniq: list[np.ndarray] = []
-    for x in sols:
-        if not any(np.allclose(x, y, rtol=1e-7, atol=1e-10) for y in uniq):
-            uniq.append(x)
-    return uniq, len(uniq)
-
-
-def _pd(C: np.ndarray, axis: int) -> np.ndarray:
-    """Partial derivative of a 2-D coefficient array (a^i b^j) along ``axis`` (0: a, 1: b)."""
-    out = np.zeros_like(C)
-    if axis == 0:
-        for i in range(1, C.shape[0]):
-            out[i - 1] = i * C[i]
-    else:
-        for j in range(1, C.shape[1]):
-            out[:, j - 1] = j * C[:, j]
-    return out
-
-
-def _zoom_factor(tk: np.ndarray, center: np.ndarray, image_size: tuple[int, int]) -> float:
+def _zoom_factor(tk: np.ndarray, center: np.ndarray, image_size: tuple[int, int], model: str = "polynomial") -> float:
     """Z minimising sum over pixels of |Z tC(r) r - r| (weighted median of 1 / tC, weights r tC)."""
     w, h = image_size
     xs = np.arange(w) - center[0]
@@ -415,6 +248,9 @@ def _zoom_factor(tk: np.ndarray, center: np.ndarray, image_size: tuple[int, int]
     r = np.hypot(xs[None, :], ys[:, None]).ravel()
     r = r[r > 0]
     c = _even_poly(tk, r * r)
+    if model == "division":
+        with np.errstate(divide="ignore"):
+            c = np.where(c > 0, 1.0 / np.where(c > 0, c, 1.0), -1.0)
     ok = c > 0
     r, c = r[ok], c[ok]
     ratio = 1.0 / c
@@ -427,19 +263,24 @@ def _zoom_factor(tk: np.ndarray, center: np.ndarray, image_size: tuple[int, int]
 
 def estimate_line_correction(
     image_or_lines,
-    method: str = "slope",
+    method: str | None = None,
     center=None,
-    n_terms: int = 2,
+    n_terms: int | None = None,
     *,
+    model: str = "auto",
     image_size: tuple[int, int] | None = None,
+    weights=None,
     threshold: float = GREY_THRESHOLD,
     pair_tolerance: float = PAIR_TOLERANCE,
     samples_per_line: int | None = None,
     subpixel: bool = False,
+    detector: str | None = None,
     center_tolerance: float = 2.0,
     reject_outliers: bool = False,
+    folds: int = 5,
+    progress=None,
 ) -> LineCorrection:
-    """Estimate the radial correction ``C(r) = k0 + k2 r^2 + k4 r^4 ...`` from straight lines.
+    """Estimate a radial correction ``C(r)`` about a centre from distorted straight lines.
 
     Parameters
     ----------
@@ -447,90 +288,118 @@ def estimate_line_correction(
         An image (``(H, W)`` or ``(H, W, 3|4)``, dark lines on a lighter background; lines are
         found with :func:`extract_lines`) or a list of point lists, one per distorted straight
         line, in pixels ``(u, v)``.
-    method : {"slope", "gradient", "algebraic"}
-        The paper's method, the iterative line-fit baseline (Devernay & Faugeras) or the
-        algebraic baseline (Alvarez et al.); see the module docstring.
+    method : {"refined", "slope", "gradient", "algebraic"}, optional
+        ``"refined"`` (default): the lines made straight in the distorted image's pixels, started
+        from the three others, with the model chosen by held-out lines (:mod:`.refine`).  The
+        paper's method (``"slope"``) and its baselines (``"gradient"``, Devernay & Faugeras;
+        ``"algebraic"``, Alvarez et al.) fit the paper's polynomial only (module docstring).
     center : (2,) array_like, optional
         Distortion centre (pixels); default the image centre ``((w-1)/2, (h-1)/2)``.
-    n_terms : int
-        Number of estimated coefficients after ``k0``: 1 = ``k2`` (the paper's 2nd-order rows),
-        2 = ``(k2, k4)`` (the paper's 4th-order model, default), up to 4 for "slope" and
-        "gradient"; "algebraic" takes 1 or 2.
+    n_terms : int, optional
+        Number of estimated coefficients after ``k0`` (1 to 4; "algebraic" 1 or 2).  Default: 2 (the
+        paper's 4th-order model) for the paper's methods; chosen by held-out lines for "refined".
+    model : {"auto", "polynomial", "division"}
+        The family of "refined" (:class:`LineCorrection`); "auto" (default) picks it, and the
+        number of terms unless ``n_terms`` is given, by the straightness of held-out lines.  The
+        paper's methods take "auto" or "polynomial" (both mean the polynomial).
     image_size : (width, height), optional
         Required with point lists (the centre default, its check and the zoom factor use it).
+    weights : list of (N_i,) array_like, optional
+        Point lists only: a positive weight per point (inverse variance up to a common factor),
+        used by "refined".  Images: the ridge detector's weights.
     threshold : float
-        Grey level of a line sample (8-bit scale; the paper's 40).  Images only.
+        Grey level of a line sample (8-bit scale; the paper's 40); "minima" detector only.
     pair_tolerance : float
         Largest difference of the radii of an equidistant pair (pixels; the paper's 0.3).
     samples_per_line : int, optional
-        Use only this many samples per line (the paper used 8): evenly spread along the line for
-        "gradient" and "algebraic", ``samples_per_line // 2`` equidistant pairs spread over their
-        radii for "slope".  Default: all.
+        Use only this many samples per line (the paper used 8; the paper's methods only): evenly
+        spread for "gradient" and "algebraic", ``samples_per_line // 2`` equidistant pairs spread
+        over their radii for "slope".  Default: all.
     subpixel : bool
-        Refine image samples across the line (not in the paper).
+        "minima" detector: refine the samples across the line by a parabola (not in the paper).
+    detector : {"ridge", "minima"}, optional
+        How lines are found in an image (:func:`extract_lines`): default "ridge" (sub-pixel,
+        weighted) for "refined", "minima" (the paper's grey minima) for the paper's methods.
     center_tolerance : float
         A line whose straight-line fit passes within this many pixels of the centre carries no
         information about radial distortion and is left out.
     reject_outliers : bool
         After the fit, lines whose corrected samples stay farther than max(1 px, 3 x the median)
         (RMS) from a straight line are taken for curves that are not straight in the scene, left
-        out and the fit repeated (up to 3 rounds).  Off by default: not in the paper, whose images
-        hold only lines, and wrong for a model too short for the lens (n_terms = 1 on a strong
-        fisheye), whose outer lines stay bent for lack of terms, not because they are curves.
+        out and the fit repeated (up to 3 rounds).  Off by default: wrong for a model too short for
+        the lens, whose outer lines stay bent for lack of terms.
+    folds : int
+        Folds of held-out lines for the model choice of "refined" (2 to 20).
+    progress : callable, optional
+        ``progress(done, total)`` during the model choice.
 
     Returns
     -------
     LineCorrection
-        ``k = Z * tk`` with ``tk0 = 1``; ``info`` records the lines used and rejected, the
-        pairs/iterations, the median straightness of the lines before and after the correction
-        (``line_rms_before_px``, ``line_rms_after_px``; RMS over length ``line_bow_before``,
-        ``line_bow_after``) and a ``warning`` when the correction is not one-to-one over the image
-        or does not make the lines straighter.
+        ``info`` records the lines used and rejected, the straightness of the lines before and
+        after (``line_rms_before_px``, ``line_rms_after_px``, medians over lines; RMS over length
+        ``line_bow_before``, ``line_bow_after``), for "refined" the chosen ``model`` and its
+        ``held_out_rms_px`` (RMS distance of held-out lines' samples from their straight line,
+        pixels of the distorted image) with every candidate's, and a ``warning`` when the
+        correction is not one-to-one over the image or does not make the lines straighter.
 
     Raises
     ------
     InputError
-        Unknown method or n_terms; an image without lines; fewer than two lines; lines that all
-        pass through the centre; a centre outside the image; point lists without ``image_size``;
-        malformed points; lines that do not determine the coefficients.
+        Unknown method, model or n_terms; an image without lines; fewer than two lines; lines that
+        all pass through the centre; a centre outside the image; point lists without
+        ``image_size``; malformed points or weights; lines that do not determine the coefficients.
 
     Examples
     --------
     >>> import stereo_fisheye as sf
-    >>> from stereo_fisheye.lines_synth import render_line_grid
+    >>> from stereo_fisheye.synthetic import render_line_grid
     >>> img, truth = render_line_grid("polynomial", "medium", (320, 240), spacing=24)
     >>> corr = sf.estimate_line_correction(img, method="slope")
     >>> m = sf.line_correction_metrics(corr, truth)
     >>> bool(m.EA < 0.005 and m.D < 0.5)
     True
     """
+    from . import refine as rf
+
+    method = "refined" if method is None else method
     if method not in METHODS:
         raise InputError(f"method must be one of {METHODS}, got {method!r}")
-    if isinstance(n_terms, bool) or not isinstance(n_terms, (int, np.integer)) or not (1 <= n_terms <= MAX_TERMS):
+    if model not in ("auto",) + MODELS:
+        raise InputError(f"model must be 'auto' or one of {MODELS}, got {model!r}")
+    if method != "refined" and model == "division":
+        raise InputError(f"the {method} method fits the paper's polynomial only; the division model needs method='refined'")
+    if n_terms is not None and (
+        isinstance(n_terms, bool) or not isinstance(n_terms, (int, np.integer)) or not (1 <= n_terms <= MAX_TERMS)
+    ):
         raise InputError(f"n_terms must be an integer 1..{MAX_TERMS}, got {n_terms!r}")
-    n_terms = int(n_terms)
-    if method == "algebraic" and n_terms > 2:
+    if method == "algebraic" and n_terms is not None and n_terms > 2:
         raise InputError("the algebraic method estimates 1 or 2 coefficients (n_terms=1 or 2)")
     if samples_per_line is not None and (int(samples_per_line) != samples_per_line or samples_per_line < 3):
         raise InputError(f"samples_per_line must be an integer >= 3 or None, got {samples_per_line!r}")
     if not (pair_tolerance > 0 and np.isfinite(pair_tolerance)):
         raise InputError(f"pair_tolerance must be a positive number of pixels, got {pair_tolerance!r}")
+    if isinstance(folds, bool) or not isinstance(folds, (int, np.integer)) or not (2 <= folds <= 20):
+        raise InputError(f"folds must be an integer 2..20, got {folds!r}")
+    detector = detector if detector is not None else ("ridge" if method == "refined" else "minima")
     source = "lines"
     if isinstance(image_or_lines, np.ndarray):
+        if weights is not None:
+            raise InputError("weights are for point lists; an image's samples are weighted by the ridge detector")
         g = _grey_float(image_or_lines)
         size = (g.shape[1], g.shape[0])
         if image_size is not None and _image_size(image_size) != size:
             raise InputError(f"image_size {image_size} does not match the image ({size[0]}x{size[1]})")
         c = _check_center(center, size)
-        lines = extract_lines(g, threshold, subpixel=subpixel)
+        lines, wts = extract_lines(g, threshold, subpixel=subpixel, detector=detector, return_weights=True)
         source = "image"
         if not lines:
-            raise InputError(
-                f"no lines found in the image: no chain of pixels that are local grey minima darker than "
-                f"threshold={threshold:g} (8-bit scale); the method needs dark straight lines on a light background"
-            )
+            what = ("dark ridges standing out of the image noise" if detector == "ridge" else
+                    f"chains of pixels that are local grey minima darker than threshold={threshold:g} (8-bit scale)")
+            raise InputError(f"no lines found in the image: no {what}; the method needs dark straight lines on a light background")
     else:
         lines = _as_lines(image_or_lines)
+        wts = _as_weights(weights, lines)
         if image_size is None:
             raise InputError("image_size=(width, height) is required when lines are given as point lists")
         size = _image_size(image_size)
@@ -543,13 +412,14 @@ def estimate_line_correction(
             "underdetermined; at least 2 lines are needed"
         )
     R = _half_diagonal(size)
-    informative, through = [], 0
-    for p in lines:
+    informative, inf_w, through = [], [], 0
+    for p, w in zip(lines, wts):
         off, _ = _line_offset_from_center(p, c)
         if off < center_tolerance:
             through += 1
         else:
             informative.append(p)
+            inf_w.append(w)
     if len(informative) < 2:
         raise InputError(
             f"{through} of the {len(lines)} lines pass within {center_tolerance:g} px of the distortion centre; "
@@ -558,47 +428,72 @@ def estimate_line_correction(
         )
     xs = [(p - c) / R for p in informative]
     rho_max = float(np.hypot(max(c[0] + 0.5, size[0] - 0.5 - c[0]), max(c[1] + 0.5, size[1] - 0.5 - c[1]))) / R
-    def fit(xs_fit: list[np.ndarray]):
-        if method == "slope":
+
+    def paper_fit(meth: str, n: int, xs_fit: list[np.ndarray]):
+        if meth == "slope":
             ppl = None if samples_per_line is None else int(samples_per_line) // 2
-            return _fit_slope(xs_fit, n_terms, pair_tolerance / R, ppl, pair_tolerance)
+            return _fit_slope(xs_fit, n, pair_tolerance / R, ppl, pair_tolerance)
         xs_s = [_select_samples(x, samples_per_line) for x in xs_fit]
-        if method == "gradient":
-            return _fit_gradient(xs_s, n_terms)
-        return _fit_algebraic(xs_s, n_terms, rho_max)
+        if meth == "gradient":
+            return _fit_gradient(xs_s, n)
+        return _fit_algebraic(xs_s, n, rho_max)
 
-    def line_rms(kappa: np.ndarray) -> np.ndarray:  # px, after the temporary correction
-        return np.array([np.sqrt(np.mean(_tls_residuals(_corrected(x, kappa)) ** 2)) * R for x in xs])
+    def fit(keep: np.ndarray):
+        xs_fit = [x for x, k in zip(xs, keep) if k]
+        if method != "refined":
+            n = 2 if n_terms is None else int(n_terms)
+            kappa, inf = paper_fit(method, n, xs_fit)
+            return "polynomial", n, kappa, inf
+        starts, start_info = [], {}
+        for meth in ("slope", "algebraic", "gradient"):
+            try:
+                k0, _ = paper_fit(meth, 2, xs_fit)
+            except InputError as exc:
+                start_info[meth] = f"failed: {exc}"
+                continue
+            starts.append(k0)
+            start_info[meth] = [float(v) for v in k0]
+        fam, n, kappa, inf = rf.refine(
+            xs_fit, [w for w, k in zip(inf_w, keep) if k], starts, model, n_terms, rho_max, folds, progress
+        )
+        inf["starts_normalised_k"] = start_info
+        return fam, n, kappa, inf
 
-    def bow(kappa: np.ndarray) -> float:  # median RMS / length: straightness free of the scale
+    def corrected(fam: str, kappa: np.ndarray, x: np.ndarray) -> np.ndarray:
+        return x * rf.factor_and_slope(fam, kappa, np.sum(x * x, axis=1))[0][:, None]
+
+    def line_rms(fam: str, kappa: np.ndarray) -> np.ndarray:  # px, after the temporary correction
+        return np.array([np.sqrt(np.mean(_tls_residuals(corrected(fam, kappa, x)) ** 2)) * R for x in xs])
+
+    def bow(fam: str, kappa: np.ndarray) -> float:  # median RMS / length: straightness free of the scale
         out = []
         for x in xs:
-            u = _corrected(x, kappa)
+            u = corrected(fam, kappa, x)
             length = float(np.hypot(*(u.max(axis=0) - u.min(axis=0))))
             out.append(np.sqrt(np.mean(_tls_residuals(u) ** 2)) / max(length, 1e-12))
         return float(np.median(out))
 
-    rms_before = line_rms(np.zeros(n_terms))
     keep = np.ones(len(xs), dtype=bool)
-    kappa, info = fit(xs)
+    fam, n, kappa, info = fit(keep)
+    rms_before = line_rms("polynomial", np.zeros(1))
     rejected = 0
     if reject_outliers:
         # lines that stay far from straight after the correction are not straight in the scene
         # (edges of curved things in a real image): drop them and fit again
         for _ in range(3):
-            rms = line_rms(kappa)
+            rms = line_rms(fam, kappa)
             bad = keep & (rms > max(1.0, 3.0 * float(np.median(rms[keep]))))
             if not bad.any() or (keep & ~bad).sum() < 2:
                 break
             keep &= ~bad
-            kappa, info = fit([x for x, k in zip(xs, keep) if k])
+            fam, n, kappa, info = fit(keep)
         rejected = int((~keep).sum())
-    rms_after = line_rms(kappa)
-    tk = np.concatenate([[1.0], kappa / R ** (2.0 * np.arange(1, n_terms + 1))])
+    rms_after = line_rms(fam, kappa)
+    tk = np.concatenate([[1.0], kappa / R ** (2.0 * np.arange(1, n + 1))])
     warnings = []
-    if not _model_ok(kappa, rho_max):
+    if not rf.one_to_one(fam, kappa, rho_max):
         warnings.append("the estimated correction is not one-to-one over the whole image")
-    bow_before, bow_after = bow(np.zeros(n_terms)), bow(kappa)
+    bow_before, bow_after = bow("polynomial", np.zeros(1)), bow(fam, kappa)
     if bow_after > 0.98 * bow_before:
         warnings.append(
             "the correction does not make the lines straighter (median RMS / length "
@@ -607,10 +502,17 @@ def estimate_line_correction(
         )
     if warnings:
         info["warning"] = "; ".join(warnings)
-    zoom = _zoom_factor(tk, c, size)
+    zoom = _zoom_factor(tk, c, size, fam)
+    held = info.pop("held_out", None)
+    if method == "refined":
+        info["model"] = fam
+        info["held_out_rms_px"] = None if held is None else float(np.sqrt(held) * R)
+        for t in info.get("candidates", []):
+            t["held_out_rms_px"] = float(np.sqrt(t.pop("held_out_ms")) * R)
     info.update(
         {
             "source": source,
+            "detector": detector if source == "image" else None,
             "lines": len(lines),
             "lines_through_center": through,
             "lines_rejected": rejected,
@@ -623,4 +525,22 @@ def estimate_line_correction(
             "normalising_radius_px": R,
         }
     )
-    return LineCorrection(zoom * tk, c, size, method=method, n_terms=n_terms, info=info)
+    k = zoom * tk if fam == "polynomial" else np.concatenate([[zoom], tk[1:]])
+    return LineCorrection(k, c, size, method=method, n_terms=n, info=info, model=fam)
+
+
+def _as_weights(weights, lines: list[np.ndarray]) -> list[np.ndarray]:
+    if weights is None:
+        return [np.ones(len(p)) for p in lines]
+    if isinstance(weights, np.ndarray) or not isinstance(weights, (list, tuple)) or len(weights) != len(lines):
+        raise InputError(f"weights must be a list of {len(lines)} arrays, one per line")
+    out = []
+    for i, (w, p) in enumerate(zip(weights, lines)):
+        try:
+            a = np.asarray(w, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            raise InputError(f"weights of line {i}: not numbers") from None
+        if a.shape != (len(p),) or not np.all(np.isfinite(a)) or np.any(a <= 0):
+            raise InputError(f"weights of line {i}: expected {len(p)} positive finite numbers")
+        out.append(a)
+    return out

@@ -295,10 +295,29 @@ def extract_lines(
     coherence: float = 0.5,
     max_gap: float = 30.0,
     subpixel: bool = False,
-) -> list[np.ndarray]:
+    detector: str = "minima",
+    sigma: float = 1.0,
+    return_weights: bool = False,
+):
     """Sample points of the distorted straight lines of an image, grouped per line.
 
-    A sample is a pixel that is the darkest of its 8-neighbourhood (ties allowed) and darker
+    Two detectors (``detector``):
+
+    ``"minima"`` (the paper's, default here)
+        Integer pixels that are local grey minima below ``threshold`` (below).
+    ``"ridge"`` (sub-pixel, what :func:`estimate_line_correction` uses by default)
+        The centre line of every dark ridge, to a fraction of a pixel: the image is smoothed with a
+        Gaussian of ``sigma`` px; at each pixel the Hessian's largest eigenvalue ``lambda`` (the
+        curvature of the grey profile across the line) and its eigenvector ``n`` (the line normal)
+        give the position of the profile's minimum along ``n``, ``t = -(n . grad) / lambda``
+        (Steger 1998); a pixel is a sample when that minimum lies inside it, ``lambda`` stands out
+        of the noise (above 6 robust standard deviations of ``lambda`` over the image and above
+        15 % of the strong ridges' ``lambda``) and the ridge is one-directional (the other
+        eigenvalue below half of ``lambda``: not a crossing).  ``threshold`` is not used.  The
+        weight of a sample is ``lambda^2`` (its position variance goes as ``1 / lambda^2`` under
+        image noise), normalised to a median of 1 and clipped to [0.05, 4].
+
+    A sample (``"minima"``) is a pixel that is the darkest of its 8-neighbourhood (ties allowed) and darker
     than ``threshold`` (8-bit grey levels; the paper's 40) -- the paper's threshold condition 1.
     Samples are grouped into lines by following each line from sample to sample (see
     :func:`_track_lines`): the next sample lies ahead within ``max_gap`` pixels, close to the path
@@ -320,13 +339,19 @@ def extract_lines(
         Largest gap (pixels) between consecutive samples of one line.
     subpixel : bool
         Refine each sample across the line by a parabola through three grey values (not in the
-        paper; off by default).
+        paper; off by default; "minima" only).
+    detector : {"minima", "ridge"}
+        See above.
+    sigma : float
+        Smoothing of the ridge detector (pixels, > 0); about half the line width or more.
+    return_weights : bool
+        Also return the samples' weights (1 for "minima").
 
     Returns
     -------
     list of (N_i, 2) float ndarray
         Sample pixels ``(u, v)`` of each line, ordered along the line.  Empty when the image has
-        no lines.
+        no lines.  With ``return_weights``: ``(lines, weights)``, one (N_i,) array per line.
 
     Raises
     ------
@@ -335,10 +360,20 @@ def extract_lines(
     """
     from scipy import ndimage as ndi
 
+    if detector not in ("minima", "ridge"):
+        raise InputError(f"detector must be 'minima' or 'ridge', got {detector!r}")
+    if not (np.isfinite(sigma) and 0.3 <= sigma <= 10):
+        raise InputError(f"sigma must be 0.3 to 10 pixels, got {sigma!r}")
     g = _grey_float(image)
+    if detector == "ridge":
+        P, tdir, good, wts = _ridge_samples(g, float(sigma))
+        groups = _track_lines(P, tdir, good, max_gap, min_points, min_length) if len(P) else []
+        order = sorted(range(len(groups)), key=lambda i: (-len(groups[i]), float(P[groups[i][0], 1]), float(P[groups[i][0], 0])))
+        lines = [P[groups[i]] for i in order]
+        return (lines, [wts[groups[i]] for i in order]) if return_weights else lines
     minima = (g <= ndi.minimum_filter(g, size=3, mode="nearest")) & (g < threshold)
     if not minima.any():
-        return []
+        return ([], []) if return_weights else []
     tdir_img, coh = _structure_tensor(g)
     my, mx, P = _collapse_plateaus(g, minima, tdir_img)
     tdir = tdir_img[my, mx]
@@ -348,7 +383,44 @@ def extract_lines(
         P = _refine_across(g, P, tdir)
     lines = [P[idx] for idx in groups]
     lines.sort(key=lambda p: (-len(p), float(p[0, 1]), float(p[0, 0])))
+    if return_weights:
+        return lines, [np.ones(len(p)) for p in lines]
     return lines
+
+
+def _ridge_samples(g: np.ndarray, sigma: float):
+    """Sub-pixel centres of dark ridges (see :func:`extract_lines`, ``detector="ridge"``).
+
+    Returns positions (N, 2), line directions (N, 2), the one-directional flag (N,) and weights (N,).
+    """
+    from scipy import ndimage as ndi
+
+    d = {o: ndi.gaussian_filter(g, sigma, order=o, mode="nearest") for o in ((0, 1), (1, 0), (0, 2), (2, 0), (1, 1))}
+    gx, gy, gxx, gyy, gxy = d[(0, 1)], d[(1, 0)], d[(0, 2)], d[(2, 0)], d[(1, 1)]
+    half_tr = 0.5 * (gxx + gyy)
+    rad = np.hypot(0.5 * (gxx - gyy), gxy)
+    lam, lam2 = half_tr + rad, half_tr - rad  # largest (across a dark line) and smallest eigenvalue
+    ang = 0.5 * np.arctan2(2 * gxy, gxx - gyy)  # eigenvector of lam: the line normal
+    nx, ny = np.cos(ang), np.sin(ang)
+    med = float(np.median(lam))
+    noise = 1.4826 * float(np.median(np.abs(lam - med)))
+    strong = float(np.percentile(lam, 99.5))
+    thr = max(med + 6.0 * noise, 0.15 * strong, 1e-9)
+    cand = lam > thr
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = -(gx * nx + gy * ny) / np.where(cand, lam, 1.0)
+    ox, oy = t * nx, t * ny
+    cand &= (np.abs(ox) <= 0.5) & (np.abs(oy) <= 0.5)
+    yy, xx = np.nonzero(cand)
+    P = np.stack([xx + ox[yy, xx], yy + oy[yy, xx]], -1)
+    tdir = np.stack([-ny[yy, xx], nx[yy, xx]], -1)
+    # crossings: where the other eigenvalue is ridge-like too; the profile there is no line's,
+    # so every sample within 2 sigma + 2 px of one is left out of the grouping
+    cross = ndi.binary_dilation(lam2 > 0.35 * thr, iterations=int(np.ceil(2 * sigma + 2)))
+    good = (np.abs(lam2[yy, xx]) < 0.5 * lam[yy, xx]) & ~cross[yy, xx]
+    w = lam[yy, xx] ** 2
+    w = np.clip(w / max(float(np.median(w)), 1e-300), 0.05, 4.0) if w.size else w
+    return P, tdir, good, w
 
 
 def _collapse_plateaus(g: np.ndarray, minima: np.ndarray, tdir: np.ndarray, max_run: int = 5):

@@ -12,7 +12,10 @@ from ..errors import InputError, ModelError
 from ..imaging.sample import sample
 from ..models.base import as_pixels
 
-METHODS = ("slope", "gradient", "algebraic")
+METHODS = ("refined", "slope", "gradient", "algebraic")
+
+
+MODELS = ("polynomial", "division")
 
 
 GREY_THRESHOLD = 40.0  # paper: a sample is darker than 40 (8-bit grey levels)
@@ -60,17 +63,27 @@ def _half_diagonal(image_size: tuple[int, int]) -> float:
 
 
 class LineCorrection:
-    """A radial correction ``u - c = C(r_d) (d - c)``, ``C(r) = k0 + k2 r^2 + k4 r^4 + ...``.
+    """A radial correction ``u - c = C(r_d) (d - c)`` about a centre ``c``.
+
+    Two model families (``model``):
+
+    ``"polynomial"`` (the paper's eq 3, the default)
+        ``C(r) = k0 + k2 r^2 + k4 r^4 + ...``; ``k0 = Z`` is the zoom factor.
+    ``"division"``
+        ``C(r) = k0 / (1 + k2 r^2 + k4 r^4 + ...)``; ``k0 = Z`` again, ``k2, k4, ...`` the
+        coefficients of the denominator (a barrel correction has ``k2 < 0``).  It follows the
+        ``tan(theta) / theta`` of a fisheye with fewer terms than the polynomial.
 
     Parameters
     ----------
     k : sequence of float
-        ``(k0, k2, k4, ...)``: the coefficients of the even powers of ``r_d`` (pixels), 1 to 5 of
-        them.  ``k0 = Z`` is the zoom factor (``k0 > 0``).
+        ``(k0, k2, k4, ...)``, 1 to 5 of them, radii in pixels; ``k0 = Z > 0``.
     center : (2,) array_like, optional
         Distortion centre ``(u, v)`` in pixels; default the image centre ``((w-1)/2, (h-1)/2)``.
     image_size : (width, height)
         Size of the distorted image (pixels); the corrected image has the same size.
+    model : {"polynomial", "division"}
+        The family (default "polynomial": files written before the division model load as before).
     method, n_terms, info
         How it was made (the estimator, the number of estimated coefficients and its diagnostics).
 
@@ -82,7 +95,8 @@ class LineCorrection:
     zoom : float
         The zoom factor ``Z = k0``.
     tk : (n_terms + 1,) ndarray
-        The temporary coefficients ``k / k0`` (``tk0 = 1``) of the paper.
+        The coefficients of ``C / Z`` (``tk0 = 1``): the paper's temporary coefficients ``k / k0``
+        for the polynomial, ``(1, k2, k4, ...)`` for the division model.
 
     Examples
     --------
@@ -102,7 +116,10 @@ class LineCorrection:
         method: str = "",
         n_terms: int | None = None,
         info: Mapping[str, Any] | None = None,
+        model: str = "polynomial",
     ):
+        if model not in MODELS:
+            raise ModelError(f"model must be one of {MODELS}, got {model!r}")
         try:
             kk = np.asarray(k, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
@@ -117,6 +134,9 @@ class LineCorrection:
         self.center = _check_center(center, self.image_size)
         kk.setflags(write=False)
         self.k = kk
+        self.model = str(model)
+        if model == "division" and not _division_ok(kk, 0.0):
+            raise ModelError(f"division model: 1 + k2 r^2 + ... must be positive at r = 0, got k={k!r}")
         self.method = str(method)
         self.n_terms = int(n_terms) if n_terms is not None else kk.size - 1
         self.info: dict[str, Any] = dict(info or {})
@@ -131,12 +151,17 @@ class LineCorrection:
 
     @property
     def tk(self) -> np.ndarray:
-        """Temporary coefficients ``k / k0`` (``tk0 = 1``), the paper's ``tk0, tk2, tk4``."""
+        """Coefficients of ``C / Z`` (``tk0 = 1``): the paper's ``tk0, tk2, tk4`` for the polynomial."""
+        if self.model == "division":
+            return np.concatenate([[1.0], self.k[1:]])
         return self.k / self.k[0]
 
     def factor(self, r_d) -> np.ndarray:
         """``C(r_d)`` for distorted radii ``r_d`` (pixels), any shape."""
         r2 = np.square(np.asarray(r_d, dtype=np.float64))
+        if self.model == "division":
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return self.k[0] / _even_poly(self.tk, r2)
         return _even_poly(self.k, r2)
 
     def radius(self, r_d) -> np.ndarray:
@@ -150,7 +175,10 @@ class LineCorrection:
 
         Capped at 20 half-diagonals of the image (``inf`` is never returned).
         """
-        return _monotonic_limit(self.k, 20.0 * _half_diagonal(self.image_size))
+        cap = 20.0 * _half_diagonal(self.image_size)
+        if self.model == "division":
+            return _division_limit(self.tk, cap)
+        return _monotonic_limit(self.k, cap)
 
     def undistort_points(self, pixels) -> np.ndarray:
         """Corrected pixels ``c + C(r)(d - c)`` of distorted pixels ``d`` (N, 2).
@@ -187,11 +215,21 @@ class LineCorrection:
         rd = np.interp(ru, g, rd_lut)
         for _ in range(3):  # Newton polish of the interpolated start
             f = self.radius(rd) - ru
-            df = _even_poly_derivative_of_r(self.k, rd)
+            df = self._radius_derivative(rd)
             rd = rd - f / np.where(df > 0, df, np.inf)
         rd = np.clip(rd, 0.0, rd_lut[-1])
         rd[~(ru <= g[-1])] = np.nan
         return rd
+
+    def _radius_derivative(self, rd: np.ndarray) -> np.ndarray:
+        """``d r_u / d r_d``."""
+        if self.model == "division":
+            t = self.tk
+            den = _even_poly(t, np.square(rd))
+            num = _even_poly(t * (1 - 2 * np.arange(t.size)), np.square(rd))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return self.k[0] * num / den**2
+        return _even_poly_derivative_of_r(self.k, rd)
 
     # -- images ------------------------------------------------------------------------------------
     def correction_map(self, image_size: tuple[int, int] | None = None) -> np.ndarray:
@@ -234,9 +272,14 @@ class LineCorrection:
     # -- (de)serialisation -------------------------------------------------------------------------
     def to_dict(self) -> dict:
         """JSON-ready description (coefficients, centre, zoom, image size, provenance)."""
+        formula = {
+            "polynomial": "C(r) = k0 + k2 r^2 + k4 r^4 + ..., u - c = C(|d - c|) (d - c), r in pixels",
+            "division": "C(r) = k0 / (1 + k2 r^2 + k4 r^4 + ...), u - c = C(|d - c|) (d - c), r in pixels",
+        }[self.model]
         return {
             "format": "stereo-fisheye/line-correction",
-            "model": "C(r) = k0 + k2 r^2 + k4 r^4 + ..., u - c = C(|d - c|) (d - c), r in pixels",
+            "model": formula,
+            "family": self.model,
             "k": [float(x) for x in self.k],
             "k_names": [f"k{2 * i}" for i in range(self.k.size)],
             "center": [float(x) for x in self.center],
@@ -255,15 +298,17 @@ class LineCorrection:
         missing = [key for key in ("k", "image_size") if key not in d]
         if missing:
             raise InputError(f"line correction: missing {missing}")
+        # "family" came with the division model; older files are polynomial and have none
         return cls(
             d["k"], d.get("center"), tuple(d["image_size"]), method=str(d.get("method", "")),
-            n_terms=d.get("n_terms"), info=d.get("info") or {},
+            n_terms=d.get("n_terms"), info=d.get("info") or {}, model=str(d.get("family", "polynomial")),
         )
 
     def __repr__(self) -> str:
         ks = ", ".join(f"k{2 * i}={x:.6g}" for i, x in enumerate(self.k))
+        fam = "" if self.model == "polynomial" else f"model={self.model!r}, "
         return (
-            f"LineCorrection({ks}, center=({self.center[0]:.2f}, {self.center[1]:.2f}), "
+            f"LineCorrection({fam}{ks}, center=({self.center[0]:.2f}, {self.center[1]:.2f}), "
             f"image_size={self.image_size}, method={self.method!r})"
         )
 
@@ -308,3 +353,20 @@ def _monotonic_limit(k: np.ndarray, cap: float) -> float:
     if s.size == 0:
         return cap
     return float(min(cap, np.sqrt(s.min())))
+
+
+def _division_ok(k: np.ndarray, r: float) -> bool:
+    return bool(_even_poly(np.concatenate([[1.0], k[1:]]), np.array([r * r]))[0] > 0)
+
+
+def _division_limit(t: np.ndarray, cap: float) -> float:
+    """First r > 0 where ``r / D(r)`` (``D = sum t_i r^2i``, ``t0 = 1``) stops increasing or D vanishes."""
+    if t.size == 1:
+        return cap
+    out = cap
+    for coeffs in (t, t * (1 - 2 * np.arange(t.size))):  # D, and the numerator of d(r / D)/dr
+        roots = np.roots(coeffs[::-1])
+        s = roots[(np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))) & (roots.real > 0)].real
+        if s.size:
+            out = min(out, float(np.sqrt(s.min())))
+    return out

@@ -1,0 +1,164 @@
+"""An independent check of the line-based correction: grids rendered here, not by the project.
+
+Shared by ``benchmarks/bench_lines.py`` and ``tests/test_lines_truth.py``.  Nothing here uses the
+project's renderer or its metrics: the true lens is a radial function ``r_u = F(r_d)`` written out
+below, the grid is drawn by inverse mapping (every super-sample of every distorted pixel is sent
+through ``F`` to the undistorted plane, where the straight grid lines are), and the errors EA / EM are
+computed over radii against ``F`` directly.
+
+Families (``theta_c``: incidence angle at the image corner, ``R_c`` the corner radius, pixels):
+
+``polynomial``  ``r_u = r_d (1 + c rho^2 + c/2 rho^4)``, ``rho = r_d / R_c`` (the paper's own model);
+                strength = the corner stretch ``1 + 1.5 c``.
+``division``    ``r_u = r_d / (1 - l rho^2)``; strength = the corner stretch ``1 / (1 - l)``.
+``equidistant`` ``r_d = f theta``, ``r_u = f tan theta``; strength = ``theta_c`` (degrees).
+``equisolid``   ``r_d = 2 f sin(theta / 2)``; strength = ``theta_c``.
+``stereographic`` ``r_d = 2 f tan(theta / 2)``; strength = ``theta_c``.
+
+EA / EM of a correction ``C(r)`` (any callable of the distorted radius): over 600 radii evenly spread
+in ``(0, R_c]``, ``e(r) = |s C(r) - C_true(r)| / C_true(r)``, the relative error of the corrected
+radius; EA is the mean with the ``s`` that minimises it, EM the maximum with the ``s`` that
+minimises that.  The *oracle* of a model is the best that model can do on the lens: the minimum of
+EA (and, separately, of EM) over all its coefficients, fitted to ``C_true`` itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FAMILIES = ("polynomial", "division", "equidistant", "equisolid", "stereographic")
+
+
+def true_mapping(family: str, strength: float, corner_radius: float):
+    """``F(r_d) -> r_u`` (pixels) of a family at a strength; vectorised."""
+    Rc = float(corner_radius)
+    if family == "polynomial":
+        c = (strength - 1.0) / 1.5
+        return lambda r: r * (1 + c * (r / Rc) ** 2 + 0.5 * c * (r / Rc) ** 4)
+    if family == "division":
+        lam = 1.0 - 1.0 / strength
+        return lambda r: r / (1 - lam * (r / Rc) ** 2)
+    tc = np.radians(strength)
+    if family == "equidistant":
+        f = Rc / tc
+        return lambda r: f * np.tan(r / f)
+    if family == "equisolid":
+        f = Rc / (2 * np.sin(tc / 2))
+        return lambda r: f * np.tan(2 * np.arcsin(np.clip(r / (2 * f), 0, 1)))
+    if family == "stereographic":
+        f = Rc / (2 * np.tan(tc / 2))
+        return lambda r: f * np.tan(2 * np.arctan(r / (2 * f)))
+    raise ValueError(family)
+
+
+def render(family, strength, size=(640, 480), *, spacing=40.0, width=2.0, blur=0.7, noise=2.0,
+           phase=(0.31, 0.43), seed=0, supersample=4, min_spacing=9.0, background=220.0, ink=20.0):
+    """Grey uint8 image of a straight grid seen through the lens, and ``F``.
+
+    Each pixel is the mean of ``supersample^2`` sub-samples; a sub-sample is ink when its
+    undistorted position is within ``width / 2`` distorted pixels of a grid line (the undistorted
+    distance over the local stretch of that coordinate); then a Gaussian blur of ``blur`` px and
+    Gaussian noise of ``noise`` grey levels.  The grid ends where its distorted spacing drops below
+    ``min_spacing`` px.
+    """
+    from scipy import ndimage as ndi
+
+    w, h = size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    Rc = float(np.hypot(*(c + 0.5)))
+    F = true_mapping(family, strength, Rc)
+    n = supersample
+    off = (np.arange(n) + 0.5) / n - 0.5
+    xs = (np.arange(w)[:, None] + off[None, :]).ravel() - c[0]  # sub-sample columns, pixel-major
+    ys = (np.arange(h)[:, None] + off[None, :]).ravel() - c[1]
+    X, Y = np.meshgrid(xs, ys)
+    r = np.hypot(X, Y)
+    eps = 1e-3
+    s = np.where(r > eps, F(np.maximum(r, eps)) / np.maximum(r, eps), 1.0)  # C_true(r)
+    ds = (F(r + eps) - F(np.maximum(r - eps, 0))) / (r + eps - np.maximum(r - eps, 0))  # d r_u / d r_d
+    ink_cover = np.zeros_like(r)
+    for axis, ph in ((0, phase[0]), (1, phase[1])):
+        comp = X if axis == 0 else Y
+        u = s * comp
+        # |grad of u_axis| w.r.t. the distorted pixel: radial part ds, tangential part s
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cr = np.where(r > eps, comp / np.maximum(r, eps), 1.0)
+        grad = np.sqrt((ds * cr) ** 2 + (s * np.sqrt(np.clip(1 - cr**2, 0, 1))) ** 2)
+        g = u / spacing - ph
+        d = np.abs(g - np.rint(g)) * spacing / grad
+        on = (d < width / 2) & (spacing / grad >= min_spacing)
+        ink_cover = np.maximum(ink_cover, on)
+    cover = ink_cover.reshape(h, n, w, n).mean(axis=(1, 3))
+    img = background - (background - ink) * cover
+    if blur > 0:
+        img = ndi.gaussian_filter(img, blur, mode="nearest")
+    img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8), F, Rc
+
+
+def _radii(Rc: float) -> np.ndarray:
+    return np.linspace(Rc / 600, Rc, 600)
+
+
+def errors(C, F, Rc: float) -> tuple[float, float]:
+    """(EA, EM) of a correction factor ``C(r_d)`` against the true mapping (see the module doc)."""
+    r = _radii(Rc)
+    q = np.asarray(C(r), dtype=float) / (F(r) / r)
+    if not np.all(np.isfinite(q)) or np.any(q <= 0):
+        return float("inf"), float("inf")
+    # EA: min_s mean |s q - 1| is a weighted median of 1/q with weights q
+    o = np.argsort(1 / q)
+    cw = np.cumsum(q[o])
+    s = (1 / q)[o][min(int(np.searchsorted(cw, 0.5 * cw[-1])), len(q) - 1)]
+    ea = float(np.mean(np.abs(s * q - 1)))
+    sm = 2.0 / (q.min() + q.max())
+    em = float(np.max(np.abs(sm * q - 1)))
+    return ea, em
+
+
+def _model_factor(model: str, coef: np.ndarray):
+    """``C(r)`` of a model with coefficients in the normalised radius ``r / Rc`` (coef[0] = 1)."""
+    def C(r, Rc):
+        s = (r / Rc) ** 2
+        p = np.polynomial.polynomial.polyval(s, np.concatenate([[1.0], coef]))
+        return p if model == "polynomial" else 1.0 / p
+    return C
+
+
+def oracle(model: str, n_terms: int, F, Rc: float) -> tuple[float, float]:
+    """(EA, EM) of the best fit of a model (``polynomial`` or ``division``, ``n_terms`` after the
+    constant) to the true mapping: each minimised on its own."""
+    from scipy.optimize import linprog, minimize
+
+    r = _radii(Rc)
+    Ct = F(r) / r
+    s = (r / Rc) ** 2
+    V = np.stack([s**i for i in range(n_terms + 1)], -1)
+    m = len(r)
+    out = []
+    for kind in ("EA", "EM"):
+        # linear start: polynomial |V k / Ct - 1|, division |V q * Ct - 1| (first order in the error)
+        A = V / Ct[:, None] if model == "polynomial" else V * Ct[:, None]
+        nk = n_terms + 1
+        if kind == "EA":  # min mean t, -t <= A k - 1 <= t
+            cost = np.concatenate([np.zeros(nk), np.ones(m) / m])
+            A_ub = np.block([[A, -np.eye(m)], [-A, -np.eye(m)]])
+            bounds = [(None, None)] * nk + [(0, None)] * m
+        else:  # min t, |A k - 1| <= t
+            cost = np.concatenate([np.zeros(nk), [1.0]])
+            A_ub = np.block([[A, -np.ones((m, 1))], [-A, -np.ones((m, 1))]])
+            bounds = [(None, None)] * nk + [(0, None)]
+        b_ub = np.concatenate([np.ones(m), -np.ones(m)])
+        sol = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=bounds, method="highs")
+        k = sol.x[:nk] / sol.x[0]
+        i = 0 if kind == "EA" else 1
+
+        def f(kk, i=i):
+            return errors(lambda rr: _model_factor(model, kk)(rr, Rc), F, Rc)[i]
+
+        best = f(k[1:])
+        if model == "division":
+            res = minimize(f, k[1:], method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 4000})
+            best = min(best, float(res.fun))
+        out.append(best)
+    return out[0], out[1]

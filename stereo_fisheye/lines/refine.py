@@ -1,0 +1,242 @@
+"""The refined line-based estimate: the corrected lines made as straight as possible, measured in the
+distorted image, and the model chosen by the straightness of held-out lines.
+
+The paper's estimators (``estimators``) each solve a proxy: equidistant chords (slope), corrected-plane
+distances (gradient), a determinant energy (algebraic).  Here the quantity minimised is the one the
+samples' noise lives in: the distance, in pixels of the *distorted* image, of every sample from the
+straight line its corrected line defines.  For a correction ``x -> u = tC(rho) x`` (normalised radius
+``rho = |x|``, ``x = (d - c) / R``) with Jacobian ``J = tC I + 2 tC'(rho^2) x x^T``, a corrected
+sample at signed distance ``delta`` (corrected plane) from its line of normal ``n`` is, to first
+order, ``delta / |J n|`` from it in the distorted image.  Each line is fitted by weighted total least
+squares with weights ``w / |J n|^2`` (its parameters are eliminated, a variable projection), and
+``sum_i w_i (delta_i / |J_i n|)^2`` is minimised over the model's coefficients by Levenberg-Marquardt
+with a soft-L1 loss (samples more than ~3 noise sigmas off their line count less).
+
+Models: the polynomial ``tC = 1 + k2 rho^2 + ...`` (the paper's) and the division model
+``tC = 1 / (1 + k2 rho^2 + ...)``, 1 to 4 terms.  With ``model="auto"`` each candidate is fitted
+``folds`` times, each time without one fold of the lines (lines dealt to folds in order of their
+distance from the centre, so that every fold spans the image), and scored by the weighted mean square
+distance of the held-out samples from their own best straight line after the correction (pixels of
+the distorted image).  The candidate with the lowest held-out score is chosen; a candidate with
+more terms must beat every smaller one of its family by more than 1 %, and a candidate that is not
+one-to-one over the image is never chosen.
+
+Pure maths: no I/O, nothing printed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from .model import MAX_TERMS, MODELS
+
+CANDIDATES = tuple((m, n) for m in MODELS for n in range(1, MAX_TERMS + 1))
+
+
+class _Samples:
+    """All lines' normalised samples concatenated, with their line index and weights."""
+
+    def __init__(self, xs: list[np.ndarray], ws: list[np.ndarray]):
+        self.x = np.concatenate(xs)
+        self.w = np.concatenate(ws)
+        self.lab = np.concatenate([np.full(len(x), i) for i, x in enumerate(xs)])
+        self.n_lines = len(xs)
+        self.s = np.sum(self.x * self.x, axis=1)
+
+    def subset(self, keep_lines: np.ndarray, stride: int = 1) -> "_Samples":
+        """The samples of the lines ``keep_lines`` (bool per line), every ``stride``-th of them."""
+        out = object.__new__(_Samples)
+        sel = keep_lines[self.lab]
+        if stride > 1:
+            sel &= (np.arange(len(sel)) % stride) == 0
+        out.x, out.w, out.s = self.x[sel], self.w[sel], self.s[sel]
+        _, out.lab = np.unique(self.lab[sel], return_inverse=True)
+        out.n_lines = int(keep_lines.sum())
+        return out
+
+
+def factor_and_slope(model: str, coef: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``tC`` and ``d tC / d s`` at ``s = rho^2`` for normalised coefficients ``coef`` (after the 1)."""
+    P = np.polynomial.polynomial
+    c = np.concatenate([[1.0], coef])
+    p = P.polyval(s, c)
+    dp = P.polyval(s, P.polyder(c)) if c.size > 1 else np.zeros_like(s)
+    if model == "polynomial":
+        return p, dp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 1.0 / p, -dp / (p * p)
+
+
+def _weighted_lines(u: np.ndarray, w: np.ndarray, lab: np.ndarray, n: int):
+    """Weighted TLS line of every label: (mean (n, 2), unit normal (n, 2))."""
+    sw = np.bincount(lab, w, n)
+    sw = np.where(sw > 0, sw, 1.0)
+    mx = np.bincount(lab, w * u[:, 0], n) / sw
+    my = np.bincount(lab, w * u[:, 1], n) / sw
+    dx, dy = u[:, 0] - mx[lab], u[:, 1] - my[lab]
+    sxx = np.bincount(lab, w * dx * dx, n)
+    syy = np.bincount(lab, w * dy * dy, n)
+    sxy = np.bincount(lab, w * dx * dy, n)
+    ang = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # major axis
+    return np.stack([mx, my], -1), np.stack([-np.sin(ang), np.cos(ang)], -1)
+
+
+def residuals(model: str, coef: np.ndarray, S: _Samples) -> np.ndarray:
+    """Signed distances (normalised units of the distorted image) of the samples from their lines,
+    times the square root of their weights.  Infinite where the model is undefined."""
+    tc, dtc = factor_and_slope(model, coef, S.s)
+    if not np.all(np.isfinite(tc)) or np.any(tc <= 0):
+        return np.full(len(S.s), 1e3)
+    u = S.x * tc[:, None]
+    m, nrm = _weighted_lines(u, S.w, S.lab, S.n_lines)
+    for _ in range(1):  # the first pass fixes the normals for the local scales |J n|
+        nn = nrm[S.lab]
+        xn = np.sum(S.x * nn, axis=1)
+        jn = tc[:, None] * nn + (2 * dtc * xn)[:, None] * S.x
+        g2 = np.maximum(np.sum(jn * jn, axis=1), 1e-12)
+        m, nrm = _weighted_lines(u, S.w / g2, S.lab, S.n_lines)
+    nn = nrm[S.lab]
+    delta = np.sum((u - m[S.lab]) * nn, axis=1)
+    return np.sqrt(S.w / g2) * delta
+
+
+def one_to_one(model: str, coef: np.ndarray, rho_max: float) -> bool:
+    """``rho tC(rho)`` increasing and ``tC`` positive on ``[0, rho_max]``."""
+    s = np.linspace(0.0, rho_max, 257) ** 2
+    tc, dtc = factor_and_slope(model, coef, s)
+    return bool(np.all(np.isfinite(tc)) and np.all(tc > 0) and np.all(tc + 2 * s * dtc > 0))
+
+
+def fit(model: str, n_terms: int, S: _Samples, starts: list[np.ndarray], scale: float, max_nfev: int | None = None):
+    """Least-squares fit of one model from several starts; ``scale``: the soft-L1 knee (normalised)."""
+    from scipy.optimize import least_squares
+
+    best = None
+    for x0 in starts:
+        x0 = np.asarray(x0, dtype=float)
+        try:
+            sol = least_squares(lambda k: residuals(model, k, S), x0, loss="soft_l1", f_scale=scale,
+                                x_scale=1.0, xtol=1e-10, ftol=1e-10, gtol=1e-10,
+                                max_nfev=max_nfev or 100 * (n_terms + 1))
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if best is None or sol.cost < best.cost:
+            best = sol
+    if best is None:
+        raise InputError(f"refined fit of the {model} model with {n_terms} terms failed from every start")
+    return best.x, best
+
+
+def start_points(model: str, n_terms: int, poly_starts: list[np.ndarray]) -> list[np.ndarray]:
+    """Starts of a model from polynomial estimates (the paper's methods): the division model's
+    ``1 / (1 + l s)`` matches ``1 + k s`` to first order with ``l = -k``."""
+    out = [np.zeros(n_terms)]
+    for k in poly_starts:
+        k = np.asarray(k, dtype=float)
+        if model == "division":
+            # 1 / (1 + k1 s + k2 s^2) = 1 - k1 s + (k1^2 - k2) s^2 + ...
+            k = np.array([-k[0]] + ([k[0] ** 2 - k[1]] if k.size > 1 else []))
+        z = np.zeros(n_terms)
+        z[: min(n_terms, k.size)] = k[:n_terms]
+        out.append(z)
+    return out
+
+
+def held_out_score(model: str, coef: np.ndarray, S: _Samples) -> float:
+    """Weighted mean square distance (normalised units) of samples from their own lines."""
+    r = residuals(model, coef, S)
+    return float(np.sum(r * r) / np.sum(S.w))
+
+
+def choose_model(S: _Samples, candidates, poly_starts, scale: float, rho_max: float, folds: int,
+                 progress=None):
+    """Fit every candidate on all lines and score it on held-out folds (see the module docstring).
+
+    Returns (model, n_terms, coef, table) with ``table`` a list of per-candidate dicts.
+    """
+    dist = np.array([float(np.min(np.hypot(*S.x[S.lab == i].T))) for i in range(S.n_lines)])
+    fold_of = np.empty(S.n_lines, dtype=int)
+    fold_of[np.argsort(dist, kind="stable")] = np.arange(S.n_lines) % folds
+    table = []
+    stalled: set[str] = set()
+    for ci, (model, n) in enumerate(candidates):
+        if progress is not None:
+            progress(ci, len(candidates))
+        if model in stalled:  # a term that did not help: the larger models of the family are not tried
+            continue
+        starts = start_points(model, n, poly_starts)
+        prev = [t for t in table if t["model"] == model]
+        if prev:
+            starts.append(np.concatenate([prev[-1]["coef"], [0.0]]))
+        coef, sol = fit(model, n, S, starts, scale)
+        ok = one_to_one(model, coef, rho_max)
+        num, den = 0.0, 0.0
+        for f in range(folds):
+            train = fold_of != f
+            if train.sum() < 2 or (~train).sum() < 1:
+                continue
+            ck, _ = fit(model, n, S.subset(train), [coef], scale, max_nfev=20 * (n + 1))
+            test = S.subset(~train)
+            r = residuals(model, ck, test)
+            num += float(np.sum(r * r))
+            den += float(np.sum(test.w))
+        score = num / den if den > 0 else np.inf
+        table.append({"model": model, "n_terms": n, "coef": coef, "held_out_ms": score, "one_to_one": ok,
+                      "rms_all": float(np.sqrt(np.sum(sol.fun**2) / np.sum(S.w)))})
+        best_fam = min((t["held_out_ms"] for t in prev), default=np.inf)
+        if prev and not score < 0.99 * best_fam:
+            stalled.add(model)
+    pick = None
+    for fam in MODELS:  # smallest model of each family within 1 % of every larger one it beats
+        rows = [t for t in table if t["model"] == fam and t["one_to_one"] and np.isfinite(t["held_out_ms"])]
+        rows.sort(key=lambda t: t["n_terms"])
+        chosen = None
+        for t in rows:
+            if chosen is None or t["held_out_ms"] < 0.99 * chosen["held_out_ms"]:
+                chosen = t
+        if chosen is not None and (pick is None or chosen["held_out_ms"] < pick["held_out_ms"]):
+            pick = chosen
+    if pick is None:
+        raise InputError("no candidate model is one-to-one over the image: the lines do not constrain the distortion")
+    return pick["model"], pick["n_terms"], pick["coef"], table
+
+
+def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndarray], model: str,
+           n_terms: int | None, rho_max: float, folds: int = 5, progress=None):
+    """The refined estimate (module docstring).  ``xs``: normalised samples per line, ``ws``: their
+    weights, ``poly_starts``: normalised polynomial estimates to start from, ``model``: "auto" or a
+    family, ``n_terms``: None (choose) or fixed.
+
+    Returns (model, n_terms, coef, info).
+    """
+    S = _Samples(xs, ws)
+    # the soft-L1 knee: 3 robust sigmas of the residuals at the best start
+    best0 = min((np.resize(np.asarray(k, float), 2) for k in poly_starts), default=np.zeros(2),
+                key=lambda k: float(np.sum(residuals("polynomial", k, S) ** 2)))
+    r0 = residuals("polynomial", best0, S) / np.sqrt(np.maximum(S.w, 1e-12))
+    sigma = 1.4826 * float(np.median(np.abs(r0 - np.median(r0))))
+    scale = max(3.0 * sigma, 1e-7)
+    families = MODELS if model == "auto" else (model,)
+    sizes = range(1, MAX_TERMS + 1) if n_terms is None else (int(n_terms),)
+    cands = [(m, n) for m in families for n in sizes]
+    info: dict = {"soft_l1_scale_normalised": scale}
+    if len(cands) == 1:
+        m, n = cands[0]
+        coef, sol = fit(m, n, S, start_points(m, n, poly_starts), scale)
+        info["held_out"] = None
+        return m, n, coef, info
+    folds = int(min(folds, S.n_lines))
+    # the choice on at most ~6000 samples (paired comparisons on the same samples stay precise)
+    stride = max(1, int(np.ceil(len(S.s) / 6000)))
+    m, n, coef, table = choose_model(S.subset(np.ones(S.n_lines, bool), stride), cands, poly_starts, scale,
+                                     rho_max, folds, progress)
+    coef, _ = fit(m, n, S, [coef], scale)  # the chosen model on every sample
+    info["folds"] = folds
+    info["choice_sample_stride"] = stride
+    info["candidates"] = [
+        {"model": t["model"], "n_terms": t["n_terms"], "held_out_ms": t["held_out_ms"], "one_to_one": t["one_to_one"]}
+        for t in table
+    ]
+    info["held_out"] = next(t["held_out_ms"] for t in table if t["model"] == m and t["n_terms"] == n)
+    return m, n, coef, info
