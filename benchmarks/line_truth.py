@@ -162,3 +162,22 @@ def oracle(model: str, n_terms: int, F, Rc: float) -> tuple[float, float]:
             best = min(best, float(res.fun))
         out.append(best)
     return out[0], out[1]
+
+
+def grid_labels(points: np.ndarray, F, size=(640, 480), spacing=40.0, phase=(0.31, 0.43)):
+    """For sample points (N, 2) of a rendered grid: (label, distance) of the nearest true grid line.
+
+    ``label`` is ``2 i`` for the i-th vertical line and ``2 j + 1`` for the j-th horizontal one;
+    ``distance`` is in undistorted pixels.
+    """
+    w, h = size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    x = np.asarray(points, dtype=float) - c
+    r = np.hypot(x[:, 0], x[:, 1])
+    u = x * np.where(r > 1e-9, F(np.maximum(r, 1e-9)) / np.maximum(r, 1e-9), 1.0)[:, None]
+    gi = u / spacing - np.asarray(phase)
+    k = np.rint(gi)
+    d = np.abs(gi - k) * spacing
+    vert = d[:, 0] <= d[:, 1]
+    label = np.where(vert, 2 * k[:, 0], 2 * k[:, 1] + 1).astype(int)
+    return label, np.where(vert, d[:, 0], d[:, 1])

@@ -1,11 +1,10 @@
 """Target-free correction from straight lines (Yang, Chen & Yin 2012): model, renderer, extraction,
-the three estimators against known synthetic distortions and the paper's Tables 2-3, bad input, CLI."""
+the paper's three estimators against known synthetic distortions, bad input, CLI.  The refined
+estimator and the division model against an independent renderer: tests/test_lines_truth.py."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
-
 import numpy as np
 import pytest
 
@@ -21,35 +20,7 @@ from stereo_fisheye.lines.metrics import line_correction_metrics
 from stereo_fisheye.lines.model import LineCorrection
 from stereo_fisheye.synthetic.lines import lens_params, render_line_grid, sample_lines
 
-# CALIBRATED: strengths of the paper's columns, set so that our 2nd-order gradient EA equals the
-# paper's (apps/reproduce_yang2012.py --calibrate); PAPER: the paper's Tables 2 and 3
-
 SMALL = (320, 240)
-
-
-def _paper_tables():
-    """The paper's tables live with the reproduction (apps/), not in the library."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("yang2012_tables", Path(__file__).parents[1] / "apps" / "yang2012_tables.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.YANG2012_TABLES, mod.YANG2012_COLUMN_ANGLES
-
-
-PAPER, CALIBRATED = _paper_tables()
-
-
-@pytest.fixture(scope="module")
-def paper_poly_a():
-    img, truth = render_line_grid("polynomial", "medium", (640, 480), corner_angle=CALIBRATED[("polynomial", "A")])
-    return img, truth, extract_lines(img)
-
-
-@pytest.fixture(scope="module")
-def paper_equi_a():
-    img, truth = render_line_grid("equidistant", "medium", (640, 480), corner_angle=CALIBRATED[("equidistant", "A")])
-    return img, truth, extract_lines(img)
 
 
 @pytest.fixture(scope="module")
@@ -351,61 +322,6 @@ def test_algebraic_critical_points_of_a_known_quartic():
     sols, n = _critical_points_2d(E)
     got = sorted(tuple(np.round(s, 6)) for s in sols)
     assert (1.0, 0.5) in got and (-2.0, 0.5) in got and (-0.5, 0.5) in got
-
-
-# -- the paper's Tables 2 and 3 -------------------------------------------------------------------
-
-
-def _metrics(lines, truth, method, n_terms, spl=8):
-    c = sf.estimate_line_correction(lines, method, n_terms=n_terms, image_size=truth.image_size, samples_per_line=spl)
-    return sf.line_correction_metrics(c, truth, stride=2)
-
-
-def test_calibrated_strength_reproduces_the_papers_second_order_row(paper_poly_a, paper_equi_a):
-    for (_img, truth, lines), kind in ((paper_poly_a, "polynomial"), (paper_equi_a, "equidistant")):
-        m = _metrics(lines, truth, "gradient", 1)
-        assert m.EA == pytest.approx(PAPER[kind]["gradient 2"][0][1], rel=0.05), kind
-
-
-def test_slope_method_meets_the_paper_on_the_polynomial_lens(paper_poly_a):
-    img, truth, lines = paper_poly_a
-    _, pea, pem = PAPER["polynomial"]["slope 4 (paper)"][0]
-    m = _metrics(lines, truth, "slope", 2)
-    assert m.EA <= pea and m.EM <= pem  # paper: 0.0019 / 0.0031
-    c = sf.estimate_line_correction(lines, "slope", image_size=truth.image_size, samples_per_line=8, reject_outliers=True)
-    # every grid line is straight in the scene: none rejected, all much straighter after
-    assert c.info["lines_rejected"] == 0 and "warning" not in c.info
-    assert c.info["line_rms_after_px"] < 0.2 * c.info["line_rms_before_px"]
-    assert m.D <= 0.5
-    for method, row in (("gradient", "gradient 4"), ("algebraic", "algebraic 4")):
-        mm = _metrics(lines, truth, method, 2)
-        assert mm.EA <= PAPER["polynomial"][row][0][1] and mm.EM <= PAPER["polynomial"][row][0][2] and mm.D <= 0.5
-
-
-def test_equidistant_lens_paper_strength(paper_equi_a):
-    img, truth, lines = paper_equi_a
-    _, pea, pem = PAPER["equidistant"]["slope 4 (paper)"][0]
-    m4 = _metrics(lines, truth, "slope", 2)
-    # corrected lines straight to half a pixel, the baselines in the paper's range (at or below)
-    assert m4.D <= 0.5
-    for method, row in (("gradient", "gradient 4"), ("algebraic", "algebraic 4")):
-        mm = _metrics(lines, truth, method, 2)
-        assert mm.EA <= PAPER["equidistant"][row][0][1] and mm.EM <= PAPER["equidistant"][row][0][2] and mm.D <= 0.5
-    # the 4th-order slope model misses the paper's EA here, and the reason is the model, not the
-    # sampling: on exact noise-free points it is no better (see apps/reproduce_yang2012.py)
-    floor = _metrics(sample_lines(truth, step=2.0), truth, "slope", 2, spl=None)
-    assert m4.EA > pea and floor.EA > pea
-    # one more coefficient (k6) meets the paper's slope row on this lens
-    m6 = _metrics(lines, truth, "slope", 3)
-    assert m6.EA <= pea and m6.EM <= pem and m6.D <= 0.5
-
-
-def test_slope_method_meets_the_paper_on_a_mild_equidistant_fisheye():
-    img, truth = render_line_grid("equidistant", "mild", SMALL, spacing=24)
-    c = sf.estimate_line_correction(img, "slope")
-    m = sf.line_correction_metrics(c, truth)
-    _, pea, pem = PAPER["equidistant"]["slope 4 (paper)"][0]
-    assert m.EA <= pea and m.EM <= pem and m.D <= 0.5
 
 
 def test_corrected_image_has_straight_lines(small_medium):

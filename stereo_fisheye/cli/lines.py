@@ -9,24 +9,32 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "correct-lines",
         help="correct radial distortion from the straight lines of one image (no target)",
-        description="Estimate the radial correction C(r) = k0 + k2 r^2 + k4 r^4 about the image centre from "
-        "the dark straight lines of IMAGE (Yang, Chen & Yin 2012: local grey minima below a threshold, "
-        "grouped into lines) and write the corrected image (weighted bilinear interpolation, same size). "
+        description="Estimate a radial correction C(r) about the image centre from the dark straight lines "
+        "of IMAGE and write the corrected image (weighted bilinear interpolation, same size). By default "
+        "(--method refined) the lines are found to a fraction of a pixel, made straight in the image's pixels "
+        "and the model (polynomial k0 + k2 r^2 + ... or division k0 / (1 + k2 r^2 + ...), 1 to 4 terms) is "
+        "chosen by the straightness of held-out lines; --method slope is the paper's (Yang, Chen & Yin 2012: "
+        "local grey minima below a threshold, equidistant pairs, one linear solve). "
         "Never overwrites the input; files are written atomically. Exit status 0 on success, 2 on bad "
         "input (no lines, one line, lines through the centre, centre outside the image).",
     )
     p.add_argument("image", metavar="IMAGE", help="distorted image with dark straight lines on a light background")
     p.add_argument("-o", "--out", required=True, metavar="OUT", help="corrected image (format from the suffix)")
-    p.add_argument("--method", choices=("slope", "gradient", "algebraic"), default="slope",
-                   help="slope: the paper's linear solve (default); gradient: iterative line fit "
-                   "(Devernay & Faugeras); algebraic: Alvarez, Gomez & Sendra")
+    p.add_argument("--method", choices=("refined", "slope", "gradient", "algebraic"), default="refined",
+                   help="refined: straightness in image pixels, model chosen by held-out lines (default); "
+                   "slope: the paper's linear solve; gradient: iterative line fit (Devernay & Faugeras); "
+                   "algebraic: Alvarez, Gomez & Sendra")
+    p.add_argument("--model", choices=("auto", "polynomial", "division"), default="auto",
+                   help="model family of --method refined (default auto: chosen by held-out lines)")
     p.add_argument("--json", metavar="PARAMS", help="also write the correction (k, centre, zoom, diagnostics) as JSON")
-    p.add_argument("--n-terms", type=int, default=2, metavar="N",
-                   help="coefficients after k0: 1 = k2, 2 = k2 k4 (the paper's, default), up to 4 (slope, gradient)")
+    p.add_argument("--n-terms", type=int, default=None, metavar="N",
+                   help="coefficients after k0, 1 to 4 (algebraic: 1 or 2); default: chosen by held-out lines "
+                   "for refined, 2 (the paper's k2 k4) for the others")
     p.add_argument("--center", type=float, nargs=2, metavar=("U", "V"),
                    help="distortion centre in pixels (default: the image centre)")
     p.add_argument("--threshold", type=float, default=40.0,
-                   help="grey level below which a pixel can be a line sample, 8-bit scale (default 40)")
+                   help="grey-minima detector (the paper's methods): grey level below which a pixel can be a "
+                   "line sample, 8-bit scale (default 40)")
     p.add_argument("--samples-per-line", type=int, metavar="N", help="use only N samples per line (the paper: 8)")
     p.add_argument("--subpixel", action="store_true", help="refine the samples across the line (not in the paper)")
     p.add_argument("--reject-outliers", action="store_true",
@@ -44,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         write_image,
         write_json,
     )
-    from .common import guard, table
+    from .common import guard, phase, table
 
     g = guard(args, [args.image])
     out = g.add(args.out, "-o")
@@ -52,9 +60,16 @@ def run(args: argparse.Namespace) -> int:
         g.add(args.json, "--json")
     img = read_image(args.image)
     check_image_format(out, img)
+    if args.method == "refined":
+        phase("finding the lines, fitting the candidate models on held-out lines")
+
+    def on_progress(done: int, total: int) -> None:
+        phase(f"candidate model {done + 1} of at most {total}")
+
     corr = estimate_line_correction(
-        img, args.method, center=args.center, n_terms=args.n_terms, threshold=args.threshold,
+        img, args.method, center=args.center, n_terms=args.n_terms, model=args.model, threshold=args.threshold,
         samples_per_line=args.samples_per_line, subpixel=args.subpixel, reject_outliers=args.reject_outliers,
+        progress=on_progress if args.method == "refined" else None,
     )
     corrected = corr.apply(img)
     with g:
@@ -64,9 +79,13 @@ def run(args: argparse.Namespace) -> int:
             d["provenance"] = provenance(input=str(args.image), output=str(out))
             write_json(args.json, d)
     info = corr.info
-    rows = [[corr.method, corr.n_terms, info.get("lines", "-"), info.get("lines_through_center", 0),
-             info.get("lines_rejected", 0), " ".join(f"{x:.6g}" for x in corr.k), f"{corr.zoom:.6f}"]]
-    print(table(rows, ["method", "n_terms", "lines", "through centre", "rejected", "k0 k2 k4 ...", "zoom"]))
+    held = info.get("held_out_rms_px")
+    rows = [[corr.method, corr.model, corr.n_terms, info.get("lines", "-"), info.get("lines_through_center", 0),
+             info.get("lines_rejected", 0), " ".join(f"{x:.6g}" for x in corr.k), f"{corr.zoom:.6f}",
+             f"{info['line_rms_before_px']:.3f} -> {info['line_rms_after_px']:.3f}",
+             "-" if held is None else f"{held:.3f}"]]
+    print(table(rows, ["method", "model", "n_terms", "lines", "through centre", "rejected", "k0 k2 k4 ...", "zoom",
+                       "line rms px", "held-out rms px"]))
     if info.get("warning"):
         import sys
 

@@ -202,6 +202,66 @@ def choose_model(S: _Samples, candidates, poly_starts, scale: float, rho_max: fl
     return pick["model"], pick["n_terms"], pick["coef"], table
 
 
+def merge_collinear(S: _Samples, model: str, coef: np.ndarray, angle_deg: float = 1.5,
+                    offset_px: float = 2.0) -> tuple[_Samples, int]:
+    """Join lines that are pieces of one straight line after the correction (a line that leaves the
+    image and comes back, or one cut where the extraction lost it).
+
+    Two lines are joined when their corrected lines are parallel within ``angle_deg``, pass within
+    ``offset_px`` (in units of the normalising radius / 500, about pixels) of each other's centre,
+    and the joined samples' mean square distance from one line is at most 1.6 times the two lines'
+    own (pooled) plus (0.05 px)^2 (exact points).  Greedy, most similar pair first.  Returns the samples with new
+    line labels and the number of joins.
+    """
+    r = residuals(model, coef, S)
+    own = np.bincount(S.lab, r * r, S.n_lines) / np.maximum(np.bincount(S.lab, S.w, S.n_lines), 1e-300)
+    tc, _ = factor_and_slope(model, coef, S.s)
+    u = S.x * tc[:, None]
+    m, nrm = _weighted_lines(u, S.w, S.lab, S.n_lines)
+    tol = offset_px / 500.0
+    cosmax = np.cos(np.radians(angle_deg))
+    par = np.abs(nrm @ nrm.T) >= cosmax
+    off = np.abs(np.einsum("ik,ijk->ij", nrm, m[None, :, :] - m[:, None, :]))
+    cand = np.argwhere(np.triu(par & (off <= tol) & (off.T <= tol), 1))
+    if not len(cand):
+        return S, 0
+    order = np.argsort(off[cand[:, 0], cand[:, 1]] + off[cand[:, 1], cand[:, 0]])
+    group = np.arange(S.n_lines)
+
+    def root(i):
+        while group[i] != i:
+            i = group[i]
+        return i
+
+    wsum = np.bincount(S.lab, S.w, S.n_lines)
+    joins = 0
+    for a, b in cand[order]:
+        ra, rb = root(a), root(b)
+        if ra == rb:
+            continue
+        members = np.isin(np.array([root(i) for i in range(S.n_lines)]), (ra, rb))
+        sel = members[S.lab]
+        sub = object.__new__(_Samples)
+        sub.x, sub.w, sub.s = S.x[sel], S.w[sel], S.s[sel]
+        sub.lab = np.zeros(int(sel.sum()), dtype=int)
+        sub.n_lines = 1
+        rr = residuals(model, coef, sub)
+        joint = float(np.sum(rr * rr) / np.sum(sub.w))
+        pooled = float(np.sum(own[members] * wsum[members]) / np.sum(wsum[members]))
+        if joint <= 1.6 * pooled + (0.05 / 500.0) ** 2:
+            group[rb] = ra
+            joins += 1
+    if not joins:
+        return S, 0
+    roots = np.array([root(i) for i in range(S.n_lines)])
+    _, new = np.unique(roots, return_inverse=True)
+    out = object.__new__(_Samples)
+    out.x, out.w, out.s = S.x, S.w, S.s
+    out.lab = new[S.lab]
+    out.n_lines = int(new.max()) + 1
+    return out, joins
+
+
 def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndarray], model: str,
            n_terms: int | None, rho_max: float, folds: int = 5, progress=None):
     """The refined estimate (module docstring).  ``xs``: normalised samples per line, ``ws``: their
@@ -224,6 +284,10 @@ def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndar
     if len(cands) == 1:
         m, n = cands[0]
         coef, sol = fit(m, n, S, start_points(m, n, poly_starts), scale)
+        S, merged = merge_collinear(S, m, coef)
+        info["lines_merged"] = merged
+        if merged:
+            coef, _ = fit(m, n, S, [coef], scale)
         info["held_out"] = None
         return m, n, coef, info
     folds = int(min(folds, S.n_lines))
@@ -232,6 +296,10 @@ def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndar
     m, n, coef, table = choose_model(S.subset(np.ones(S.n_lines, bool), stride), cands, poly_starts, scale,
                                      rho_max, folds, progress)
     coef, _ = fit(m, n, S, [coef], scale)  # the chosen model on every sample
+    S, merged = merge_collinear(S, m, coef)
+    info["lines_merged"] = merged
+    if merged:
+        coef, _ = fit(m, n, S, [coef], scale)
     info["folds"] = folds
     info["choice_sample_stride"] = stride
     info["candidates"] = [
