@@ -19,13 +19,17 @@ YANG2012_TABLES = {
 }
 
 
-# The paper does not publish its distortion strengths.  These corner incidence angles (degrees,
-# 640x480 images) make our 2nd-order gradient baseline (8 samples per line, lines found in the
-# image) reach the paper's EA of that row and column; ``apps/reproduce_yang2012.py --calibrate``
-# recomputes them by bisection.
-YANG2012_COLUMN_ANGLES = {
-    ("polynomial", "A"): 67.32,
-    ("polynomial", "B"): 78.39,
-    ("equidistant", "A"): 56.76,
-    ("equidistant", "B"): 64.07,
+# What the paper states about its set-up (section 3), and what it does not.
+YANG2012_STATED = {
+    "lenses": "grid images through a polynomial-distortion lens (Table 2) and an equidistant fisheye (Table 3)",
+    "samples_per_line": 8,
+    "grey_threshold": 40,
+    "pair_tolerance_px": 0.3,
+    "models": "correction polynomials of 2nd order (k2) and 4th order (k2, k4), k0 = 1 while estimating",
+    "baselines": "gradient (Devernay & Faugeras 2001), algebraic (Alvarez, Gomez & Sendra 2009)",
 }
+YANG2012_NOT_STATED = (
+    "the distortion strengths of columns A and B",
+    "the image size, grid spacing, line width and any noise or blur",
+    "the formulas of D, EA and EM (only that D is straightness and EA / EM the mean / max correction error)",
+)

@@ -9,7 +9,9 @@
    (threshold halfway between paper and ink, since our ink is not the paper's black).
    EA / EM over radii against the true mapping, beside the *oracle* of the same model (the best that
    model can do on the lens) and the ratio; ``target`` says whether EA and EM are within 1.5x the
-   oracle, or within the sample-noise floor (1e-4 EA / 5e-4 EM) where the oracle is below it.
+   oracle, or within the sample-noise floor (1e-4 EA / 5e-4 EM) where the oracle is below it;
+   ``target in``: the same within the largest radius the extracted lines reach (``r lines``), with
+   the oracle over the same radii (the image corners beyond the grid are extrapolated).
 2. The paper's Tables 2-3 (its method's row) beside our polynomial and equidistant rows.
 3. Real images (``../shared/data/ros_gmsl_mono``: a GMSL fisheye, 24 views of an 8 x 6 checkerboard):
    the board's rows and columns of corners (``cv2.findChessboardCorners`` + ``cornerSubPix``) are
@@ -79,18 +81,27 @@ def synthetic(cases, size):
                 ea, em = lt.errors(c.factor, F, Rc)
                 oa, om = lt.oracle(c.model, c.n_terms, F, Rc)
                 ra, rm = ea / max(oa, 1e-300), em / max(om, 1e-300)
+                # within the radius the lines reach (beyond it every model extrapolates)
+                rs = c.info["max_sample_radius_px"]
+                ea_in, em_in = lt.errors(c.factor, F, Rc, rs)
+                oa_in, om_in = lt.oracle(c.model, c.n_terms, F, Rc, rs)
+                ok_in = (ea_in <= max(1.5 * oa_in, FLOOR[0])) and (em_in <= max(1.5 * om_in, FLOOR[1]))
                 ok = (ea <= max(1.5 * oa, FLOOR[0])) and (em <= max(1.5 * om, FLOOR[1]))
                 held = c.info.get("held_out_rms_px")
                 rows.append([fam, st, f"{noise:g}/{blur:g}", label, f"{c.model[:4]}-{c.n_terms}",
                              f"{ea:.2e}", f"{em:.2e}", f"{oa:.2e}", f"{om:.2e}",
                              f"{ra:.2f}" if oa > 1e-9 else "-", f"{rm:.2f}" if om > 1e-9 else "-",
-                             "yes" if ok else "NO", "-" if held is None else f"{held:.3f}", f"{dt:.1f}"])
+                             "yes" if ok else "NO", f"{rs:.0f}", f"{em_in:.2e}", f"{om_in:.2e}", "yes" if ok_in else "NO",
+                             "-" if held is None else f"{held:.3f}", f"{dt:.1f}"])
                 out.append({"family": fam, "strength": st, "noise": noise, "blur": blur, "method": label,
                             "model": c.model, "n_terms": c.n_terms, "EA": ea, "EM": em, "oracle_EA": oa,
-                            "oracle_EM": om, "target": ok, "held_out_rms_px": held, "seconds": dt})
+                            "oracle_EM": om, "target": ok, "held_out_rms_px": held, "seconds": dt,
+                            "max_sample_radius_px": rs, "EA_in": ea_in, "EM_in": em_in, "oracle_EA_in": oa_in,
+                            "oracle_EM_in": om_in, "target_in": ok_in})
         print(f"  {fam} {st:g} done", file=sys.stderr, flush=True)
     print(table(rows, ["family", "strength", "noise/blur", "method", "model", "EA", "EM", "oracle EA", "oracle EM",
-                       "EA/or", "EM/or", "target", "held-out px", "s"]))
+                       "EA/or", "EM/or", "target", "r lines", "EM in", "oracle EM in", "target in",
+                       "held-out px", "s"]))
     return out
 
 
@@ -146,7 +157,7 @@ def real(data: Path):
     train, test = views[0::2], views[1::2]
     train_lines = [ln for v in train for ln in board_lines(v)]
     test_lines = [ln for v in test for ln in board_lines(v)]
-    rows = [["none", "-", f"{1e3 * straightness(test_lines):.3f}", "-", "-"]]
+    rows = [["none", "-", "-", f"{1e3 * straightness(test_lines):.3f}", "-", "-"]]
     # OpenCV's fisheye calibration from the board on the training views
     obj = np.zeros((48, 1, 3), np.float64)
     obj[:, 0, :2] = np.mgrid[0:8, 0:6].T.reshape(-1, 2)
@@ -168,43 +179,57 @@ def real(data: Path):
     cv_lines = [cv2.fisheye.undistortPoints(ln.reshape(1, -1, 2), K, D).reshape(-1, 2) for ln in test_lines]
     s_cv = straightness(cv_lines)
     res = {"views": len(views), "opencv": s_cv, "opencv_s": t_cv}
-    for label, kw in (("refined, image centre", {}), ("refined, OpenCV's principal point", {"center": (K[0, 2], K[1, 2])}),
+    for label, kw in (("refined, image centre", {}), ("refined, centre estimated", {"center": "estimate"}),
+                      ("refined, OpenCV's principal point", {"center": (K[0, 2], K[1, 2])}),
                       ("slope (paper), image centre", {"method": "slope"})):
         t0 = time.perf_counter()
         try:
             c = sf.estimate_line_correction(train_lines, image_size=(w, h), **kw)
         except sf.StereoFisheyeError as exc:
-            rows.append([label, "failed", str(exc)[:50], "", ""])
+            rows.append([label, "failed", str(exc)[:50], "", "", ""])
             continue
         dt = time.perf_counter() - t0
         s = straightness([c.undistort_points(ln) for ln in test_lines])
-        rows.append([label, f"{c.model}-{c.n_terms}", f"{1e3 * s:.3f}", f"{s / s_cv:.2f}", f"{dt:.2f}"])
-        res[label] = {"straightness": s, "model": c.model, "n_terms": c.n_terms, "seconds": dt}
-    rows.append(["OpenCV fisheye.calibrate (board)", "kannala-brandt 4", f"{1e3 * s_cv:.3f}", "1.00", f"{t_cv:.2f}"])
+        rows.append([label, f"{c.model}-{c.n_terms}", f"({c.center[0]:.1f}, {c.center[1]:.1f})", f"{1e3 * s:.3f}",
+                     f"{s / s_cv:.2f}", f"{dt:.2f}"])
+        res[label] = {"straightness": s, "model": c.model, "n_terms": c.n_terms, "seconds": dt,
+                      "center": [float(v) for v in c.center]}
+    rows.append(["OpenCV fisheye.calibrate (board)", "kannala-brandt 4", f"({K[0, 2]:.1f}, {K[1, 2]:.1f})",
+                 f"{1e3 * s_cv:.3f}", "1.00", f"{t_cv:.2f}"])
     print(f"\nReal images ({folder}): {len(views)} views, {len(train_lines)} training lines (even views), "
           f"{len(test_lines)} held-out lines (odd views); straightness = median RMS / length x 1000")
-    print(table(rows, ["correction", "model", "held-out straightness", "ratio to OpenCV", "s"]))
+    print(table(rows, ["correction", "model", "centre", "held-out straightness", "ratio to OpenCV", "s"]))
     return res
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="three lenses only")
+    ap.add_argument("--only", choices=("synthetic", "real"), help="run one part only")
     ap.add_argument("--size", default="640x480")
     ap.add_argument("--data", default=str(HERE.parent.parent / "shared" / "data"))
     ap.add_argument("--json", help="write every number to this JSON file")
     args = ap.parse_args(argv)
     size = tuple(int(v) for v in args.size.lower().split("x"))
-    print(f"Rendered grids {size[0]}x{size[1]}, spacing 40 px, lines 2 px wide (contrast 200 grey levels)")
-    results = synthetic(QUICK if args.quick else CASES, size)
-    n_ok = sum(r["target"] for r in results if r["method"] == "refined")
-    n_ref = sum(r["method"] == "refined" for r in results)
-    print(f"\nrefined within target (1.5x oracle or the noise floor {FLOOR}) on {n_ok} of {n_ref} images")
-    paper_section(results)
-    real_res = real(Path(args.data))
+    results = []
+    if args.only != "real":
+        print(f"Rendered grids {size[0]}x{size[1]}, spacing 40 px, lines 2 px wide (contrast 200 grey levels)")
+        results = synthetic(QUICK if args.quick else CASES, size)
+        summary(results)
+    real_res = real(Path(args.data)) if args.only != "synthetic" else None
     if args.json:
         sf.write_json(args.json, {"synthetic": results, "real": real_res})
     return 0
+
+
+def summary(results):
+    n_ok = sum(r["target"] for r in results if r["method"] == "refined")
+    n_ref = sum(r["method"] == "refined" for r in results)
+    n_in = sum(r["target_in"] for r in results if r["method"] == "refined")
+    print(f"\nrefined within target (EA and EM at most 1.5x the oracle of its model, or the noise floor {FLOOR}) "
+          f"on {n_ok} of {n_ref} images over the whole image, on {n_in} of {n_ref} within the radius the lines reach "
+          "('r lines'; the corners beyond it are extrapolated by every model)")
+    paper_section(results)
 
 
 if __name__ == "__main__":

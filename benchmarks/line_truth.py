@@ -52,20 +52,23 @@ def true_mapping(family: str, strength: float, corner_radius: float):
 
 
 def render(family, strength, size=(640, 480), *, spacing=40.0, width=2.0, blur=0.7, noise=2.0,
-           phase=(0.31, 0.43), seed=0, supersample=4, min_spacing=9.0, background=220.0, ink=20.0):
+           phase=(0.31, 0.43), seed=0, supersample=4, min_spacing=9.0, background=220.0, ink=20.0,
+           center_offset=(0.0, 0.0)):
     """Grey uint8 image of a straight grid seen through the lens, and ``F``.
 
     Each pixel is the mean of ``supersample^2`` sub-samples; a sub-sample is ink when its
     undistorted position is within ``width / 2`` distorted pixels of a grid line (the undistorted
     distance over the local stretch of that coordinate); then a Gaussian blur of ``blur`` px and
     Gaussian noise of ``noise`` grey levels.  The grid ends where its distorted spacing drops below
-    ``min_spacing`` px.
+    ``min_spacing`` px.  The distortion centre is the image centre moved by ``center_offset`` px
+    (the corner radius ``R_c`` stays the image's).
     """
     from scipy import ndimage as ndi
 
     w, h = size
     c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     Rc = float(np.hypot(*(c + 0.5)))
+    c = c + np.asarray(center_offset, dtype=float)
     F = true_mapping(family, strength, Rc)
     n = supersample
     off = (np.arange(n) + 0.5) / n - 0.5
@@ -96,13 +99,15 @@ def render(family, strength, size=(640, 480), *, spacing=40.0, width=2.0, blur=0
     return np.clip(np.rint(img), 0, 255).astype(np.uint8), F, Rc
 
 
-def _radii(Rc: float) -> np.ndarray:
-    return np.linspace(Rc / 600, Rc, 600)
+def _radii(Rc: float, r_max: float | None = None) -> np.ndarray:
+    top = Rc if r_max is None else min(Rc, float(r_max))
+    return np.linspace(top / 600, top, 600)
 
 
-def errors(C, F, Rc: float) -> tuple[float, float]:
-    """(EA, EM) of a correction factor ``C(r_d)`` against the true mapping (see the module doc)."""
-    r = _radii(Rc)
+def errors(C, F, Rc: float, r_max: float | None = None) -> tuple[float, float]:
+    """(EA, EM) of a correction factor ``C(r_d)`` against the true mapping (see the module doc);
+    ``r_max``: over radii up to this instead of the corner."""
+    r = _radii(Rc, r_max)
     q = np.asarray(C(r), dtype=float) / (F(r) / r)
     if not np.all(np.isfinite(q)) or np.any(q <= 0):
         return float("inf"), float("inf")
@@ -125,12 +130,12 @@ def _model_factor(model: str, coef: np.ndarray):
     return C
 
 
-def oracle(model: str, n_terms: int, F, Rc: float) -> tuple[float, float]:
+def oracle(model: str, n_terms: int, F, Rc: float, r_max: float | None = None) -> tuple[float, float]:
     """(EA, EM) of the best fit of a model (``polynomial`` or ``division``, ``n_terms`` after the
-    constant) to the true mapping: each minimised on its own."""
+    constant) to the true mapping: each minimised on its own (over radii up to ``r_max``)."""
     from scipy.optimize import linprog, minimize
 
-    r = _radii(Rc)
+    r = _radii(Rc, r_max)
     Ct = F(r) / r
     s = (r / Rc) ** 2
     V = np.stack([s**i for i in range(n_terms + 1)], -1)
@@ -154,7 +159,7 @@ def oracle(model: str, n_terms: int, F, Rc: float) -> tuple[float, float]:
         i = 0 if kind == "EA" else 1
 
         def f(kk, i=i):
-            return errors(lambda rr: _model_factor(model, kk)(rr, Rc), F, Rc)[i]
+            return errors(lambda rr: _model_factor(model, kk)(rr, Rc), F, Rc, r_max)[i]
 
         best = f(k[1:])
         if model == "division":

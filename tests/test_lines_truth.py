@@ -143,6 +143,24 @@ def test_pieces_of_one_line_are_joined():
     assert c.info["lines_merged"] >= 1
 
 
+def test_distortion_centre_is_estimated():
+    # a fisheye whose centre is 9 px right of and 6 px above the image centre
+    img, F, Rc = lt.render("equidistant", 60.0, SIZE, center_offset=(9.0, -6.0), **GRID)
+    fixed = sf.estimate_line_correction(img, n_terms=2)
+    est = sf.estimate_line_correction(img, n_terms=2, center="estimate")
+    true_c = np.array([(SIZE[0] - 1) / 2 + 9.0, (SIZE[1] - 1) / 2 - 6.0])
+    # ~0.05 px samples on ~15 lines fix the centre to a small fraction of a pixel
+    assert np.hypot(*(est.center - true_c)) < 0.5
+    assert est.info["center_initial"] == [(SIZE[0] - 1) / 2, (SIZE[1] - 1) / 2]
+    # at the wrong centre no radial model straightens the lines; at the estimated one they are
+    assert fixed.info["held_out_rms_px"] > 3 * est.info["held_out_rms_px"]
+    assert est.info["held_out_rms_px"] < 0.1
+    with pytest.raises(sf.InputError, match="refined"):
+        sf.estimate_line_correction(img, "slope", center="estimate")
+    with pytest.raises(sf.InputError, match="center"):
+        sf.estimate_line_correction(img, center="middle")
+
+
 def test_refined_bad_arguments():
     x = np.arange(20.0, 300.0, 4.0)
     two = [np.stack([x, 30.0 + 1e-4 * (x - 160) ** 2], -1), np.stack([x, 200.0 - 1e-4 * (x - 160) ** 2], -1)]

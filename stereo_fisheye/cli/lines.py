@@ -32,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "for refined, 2 (the paper's k2 k4) for the others")
     p.add_argument("--center", type=float, nargs=2, metavar=("U", "V"),
                    help="distortion centre in pixels (default: the image centre)")
+    p.add_argument("--estimate-center", action="store_true",
+                   help="fit the distortion centre with the coefficients (--method refined; about twice the time)")
     p.add_argument("--threshold", type=float, default=40.0,
                    help="grey-minima detector (the paper's methods): grey level below which a pixel can be a "
                    "line sample, 8-bit scale (default 40)")
@@ -66,8 +68,12 @@ def run(args: argparse.Namespace) -> int:
     def on_progress(done: int, total: int) -> None:
         phase(f"candidate model {done + 1} of at most {total}")
 
+    if args.estimate_center and args.center is not None:
+        from ..errors import InputError
+
+        raise InputError("--center and --estimate-center exclude each other: give the centre or have it estimated")
     corr = estimate_line_correction(
-        img, args.method, center=args.center, n_terms=args.n_terms, model=args.model, threshold=args.threshold,
+        img, args.method, center="estimate" if args.estimate_center else args.center, n_terms=args.n_terms, model=args.model, threshold=args.threshold,
         samples_per_line=args.samples_per_line, subpixel=args.subpixel, reject_outliers=args.reject_outliers,
         progress=on_progress if args.method == "refined" else None,
     )
@@ -84,6 +90,8 @@ def run(args: argparse.Namespace) -> int:
              info.get("lines_rejected", 0), " ".join(f"{x:.6g}" for x in corr.k), f"{corr.zoom:.6f}",
              f"{info['line_rms_before_px']:.3f} -> {info['line_rms_after_px']:.3f}",
              "-" if held is None else f"{held:.3f}"]]
+    print(f"distortion centre ({corr.center[0]:.2f}, {corr.center[1]:.2f})"
+          + (" (estimated)" if args.estimate_center else ""))
     print(table(rows, ["method", "model", "n_terms", "lines", "through centre", "rejected", "k0 k2 k4 ...", "zoom",
                        "line rms px", "held-out rms px"]))
     if info.get("warning"):

@@ -70,6 +70,7 @@ from .model import (
     MODELS,
     LineCorrection,
     _check_center,
+    _default_center,
     _even_poly,
     _half_diagonal,
     _image_size,
@@ -293,8 +294,9 @@ def estimate_line_correction(
         from the three others, with the model chosen by held-out lines (:mod:`.refine`).  The
         paper's method (``"slope"``) and its baselines (``"gradient"``, Devernay & Faugeras;
         ``"algebraic"``, Alvarez et al.) fit the paper's polynomial only (module docstring).
-    center : (2,) array_like, optional
-        Distortion centre (pixels); default the image centre ``((w-1)/2, (h-1)/2)``.
+    center : (2,) array_like or "estimate", optional
+        Distortion centre (pixels); default the image centre ``((w-1)/2, (h-1)/2)`` (the paper's).
+        ``"estimate"`` ("refined" only): fitted with the coefficients, from the image centre.
     n_terms : int, optional
         Number of estimated coefficients after ``k0`` (1 to 4; "algebraic" 1 or 2).  Default: 2 (the
         paper's 4th-order model) for the paper's methods; chosen by held-out lines for "refined".
@@ -382,6 +384,13 @@ def estimate_line_correction(
     if isinstance(folds, bool) or not isinstance(folds, (int, np.integer)) or not (2 <= folds <= 20):
         raise InputError(f"folds must be an integer 2..20, got {folds!r}")
     detector = detector if detector is not None else ("ridge" if method == "refined" else "minima")
+    estimate_center = isinstance(center, str) and center == "estimate"
+    if isinstance(center, str) and not estimate_center:
+        raise InputError(f"center must be two numbers (u, v), None or 'estimate', got {center!r}")
+    if estimate_center:
+        if method != "refined":
+            raise InputError(f"center='estimate' needs method='refined'; the {method} method assumes a known centre")
+        center = None
     source = "lines"
     if isinstance(image_or_lines, np.ndarray):
         if weights is not None:
@@ -453,10 +462,12 @@ def estimate_line_correction(
                 continue
             starts.append(k0)
             start_info[meth] = [float(v) for v in k0]
-        fam, n, kappa, inf = rf.refine(
-            xs_fit, [w for w, k in zip(inf_w, keep) if k], starts, model, n_terms, rho_max, folds, progress
+        fam, n, kappa, shift, inf = rf.refine(
+            xs_fit, [w for w, k in zip(inf_w, keep) if k], starts, model, n_terms, rho_max, folds, progress,
+            estimate_center,
         )
         inf["starts_normalised_k"] = start_info
+        inf["center_shift"] = shift
         return fam, n, kappa, inf
 
     def corrected(fam: str, kappa: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -476,6 +487,18 @@ def estimate_line_correction(
     keep = np.ones(len(xs), dtype=bool)
     fam, n, kappa, info = fit(keep)
     rms_before = line_rms("polynomial", np.zeros(1))
+    shift = np.asarray(info.pop("center_shift", np.zeros(2)), dtype=float)
+    if estimate_center:
+        c_est = c + shift * R
+        w_, h_ = size
+        if not (-0.5 <= c_est[0] <= w_ - 0.5 and -0.5 <= c_est[1] <= h_ - 0.5):
+            raise InputError(
+                f"the estimated distortion centre ({c_est[0]:.1f}, {c_est[1]:.1f}) lies outside the {w_}x{h_} image: "
+                "the lines do not fix the centre; give center=(u, v) or leave it at the image centre"
+            )
+        info["center_initial"] = [float(v) for v in c]
+        c = c_est
+        xs = [(p - c) / R for p in informative]
     rejected = 0
     if reject_outliers:
         # lines that stay far from straight after the correction are not straight in the scene
@@ -487,6 +510,11 @@ def estimate_line_correction(
                 break
             keep &= ~bad
             fam, n, kappa, info = fit(keep)
+            sh = np.asarray(info.pop("center_shift", np.zeros(2)), dtype=float)
+            if estimate_center:  # the refit moved the centre again, from where it was
+                info["center_initial"] = [float(v) for v in _default_center(size)]
+                c = c + sh * R
+                xs = [(p - c) / R for p in informative]
         rejected = int((~keep).sum())
     rms_after = line_rms(fam, kappa)
     tk = np.concatenate([[1.0], kappa / R ** (2.0 * np.arange(1, n + 1))])
@@ -521,6 +549,8 @@ def estimate_line_correction(
             "line_bow_before": bow_before,
             "line_bow_after": bow_after,
             "samples": int(sum(len(p) for p in informative)),
+            # beyond this radius the correction is extrapolated: no line sample constrains it there
+            "max_sample_radius_px": float(max(np.hypot(*(p - c).T).max() for p in informative)),
             "normalised_k": [float(x) for x in kappa],
             "normalising_radius_px": R,
         }

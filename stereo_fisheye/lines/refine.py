@@ -17,9 +17,11 @@ Models: the polynomial ``tC = 1 + k2 rho^2 + ...`` (the paper's) and the divisio
 ``folds`` times, each time without one fold of the lines (lines dealt to folds in order of their
 distance from the centre, so that every fold spans the image), and scored by the weighted mean square
 distance of the held-out samples from their own best straight line after the correction (pixels of
-the distorted image).  The candidate with the lowest held-out score is chosen; a candidate with
-more terms must beat every smaller one of its family by more than 1 %, and a candidate that is not
-one-to-one over the image is never chosen.
+the distorted image).  Candidates are taken in order of size (fewest terms first, the polynomial
+before the division model at equal size); a later one replaces the one taken so far only when its
+held-out score is lower by more than 1 %.  A candidate that is not one-to-one over the image is
+never chosen.  Within a family, a term that does not lower the held-out score by 1 % ends the
+family's search.
 
 Pure maths: no I/O, nothing printed.
 """
@@ -99,6 +101,27 @@ def residuals(model: str, coef: np.ndarray, S: _Samples) -> np.ndarray:
     nn = nrm[S.lab]
     delta = np.sum((u - m[S.lab]) * nn, axis=1)
     return np.sqrt(S.w / g2) * delta
+
+
+def shifted(S: _Samples, d: np.ndarray) -> _Samples:
+    """The same samples about a centre moved by ``d`` (normalised units)."""
+    out = object.__new__(_Samples)
+    out.x = S.x - np.asarray(d, dtype=float)
+    out.w, out.lab, out.n_lines = S.w, S.lab, S.n_lines
+    out.s = np.sum(out.x * out.x, axis=1)
+    return out
+
+
+def fit_center(model: str, n_terms: int, S: _Samples, coef0: np.ndarray, scale: float):
+    """The model's coefficients and the distortion centre's shift (normalised) fitted together."""
+    from scipy.optimize import least_squares
+
+    def fun(p):
+        return residuals(model, p[:n_terms], shifted(S, p[n_terms:]))
+
+    sol = least_squares(fun, np.concatenate([coef0, [0.0, 0.0]]), loss="soft_l1", f_scale=scale,
+                        xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=100 * (n_terms + 3))
+    return sol.x[:n_terms], sol.x[n_terms:]
 
 
 def one_to_one(model: str, coef: np.ndarray, rho_max: float) -> bool:
@@ -187,16 +210,13 @@ def choose_model(S: _Samples, candidates, poly_starts, scale: float, rho_max: fl
         best_fam = min((t["held_out_ms"] for t in prev), default=np.inf)
         if prev and not score < 0.99 * best_fam:
             stalled.add(model)
+    # fewest terms first (the polynomial before the division model at equal size); a larger model
+    # is taken only when its held-out score beats the one taken so far by more than 1 %
     pick = None
-    for fam in MODELS:  # smallest model of each family within 1 % of every larger one it beats
-        rows = [t for t in table if t["model"] == fam and t["one_to_one"] and np.isfinite(t["held_out_ms"])]
-        rows.sort(key=lambda t: t["n_terms"])
-        chosen = None
-        for t in rows:
-            if chosen is None or t["held_out_ms"] < 0.99 * chosen["held_out_ms"]:
-                chosen = t
-        if chosen is not None and (pick is None or chosen["held_out_ms"] < pick["held_out_ms"]):
-            pick = chosen
+    rows = [t for t in table if t["one_to_one"] and np.isfinite(t["held_out_ms"])]
+    for t in sorted(rows, key=lambda t: (t["n_terms"], MODELS.index(t["model"]))):
+        if pick is None or t["held_out_ms"] < 0.99 * pick["held_out_ms"]:
+            pick = t
     if pick is None:
         raise InputError("no candidate model is one-to-one over the image: the lines do not constrain the distortion")
     return pick["model"], pick["n_terms"], pick["coef"], table
@@ -263,12 +283,14 @@ def merge_collinear(S: _Samples, model: str, coef: np.ndarray, angle_deg: float 
 
 
 def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndarray], model: str,
-           n_terms: int | None, rho_max: float, folds: int = 5, progress=None):
+           n_terms: int | None, rho_max: float, folds: int = 5, progress=None, estimate_center: bool = False):
     """The refined estimate (module docstring).  ``xs``: normalised samples per line, ``ws``: their
     weights, ``poly_starts``: normalised polynomial estimates to start from, ``model``: "auto" or a
-    family, ``n_terms``: None (choose) or fixed.
+    family, ``n_terms``: None (choose) or fixed; ``estimate_center``: also fit the distortion centre
+    (the model is chosen at the given centre, the centre and coefficients fitted together, and the
+    model chosen once more about the new centre).
 
-    Returns (model, n_terms, coef, info).
+    Returns (model, n_terms, coef, shift, info); ``shift``: the centre's move (normalised, (2,)).
     """
     S = _Samples(xs, ws)
     # the soft-L1 knee: 3 robust sigmas of the residuals at the best start
@@ -281,30 +303,44 @@ def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndar
     sizes = range(1, MAX_TERMS + 1) if n_terms is None else (int(n_terms),)
     cands = [(m, n) for m in families for n in sizes]
     info: dict = {"soft_l1_scale_normalised": scale}
+    shift = np.zeros(2)
+    m, n, coef, table = _choose_and_fit(S, cands, poly_starts, scale, rho_max, folds, progress, info)
+    if estimate_center:
+        coef, shift = fit_center(m, n, S, coef, scale)
+        if len(cands) > 1:
+            m, n, coef, table = _choose_and_fit(shifted(S, shift), cands, [coef] + list(poly_starts) if m == "polynomial"
+                                                else poly_starts, scale, rho_max, folds, progress, info)
+            coef, d2 = fit_center(m, n, S, np.asarray(coef), scale)
+            shift = d2
+    if table:
+        info["candidates"] = [
+            {"model": t["model"], "n_terms": t["n_terms"], "held_out_ms": t["held_out_ms"], "one_to_one": t["one_to_one"]}
+            for t in table
+        ]
+        info["held_out"] = next(t["held_out_ms"] for t in table if t["model"] == m and t["n_terms"] == n)
+    else:
+        info["held_out"] = None
+    return m, n, coef, shift, info
+
+
+def _choose_and_fit(S, cands, poly_starts, scale, rho_max, folds, progress, info):
+    """Choose among ``cands`` (when more than one), fit on every sample, join collinear pieces."""
+    table: list = []
     if len(cands) == 1:
         m, n = cands[0]
-        coef, sol = fit(m, n, S, start_points(m, n, poly_starts), scale)
-        S, merged = merge_collinear(S, m, coef)
-        info["lines_merged"] = merged
-        if merged:
-            coef, _ = fit(m, n, S, [coef], scale)
-        info["held_out"] = None
-        return m, n, coef, info
-    folds = int(min(folds, S.n_lines))
-    # the choice on at most ~6000 samples (paired comparisons on the same samples stay precise)
-    stride = max(1, int(np.ceil(len(S.s) / 6000)))
-    m, n, coef, table = choose_model(S.subset(np.ones(S.n_lines, bool), stride), cands, poly_starts, scale,
-                                     rho_max, folds, progress)
-    coef, _ = fit(m, n, S, [coef], scale)  # the chosen model on every sample
-    S, merged = merge_collinear(S, m, coef)
+        coef, _ = fit(m, n, S, start_points(m, n, poly_starts), scale)
+    else:
+        folds = int(min(folds, S.n_lines))
+        # the choice on at most ~6000 samples (paired comparisons on the same samples stay precise)
+        stride = max(1, int(np.ceil(len(S.s) / 6000)))
+        m, n, coef, table = choose_model(S.subset(np.ones(S.n_lines, bool), stride), cands, poly_starts, scale,
+                                         rho_max, folds, progress)
+        coef, _ = fit(m, n, S, [coef], scale)  # the chosen model on every sample
+        info["folds"] = folds
+        info["choice_sample_stride"] = stride
+    S2, merged = merge_collinear(S, m, coef)
     info["lines_merged"] = merged
     if merged:
-        coef, _ = fit(m, n, S, [coef], scale)
-    info["folds"] = folds
-    info["choice_sample_stride"] = stride
-    info["candidates"] = [
-        {"model": t["model"], "n_terms": t["n_terms"], "held_out_ms": t["held_out_ms"], "one_to_one": t["one_to_one"]}
-        for t in table
-    ]
-    info["held_out"] = next(t["held_out_ms"] for t in table if t["model"] == m and t["n_terms"] == n)
-    return m, n, coef, info
+        coef, _ = fit(m, n, S2, [coef], scale)
+        S.lab, S.n_lines = S2.lab, S2.n_lines  # later fits (the centre) see the joined lines
+    return m, n, coef, table
