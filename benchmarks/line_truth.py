@@ -186,3 +186,27 @@ def grid_labels(points: np.ndarray, F, size=(640, 480), spacing=40.0, phase=(0.3
     vert = d[:, 0] <= d[:, 1]
     label = np.where(vert, 2 * k[:, 0], 2 * k[:, 1] + 1).astype(int)
     return label, np.where(vert, d[:, 0], d[:, 1])
+
+
+def render_checkerboard(family, strength, size=(640, 480), *, square=40.0, blur=0.7, noise=2.0, seed=0,
+                        supersample=4, phase=(0.31, 0.43), dark=30.0, light=210.0, center_offset=(0.0, 0.0)):
+    """A checkerboard (straight edges, no lines) through the lens, by the same inverse mapping."""
+    from scipy import ndimage as ndi
+
+    w, h = size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    Rc = float(np.hypot(*(c + 0.5)))
+    c = c + np.asarray(center_offset, dtype=float)
+    F = true_mapping(family, strength, Rc)
+    n = supersample
+    off = (np.arange(n) + 0.5) / n - 0.5
+    X, Y = np.meshgrid((np.arange(w)[:, None] + off).ravel() - c[0], (np.arange(h)[:, None] + off).ravel() - c[1])
+    r = np.hypot(X, Y)
+    s = np.where(r > 1e-3, F(np.maximum(r, 1e-3)) / np.maximum(r, 1e-3), 1.0)
+    i = np.floor(s * X / square - phase[0])
+    j = np.floor(s * Y / square - phase[1])
+    v = np.where((i + j) % 2 == 0, dark, light).reshape(h, n, w, n).mean(axis=(1, 3))
+    if blur > 0:
+        v = ndi.gaussian_filter(v, blur, mode="nearest")
+    v = v + np.random.default_rng(seed).normal(0.0, noise, v.shape)
+    return np.clip(np.rint(v), 0, 255).astype(np.uint8), F, Rc

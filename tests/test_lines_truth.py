@@ -132,6 +132,22 @@ def test_refined_fixed_model_on_exact_points_recovers_the_coefficients():
     np.testing.assert_allclose(cw.info["normalised_k"], c.info["normalised_k"], rtol=1e-3)
 
 
+def test_straight_edges_of_a_checkerboard():
+    # no dark lines at all: the edges between the squares are the straight lines
+    img, F, Rc = lt.render_checkerboard("equidistant", 60.0, (640, 480), square=40.0, supersample=3)
+    lines = extract_lines(img, detector="edge")
+    d = np.concatenate([lt.grid_labels(p, F, (640, 480), 40.0)[1] for p in lines])
+    assert np.median(d) < 0.08 and np.percentile(d, 99) < 0.5
+    c = sf.estimate_line_correction(img, detector="edge")
+    ea, em = lt.errors(c.factor, F, Rc)
+    oa, om = lt.oracle(c.model, c.n_terms, F, Rc)
+    assert ea <= 1.5 * oa + 1.5e-4 and em <= 1.5 * om + 1e-3, (c.model, c.n_terms, ea, em, oa, om)
+    # one true edge line per extracted line, whatever the polarity of its pieces
+    for p in lines:
+        lab = lt.grid_labels(p, F, (640, 480), 40.0)[0]
+        assert np.mean(lab == np.bincount(lab - lab.min()).argmax() + lab.min()) >= 0.97
+
+
 def test_pieces_of_one_line_are_joined():
     _, truth = render_line_grid("equidistant", "medium", (320, 240), spacing=24)
     lines = sample_lines(truth, step=2.0)

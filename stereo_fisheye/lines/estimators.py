@@ -319,9 +319,10 @@ def estimate_line_correction(
         over their radii for "slope".  Default: all.
     subpixel : bool
         "minima" detector: refine the samples across the line by a parabola (not in the paper).
-    detector : {"ridge", "minima"}, optional
-        How lines are found in an image (:func:`extract_lines`): default "ridge" (sub-pixel,
-        weighted) for "refined", "minima" (the paper's grey minima) for the paper's methods.
+    detector : {"ridge", "edge", "minima"}, optional
+        How lines are found in an image (:func:`extract_lines`): default "ridge" (dark lines,
+        sub-pixel, weighted) for "refined", "minima" (the paper's grey minima) for the paper's
+        methods; "edge" for straight grey steps (a checkerboard, a building).
     center_tolerance : float
         A line whose straight-line fit passes within this many pixels of the centre carries no
         information about radial distortion and is left out.

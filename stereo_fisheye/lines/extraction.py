@@ -313,9 +313,19 @@ def extract_lines(
         (Steger 1998); a pixel is a sample when that minimum lies inside it, ``lambda`` stands out
         of the noise (above 6 robust standard deviations of ``lambda`` over the image and above
         15 % of the strong ridges' ``lambda``) and the ridge is one-directional (the other
-        eigenvalue below half of ``lambda``: not a crossing).  ``threshold`` is not used.  The
+        eigenvalue below half of ``lambda``: not a crossing).  Samples within ``2 sigma + 1`` px of
+        the image border are dropped (there the smoothing sees the border).  ``threshold`` is not used.  The
         weight of a sample is ``lambda^2`` (its position variance goes as ``1 / lambda^2`` under
         image noise), normalised to a median of 1 and clipped to [0.05, 4].
+    ``"edge"`` (sub-pixel, for straight *edges*: a checkerboard, a building against the sky)
+        The steepest point of every grey step, to a fraction of a pixel: after the same smoothing,
+        a pixel whose gradient magnitude is a maximum along the gradient (non-maximum
+        suppression, bilinear neighbours at +-1 px) is a sample, moved to the vertex of the
+        parabola through the three magnitudes; the magnitude must stand out of the noise as for
+        ridges, and samples within 2 sigma + 2 px of a junction (structure-tensor coherence
+        below 0.6: corners of a checkerboard, crossings) are left out of the grouping.  Weight:
+        the squared magnitude, normalised as for ridges.  Edges of both polarities on one line
+        (a checkerboard row) are one line.
 
     A sample (``"minima"``) is a pixel that is the darkest of its 8-neighbourhood (ties allowed) and darker
     than ``threshold`` (8-bit grey levels; the paper's 40) -- the paper's threshold condition 1.
@@ -340,7 +350,7 @@ def extract_lines(
     subpixel : bool
         Refine each sample across the line by a parabola through three grey values (not in the
         paper; off by default; "minima" only).
-    detector : {"minima", "ridge"}
+    detector : {"minima", "ridge", "edge"}
         See above.
     sigma : float
         Smoothing of the ridge detector (pixels, > 0); about half the line width or more.
@@ -360,13 +370,18 @@ def extract_lines(
     """
     from scipy import ndimage as ndi
 
-    if detector not in ("minima", "ridge"):
-        raise InputError(f"detector must be 'minima' or 'ridge', got {detector!r}")
+    if detector not in ("minima", "ridge", "edge"):
+        raise InputError(f"detector must be 'minima', 'ridge' or 'edge', got {detector!r}")
     if not (np.isfinite(sigma) and 0.3 <= sigma <= 10):
         raise InputError(f"sigma must be 0.3 to 10 pixels, got {sigma!r}")
     g = _grey_float(image)
-    if detector == "ridge":
-        P, tdir, good, wts = _ridge_samples(g, float(sigma))
+    if detector in ("ridge", "edge"):
+        P, tdir, good, wts = (_ridge_samples if detector == "ridge" else _edge_samples)(g, float(sigma))
+        # the smoothed derivatives are not the image's within ~2 sigma of its border
+        m = np.ceil(2 * sigma) + 1
+        h, w = g.shape
+        inside = (P[:, 0] >= m) & (P[:, 0] <= w - 1 - m) & (P[:, 1] >= m) & (P[:, 1] <= h - 1 - m)
+        P, tdir, good, wts = P[inside], tdir[inside], good[inside], wts[inside]
         groups = _track_lines(P, tdir, good, max_gap, min_points, min_length) if len(P) else []
         order = sorted(range(len(groups)), key=lambda i: (-len(groups[i]), float(P[groups[i][0], 1]), float(P[groups[i][0], 0])))
         lines = [P[groups[i]] for i in order]
@@ -472,3 +487,40 @@ def _refine_across(g: np.ndarray, pts: np.ndarray, tdir: np.ndarray) -> np.ndarr
         off = np.where(den > 1e-9, 0.5 * (gm - gp) / np.where(den > 1e-9, den, 1.0), 0.0)
     off = np.clip(np.nan_to_num(off), -0.5, 0.5)
     return pts + off[:, None] * n
+
+
+def _edge_samples(g: np.ndarray, sigma: float):
+    """Sub-pixel steepest points of grey steps (see :func:`extract_lines`, ``detector="edge"``).
+
+    Returns positions (N, 2), edge directions (N, 2), the away-from-junctions flag (N,) and weights.
+    """
+    from scipy import ndimage as ndi
+
+    gx = ndi.gaussian_filter(g, sigma, order=(0, 1), mode="nearest")
+    gy = ndi.gaussian_filter(g, sigma, order=(1, 0), mode="nearest")
+    mag = np.hypot(gx, gy)
+    med = float(np.median(mag))
+    noise = 1.4826 * float(np.median(np.abs(mag - med)))
+    thr = max(med + 6.0 * noise, 0.15 * float(np.percentile(mag, 99.5)), 1e-9)
+    yy, xx = np.nonzero(mag > thr)
+    if yy.size == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, bool), np.zeros(0)
+    n = np.stack([gx[yy, xx], gy[yy, xx]], -1) / mag[yy, xx, None]
+    p0 = np.stack([xx, yy], -1).astype(np.float64)
+    m0 = mag[yy, xx]
+    mm = sample(mag, p0 - n, "bilinear", fill=0.0)
+    mp = sample(mag, p0 + n, "bilinear", fill=0.0)
+    peak = (m0 >= mm) & (m0 > mp)
+    den = mm - 2 * m0 + mp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = np.where(den < -1e-12, 0.5 * (mm - mp) / np.where(den < -1e-12, den, -1.0), 0.0)
+    t = np.clip(np.nan_to_num(t), -0.5, 0.5)
+    P = (p0 + t[:, None] * n)[peak]
+    n = n[peak]
+    tdir = np.stack([-n[:, 1], n[:, 0]], -1)
+    _, coh = _structure_tensor(g, sigma, 2.0)
+    junction = ndi.binary_dilation(coh < 0.6, iterations=int(np.ceil(2 * sigma + 2))) & (mag > 0.5 * thr)
+    good = ~junction[yy[peak], xx[peak]]
+    w = m0[peak] ** 2
+    w = np.clip(w / max(float(np.median(w)), 1e-300), 0.05, 4.0)
+    return P, tdir, good, w

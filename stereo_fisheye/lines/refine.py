@@ -19,8 +19,8 @@ distance from the centre, so that every fold spans the image), and scored by the
 distance of the held-out samples from their own best straight line after the correction (pixels of
 the distorted image).  Candidates are taken in order of size (fewest terms first, the polynomial
 before the division model at equal size); a later one replaces the one taken so far only when its
-held-out score is lower by more than 1 %.  A candidate that is not one-to-one over the image is
-never chosen.  Within a family, a term that does not lower the held-out score by 1 % ends the
+held-out score is lower by more than 0.5 %.  A candidate that is not one-to-one over the image is
+never chosen.  Within a family, a term that does not lower the held-out score by 0.5 % ends the
 family's search.
 
 Pure maths: no I/O, nothing printed.
@@ -33,6 +33,7 @@ import numpy as np
 from ..errors import InputError
 from .model import MAX_TERMS, MODELS
 
+PARSIMONY = 0.995  # a larger model must lower the held-out mean square by more than 0.5 %
 CANDIDATES = tuple((m, n) for m in MODELS for n in range(1, MAX_TERMS + 1))
 
 
@@ -208,14 +209,14 @@ def choose_model(S: _Samples, candidates, poly_starts, scale: float, rho_max: fl
         table.append({"model": model, "n_terms": n, "coef": coef, "held_out_ms": score, "one_to_one": ok,
                       "rms_all": float(np.sqrt(np.sum(sol.fun**2) / np.sum(S.w)))})
         best_fam = min((t["held_out_ms"] for t in prev), default=np.inf)
-        if prev and not score < 0.99 * best_fam:
+        if prev and not score < PARSIMONY * best_fam:
             stalled.add(model)
     # fewest terms first (the polynomial before the division model at equal size); a larger model
-    # is taken only when its held-out score beats the one taken so far by more than 1 %
+    # is taken only when its held-out score beats the one taken so far by more than 0.5 %
     pick = None
     rows = [t for t in table if t["one_to_one"] and np.isfinite(t["held_out_ms"])]
     for t in sorted(rows, key=lambda t: (t["n_terms"], MODELS.index(t["model"]))):
-        if pick is None or t["held_out_ms"] < 0.99 * pick["held_out_ms"]:
+        if pick is None or t["held_out_ms"] < PARSIMONY * pick["held_out_ms"]:
             pick = t
     if pick is None:
         raise InputError("no candidate model is one-to-one over the image: the lines do not constrain the distortion")
