@@ -19,7 +19,8 @@
    those lines alone and ``cv2.fisheye.calibrate`` from the board (it also knows the board is a
    square grid); on the odd views (held out) the straightness of every corrected row / column is
    measured: RMS distance from its straight line over its length (scale free), median over lines.
-   Ratios ours / OpenCV; times of both.
+   Also ours from every straight *edge* of six even views (board, ceiling, windows; the edge
+   detector, curves rejected): no corner detection at all.  Ratios ours / OpenCV; times of both.
 
 Run:  python benchmarks/bench_lines.py [--quick] [--data ../shared/data] [--json out.json]
 """
@@ -145,6 +146,7 @@ def real(data: Path):
         print(f"\nreal images: {folder} not found, skipped")
         return None
     views = []
+    files = []
     for f in list_images(folder):
         img = read_image(f)
         g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
@@ -153,6 +155,7 @@ def real(data: Path):
             continue
         c = cv2.cornerSubPix(g, c, (11, 11), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4))
         views.append(c.reshape(-1, 2).astype(np.float64))
+        files.append(f)
     h, w = g.shape
     train, test = views[0::2], views[1::2]
     train_lines = [ln for v in train for ln in board_lines(v)]
@@ -194,6 +197,26 @@ def real(data: Path):
                      f"{s / s_cv:.2f}", f"{dt:.2f}"])
         res[label] = {"straightness": s, "model": c.model, "n_terms": c.n_terms, "seconds": dt,
                       "center": [float(v) for v in c.center]}
+    # target-free for real: every straight edge the even views show (the board, the ceiling, the
+    # windows), found by the edge detector; curves that stay bent are rejected
+    t0 = time.perf_counter()
+    lines_e, w_e = [], []
+    for f in files[0::2][:6]:
+        img = read_image(f)
+        le, we = sf.lines.extract_lines(img, detector="edge", min_length=40.0, return_weights=True)
+        lines_e += le
+        w_e += we
+    try:
+        c = sf.estimate_line_correction(lines_e, weights=w_e, image_size=(w, h), reject_outliers=True)
+        dt = time.perf_counter() - t0
+        s = straightness([c.undistort_points(ln) for ln in test_lines])
+        label = f"refined, scene edges of 6 even views ({len(lines_e)} lines, {c.info['lines_rejected']} rejected)"
+        rows.append([label, f"{c.model}-{c.n_terms}", f"({c.center[0]:.1f}, {c.center[1]:.1f})", f"{1e3 * s:.3f}",
+                     f"{s / s_cv:.2f}", f"{dt:.2f}"])
+        res["scene edges"] = {"straightness": s, "model": c.model, "n_terms": c.n_terms, "seconds": dt,
+                              "lines": len(lines_e), "rejected": c.info["lines_rejected"]}
+    except sf.StereoFisheyeError as exc:
+        rows.append(["refined, scene edges", "failed", str(exc)[:50], "", "", ""])
     rows.append(["OpenCV fisheye.calibrate (board)", "kannala-brandt 4", f"({K[0, 2]:.1f}, {K[1, 2]:.1f})",
                  f"{1e3 * s_cv:.3f}", "1.00", f"{t_cv:.2f}"])
     print(f"\nReal images ({folder}): {len(views)} views, {len(train_lines)} training lines (even views), "

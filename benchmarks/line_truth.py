@@ -210,3 +210,32 @@ def render_checkerboard(family, strength, size=(640, 480), *, square=40.0, blur=
         v = ndi.gaussian_filter(v, blur, mode="nearest")
     v = v + np.random.default_rng(seed).normal(0.0, noise, v.shape)
     return np.clip(np.rint(v), 0, 255).astype(np.uint8), F, Rc
+
+
+def exact_lines(family, strength, size=(640, 480), *, spacing=40.0, phase=(0.31, 0.43), step=2.0, margin=3.0,
+                r_max=None):
+    """Exact distorted points (no image) of the grid lines: each undistorted line sampled every
+    ``step`` px, sent through the inverse of ``F``; points within ``margin`` of the border, or beyond
+    ``r_max`` from the centre, dropped.  Returns (lines, F, Rc)."""
+    w, h = size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    Rc = float(np.hypot(*(c + 0.5)))
+    F = true_mapping(family, strength, Rc)
+    rd = np.linspace(0.0, 1.05 * Rc, 200001)
+    ru = F(rd)
+    top = float(ru[-1])
+    lines = []
+    for axis in (0, 1):
+        for k in range(-int(top / spacing) - 2, int(top / spacing) + 3):
+            x0 = (k + phase[axis]) * spacing
+            t = np.arange(-top, top, step)
+            U = np.stack([np.full_like(t, x0), t], -1) if axis == 0 else np.stack([t, np.full_like(t, x0)], -1)
+            r = np.hypot(U[:, 0], U[:, 1])
+            keep = r < top
+            D = U[keep] * (np.interp(r[keep], ru, rd) / np.maximum(r[keep], 1e-12))[:, None] + c
+            ok = (D[:, 0] >= margin) & (D[:, 0] <= w - 1 - margin) & (D[:, 1] >= margin) & (D[:, 1] <= h - 1 - margin)
+            if r_max is not None:
+                ok &= np.hypot(*(D - c).T) <= r_max
+            if ok.sum() >= 20:
+                lines.append(D[ok])
+    return lines, F, Rc

@@ -101,6 +101,20 @@ def test_refined_error_is_the_models_not_the_estimators(fam, grids, refined):
     assert lt.errors(s.factor, F, Rc)[0] > ea
 
 
+@pytest.mark.parametrize("fam,strength", [("division", 1.45), ("equisolid", 70.0)])
+def test_refined_on_exact_points_reaches_the_model_limit(fam, strength):
+    # exact points of the true lines (no image): what is left is the model's limit alone
+    lines, F, Rc = lt.exact_lines(fam, strength, SIZE, spacing=28.0, step=3.0)
+    c = sf.estimate_line_correction(lines, image_size=SIZE)
+    ea, em = lt.errors(c.factor, F, Rc)
+    oa, om = lt.oracle(c.model, c.n_terms, F, Rc)
+    # straightness and EA are not the same criterion: on a lens no candidate holds exactly the
+    # straightest model is within 2x of the EA-optimal one (equisolid: division, 4 terms)
+    assert ea <= 2.0 * oa + 1e-9 and em < 1e-4, (c.model, c.n_terms, ea, em, oa, om)
+    if fam == "division":
+        assert (c.model, c.n_terms) == ("division", 1) and ea < 1e-9
+
+
 def test_model_choice_finds_the_family_that_holds_the_lens(refined):
     # the polynomial lens is the paper's 2-term polynomial; the stereographic one is one division term
     assert (refined["polynomial"].model, refined["polynomial"].n_terms) == ("polynomial", 2)

@@ -8,7 +8,13 @@ correction.  This module estimates the correction model of the paper (its eqs 1-
 
 about the distortion centre ``c`` (the image centre unless told otherwise), where ``d`` is a
 distorted pixel, ``u`` its corrected position in the output image and ``r_d = ||d - c||`` in pixels.
-Three estimators are offered, all with ``k0 = 1`` during the estimation (the *temporary*
+
+The default estimator, ``"refined"`` (:mod:`.refine`), is not the paper's: it takes sub-pixel,
+weighted samples (ridge or edge detector of :func:`extract_lines`), starts from the three estimates
+below, minimises the distances of the samples from their straight lines in pixels of the distorted
+image, and chooses the model (this polynomial or the division model ``C = k0 / (1 + k2 r^2 + ...)``,
+1 to 4 terms) by the straightness of held-out lines; it can also fit the centre.  The paper's
+three estimators are offered as they were, all with ``k0 = 1`` during the estimation (the *temporary*
 coefficients ``tk`` of the paper) and a zoom factor ``Z`` applied afterwards (``k = Z * tk``):
 
 ``"slope"`` (the paper, section 2.2.1)
@@ -465,7 +471,7 @@ def estimate_line_correction(
             start_info[meth] = [float(v) for v in k0]
         fam, n, kappa, shift, inf = rf.refine(
             xs_fit, [w for w, k in zip(inf_w, keep) if k], starts, model, n_terms, rho_max, folds, progress,
-            estimate_center,
+            estimate_center, 1.0 / R,
         )
         inf["starts_normalised_k"] = start_info
         inf["center_shift"] = shift

@@ -60,7 +60,7 @@ def line_correction_metrics(
     ----------
     correction : LineCorrection
     truth : object with ``center``, ``image_size``, ``lines`` and ``correction_factor(r_d)``
-        For example :class:`stereo_fisheye.lines_synth.LineGridTruth`.
+        For example :class:`stereo_fisheye.synthetic.lines.LineGridTruth`.
     stride : int
         Pixel subsampling for EA/EM (1 = every pixel).
     scale : {"center", "best"}

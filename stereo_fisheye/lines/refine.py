@@ -99,6 +99,13 @@ def residuals(model: str, coef: np.ndarray, S: _Samples) -> np.ndarray:
         jn = tc[:, None] * nn + (2 * dtc * xn)[:, None] * S.x
         g2 = np.maximum(np.sum(jn * jn, axis=1), 1e-12)
         m, nrm = _weighted_lines(u, S.w / g2, S.lab, S.n_lines)
+    # orient every normal like the uncorrected line's, so that the residuals are a smooth function of
+    # the coefficients (a symmetric line's TLS normal is otherwise defined up to a sign flip)
+    ref = getattr(S, "_ref", None)
+    if ref is None or len(ref) != S.n_lines:
+        ref = _weighted_lines(S.x, S.w, S.lab, S.n_lines)[1]
+        S._ref = ref
+    nrm = np.where((np.sum(nrm * ref, axis=1) < 0)[:, None], -nrm, nrm)
     nn = nrm[S.lab]
     delta = np.sum((u - m[S.lab]) * nn, axis=1)
     return np.sqrt(S.w / g2) * delta
@@ -284,12 +291,13 @@ def merge_collinear(S: _Samples, model: str, coef: np.ndarray, angle_deg: float 
 
 
 def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndarray], model: str,
-           n_terms: int | None, rho_max: float, folds: int = 5, progress=None, estimate_center: bool = False):
+           n_terms: int | None, rho_max: float, folds: int = 5, progress=None, estimate_center: bool = False,
+           pixel: float = 1e-3):
     """The refined estimate (module docstring).  ``xs``: normalised samples per line, ``ws``: their
     weights, ``poly_starts``: normalised polynomial estimates to start from, ``model``: "auto" or a
     family, ``n_terms``: None (choose) or fixed; ``estimate_center``: also fit the distortion centre
     (the model is chosen at the given centre, the centre and coefficients fitted together, and the
-    model chosen once more about the new centre).
+    model chosen once more about the new centre); ``pixel``: one pixel in normalised units.
 
     Returns (model, n_terms, coef, shift, info); ``shift``: the centre's move (normalised, (2,)).
     """
@@ -299,7 +307,8 @@ def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndar
                 key=lambda k: float(np.sum(residuals("polynomial", k, S) ** 2)))
     r0 = residuals("polynomial", best0, S) / np.sqrt(np.maximum(S.w, 1e-12))
     sigma = 1.4826 * float(np.median(np.abs(r0 - np.median(r0))))
-    scale = max(3.0 * sigma, 1e-7)
+    # at least 0.05 px: on exact points a vanishing knee would make the loss an ill-conditioned L1
+    scale = max(3.0 * sigma, 0.05 * pixel)
     families = MODELS if model == "auto" else (model,)
     sizes = range(1, MAX_TERMS + 1) if n_terms is None else (int(n_terms),)
     cands = [(m, n) for m in families for n in sizes]
