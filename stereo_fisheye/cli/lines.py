@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
         phase(f"candidate model {done + 1} of at most {total}")
 
     if args.estimate_center and args.center is not None:
-        from ..errors import InputError
+        from .. import InputError
 
         raise InputError("--center and --estimate-center exclude each other: give the centre or have it estimated")
     corr = estimate_line_correction(

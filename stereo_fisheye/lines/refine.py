@@ -19,9 +19,12 @@ distance from the centre, so that every fold spans the image), and scored by the
 distance of the held-out samples from their own best straight line after the correction (pixels of
 the distorted image).  Candidates are taken in order of size (fewest terms first, the polynomial
 before the division model at equal size); a later one replaces the one taken so far only when its
-held-out score is lower by more than 0.5 %.  A candidate that is not one-to-one over the image is
-never chosen.  Within a family, a term that does not lower the held-out score by 0.5 % ends the
-family's search.
+held-out score is lower by more than 0.5 % and by more than (0.003 px)^2 (a practical gain, not
+a fit of what is left of the samples' own systematic error).  A candidate that is not one-to-one
+over the image is never chosen.  Within a family, a term that fails the same test ends the family's
+search.  (Both thresholds were set on this project's rendered grids: 1 % kept a
+two-term division model on an equisolid lens whose third term was worth 0.004 px; without the
+absolute one a four-term model fitted the 0.002 px the extraction leaves on a noise-free image.)
 
 Pure maths: no I/O, nothing printed.
 """
@@ -33,7 +36,9 @@ import numpy as np
 from ..errors import InputError
 from .model import MAX_TERMS, MODELS
 
-PARSIMONY = 0.995  # a larger model must lower the held-out mean square by more than 0.5 %
+PARSIMONY = 0.995  # a larger model must lower the held-out mean square by more than 0.5 % ...
+MIN_GAIN_PX = 0.003  # ... and by more than (0.003 px)^2: straighter by a practical amount, not
+# by fitting what is left of the samples' own systematic error
 CANDIDATES = tuple((m, n) for m in MODELS for n in range(1, MAX_TERMS + 1))
 
 
@@ -174,6 +179,11 @@ def start_points(model: str, n_terms: int, poly_starts: list[np.ndarray]) -> lis
     return out
 
 
+def _better(score: float, than: float, pixel: float) -> bool:
+    """A held-out mean square worth a larger model (see PARSIMONY, MIN_GAIN_PX)."""
+    return score < PARSIMONY * than and than - score > (MIN_GAIN_PX * pixel) ** 2
+
+
 def held_out_score(model: str, coef: np.ndarray, S: _Samples) -> float:
     """Weighted mean square distance (normalised units) of samples from their own lines."""
     r = residuals(model, coef, S)
@@ -181,7 +191,7 @@ def held_out_score(model: str, coef: np.ndarray, S: _Samples) -> float:
 
 
 def choose_model(S: _Samples, candidates, poly_starts, scale: float, rho_max: float, folds: int,
-                 progress=None):
+                 progress=None, pixel: float = 1e-3):
     """Fit every candidate on all lines and score it on held-out folds (see the module docstring).
 
     Returns (model, n_terms, coef, table) with ``table`` a list of per-candidate dicts.
@@ -216,14 +226,14 @@ def choose_model(S: _Samples, candidates, poly_starts, scale: float, rho_max: fl
         table.append({"model": model, "n_terms": n, "coef": coef, "held_out_ms": score, "one_to_one": ok,
                       "rms_all": float(np.sqrt(np.sum(sol.fun**2) / np.sum(S.w)))})
         best_fam = min((t["held_out_ms"] for t in prev), default=np.inf)
-        if prev and not score < PARSIMONY * best_fam:
+        if prev and not _better(score, best_fam, pixel):
             stalled.add(model)
     # fewest terms first (the polynomial before the division model at equal size); a larger model
     # is taken only when its held-out score beats the one taken so far by more than 0.5 %
     pick = None
     rows = [t for t in table if t["one_to_one"] and np.isfinite(t["held_out_ms"])]
     for t in sorted(rows, key=lambda t: (t["n_terms"], MODELS.index(t["model"]))):
-        if pick is None or t["held_out_ms"] < PARSIMONY * pick["held_out_ms"]:
+        if pick is None or _better(t["held_out_ms"], pick["held_out_ms"], pixel):
             pick = t
     if pick is None:
         raise InputError("no candidate model is one-to-one over the image: the lines do not constrain the distortion")
@@ -314,12 +324,12 @@ def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndar
     cands = [(m, n) for m in families for n in sizes]
     info: dict = {"soft_l1_scale_normalised": scale}
     shift = np.zeros(2)
-    m, n, coef, table = _choose_and_fit(S, cands, poly_starts, scale, rho_max, folds, progress, info)
+    m, n, coef, table = _choose_and_fit(S, cands, poly_starts, scale, rho_max, folds, progress, info, pixel)
     if estimate_center:
         coef, shift = fit_center(m, n, S, coef, scale)
         if len(cands) > 1:
             m, n, coef, table = _choose_and_fit(shifted(S, shift), cands, [coef] + list(poly_starts) if m == "polynomial"
-                                                else poly_starts, scale, rho_max, folds, progress, info)
+                                                else poly_starts, scale, rho_max, folds, progress, info, pixel)
             coef, d2 = fit_center(m, n, S, np.asarray(coef), scale)
             shift = d2
     if table:
@@ -333,7 +343,7 @@ def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndar
     return m, n, coef, shift, info
 
 
-def _choose_and_fit(S, cands, poly_starts, scale, rho_max, folds, progress, info):
+def _choose_and_fit(S, cands, poly_starts, scale, rho_max, folds, progress, info, pixel):
     """Choose among ``cands`` (when more than one), fit on every sample, join collinear pieces."""
     table: list = []
     if len(cands) == 1:
@@ -344,7 +354,7 @@ def _choose_and_fit(S, cands, poly_starts, scale, rho_max, folds, progress, info
         # the choice on at most ~6000 samples (paired comparisons on the same samples stay precise)
         stride = max(1, int(np.ceil(len(S.s) / 6000)))
         m, n, coef, table = choose_model(S.subset(np.ones(S.n_lines, bool), stride), cands, poly_starts, scale,
-                                         rho_max, folds, progress)
+                                         rho_max, folds, progress, pixel)
         coef, _ = fit(m, n, S, [coef], scale)  # the chosen model on every sample
         info["folds"] = folds
         info["choice_sample_stride"] = stride
