@@ -258,3 +258,7 @@ def test_cli_default_is_refined(tmp_path, grids):
     assert d["family"] == c.model == "division" and c.method == "refined"
     assert d["info"]["held_out_rms_px"] < 0.1
     assert lt.errors(c.factor, F, Rc)[0] < 2e-4
+    # the centre is given or estimated, not both: one line, exit status 2, nothing written
+    out2 = tmp_path / "out2.png"
+    assert main(["correct-lines", str(src), "-o", str(out2), "--center", "200", "150", "--estimate-center"]) == 2
+    assert not out2.exists()

@@ -34,6 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="distortion centre in pixels (default: the image centre)")
     p.add_argument("--estimate-center", action="store_true",
                    help="fit the distortion centre with the coefficients (--method refined; about twice the time)")
+    p.add_argument("--detector", choices=("ridge", "edge", "minima"),
+                   help="how lines are found: ridge (centres of dark lines, sub-pixel; default for refined), "
+                   "edge (grey steps: checkerboards, buildings), minima (the paper's grey minima; default for "
+                   "the paper's methods)")
     p.add_argument("--threshold", type=float, default=40.0,
                    help="grey-minima detector (the paper's methods): grey level below which a pixel can be a "
                    "line sample, 8-bit scale (default 40)")
@@ -75,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     corr = estimate_line_correction(
         img, args.method, center="estimate" if args.estimate_center else args.center, n_terms=args.n_terms, model=args.model, threshold=args.threshold,
         samples_per_line=args.samples_per_line, subpixel=args.subpixel, reject_outliers=args.reject_outliers,
-        progress=on_progress if args.method == "refined" else None,
+        detector=args.detector, progress=on_progress if args.method == "refined" else None,
     )
     corrected = corr.apply(img)
     with g:
