@@ -127,7 +127,7 @@ def test_model_choice_finds_the_family_that_holds_the_lens(refined):
         # the held-out lines are straight to the samples' precision (a few hundredths of a pixel)
         assert 0.01 < info["held_out_rms_px"] < 0.1
         cands = {(t["model"], t["n_terms"]): t["held_out_rms_px"] for t in info["candidates"]}
-        assert cands[(c.model, c.n_terms)] == pytest.approx(info["held_out_rms_px"])
+        assert cands[(c.model, c.n_terms)] == pytest.approx(info["held_out_rms_px"]) == c.held_out_rms_px
         # a one-term polynomial cannot straighten these lenses: its held-out lines stay bent
         assert cands[("polynomial", 1)] > 3 * info["held_out_rms_px"]
         assert "warning" not in info

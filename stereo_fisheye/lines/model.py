@@ -150,6 +150,13 @@ class LineCorrection:
         return float(self.k[0])
 
     @property
+    def held_out_rms_px(self) -> float | None:
+        """RMS distance (px of the distorted image) of held-out lines' samples from their straight
+        lines after the correction, when the model was chosen by held-out lines (else None)."""
+        v = self.info.get("held_out_rms_px")
+        return None if v is None else float(v)
+
+    @property
     def tk(self) -> np.ndarray:
         """Coefficients of ``C / Z`` (``tk0 = 1``): the paper's ``tk0, tk2, tk4`` for the polynomial."""
         if self.model == "division":

@@ -39,7 +39,6 @@ from .model import MAX_TERMS, MODELS
 PARSIMONY = 0.995  # a larger model must lower the held-out mean square by more than 0.5 % ...
 MIN_GAIN_PX = 0.003  # ... and by more than (0.003 px)^2: straighter by a practical amount, not
 # by fitting what is left of the samples' own systematic error
-CANDIDATES = tuple((m, n) for m in MODELS for n in range(1, MAX_TERMS + 1))
 
 
 class _Samples:
@@ -92,18 +91,19 @@ def _weighted_lines(u: np.ndarray, w: np.ndarray, lab: np.ndarray, n: int):
 
 def residuals(model: str, coef: np.ndarray, S: _Samples) -> np.ndarray:
     """Signed distances (normalised units of the distorted image) of the samples from their lines,
-    times the square root of their weights.  Infinite where the model is undefined."""
+    times the square root of their weights.  Where the model is undefined (``tC <= 0`` or not
+    finite at a sample) every residual is 1e3, so that the solver backs off."""
     tc, dtc = factor_and_slope(model, coef, S.s)
     if not np.all(np.isfinite(tc)) or np.any(tc <= 0):
         return np.full(len(S.s), 1e3)
     u = S.x * tc[:, None]
+    # a first fit fixes the normals for the local scales |J n|, a second one uses them
     m, nrm = _weighted_lines(u, S.w, S.lab, S.n_lines)
-    for _ in range(1):  # the first pass fixes the normals for the local scales |J n|
-        nn = nrm[S.lab]
-        xn = np.sum(S.x * nn, axis=1)
-        jn = tc[:, None] * nn + (2 * dtc * xn)[:, None] * S.x
-        g2 = np.maximum(np.sum(jn * jn, axis=1), 1e-12)
-        m, nrm = _weighted_lines(u, S.w / g2, S.lab, S.n_lines)
+    nn = nrm[S.lab]
+    xn = np.sum(S.x * nn, axis=1)
+    jn = tc[:, None] * nn + (2 * dtc * xn)[:, None] * S.x
+    g2 = np.maximum(np.sum(jn * jn, axis=1), 1e-12)
+    m, nrm = _weighted_lines(u, S.w / g2, S.lab, S.n_lines)
     # orient every normal like the uncorrected line's, so that the residuals are a smooth function of
     # the coefficients (a symmetric line's TLS normal is otherwise defined up to a sign flip)
     ref = getattr(S, "_ref", None)
