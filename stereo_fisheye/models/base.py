@@ -168,7 +168,7 @@ def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60, t
     return out
 
 
-def inverse_table(f, df, tmax: float, nodes: int = 1024) -> tuple[float, np.ndarray]:
+def inverse_table(f, df, tmax: float, nodes: int = 4096) -> tuple[float, np.ndarray]:
     """``(f(tmax), theta)``: the inverse of an increasing ``f`` on [0, tmax] at ``nodes`` equally
     spaced values of f -- a start for :func:`tabulated_newton` (built once per parameter vector)."""
     fmax = float(f(np.array(tmax)))
