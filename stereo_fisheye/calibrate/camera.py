@@ -145,6 +145,13 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
     obs = _observations(dets, target, 0, pose_of_view)
     nb = len(pose_of_view)
     seed_fov = None
+    if initial is None and lens.fixed_params:  # a regularised extension (spline): seeded from the plain KB fit
+        kb_lens = _lens_for("kannala_brandt", 5)
+        kb = _calibrate_mono(views, target, kb_lens, tuple(f for f in fix if f in kb_lens.param_names), None,
+                             fov_guesses, opts, side)
+        initial = CameraModel(kb_lens, kb.prob.st.intr[0].copy(), views.image_size,
+                              meta={"calibration": {"theta_max_observed_deg": _observed_theta_max(kb.prob, 0)}})
+        seed_fov = kb.seed_fov
     if initial is not None:
         if not isinstance(initial, CameraModel):
             raise InputError(f"initial must be a CameraModel, got {type(initial).__name__}")
@@ -208,6 +215,9 @@ def _from_camera(lens: LensModel, cam: CameraModel) -> np.ndarray:
             p[j] = cam.param(n)
     if p[0] == 0:
         p[0] = cam.params[0]
+    if hasattr(lens, "complete_seed"):  # the spline: control values zero, the domain from the data's reach
+        seen = (cam.meta.get("calibration") or {}).get("theta_max_observed_deg") if isinstance(cam.meta, dict) else None
+        p = lens.complete_seed(p, cam.image_size, np.radians(seen) if isinstance(seen, (int, float)) else None)
     return p
 
 

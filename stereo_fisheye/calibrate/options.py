@@ -57,7 +57,7 @@ def _convert_seed(lens: LensModel, kb_params: np.ndarray, n_kb: int) -> np.ndarr
 def _stages(lens: LensModel, fix: Sequence[str]) -> list[np.ndarray]:
     """Free masks of the stages poses -> core -> distortion (the gauge and ``fix`` always fixed)."""
     names = lens.param_names
-    fixed = {GAUGE, *fix}
+    fixed = {GAUGE, *fix, *lens.fixed_params}  # e.g. a spline's domain: never fitted
     core_names = {names[0], "mv", "u0", "v0"}
     s0 = np.zeros(len(names), dtype=bool)
     s1 = np.array([n in core_names and n not in fixed for n in names])

@@ -20,7 +20,8 @@ class Normal:
     V: np.ndarray  # (P, 6, 6)
     gc: np.ndarray  # (n_cam,)
     gp: np.ndarray  # (P, 6)
-    cost: float
+    cost: float  # data cost plus the lenses' priors
+    prior: float = 0.0  # the priors' share of the cost
 
 
 class _Plan:
@@ -81,6 +82,33 @@ def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, pl
             if k:
                 W[p, cols, :] += Jc[a2:b2].T @ Jpw[a2:b2]
     return Normal(U, W, V, gc, gp, cost)
+
+
+def prior_cost(st: State) -> float:
+    """The lenses' priors (:meth:`LensModel.prior`) at ``st``: the cost added to the data's."""
+    out = 0.0
+    for lens, p in zip(st.lenses, st.intr):
+        pr = lens.prior(p)
+        if pr is not None:
+            out += float(pr[2])
+    return out
+
+
+def add_prior(N: Normal, st: State, layout: Layout) -> Normal:
+    """Add each lens's quadratic prior to the camera block: ``H`` to ``U``, ``H x`` to the gradient and
+    ``x^T H x`` to the cost (only the free parameters' rows and columns; the fixed ones are constants)."""
+    for c, (lens, p) in enumerate(zip(st.lenses, st.intr)):
+        pr = lens.prior(p)
+        if pr is None:
+            continue
+        H, g, cost = pr
+        cols = layout.intr_cols[c]
+        f = cols >= 0
+        N.U[np.ix_(cols[f], cols[f])] += H[np.ix_(f, f)]
+        N.gc[cols[f]] += g[f]
+        N.cost += float(cost)
+        N.prior += float(cost)
+    return N
 
 
 def solve_damped(N: Normal, lam: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -189,7 +217,7 @@ def _at_minimum(Ne: Normal) -> tuple[float, float]:
 
 def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None = None,
                         max_iter: int = 50, ftol: float = 1e-10) -> tuple[State, LMInfo]:
-    """Minimise ``sum_n w_n |e_n|^2`` over the free parameters of ``st``.
+    """Minimise ``sum_n w_n |e_n|^2`` (plus the lenses' quadratic priors) over the free parameters of ``st``.
 
     Observations that do not project at the start are left out (weight 0); a step that makes any
     of the others invalid, or a camera's parameters physically invalid, is refused like a step
@@ -204,7 +232,7 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
         cost = float(np.sum(w[use] * np.sum(e[use] ** 2, axis=1)))
         return st, LMInfo(cost, 0, True, int((~valid).sum()), "nothing_to_fit")
     plan = _Plan(B, w, layout)
-    Ne = normal_equations(e, B, w, layout, plan)
+    Ne = add_prior(normal_equations(e, B, w, layout, plan), st, layout)
     lam = 1e-4
     it = 0
     reason = "max_iter"
@@ -226,7 +254,7 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
             if not np.all(valid2[use]):
                 lam *= 10
                 continue
-            cost2 = float(np.sum(e2[use] ** 2 * w[use][:, None]))
+            cost2 = float(np.sum(e2[use] ** 2 * w[use][:, None])) + prior_cost(cand)
             blocked = False
             if cost2 < Ne.cost:
                 improved = True
@@ -238,7 +266,7 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
             break
         rel = (Ne.cost - cost2) / max(Ne.cost, 1e-300)
         st, e, valid, B = cand, e2, valid2, B2
-        Ne = normal_equations(e, B, w, layout, plan)
+        Ne = add_prior(normal_equations(e, B, w, layout, plan), st, layout)
         lam = max(lam / 10, 1e-9)
         if rel < ftol:
             reason = "ftol"

@@ -9,7 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .problem import Blocks, Layout, Observations, State, evaluate
-from .solver import Normal, normal_equations
+from .solver import Normal, add_prior, normal_equations
 
 
 def covariance(st: State, obs: Observations, weights: np.ndarray | None = None) -> tuple[np.ndarray, Layout, float]:
@@ -26,8 +26,8 @@ def covariance(st: State, obs: Observations, weights: np.ndarray | None = None) 
 
 
 def _residual_variance(Ne: Normal, w: np.ndarray, layout: Layout) -> float:
-    """``sum w |e|^2 / (2 N - n_free)`` over the observations that count."""
-    return Ne.cost / max(2 * int((w > 0).sum()) - layout.n, 1)
+    """``sum w |e|^2 / (2 N - n_free)`` over the observations that count (the priors left out)."""
+    return (Ne.cost - Ne.prior) / max(2 * int((w > 0).sum()) - layout.n, 1)
 
 
 def _schur(Ne: Normal) -> np.ndarray:
@@ -213,7 +213,8 @@ def uncertainty(st: State, obs: Observations, weights: np.ndarray | None = None,
     e, valid, B = evaluate(st, obs, True, layout)
     w = np.ones(obs.n) if weights is None else np.asarray(weights, float)
     w = np.where(valid, w, 0.0)
-    Ne = normal_equations(e, B, w, layout)
+    # a lens's prior (a regularised model) is part of the normal matrix: the covariance includes it
+    Ne = add_prior(normal_equations(e, B, w, layout), st, layout)
     s2 = _residual_variance(Ne, w, layout)
     nc = layout.n_cam
     empty = np.zeros(0)

@@ -30,6 +30,12 @@ class LensModel:
         pixels from the optical axis to the image of ``theta_max`` (along u).
     ``param_names``, ``param_bounds()``, ``check_params(params)``, ``example_params()``,
     ``to_dict(params)`` / ``from_dict(mapping)``.
+    ``prior(params) -> (H (P, P), g (P,), cost) | None``
+        a quadratic regularisation of the parameters in the units of the pixel residuals of
+        calibration (``cost = x^T H x``, ``g = H x``): the solver adds it to the normal equations
+        and the covariance includes it.  Default None (no prior).
+    ``fixed_params``
+        names calibration never fits (besides the gauge ``mu``), e.g. a spline's domain.
 
     Subclasses implement ``project_jacobians``, ``unproject``, ``theta_limit`` and
     ``example_params``; the rest has generic definitions here (in terms of those), which a model may
@@ -40,6 +46,7 @@ class LensModel:
     name: str
     param_names: tuple[str, ...]
     doc: str = ""
+    fixed_params: tuple[str, ...] = ()
 
     @property
     def n_params(self) -> int:
@@ -80,6 +87,10 @@ class LensModel:
 
     def _check_specific(self, params: np.ndarray) -> None:
         """Model-specific checks (before the bounds; default: none)."""
+
+    def prior(self, params: np.ndarray):
+        """``(H, g, cost)`` of the model's quadratic prior on its parameters, or None (the default)."""
+        return None
 
     def example_params(self) -> np.ndarray:  # pragma: no cover - interface
         """A typical parameter vector (for a 1280x960 image), used by the generic registry tests."""

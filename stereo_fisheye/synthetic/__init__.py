@@ -18,6 +18,7 @@ from .render import (
     TRUTH_FORMAT,
     Dataset,
     Decentering,
+    Swirl,
     RenderOptions,
     classic_camera,
     load_truth,
@@ -30,7 +31,7 @@ from .render import (
 )
 from .scene import Scene, TexturedPlane, plane_facing, room_scene, textured_box
 
-__all__ = ["classic_camera", "make_rig", "random_board_poses", "RenderOptions", "Decentering", "render_view",
+__all__ = ["classic_camera", "make_rig", "random_board_poses", "RenderOptions", "Decentering", "Swirl", "render_view",
            "true_projections", "make_dataset", "load_truth", "Dataset", "parse_size", "TRUTH_FORMAT",
            "CORNER_ANGLE_DEG", "LineGridTruth", "corner_magnification", "lens_params", "render_line_grid", "sample_lines",
            "Scene", "TexturedPlane", "plane_facing", "room_scene", "textured_box"]

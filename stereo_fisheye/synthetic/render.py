@@ -137,6 +137,42 @@ class Decentering:
         return {"p1": self.p1, "p2": self.p2}
 
 
+@dataclass
+class Swirl(Decentering):
+    """A non-radial distortion no radial polynomial (nor decentring) represents, applied in pixel space
+    after the model like :class:`Decentering`: a tangential displacement that changes with the radius,
+
+        q' = q + amplitude_px sin(2 pi r / period_px) (-(y - c_y), x - c_x) / r
+
+    (``r = |q - c|``, c the principal point): counter-clockwise where the sine is positive, clockwise
+    where it is negative; zero at the centre.  ``amplitude_px = 0`` is no distortion.
+    """
+
+    amplitude_px: float = 0.0
+    period_px: float = 600.0
+
+    def apply(self, camera: CameraModel, q: np.ndarray) -> np.ndarray:
+        if self.amplitude_px == 0:
+            return q
+        c = camera.principal_point
+        d = q - c
+        r = np.hypot(d[..., 0], d[..., 1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.where(r > 0, self.amplitude_px * np.sin(2 * np.pi * r / self.period_px) / np.where(r > 0, r, 1), 0.0)
+        return np.stack([q[..., 0] - s * d[..., 1], q[..., 1] + s * d[..., 0]], axis=-1)
+
+    def remove(self, camera: CameraModel, q: np.ndarray, iters: int = 8) -> np.ndarray:
+        if self.amplitude_px == 0:
+            return q
+        p = q.copy()
+        for _ in range(iters):  # a fixed-point iteration: the displacement changes by < 1 % per pixel
+            p = p - (self.apply(camera, p) - q)
+        return p
+
+    def to_dict(self) -> dict:
+        return {"kind": "swirl", "amplitude_px": self.amplitude_px, "period_px": self.period_px}
+
+
 def _look_rotation(normal_towards_board: np.ndarray, roll: float) -> np.ndarray:
     """Rotation whose third column is ``normal_towards_board`` (board z axis), rolled about it."""
     z = normal_towards_board / np.linalg.norm(normal_towards_board)
