@@ -67,6 +67,7 @@ from ..models.radial import RadialModel
 from ..models.registry import get_model
 from ..targets import PlanarTarget
 from .fit import _Problem, _reseed_outlier_views
+from ..models.spline import SPLINE
 from .options import (
     DECENTERED,
     _check_board_warp,
@@ -227,6 +228,16 @@ def _kb_from_camera(cam: CameraModel) -> np.ndarray:
     return np.array([fx / mu, 0, 0, 0, 0, mu, cam.param("mv"), cam.param("u0"), cam.param("v0")])
 
 
+def _check_auto_fix(fix) -> tuple[str, ...]:
+    """``fix`` for ``model="auto"``: names of any of the candidate models."""
+    names = set().union(*(_lens_for(m, 5).param_names for m in AUTO_MODELS))
+    fix = (fix,) if isinstance(fix, str) else tuple(fix or ())
+    bad = [f for f in fix if f not in names]
+    if bad:
+        raise InputError(f"fix: {bad} are not parameters of any model model='auto' chooses from {AUTO_MODELS}")
+    return fix
+
+
 def _require_views(n: int, names: list[str], rejected: list[dict], side: str | None) -> None:
     if n >= 3:
         return
@@ -357,8 +368,12 @@ def calibrate_camera(
     target : CircleGridTarget or CheckerboardTarget
         Detection ids index ``target.points()``; partial boards are fine.
     model : str
-        A registry name: ``kannala_brandt`` (default, eq 9), ``kannala_brandt_decentered``, one of
-        the five classic projections, or ``pinhole_brown`` (the classic model, for comparison).
+        A registry name: ``kannala_brandt`` (default, eq 9), ``kannala_brandt_decentered``,
+        ``kannala_brandt_spline`` (KB plus a regularised B-spline correction field, seeded from the
+        plain KB fit), one of the five classic projections, or ``pinhole_brown`` (the classic model,
+        for comparison); or ``"auto"``: the simplest of plain KB, KB + decentring and KB + spline
+        whose 5-fold cross-validated held-out error (over views) is within noise of the best; the
+        choice and the held-out errors are ``info["model_choice"]`` and go into the camera file.
     n_terms : int
         Polynomial terms of ``kannala_brandt`` (1-5).
     image_size : (width, height), optional
@@ -425,13 +440,15 @@ def calibrate_camera(
         raise InputError(f"decentering must be True, False or 'auto', got {decentering!r}")
     if decentering is True and model == "kannala_brandt":
         model = DECENTERED
-    lens = _lens_for(model, n_terms)
-    fix = _check_fix(lens, fix)
+    lens = _lens_for("kannala_brandt" if model == "auto" else model, n_terms)
+    fix = _check_fix(lens, fix) if model != "auto" else _check_auto_fix(fix)
     vw = _prepare(views, target, image_size, names, detector=detector, progress=progress, skip_bad=skip_bad_input)
     _check_warp_views(opts, vw)
-    mono = _calibrate_mono(vw, target, lens, fix, initial, fov_guess, opts)
+    mono = _calibrate_mono(vw, target, lens, tuple(f for f in fix if f in lens.param_names), initial, fov_guess, opts)
     cal = _finish_mono(mono, target, opts)
-    if decentering == "auto" and model == "kannala_brandt":
+    if model == "auto":
+        cal = _choose_model(cal, mono, vw, target, n_terms, fix, opts)
+    elif decentering == "auto" and model == "kannala_brandt":
         cal = _choose_decentering(cal, mono, vw, target, n_terms, fix, opts)
     if redetect and any(s is not None for s in vw.sources):
         cal = _redetect_loop(cal, vw, target, cal.camera.lens, fix, opts, detector, None)
@@ -486,13 +503,23 @@ CV_FTOL = 1e-6  # relative cost change that ends a cross-validation fold's fit
 
 def _holdout_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _Opts, k: int = 5) -> float:
     """K-fold cross-validation over views: fit on the others, fit only the poses of the held-out views."""
+    per_view = _holdout_errors(mono, lens, params, fix, opts, k)
+    if not per_view:
+        return float("nan")
+    sq, n = (sum(x[i] for x in per_view.values()) for i in (0, 1))
+    return float(np.sqrt(sq / max(n, 1)))
+
+
+def _holdout_errors(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _Opts,
+                    k: int = 5) -> dict[int, tuple[float, int]]:
+    """Per held-out view: (sum of squared errors px^2, number of points) of :func:`_holdout_rms`."""
     prob = mono.prob
     views = sorted(_view_poses(prob, 0))
     if len(views) < 4:
-        return float("nan")
+        return {}
     k = min(k, len(views))
     folds = [views[i::k] for i in range(k)]
-    sq, n = 0.0, 0
+    out: dict[int, tuple[float, int]] = {}
     stages = _stages(lens, fix)
     for fold in folds:
         test = np.isin(prob.obs.view, fold) & prob.active
@@ -509,9 +536,53 @@ def _holdout_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _O
         o_te = _sub(prob.obs, test)
         st_te, _ = levenberg_marquardt(st_te, o_te, None, opts.max_iter)
         norms, valid = residual_norms(st_te, o_te)
-        sq += float(np.sum(norms[valid] ** 2))
-        n += int(valid.sum())
-    return float(np.sqrt(sq / max(n, 1)))
+        for v in fold:
+            m = valid & (o_te.view == v)
+            out[v] = (float(np.sum(norms[m] ** 2)), int(m.sum()))
+    return out
+
+
+AUTO_MODELS = ("kannala_brandt", DECENTERED, SPLINE)  # simplest first
+
+
+def _choose_model(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_terms, fix, opts,
+                  side: str | None = None) -> CameraCalibration:
+    """``model="auto"``: the simplest of :data:`AUTO_MODELS` whose held-out error is within noise of the best.
+
+    Within noise: its held-out rms is at most 2 % above the best's, or the excess is not significant
+    (the paired per-view differences of squared errors sum to less than twice their standard error).
+    """
+    errs = {}
+    for name in AUTO_MODELS:
+        lens = mono.lens if name == "kannala_brandt" else _lens_for(name, n_terms if name == DECENTERED else 5)
+        params = cal.camera.params if name == cal.camera.model else _from_camera(lens, cal.camera)
+        errs[name] = (lens, _holdout_errors(mono, lens, params, tuple(f for f in fix if f in lens.param_names), opts))
+    rms = {n: (float(np.sqrt(sum(a for a, _ in e.values()) / max(sum(b for _, b in e.values()), 1))) if e else
+               float("nan")) for n, (_, e) in errs.items()}
+    finite = [n for n in AUTO_MODELS if np.isfinite(rms[n])]
+    chosen = "kannala_brandt"
+    if finite:
+        best = min(finite, key=lambda n: rms[n])
+        for name in finite:  # simplest first
+            eb, en = errs[best][1], errs[name][1]
+            views = sorted(set(eb) & set(en))
+            d = np.array([en[v][0] - eb[v][0] for v in views])
+            se = float(np.sqrt(len(d)) * d.std(ddof=1)) if len(d) > 1 else np.inf
+            if name == best or rms[name] <= 1.02 * rms[best] or not d.sum() > 2 * se:
+                chosen = name
+                break
+    choice = {"criterion": "5-fold cross-validation over views (held-out rms, px): the simplest model within "
+                           "noise of the best (within 2 %, or the paired per-view excess below 2 standard errors)",
+              **rms, "chosen": chosen}
+    new = cal
+    if chosen != cal.camera.model:
+        lens = errs[chosen][0]
+        mono_c = _calibrate_mono(vw, target, lens, tuple(f for f in fix if f in lens.param_names), cal.camera, None,
+                                 opts, side)
+        new = _finish_mono(mono_c, target, opts, side)
+    new.info["model_choice"] = choice
+    new.camera.meta["calibration"]["model_choice"] = choice
+    return new
 
 
 def _choose_decentering(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_terms, fix, opts,

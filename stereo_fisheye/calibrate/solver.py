@@ -6,9 +6,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from ..geometry.so3 import rodrigues
 from .problem import Blocks, Layout, Observations, State, evaluate
+
+
+SPARSE_COLS = 64  # camera blocks wider than this are multiplied as sparse matrices
 
 
 @dataclass
@@ -66,7 +70,11 @@ def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, pl
         ws = np.where(use[sel], w[sel], 0.0)
         if k:
             J2 = J.reshape(-1, k)
-            U[np.ix_(cols, cols)] += (J * ws[:, None, None]).reshape(-1, k).T @ J2
+            if k > SPARSE_COLS:  # many columns, few non-zero per row (a spline's control values): sparse product
+                Js = sp.csr_matrix(J2)
+                U[np.ix_(cols, cols)] += (Js.T @ Js.multiply(np.repeat(ws, 2)[:, None]).tocsr()).toarray()
+            else:
+                U[np.ix_(cols, cols)] += (J * ws[:, None, None]).reshape(-1, k).T @ J2
             gc[cols] += J2.T @ ew[sel].reshape(-1)
         if not segs:
             continue

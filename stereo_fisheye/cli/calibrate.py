@@ -15,8 +15,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target", required=True, help="target file (YAML/JSON: circle_grid or checkerboard)")
     p.add_argument("-o", "--output", required=True, help="output JSON file (written atomically, never over an input)")
     p.add_argument("--model", default="kannala_brandt",
-                   help="lens model: kannala_brandt (default), kannala_brandt_decentered, stereographic, "
-                        "equidistant, equisolid, orthographic, perspective, pinhole_brown")
+                   help="lens model: kannala_brandt (default), kannala_brandt_decentered, kannala_brandt_spline "
+                        "(KB plus a smooth correction field), stereographic, equidistant, equisolid, orthographic, "
+                        "perspective, pinhole_brown; or auto (the simplest of KB, KB + decentring, KB + spline "
+                        "within noise of the best held-out error, by cross-validation over the views)")
     p.add_argument("--n-terms", type=int, default=5, help="polynomial terms of kannala_brandt, 1-5 (default 5)")
     p.add_argument("--fix", default="", help="comma-separated parameters to hold at their seed (mu always is)")
     p.add_argument("--fov-guess", type=float, action="append", metavar="DEG",

@@ -169,6 +169,12 @@ def export_camera(
     notes = []
     if any(c.covariance is not None for _, c in cams):
         notes.append(f"the {fmt} format has no room for the covariance; it is not exported")
+    for label, cam in cams:
+        if cam.lens.prior(cam.params) is not None:  # a regularised correction field (kannala_brandt_spline)
+            fit = next(n.fit for lb, n in items if lb == label)
+            notes.append(f"{label}: the {fmt} format cannot hold the {cam.model} correction field (a smooth non-radial "
+                         f"displacement over the image); the closest fisheye model is written instead, fit error rms "
+                         f"{fit['rms_px']:.3g} px, max {fit['max_px']:.3g} px")
     if any(c.theta_max > np.pi / 2 for _, c in cams):
         notes.append("the lens sees beyond 90 degrees; the other tool's projection works on the z = 1 plane and "
                      "cannot project rays at or behind 90 degrees (the parameters are unaffected)")

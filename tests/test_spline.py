@@ -1,0 +1,146 @@
+"""kannala_brandt_spline: a lens with a known non-radial distortion (a swirl) recovered against ground
+truth, the prior in the solver and the covariance, model="auto", the camera file and the exports.
+
+Calibrations run on synthetic detections (``render=False`` truth plus Gaussian noise), not images.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+import stereo_fisheye as sf
+from stereo_fisheye import synthetic
+from stereo_fisheye.compare import _difference_jacobians, _fit_rotation
+
+NOISE = 0.05  # px per coordinate (circle centres found to ~0.05 px; the benchmark also runs 0.1)
+TRUTH = sf.CameraModel("kannala_brandt", [1.0, -0.03, 0.002, 0.0, 0.0, 300.0, 300.0, 639.5, 479.5], (1280, 960))
+SWIRL = synthetic.Swirl(amplitude_px=0.3, period_px=900.0)
+BIG = sf.CircleGridTarget(15, 19, 0.03, 0.007)
+
+
+def _views(cam, target, n, seed, distortion=None, **pose_kw):
+    opt = synthetic.RenderOptions(decentering=distortion) if distortion is not None else None
+    ds = synthetic.make_dataset(cam, target, n, render=False, seed=seed, options=opt, **pose_kw)
+    rng = np.random.default_rng(seed + 100)
+    out = []
+    for i in range(n):
+        q, vis = ds.true_points(i)
+        out.append(sf.Detection(q[vis] + rng.normal(0, NOISE, (int(vis.sum()), 2)), np.flatnonzero(vis), cam.image_size))
+    return out
+
+
+def _field_error(cam: sf.CameraModel, views) -> tuple[float, float]:
+    """(rms px of calibrated - true projection, share of points inside the stated 95 % ellipse) over a 20 px
+    grid of the pixels within 30 px of a detection, the camera frames aligned by a fitted rotation."""
+    tree = cKDTree(np.concatenate([d.points for d in views]))
+    uu, vv = np.meshgrid(np.arange(10, 1270, 20.0), np.arange(10, 950, 20.0))
+    q = np.stack([uu.ravel(), vv.ravel()], -1)
+    q = q[tree.query(q)[0] < 30]
+    v = TRUTH.unproject(SWIRL.remove(TRUTH, q))
+    qt = SWIRL.apply(TRUTH, TRUTH.project(v))
+    R = _fit_rotation(cam, v, qt)
+    d = cam.project(v @ R.T) - qt
+    _, G = _difference_jacobians(cam, cam, v, R, np.ones(len(v), bool), True)  # rotation-free parameter Jacobian
+    S = np.einsum("nij,jk,nlk->nil", G, cam.covariance, G)
+    z = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S), d)
+    return float(np.sqrt(np.mean(np.sum(d * d, 1)))), float(np.mean(z <= 5.991))
+
+
+@pytest.fixture(scope="module")
+def swirl():
+    views = _views(TRUTH, BIG, 30, 3, SWIRL, distance=(0.2, 0.45), full=False)
+    kb = sf.calibrate_camera(views, BIG, decentering=False)
+    spl = sf.calibrate_camera(views, BIG, model="kannala_brandt_spline")
+    return views, kb, spl
+
+
+def test_swirl_is_recovered_where_kb_cannot(swirl):
+    views, kb, spl = swirl
+    e_kb, _ = _field_error(kb.camera, views)
+    e_spl, cover = _field_error(spl.camera, views)
+    assert e_kb >= 0.2  # a radial polynomial cannot represent a swirl
+    assert e_spl <= 0.03
+    # the residuals are at the noise (rms of a 2-D Gaussian error: sqrt(2) sigma), KB's are not
+    assert spl.rms < 1.02 * np.sqrt(2) * NOISE < kb.rms
+    # the stated uncertainty covers the true error: one calibration's grid is one draw of a smooth error
+    # field (its points are not independent), so only the lower end of the 90-98 % target is asserted here;
+    # benchmarks/bench_models.py measures it over several draws
+    assert cover >= 0.90
+
+
+def test_prior_is_in_the_fit_and_the_covariance(swirl):
+    _, _, spl = swirl
+    cam = spl.camera
+    lens = cam.lens
+    H, g, cost = lens.prior(cam.params)
+    np.testing.assert_allclose(g, H @ np.where(np.arange(lens.n_params) >= lens._i_coef, cam.params, 0.0))
+    assert cost > 0
+    # the domain is never fitted (like the gauge mu): zero row and column in the covariance
+    i = lens.param_names.index("spline_extent")
+    assert cam.covariance[i, i] == 0 and cam.covariance[lens.param_names.index("mu")].max() == 0
+    # a control value no ray reaches (the corner of the square, beyond theta = T) is fixed by the prior alone:
+    # finite, and its posterior variance at most the prior's (s2 times the prior-only inverse)
+    j = lens.param_names.index("sx0_0")
+    prior_var = spl.info["s2"] * np.linalg.inv(H[lens._i_coef:lens._i_coef + lens.n_coef,
+                                                 lens._i_coef:lens._i_coef + lens.n_coef])[0, 0]
+    assert np.isfinite(cam.covariance[j, j]) and 0 < cam.covariance[j, j] <= prior_var * (1 + 1e-6)
+    # a well-seen control value (the middle of the grid) is fixed by the data: far below its prior variance
+    m = lens.param_names.index(f"sx{lens.grid // 2}_{lens.grid // 2}")
+    assert cam.covariance[m, m] < 0.1 * prior_var
+
+
+def test_camera_file_round_trip(swirl, tmp_path):
+    _, _, spl = swirl
+    sf.save_camera(spl.camera, tmp_path / "spline.json")
+    back = sf.load_camera(tmp_path / "spline.json")
+    assert back == spl.camera and back.model == "kannala_brandt_spline"
+    np.testing.assert_array_equal(back.covariance, spl.camera.covariance)
+    v = TRUTH.unproject(np.array([[100.0, 100.0], [640.0, 480.0], [1100.0, 800.0]]))
+    np.testing.assert_allclose(back.project(v), spl.camera.project(v), atol=1e-12)
+
+
+def test_export_says_what_the_format_cannot_hold(swirl, tmp_path):
+    _, _, spl = swirl
+    res = sf.export_camera(spl.camera, "opencv", tmp_path / "cam.yml")
+    assert not res.exact and res.fit[0]["from"] == "kannala_brandt_spline"
+    assert any("cannot hold the kannala_brandt_spline correction field" in n for n in res.notes)
+    assert np.isfinite(res.fit[0]["rms_px"]) and res.fit[0]["rms_px"] > 0
+
+
+def test_auto_keeps_the_plain_model_on_a_plain_lens():
+    cam = synthetic.classic_camera("equisolid", 185.0)
+    target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
+    views = _views(cam, target, 10, 1)
+    cal = sf.calibrate_camera(views, target, model="auto")
+    ch = cal.info["model_choice"]
+    assert cal.camera.model == ch["chosen"] == "kannala_brandt"
+    assert all(np.isfinite(ch[m]) for m in ("kannala_brandt", "kannala_brandt_decentered", "kannala_brandt_spline"))
+    assert cal.camera.meta["calibration"]["model_choice"] == ch
+
+
+def test_bad_options_raise():
+    target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
+    views = _views(synthetic.classic_camera("equisolid", 185.0), target, 4, 2)
+    with pytest.raises(sf.InputError, match="not parameters of any model"):
+        sf.calibrate_camera(views, target, model="auto", fix=["bogus"])
+    lens = sf.get_model("kannala_brandt_spline")
+    p = lens.example_params()
+    p[lens._i_coef + 1] = 0.5  # a control value far from its neighbours: the map folds over
+    with pytest.raises(sf.ModelError, match="too steep"):
+        lens.check_params(p)
+
+
+def test_measure_through_a_spline_rig():
+    """Triangulation through a rig of spline cameras (it only calls project / unproject): exact distances."""
+    lens = sf.get_model("kannala_brandt_spline")
+    cam = sf.CameraModel(lens.name, lens.example_params(), (1280, 960))
+    rig = sf.StereoRig(cam, cam.with_params(cam.params), sf.rodrigues([0.002, -0.003, 0.001]),
+                       np.array([-0.12, 0.0, 0.0]))
+    R = sf.rodrigues([0.2, -0.1, 0.05])
+    X = BIG.points() @ R.T + np.array([0.05, 0.02, 0.6]) - R @ BIG.points().mean(0)
+    ql, qr = rig.left.project(X), rig.right.project(rig.to_right(X))
+    Y = sf.triangulate(rig, ql, qr, method="optimal")
+    np.testing.assert_allclose(np.linalg.norm(Y[1:] - Y[:-1], axis=1), np.linalg.norm(X[1:] - X[:-1], axis=1),
+                               atol=1e-7)
