@@ -52,7 +52,7 @@ def _field_error(cam: sf.CameraModel, views) -> tuple[float, float]:
 def swirl():
     views = _views(TRUTH, BIG, 30, 3, SWIRL, distance=(0.2, 0.45), full=False)
     kb = sf.calibrate_camera(views, BIG, decentering=False)
-    spl = sf.calibrate_camera(views, BIG, model="kannala_brandt_spline")
+    spl = sf.calibrate_camera(views, BIG, model="kannala_brandt_spline", spline_grid=10)
     return views, kb, spl
 
 
@@ -125,11 +125,31 @@ def test_bad_options_raise():
     views = _views(synthetic.classic_camera("equisolid", 185.0), target, 4, 2)
     with pytest.raises(sf.InputError, match="not parameters of any model"):
         sf.calibrate_camera(views, target, model="auto", fix=["bogus"])
+    with pytest.raises(sf.InputError, match="spline_grid must be one of"):
+        sf.calibrate_camera(views, target, model="kannala_brandt_spline", spline_grid=7)
     lens = sf.get_model("kannala_brandt_spline")
     p = lens.example_params()
     p[lens._i_coef + 1] = 0.5  # a control value far from its neighbours: the map folds over
     with pytest.raises(sf.ModelError, match="too steep"):
         lens.check_params(p)
+
+
+def test_rig_auto_keeps_the_plain_model():
+    """calibrate_rig(model="auto") on a plain synthetic rig: both sides choose, the plain model is kept."""
+    rig = synthetic.make_rig("equisolid", 185.0, baseline=0.12, seed=2)
+    target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
+    ds = synthetic.make_dataset(rig, target, 8, render=False, seed=4)
+    rng = np.random.default_rng(5)
+    sides = {"left": [], "right": []}
+    for i in range(8):
+        for side, cam in (("left", rig.left), ("right", rig.right)):
+            q, vis = ds.true_points(i, side)
+            sides[side].append(sf.Detection(q[vis] + rng.normal(0, NOISE, (int(vis.sum()), 2)), np.flatnonzero(vis),
+                                            cam.image_size))
+    rc = sf.calibrate_rig(sides["left"], sides["right"], target, model="auto")
+    assert rc.rig.left.model == rc.rig.right.model == "kannala_brandt"
+    assert rc.info["model_choice"]["left"]["chosen"] == "kannala_brandt"
+    assert abs(np.linalg.norm(rc.rig.t) - 0.12) < 1e-3
 
 
 def test_measure_through_a_spline_rig():

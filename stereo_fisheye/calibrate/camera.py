@@ -357,6 +357,7 @@ def calibrate_camera(
     progress: Callable | None = None,
     skip_bad_input: bool = False,
     board_warp: bool = False,
+    spline_grid: int | None = None,
 ) -> CameraCalibration:
     """Calibrate one camera from views of a planar target.
 
@@ -419,6 +420,8 @@ def calibrate_camera(
         c_y) in mm with its standard deviation is ``info["board_deflection"]`` and goes into the
         camera's ``meta``; the camera itself is an ordinary one and the target is unchanged.
         Needs at least 4 views.  Default False: a flat board.
+    spline_grid : int, optional
+        Control values per axis of ``kannala_brandt_spline`` (10 or 16; default 16).
 
     Returns
     -------
@@ -440,14 +443,14 @@ def calibrate_camera(
         raise InputError(f"decentering must be True, False or 'auto', got {decentering!r}")
     if decentering is True and model == "kannala_brandt":
         model = DECENTERED
-    lens = _lens_for("kannala_brandt" if model == "auto" else model, n_terms)
+    lens = _lens_for("kannala_brandt" if model == "auto" else model, n_terms, spline_grid)
     fix = _check_fix(lens, fix) if model != "auto" else _check_auto_fix(fix)
     vw = _prepare(views, target, image_size, names, detector=detector, progress=progress, skip_bad=skip_bad_input)
     _check_warp_views(opts, vw)
     mono = _calibrate_mono(vw, target, lens, tuple(f for f in fix if f in lens.param_names), initial, fov_guess, opts)
     cal = _finish_mono(mono, target, opts)
     if model == "auto":
-        cal = _choose_model(cal, mono, vw, target, n_terms, fix, opts)
+        cal = _choose_model(cal, mono, vw, target, n_terms, fix, opts, spline_grid=spline_grid)
     elif decentering == "auto" and model == "kannala_brandt":
         cal = _choose_decentering(cal, mono, vw, target, n_terms, fix, opts)
     if redetect and any(s is not None for s in vw.sources):
@@ -546,7 +549,7 @@ AUTO_MODELS = ("kannala_brandt", DECENTERED, SPLINE)  # simplest first
 
 
 def _choose_model(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_terms, fix, opts,
-                  side: str | None = None) -> CameraCalibration:
+                  side: str | None = None, spline_grid: int | None = None) -> CameraCalibration:
     """``model="auto"``: the simplest of :data:`AUTO_MODELS` whose held-out error is within noise of the best.
 
     Within noise: its held-out rms is at most 2 % above the best's, or the excess is not significant
@@ -554,7 +557,7 @@ def _choose_model(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_ter
     """
     errs = {}
     for name in AUTO_MODELS:
-        lens = mono.lens if name == "kannala_brandt" else _lens_for(name, n_terms if name == DECENTERED else 5)
+        lens = mono.lens if name == "kannala_brandt" else _lens_for(name, n_terms, spline_grid)
         params = cal.camera.params if name == cal.camera.model else _from_camera(lens, cal.camera)
         errs[name] = (lens, _holdout_errors(mono, lens, params, tuple(f for f in fix if f in lens.param_names), opts))
     rms = {n: (float(np.sqrt(sum(a for a, _ in e.values()) / max(sum(b for _, b in e.values()), 1))) if e else

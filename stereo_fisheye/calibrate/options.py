@@ -11,6 +11,7 @@ import numpy as np
 from ..errors import InputError, ModelError
 from ..models.base import LensModel
 from ..models.registry import get_model
+from ..models.spline import DEFAULT_GRID, SPLINE, SPLINE_KB
 from ..targets import PlanarTarget
 from .problem import Observations, State
 from .views import _Views
@@ -24,9 +25,14 @@ LOSSES = ("huber", "cauchy", "soft_l1", "linear")
 DECENTERED = "kannala_brandt_decentered"
 
 
-def _lens_for(model: str, n_terms: int) -> LensModel:
+def _lens_for(model: str, n_terms: int, spline_grid: int | None = None) -> LensModel:
     if not isinstance(model, str):
         raise ModelError(f"model must be a registry name (str), got {type(model).__name__}")
+    if model == SPLINE:
+        grid = DEFAULT_GRID if spline_grid is None else spline_grid
+        if isinstance(grid, bool) or grid not in SPLINE_KB:
+            raise InputError(f"spline_grid must be one of {sorted(SPLINE_KB)} (control values per axis), got {grid!r}")
+        return SPLINE_KB[grid]
     if model == "kannala_brandt":
         return get_model("kannala_brandt", n_terms=n_terms)
     if model == DECENTERED:

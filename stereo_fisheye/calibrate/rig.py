@@ -18,12 +18,15 @@ from ..targets import PlanarTarget
 from .camera import (
     _calibrate_mono,
     _camera_result,
+    _check_auto_fix,
     _check_observable,
     _choose_decentering,
+    _choose_model,
     _finish_mono,
     _require_views,
 )
 from .fit import _Problem
+from ..models.spline import SPLINE
 from .options import (
     DECENTERED,
     GAUGE,
@@ -75,6 +78,7 @@ def calibrate_rig(
     detector: Callable | None = None,
     skip_bad_input: bool = False,
     progress: Callable | None = None,
+    spline_grid: int | None = None,
 ) -> RigCalibration:
     """Calibrate a stereo rig: both cameras' intrinsics, the rig transform and every board pose.
 
@@ -99,6 +103,9 @@ def calibrate_rig(
     decentering : bool or "auto"
         As :func:`calibrate_camera` (default "auto"): each camera's cross-validation is run and the
         decentred model is used for both cameras when either needs it.
+    model="auto", spline_grid
+        As :func:`calibrate_camera`; each camera chooses by its own cross-validation and both cameras
+        get the more flexible of the two choices (``info["model_choice"]``: per side).
     image_size : (width, height) or ((w, h), (w, h)), optional
         Checked against the detections.
 
@@ -130,8 +137,8 @@ def calibrate_rig(
     sizes: list = [image_size, image_size]
     if image_size is not None and len(image_size) == 2 and not np.isscalar(image_size[0]):
         sizes = [tuple(image_size[0]), tuple(image_size[1])]
-    lens = _lens_for(model, n_terms)
-    fix = _check_fix(lens, fix)
+    lens = _lens_for("kannala_brandt" if model == "auto" else model, n_terms, spline_grid)
+    fix = _check_fix(lens, fix) if model != "auto" else _check_auto_fix(fix)
     notes_l: dict = {}
     notes_r: dict = {}
     items_l, names_l, src_l = _load(left_views, names, "left ", skip_bad_input, notes_l)
@@ -145,7 +152,8 @@ def calibrate_rig(
     vr = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)
     _check_warp_views(opts, vl, "left ")
     _check_warp_views(opts, vr, "right ")
-    rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None, auto, n_terms)
+    rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None, auto, n_terms,
+                       spline_grid if model == "auto" else False)
     lens = get_model(rc.rig.left.model, n_params=rc.rig.left.params.size)  # the model chosen
     rounds = 0
     if redetect and any(s is not None for s in src_l + src_r):
@@ -180,13 +188,26 @@ def _refuse_same_sides(items_l: list, items_r: list, names: list) -> None:
 
 
 def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _Opts, initial,
-                  auto_decentering: bool = False, n_terms: int = 5) -> RigCalibration:
-    """Each camera alone (optionally choosing the decentring terms), then the joint adjustment."""
+                  auto_decentering: bool = False, n_terms: int = 5, auto_model=False) -> RigCalibration:
+    """Each camera alone (optionally choosing the decentring terms, or with ``auto_model`` -- False, or
+    the spline grid, None for the default -- the model), then the joint adjustment."""
     il, ir = initial if initial is not None else (None, None)
-    cal_l = _finish_mono(_calibrate_mono(vl, target, lens, fix, il, fov_guess, opts, "left"), target, opts, "left")
-    cal_r = _finish_mono(_calibrate_mono(vr, target, lens, fix, ir, fov_guess, opts, "right"), target, opts, "right")
+    fix_l = tuple(f for f in fix if f in lens.param_names)
+    cal_l = _finish_mono(_calibrate_mono(vl, target, lens, fix_l, il, fov_guess, opts, "left"), target, opts, "left")
+    cal_r = _finish_mono(_calibrate_mono(vr, target, lens, fix_l, ir, fov_guess, opts, "right"), target, opts, "right")
     choice = None
-    if auto_decentering:
+    if auto_model is not False:  # model="auto": each side's choice; both sides get the more flexible one
+        ch_l = _choose_model(cal_l, cal_l.info["_mono"], vl, target, n_terms, fix, opts, "left", auto_model)
+        ch_r = _choose_model(cal_r, cal_r.info["_mono"], vr, target, n_terms, fix, opts, "right", auto_model)
+        choice = {"left": ch_l.info["model_choice"], "right": ch_r.info["model_choice"]}
+        order = [c.camera.model for c in (cal_l, ch_l, ch_r)]
+        best = max(order, key=lambda m: (m == DECENTERED) + 2 * (m == SPLINE))
+        lens = _lens_for(best, n_terms, auto_model)
+        fix = tuple(f for f in fix if f in lens.param_names)
+        cal_l, cal_r = [c if c.camera.model == best else _finish_mono(
+            _calibrate_mono(v, target, lens, fix, c.camera, None, opts, side), target, opts, side)
+            for c, v, side in ((ch_l, vl, "left"), (ch_r, vr, "right"))]
+    elif auto_decentering:
         ch_l = _choose_decentering(cal_l, cal_l.info["_mono"], vl, target, n_terms, fix, opts, side="left")
         ch_r = _choose_decentering(cal_r, cal_r.info["_mono"], vr, target, n_terms, fix, opts, side="right")
         choice = {"left": ch_l.info["model_choice"], "right": ch_r.info["model_choice"]}

@@ -51,6 +51,12 @@ def seed_kannala_brandt(image_size: tuple[int, int], fov_deg: float, n_terms: in
     return lens, np.concatenate([k, [m, m, (w - 1) / 2.0, (h - 1) / 2.0]])
 
 
+def _principal_point(lens: LensModel, params: np.ndarray) -> np.ndarray:
+    """(u0, v0) by name (not every model ends with them: the spline's control values follow)."""
+    names = lens.param_names
+    return np.array([params[names.index("u0")], params[names.index("v0")]]) if "u0" in names else params[-2:]
+
+
 def seed_pose(q: np.ndarray, X: np.ndarray, lens: LensModel, params: np.ndarray,
               n_central: int = N_CENTRAL, principal_point: np.ndarray | None = None):
     """Pose of one view from its ~9 centres nearest the principal point (§4.3).
@@ -58,7 +64,7 @@ def seed_pose(q: np.ndarray, X: np.ndarray, lens: LensModel, params: np.ndarray,
     Returns ``(R, t)`` or None when the points cannot give a pose (fewer than 4 that unproject,
     collinear, or rays spread over more than a hemisphere).
     """
-    pp = principal_point if principal_point is not None else params[-2:]
+    pp = principal_point if principal_point is not None else _principal_point(lens, params)
     order = np.argsort(np.hypot(q[:, 0] - pp[0], q[:, 1] - pp[1]))
     for subset in (order[:n_central], order):
         v, ok = lens.unproject(q[subset], params)
@@ -88,7 +94,7 @@ def seed_poses(qs: list[np.ndarray], Xs: list[np.ndarray], lens: LensModel, para
     :func:`seed_pose` one by one.  Returns ``(R, t)`` or None per view.
     """
     out: list = [None] * len(qs)
-    pp = params[-2:]
+    pp = _principal_point(lens, params)
     batch = [i for i, q in enumerate(qs) if q.shape[0] >= n_central]
     single = [i for i, q in enumerate(qs) if q.shape[0] < n_central]
     if batch:

@@ -20,6 +20,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                         "perspective, pinhole_brown; or auto (the simplest of KB, KB + decentring, KB + spline "
                         "within noise of the best held-out error, by cross-validation over the views)")
     p.add_argument("--n-terms", type=int, default=5, help="polynomial terms of kannala_brandt, 1-5 (default 5)")
+    p.add_argument("--spline-grid", type=int, default=None,
+                   help="control values per axis of kannala_brandt_spline: 10 or 16 (default 16)")
     p.add_argument("--fix", default="", help="comma-separated parameters to hold at their seed (mu always is)")
     p.add_argument("--fov-guess", type=float, action="append", metavar="DEG",
                    help="field-of-view guess(es) for the seed (default: 100, 130, 160, 190, 220 tried)")
@@ -87,6 +89,7 @@ def _options(args) -> dict:
         "redetect": not args.no_redetect,
         "decentering": {"off": False, "on": True, "auto": "auto"}[args.decentering],
         "board_warp": bool(args.board_warp),
+        "spline_grid": args.spline_grid,
     }
 
 

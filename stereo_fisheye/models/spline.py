@@ -48,8 +48,8 @@ from .registry import register_model
 SPLINE = "kannala_brandt_spline"
 RIDGE_PX = 10.0  # prior scale of a control value, pixels
 SMOOTH_PX = 5.0  # prior scale of a second difference of control values, pixels
-SPLINE_GRIDS = (6, 10)  # control values per axis of the variants
-DEFAULT_GRID = 10
+SPLINE_GRIDS = (10, 16)  # control values per axis of the variants
+DEFAULT_GRID = 16
 _STRETCH_SHARE = 0.5  # the field's slope bound must stay below this share of the radial map's least stretch
 _AXIS_EQ = np.array([1.0, 1.0, 1.0, 0.0, 0.0])  # equidistant, f = 1, mu = mv = 1, centre 0: (a, b)
 
