@@ -113,28 +113,38 @@ def bench_babel(data: Path) -> dict:
     target, sets = read_babel(folder)
     print(f"\n== babelcalib_ov_plane: {len(sets['train'])} train / {len(sets['test'])} test views, "
           f"{sum(len(d) for d in sets['train'])} / {sum(len(d) for d in sets['test'])} corners")
-    print(f"{'model':28s} {'train rms':>9s} {'test rms':>9s} {'corners kept':>12s} {'cells>4se':>9s} {'chi2 p':>8s} "
+    print(f"{'model (spline: 16 x 16)':40s} {'train rms':>9s} {'test rms':>9s} {'corners kept':>12s} {'cells>4se':>9s} {'chi2 p':>8s} "
           f"{'time s':>7s}")
     out = {}
-    for m in MODELS:
-        t0 = time.perf_counter()
-        cal = sf.calibrate_camera(sets["train"], target, model=m, decentering=False, max_rms=None,
-                                  outlier_k=1e9)  # every corner: no point is rejected
-        dt = time.perf_counter() - t0
-        test, n = frozen_test_rms(cal.camera, sets["test"], target, cal.info.get("board_deflection"))
-        rf = cal.residual_field().summary()
-        kept = sum(v["n"] for v in cal.per_view)
-        out[m] = {"train_rms": cal.rms, "test_rms": test, "test_corners": n, "kept": kept, **rf, "time_s": dt}
-        print(f"{m:28s} {cal.rms:9.4f} {test:9.4f} {kept:12d} {rf['n_significant']:4d}/{rf['cells']:<4d} "
-              f"{rf['p_value']:8.2g} {dt:7.1f}")
-    cv, why = cv_fisheye(sets["train"], target)
-    if cv is None:
-        print(f"{'cv2.fisheye.calibrate':28s} failed on every corner ({why})")
-    else:
-        test, _ = frozen_test_rms(cv, sets["test"], target)
-        print(f"{'cv2.fisheye.calibrate':28s} {'':9s} {test:9.4f}   ratio spline / OpenCV test rms "
-              f"{out['kannala_brandt_spline']['test_rms'] / test:.3f}")
-        out["opencv"] = {"test_rms": test}
+    for warp in (False, True):
+        for m in MODELS:
+            t0 = time.perf_counter()
+            cal = sf.calibrate_camera(sets["train"], target, model=m, decentering=False, max_rms=None,
+                                      outlier_k=1e9, board_warp=warp)  # every corner: no point is rejected
+            dt = time.perf_counter() - t0
+            test, n = frozen_test_rms(cal.camera, sets["test"], target, cal.info.get("board_deflection"))
+            rf = cal.residual_field().summary()
+            kept = sum(v["n"] for v in cal.per_view)
+            label = m + (" + board_warp" if warp else "")
+            out[label] = {"train_rms": cal.rms, "test_rms": test, "test_corners": n, "kept": kept, **rf, "time_s": dt}
+            print(f"{label:40s} {cal.rms:9.4f} {test:9.4f} {kept:12d} {rf['n_significant']:4d}/{rf['cells']:<4d} "
+                  f"{rf['p_value']:8.2g} {dt:7.1f}", flush=True)
+    for cut in (None, 400.0):
+        dets = sets["train"]
+        if cut is not None:  # OpenCV's calibrator needs the far corners dropped (its z = 1 plane)
+            c = np.array(dets[0].image_size) / 2.0
+            dets = [sf.Detection(d.points[m], d.ids[m], d.image_size) for d in dets
+                    for m in [np.hypot(*(d.points - c).T) <= cut] if m.sum() >= 10]
+        label = "cv2.fisheye.calibrate" + (f" (<= {cut:g} px)" if cut else "")
+        cv, why = cv_fisheye(dets, target)
+        if cv is None:
+            print(f"{label:40s} failed ({why})")
+            continue
+        test, _ = frozen_test_rms(cv, sets["test"], target)  # every test corner, through the same KB maths
+        print(f"{label:40s} {'':9s} {test:9.4f}   ratio ours / OpenCV test rms: " + ", ".join(
+            f"{k} {v['test_rms'] / test:.3f}" for k, v in out.items()))
+        out[label] = {"test_rms": test}
+    print("(board_warp: the deflection fitted on the training views is held fixed on the test views: the same board)")
     return out
 
 
@@ -149,7 +159,7 @@ def bench_gmsl(data: Path) -> dict:
     out = {}
     for name, folder in sets.items():
         files = list_images(folder)
-        dets = [sf.detect_checkerboard(read_image(f), target) for f in files]
+        dets = [sf.detect_checkerboard(read_image(f, grey=True), target) for f in files]
         dets = [d for d in dets if d is not None]
         print(f"\n== GMSL {name}: {len(dets)} of {len(files)} images detected")
         cal = sf.calibrate_camera(dets, target, model="auto")
@@ -158,12 +168,11 @@ def bench_gmsl(data: Path) -> dict:
         print("  held-out rms (5-fold over views): " + ", ".join(f"{m} {ch[m]:.4f}" for m in MODELS)
               + f"; auto keeps {ch['chosen']}")
         for m in (MODELS[0], MODELS[2]):
-            sh = sf.split_halves(dets, target, model=m, decentering=False)
-            c = sh["comparison"] if isinstance(sh, dict) and "comparison" in sh else sh
-            s = c.summary() if hasattr(c, "summary") else c
+            s = sf.split_halves(dets, target, model=m, decentering=False)["difference"]
             row[f"split_{m}"] = s
-            print(f"  split halves {m:26s}: rms diff {s.get('rms', float('nan')):.3f} px, "
-                  f"within the stated uncertainty: {s.get('within_uncertainty')}")
+            print(f"  split halves {m:26s}: difference rms {s['rms']:.3f} px (p95 {s['p95']:.3f}), expected from the "
+                  f"stated covariances {s.get('expected_median_px', float('nan')):.3f} px (median), within the stated "
+                  f"uncertainty: {s.get('within_uncertainty')}", flush=True)
         row["chosen"] = ch["chosen"]
         out[name] = row
     return out
@@ -205,8 +214,17 @@ def field_error(cam, truth, distortion, views):
 def distances(cam, distortion, cal_cam, seed=0) -> float:
     """rms error (mm) of the distances between neighbouring board points triangulated through a rig of two
     calibrated cameras, the images made by the true (distorted) lens."""
-    rig_true = sf.StereoRig(cam, cam, np.eye(3), np.array([-0.12, 0.0, 0.0]))
-    rig = sf.StereoRig(cal_cam, cal_cam, np.eye(3), np.array([-0.12, 0.0, 0.0]))
+    from stereo_fisheye.compare import _fit_rotation
+
+    t_true = np.array([-0.12, 0.0, 0.0])
+    rig_true = sf.StereoRig(cam, cam, np.eye(3), t_true)
+    # the calibrated camera's frame is the true one up to a small rotation (what the board poses absorb):
+    # the rig a rig calibration would find has the baseline in that frame
+    v = cam.unproject(np.stack(np.meshgrid(np.arange(40.0, cam.image_size[0], 80), np.arange(40.0, cam.image_size[1], 80)),
+                               -1).reshape(-1, 2))
+    v = v[np.isfinite(v).all(1)]
+    Rf = _fit_rotation(cal_cam, v, distortion.apply(cam, cam.project(v)))
+    rig = sf.StereoRig(cal_cam, cal_cam, np.eye(3), Rf @ t_true)
     target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
     errs = []
     for R, t in synthetic.random_board_poses(target, 10, rig_true, seed=seed, distance=(0.5, 1.2)):
