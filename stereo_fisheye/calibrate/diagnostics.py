@@ -64,7 +64,8 @@ class ResidualField:
                 f"errors from zero; chi2 {self.chi2:.1f} on {self.dof} dof, p = {self.p_value:.2g}")
         if not self.structured:
             return head + ": no structure beyond noise"
-        hint = ("--decentering on, or --board-warp (a bent board)" if model == "kannala_brandt"
+        hint = ("--model auto (or kannala_brandt_spline: a smooth correction field), --decentering on, or "
+                "--board-warp (a bent board)" if model in ("kannala_brandt", "kannala_brandt_decentered")
                 else "--board-warp (a bent board), or a more flexible lens model")
         tang = float(np.sqrt(np.mean(self.tangential**2))) if self.n.size else 0.0
         rad = float(np.sqrt(np.mean(self.radial**2))) if self.n.size else 0.0

@@ -112,9 +112,17 @@ def _bar(total: int, desc: str, then: str | None = None):
 def _param_rows(cal) -> list[list[str]]:
     rows = []
     ratio = (cal.info.get("uncertainty") or {}).get("std_ratio", {})
-    for n, v, s in zip(cal.param_names, cal.camera.params, cal.param_std):
+    lens = cal.camera.lens
+    n_coef = getattr(lens, "n_coef", 0)  # the spline's control values: one summary row, not hundreds
+    shown = len(cal.param_names) - 2 * n_coef
+    for n, v, s in list(zip(cal.param_names, cal.camera.params, cal.param_std))[:shown]:
         fixed = "fixed (gauge)" if n == "mu" else ("fixed" if s == 0 else "")
         rows.append([n, f"{v:.8g}", fixed or f"{s:.3g}", f"{ratio[n]:.2f}" if n in ratio and not fixed else ""])
+    if n_coef:
+        mu = cal.camera.param("mu")
+        c, sd = cal.camera.params[shown:] * mu, cal.param_std[shown:] * mu
+        rows.append([f"{2 * n_coef} control values (px)", f"max |{np.abs(c).max():.3g}|", f"median {np.median(sd):.3g}",
+                     ""])
     return rows
 
 
@@ -142,6 +150,10 @@ def _print_camera(cal, title: str = "") -> None:
     print(table([[v["view"], v["n"], f"{v['rms']:.4f}", f"{v['max']:.4f}"] for v in worst],
                 ["worst views", "points", "rms px", "max px"]))
     print(table(_param_rows(cal), ["parameter", "value", "std", "std/formal"]))
+    ch = cal.info.get("model_choice")
+    if ch:
+        print(f"model choice: {ch['chosen']} (held-out rms, 5-fold over views: "
+              + ", ".join(f"{k} {v:.4f} px" for k, v in ch.items() if isinstance(v, float)) + ")")
     line = _uncertainty_line(cal.info.get("uncertainty"), "pairs" if title else "views")
     if line:
         print(line)
