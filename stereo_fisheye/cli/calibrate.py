@@ -15,9 +15,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target", required=True, help="target file (YAML/JSON: circle_grid or checkerboard)")
     p.add_argument("-o", "--output", required=True, help="output JSON file (written atomically, never over an input)")
     p.add_argument("--model", default="kannala_brandt",
-                   help="lens model: kannala_brandt (default), kannala_brandt_decentered, stereographic, "
-                        "equidistant, equisolid, orthographic, perspective, pinhole_brown")
+                   help="lens model: kannala_brandt (default), kannala_brandt_decentered, kannala_brandt_spline "
+                        "(KB plus a smooth correction field), stereographic, equidistant, equisolid, orthographic, "
+                        "perspective, pinhole_brown; or auto (the simplest of KB, KB + decentring, KB + spline "
+                        "within noise of the best held-out error, by cross-validation over the views)")
     p.add_argument("--n-terms", type=int, default=5, help="polynomial terms of kannala_brandt, 1-5 (default 5)")
+    p.add_argument("--spline-grid", type=int, default=None,
+                   help="control values per axis of kannala_brandt_spline: 10 or 16 (default 16)")
     p.add_argument("--fix", default="", help="comma-separated parameters to hold at their seed (mu always is)")
     p.add_argument("--fov-guess", type=float, action="append", metavar="DEG",
                    help="field-of-view guess(es) for the seed (default: 100, 130, 160, 190, 220 tried)")
@@ -85,6 +89,7 @@ def _options(args) -> dict:
         "redetect": not args.no_redetect,
         "decentering": {"off": False, "on": True, "auto": "auto"}[args.decentering],
         "board_warp": bool(args.board_warp),
+        "spline_grid": args.spline_grid,
     }
 
 
@@ -107,9 +112,17 @@ def _bar(total: int, desc: str, then: str | None = None):
 def _param_rows(cal) -> list[list[str]]:
     rows = []
     ratio = (cal.info.get("uncertainty") or {}).get("std_ratio", {})
-    for n, v, s in zip(cal.param_names, cal.camera.params, cal.param_std):
+    lens = cal.camera.lens
+    n_coef = getattr(lens, "n_coef", 0)  # the spline's control values: one summary row, not hundreds
+    shown = len(cal.param_names) - 2 * n_coef
+    for n, v, s in list(zip(cal.param_names, cal.camera.params, cal.param_std))[:shown]:
         fixed = "fixed (gauge)" if n == "mu" else ("fixed" if s == 0 else "")
         rows.append([n, f"{v:.8g}", fixed or f"{s:.3g}", f"{ratio[n]:.2f}" if n in ratio and not fixed else ""])
+    if n_coef:
+        mu = cal.camera.param("mu")
+        c, sd = cal.camera.params[shown:] * mu, cal.param_std[shown:] * mu
+        rows.append([f"{2 * n_coef} control values (px)", f"max |{np.abs(c).max():.3g}|", f"median {np.median(sd):.3g}",
+                     ""])
     return rows
 
 
@@ -137,6 +150,10 @@ def _print_camera(cal, title: str = "") -> None:
     print(table([[v["view"], v["n"], f"{v['rms']:.4f}", f"{v['max']:.4f}"] for v in worst],
                 ["worst views", "points", "rms px", "max px"]))
     print(table(_param_rows(cal), ["parameter", "value", "std", "std/formal"]))
+    ch = cal.info.get("model_choice")
+    if ch:
+        print(f"model choice: {ch['chosen']} (held-out rms, 5-fold over views: "
+              + ", ".join(f"{k} {v:.4f} px" for k, v in ch.items() if isinstance(v, float)) + ")")
     line = _uncertainty_line(cal.info.get("uncertainty"), "pairs" if title else "views")
     if line:
         print(line)
