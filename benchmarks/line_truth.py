@@ -51,6 +51,24 @@ def true_mapping(family: str, strength: float, corner_radius: float):
     raise ValueError(family)
 
 
+def _subsamples(family, strength, size, n: int, center_offset):
+    """Sub-sample positions (X, Y: distorted pixels from the distortion centre, pixel-major), their
+    radius r, the true correction factor s = F(r) / r there, F and the corner radius R_c."""
+    w, h = size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    Rc = float(np.hypot(*(c + 0.5)))
+    c = c + np.asarray(center_offset, dtype=float)
+    F = true_mapping(family, strength, Rc)
+    off = (np.arange(n) + 0.5) / n - 0.5
+    xs = (np.arange(w)[:, None] + off[None, :]).ravel() - c[0]  # sub-sample columns, pixel-major
+    ys = (np.arange(h)[:, None] + off[None, :]).ravel() - c[1]
+    X, Y = np.meshgrid(xs, ys)
+    r = np.hypot(X, Y)
+    eps = 1e-3
+    s = np.where(r > eps, F(np.maximum(r, eps)) / np.maximum(r, eps), 1.0)  # C_true(r)
+    return X, Y, r, s, F, Rc
+
+
 def render(family, strength, size=(640, 480), *, spacing=40.0, width=2.0, blur=0.7, noise=2.0,
            phase=(0.31, 0.43), seed=0, supersample=4, min_spacing=9.0, background=220.0, ink=20.0,
            center_offset=(0.0, 0.0)):
@@ -66,18 +84,9 @@ def render(family, strength, size=(640, 480), *, spacing=40.0, width=2.0, blur=0
     from scipy import ndimage as ndi
 
     w, h = size
-    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    Rc = float(np.hypot(*(c + 0.5)))
-    c = c + np.asarray(center_offset, dtype=float)
-    F = true_mapping(family, strength, Rc)
     n = supersample
-    off = (np.arange(n) + 0.5) / n - 0.5
-    xs = (np.arange(w)[:, None] + off[None, :]).ravel() - c[0]  # sub-sample columns, pixel-major
-    ys = (np.arange(h)[:, None] + off[None, :]).ravel() - c[1]
-    X, Y = np.meshgrid(xs, ys)
-    r = np.hypot(X, Y)
+    X, Y, r, s, F, Rc = _subsamples(family, strength, size, n, center_offset)
     eps = 1e-3
-    s = np.where(r > eps, F(np.maximum(r, eps)) / np.maximum(r, eps), 1.0)  # C_true(r)
     ds = (F(r + eps) - F(np.maximum(r - eps, 0))) / (r + eps - np.maximum(r - eps, 0))  # d r_u / d r_d
     ink_cover = np.zeros_like(r)
     for axis, ph in ((0, phase[0]), (1, phase[1])):
@@ -194,15 +203,8 @@ def render_checkerboard(family, strength, size=(640, 480), *, square=40.0, blur=
     from scipy import ndimage as ndi
 
     w, h = size
-    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-    Rc = float(np.hypot(*(c + 0.5)))
-    c = c + np.asarray(center_offset, dtype=float)
-    F = true_mapping(family, strength, Rc)
     n = supersample
-    off = (np.arange(n) + 0.5) / n - 0.5
-    X, Y = np.meshgrid((np.arange(w)[:, None] + off).ravel() - c[0], (np.arange(h)[:, None] + off).ravel() - c[1])
-    r = np.hypot(X, Y)
-    s = np.where(r > 1e-3, F(np.maximum(r, 1e-3)) / np.maximum(r, 1e-3), 1.0)
+    X, Y, _, s, F, Rc = _subsamples(family, strength, size, n, center_offset)
     i = np.floor(s * X / square - phase[0])
     j = np.floor(s * Y / square - phase[1])
     v = np.where((i + j) % 2 == 0, dark, light).reshape(h, n, w, n).mean(axis=(1, 3))

@@ -6,6 +6,13 @@ import sys
 from typing import Iterable, Sequence
 
 
+def pair_arguments(parser, rig_help: str = "rig file (stereo-fisheye calibrate-rig)") -> None:
+    """``--rig RIG LEFT RIGHT``: the arguments of every verb that works on one image pair."""
+    parser.add_argument("--rig", required=True, help=rig_help)
+    parser.add_argument("left", help="left image")
+    parser.add_argument("right", help="right image")
+
+
 def progress(iterable: Iterable, total: int | None = None, desc: str = "", disable: bool | None = None,
              then: str | None = None):
     """Progress on stderr: a tqdm bar on a terminal, otherwise a line every few seconds (``desc: k/n``)

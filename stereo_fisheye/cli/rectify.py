@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .common import pair_arguments
+
 GUIDE_SPACING = 32  # px between the horizontal guide lines of the side-by-side image
 
 
@@ -17,9 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "that keeps the whole field of both lenses.  Writes left_rect.png, right_rect.png, side_by_side.png "
         "(with horizontal guide lines every 32 px) and rectification.json (output camera, rotations, baseline).",
     )
-    p.add_argument("--rig", required=True, help="rig file (stereo-fisheye calibrate-rig / synth)")
-    p.add_argument("left", help="left image")
-    p.add_argument("right", help="right image")
+    pair_arguments(p, "rig file (stereo-fisheye calibrate-rig / synth)")
     p.add_argument("-o", "--out", required=True, help="output folder (created)")
     p.add_argument("--kind", choices=["perspective", "latlon"], default="perspective",
                    help="perspective: pinhole views (< 180 deg, the OpenCV way); latlon: latitude-longitude views "

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .common import pair_arguments
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -18,9 +20,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "sigma_range, score, status; metres, left camera frame) or OUT.json (with the distances between "
         "the points and their sigma), and --ply.",
     )
-    p.add_argument("--rig", required=True, help="rig file")
-    p.add_argument("left", help="left image")
-    p.add_argument("right", help="right image")
+    pair_arguments(p, "rig file")
     p.add_argument("--points", required=True, help="CSV of left pixels: name,u,v (a header line is allowed)")
     p.add_argument("--right-points", help="CSV of the matching right pixels: name,u,v (same names)")
     p.add_argument("-o", "--out", required=True, help="output .csv or .json")
@@ -39,9 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "depth.png (coloured, with a scale bar), depth.ply (coloured points, left camera frame) and "
         "depth.json (summary, rectified camera and rotations).",
     )
-    d.add_argument("--rig", required=True, help="rig file")
-    d.add_argument("left", help="left image")
-    d.add_argument("right", help="right image")
+    pair_arguments(d, "rig file")
     d.add_argument("-o", "--out", required=True, help="output folder (created)")
     d.add_argument("--kind", choices=["latlon", "perspective"], default="latlon",
                    help="latlon: the whole calibrated field (default); perspective: pinhole views, for comparison")

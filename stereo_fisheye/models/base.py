@@ -179,6 +179,18 @@ def _bracketed_newton(f, df, target: np.ndarray, tmax: float, iters: int = 60, t
     return out
 
 
+class OnePassModel:
+    """Mixin for a model whose pixels and Jacobians come from one ``_project(p, params, with_params)``
+    (``with_params=None``: the pixels only, no Jacobian work); put it before the model's base class."""
+
+    def project(self, p: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        q, _, _, valid = self._project(p, params, None)  # type: ignore[attr-defined]
+        return q, valid
+
+    def project_jacobians(self, p: np.ndarray, params: np.ndarray, with_params: bool = True):
+        return self._project(p, params, with_params)  # type: ignore[attr-defined]
+
+
 def inverse_table(f, df, tmax: float, nodes: int = 4096) -> tuple[float, np.ndarray]:
     """``(f(tmax), theta)``: the inverse of an increasing ``f`` on [0, tmax] at ``nodes`` equally
     spaced values of f -- a start for :func:`tabulated_newton` (built once per parameter vector)."""

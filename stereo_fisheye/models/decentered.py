@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import COMMON_PARAMS, _bracketed_newton
+from .base import COMMON_PARAMS, OnePassModel, _bracketed_newton
 from .radial import KANNALA_BRANDT, KB_MAX_TERMS, RadialModel
 from .registry import register_model
 
@@ -69,7 +69,7 @@ def _invert_tangential(xt, yt, p1, p2, iters: int = 30):
     return np.where(bad, np.nan, xd), np.where(bad, np.nan, yd)
 
 
-class DecenteredKB(RadialModel):
+class DecenteredKB(OnePassModel, RadialModel):
     """kannala_brandt with Brown decentring terms ``p1, p2`` (see the module docstring)."""
 
     def __init__(self, base: RadialModel):
@@ -112,13 +112,6 @@ class DecenteredKB(RadialModel):
     def _limit_base(self, params):
         """The base model's parameters with the valid range of this model."""
         return self._base_params(params)
-
-    def project(self, p: np.ndarray, params: np.ndarray):
-        q, _, _, valid = self._project(p, params, None)
-        return q, valid
-
-    def project_jacobians(self, p: np.ndarray, params: np.ndarray, with_params: bool = True):
-        return self._project(p, params, with_params)
 
     def _project(self, p: np.ndarray, params: np.ndarray, with_params: bool | None):
         """Pixels, and the Jacobians unless ``with_params`` is None (projection only)."""

@@ -7,12 +7,12 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ModelError
-from .base import COMMON_PARAMS, LensModel, _bracketed_newton
+from .base import COMMON_PARAMS, LensModel, OnePassModel, _bracketed_newton
 from .decentered import _TANGENTIAL_SAFETY
 from .registry import register_model
 
 
-class PinholeBrown(LensModel):
+class PinholeBrown(OnePassModel, LensModel):
     """The classic pinhole + Brown radial/tangential model (paper eq 1-3), for comparison."""
 
     name = "pinhole_brown"
@@ -87,13 +87,6 @@ class PinholeBrown(LensModel):
         ya = 2 * a * b * dg + 2 * p2 * a + 2 * p1 * b
         yb = g + 2 * b * b * dg + 6 * p2 * b + 2 * p1 * a
         return xa, xb, ya, yb
-
-    def project(self, p: np.ndarray, params: np.ndarray):
-        q, _, _, valid = self._project(p, params, None)
-        return q, valid
-
-    def project_jacobians(self, p: np.ndarray, params: np.ndarray, with_params: bool = True):
-        return self._project(p, params, with_params)
 
     def _project(self, p: np.ndarray, params: np.ndarray, with_params: bool | None):
         """Pixels, and the Jacobians unless ``with_params`` is None (projection only)."""

@@ -41,7 +41,7 @@ import functools
 import numpy as np
 
 from ..errors import ModelError
-from .base import COMMON_PARAMS
+from .base import COMMON_PARAMS, OnePassModel
 from .radial import EQUIDISTANT, KANNALA_BRANDT, KB_MAX_TERMS, RadialModel
 from .registry import register_model
 
@@ -64,7 +64,7 @@ def _basis(g: np.ndarray, n_seg: int):
     return i, w, dw
 
 
-class SplineKB(RadialModel):
+class SplineKB(OnePassModel, RadialModel):
     """kannala_brandt (5 terms) plus an ``n x n`` B-spline correction field (see the module docstring)."""
 
     fixed_params = ("spline_extent",)
@@ -191,13 +191,6 @@ class SplineKB(RadialModel):
         return D
 
     # -- projection --------------------------------------------------------------------------
-    def project(self, p: np.ndarray, params: np.ndarray):
-        q, _, _, valid = self._project(p, params, None)
-        return q, valid
-
-    def project_jacobians(self, p: np.ndarray, params: np.ndarray, with_params: bool = True):
-        return self._project(p, params, with_params)
-
     def _project(self, p: np.ndarray, params: np.ndarray, with_params: bool | None):
         nk = len(self.radial_names)
         _, mu, mv, u0, v0 = self.split(params)
