@@ -6,13 +6,14 @@ Calibrations run on synthetic detections (``render=False`` truth plus Gaussian n
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 
 import stereo_fisheye as sf
 from stereo_fisheye import synthetic
-from stereo_fisheye.compare import _difference_jacobians, _fit_rotation
 
 NOISE = 0.05  # px per coordinate (circle centres found to ~0.05 px; the benchmark also runs 0.1)
 TRUTH = sf.CameraModel("kannala_brandt", [1.0, -0.03, 0.002, 0.0, 0.0, 300.0, 300.0, 639.5, 479.5], (1280, 960))
@@ -20,32 +21,26 @@ SWIRL = synthetic.Swirl(amplitude_px=0.3, period_px=900.0)
 BIG = sf.CircleGridTarget(15, 19, 0.03, 0.007)
 
 
+def _bench_models():
+    """benchmarks/bench_models.py: its noisy views and its field error against a distorted truth are
+    the ones the benchmark reports."""
+    spec = importlib.util.spec_from_file_location("bench_models", Path(__file__).parents[1] / "benchmarks" / "bench_models.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+bm = _bench_models()
+
+
 def _views(cam, target, n, seed, distortion=None, **pose_kw):
-    opt = synthetic.RenderOptions(decentering=distortion) if distortion is not None else None
-    ds = synthetic.make_dataset(cam, target, n, render=False, seed=seed, options=opt, **pose_kw)
-    rng = np.random.default_rng(seed + 100)
-    out = []
-    for i in range(n):
-        q, vis = ds.true_points(i)
-        out.append(sf.Detection(q[vis] + rng.normal(0, NOISE, (int(vis.sum()), 2)), np.flatnonzero(vis), cam.image_size))
-    return out
+    return bm._views(cam, target, n, seed, NOISE, distortion, **pose_kw)
 
 
 def _field_error(cam: sf.CameraModel, views) -> tuple[float, float]:
     """(rms px of calibrated - true projection, share of points inside the stated 95 % ellipse) over a 20 px
     grid of the pixels within 30 px of a detection, the camera frames aligned by a fitted rotation."""
-    tree = cKDTree(np.concatenate([d.points for d in views]))
-    uu, vv = np.meshgrid(np.arange(10, 1270, 20.0), np.arange(10, 950, 20.0))
-    q = np.stack([uu.ravel(), vv.ravel()], -1)
-    q = q[tree.query(q)[0] < 30]
-    v = TRUTH.unproject(SWIRL.remove(TRUTH, q))
-    qt = SWIRL.apply(TRUTH, TRUTH.project(v))
-    R = _fit_rotation(cam, v, qt)
-    d = cam.project(v @ R.T) - qt
-    _, G = _difference_jacobians(cam, cam, v, R, np.ones(len(v), bool), True)  # rotation-free parameter Jacobian
-    S = np.einsum("nij,jk,nlk->nil", G, cam.covariance, G)
-    z = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S), d)
-    return float(np.sqrt(np.mean(np.sum(d * d, 1)))), float(np.mean(z <= 5.991))
+    return bm.field_error(cam, TRUTH, SWIRL, views)
 
 
 @pytest.fixture(scope="module")

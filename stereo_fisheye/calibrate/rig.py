@@ -409,9 +409,10 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                "gauge": f"{GAUGE} held fixed in both cameras", "uncertainty": unc_rig,
                "convergence": getattr(prob, "convergence", None),
                # what a later pair is held against (measure's pose test): the same chi-square(6) test
-               # with the covariance scale these pairs showed and the pixel noise their poses assumed
+               # with the covariance scale these pairs showed and the pixel noise their poses assumed;
+               # none where too few pairs estimated the scale (the test would be the formal one's)
                "pair_test": {"covariance_scale": float(scale), "pixel_sigma_px": [float(sig[0]), float(sig[1])],
-                             "threshold_chi2_6": CHI2_6_PAIR, "n_pairs": len(relc)}}
+                             "threshold_chi2_6": CHI2_6_PAIR, "n_pairs": len(relc)} if len(relc) >= 3 else None}
     if prob.st.warp is not None:
         summary["board_deflection"] = left.info["board_deflection"]
     rig = StereoRig(left.camera, right.camera, prob.st.R_rig, prob.st.t_rig, covariance=cov_rig,
