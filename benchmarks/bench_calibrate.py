@@ -21,6 +21,7 @@ uncertainty (formal + view-clustered covariance, computed once per fit at the so
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -209,6 +210,13 @@ def main(argv=None) -> int:
     print(f"{a.pairs} pairs, {TARGET}, " + ("rendered images; OpenCV gets our detections, ours the images (its time "
           "includes detecting every image three times)" if a.render else f"noise {a.noise} px"))
     print("full: whole board in view (what OpenCV needs); edges: partial boards reaching the image-circle edge")
+    from stereo_fisheye.calibrate.views import detection_workers
+
+    import cv2
+
+    print(f"ours: the two cameras' own fits at once in {min(detection_workers(), 2)} process(es) (STEREO_FISHEYE_WORKERS="
+          f"1 for one); OpenCV: as it comes (cv2.getNumThreads() = {cv2.getNumThreads()}); load average "
+          f"{os.getloadavg()[0]:.2f}")
     hdr = f"{'lens':<24}{'tool':<9}{'ok':<4}{'rms px':>8}{'field rms':>10}{'field max':>10}{'rot deg':>9}{'t mm':>8}{'time s':>8}"
     print(hdr)
     print("-" * len(hdr))

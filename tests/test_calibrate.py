@@ -676,6 +676,26 @@ def test_decentering_chosen_by_cross_validation_only_when_present():
     assert plain.camera.model == "kannala_brandt" and plain.info["model_choice"]["chosen"] == "kannala_brandt"
 
 
+def test_decentering_screen_does_not_hide_a_weak_decentring():
+    """A decentring the in-sample rms shows by less than the 2 % cross-validation asks for, whose
+    held-out gain is larger: the screen (0.5 %) still lets cross-validation run and choose it; a plain
+    lens is screened out, the in-sample rms of both models recorded."""
+    cam = _rig("equisolid", 185.0).left
+    opts = RenderOptions(decentering=Decentering(p1=2e-4, p2=-1.4e-4))
+    ds = make_dataset(cam, TARGET, 10, render=False, seed=2, options=opts, distance=(0.2, 0.55), full=False,
+                      max_theta=0.97 * 185.0 / 2)
+    cal = sf.calibrate_camera(_dets(ds, noise=0.05, seed=2), TARGET, decentering="auto")
+    ch = cal.info["model_choice"]
+    gain_in = ch["in_sample"]["kannala_brandt_decentered"] / ch["in_sample"]["kannala_brandt"]
+    gain_out = ch["kannala_brandt_decentered"] / ch["kannala_brandt"]
+    assert 0.98 < gain_in < 0.995 and gain_out < 0.98  # what a screen at the 2 % itself would have missed
+    assert cal.camera.model == "kannala_brandt_decentered"
+    plain = sf.calibrate_camera(_dets(_data("equisolid", 185.0, n=10), noise=0.05), TARGET, decentering="auto")
+    ch = plain.info["model_choice"]
+    assert plain.camera.model == "kannala_brandt" and "kannala_brandt" not in ch  # no cross-validation run
+    assert ch["in_sample"]["kannala_brandt_decentered"] > 0.995 * ch["in_sample"]["kannala_brandt"]
+
+
 def test_rig_decentering_auto():
     rig = _rig("equidistant", 200.0)
     opts = RenderOptions(decentering=Decentering(p1=6e-4, p2=-4e-4))

@@ -263,11 +263,10 @@ def _check_observable(prob: _Problem, c: int, side: str | None) -> None:
 
 
 def _view_poses(prob: _Problem, c: int) -> dict[int, int]:
+    """View -> board pose of camera ``c``'s active observations (the first observation's, per view)."""
     m = prob.active & (prob.obs.cam == c)
-    out = {}
-    for v, b in zip(prob.obs.view[m], prob.obs.pose[m]):
-        out.setdefault(int(v), int(b))
-    return out
+    views, first = np.unique(prob.obs.view[m], return_index=True)
+    return {int(v): int(b) for v, b in zip(views, prob.obs.pose[m][first])}
 
 
 def _observed_theta_max(prob: _Problem, c: int) -> float:
@@ -588,16 +587,55 @@ def _choose_model(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_ter
     return new
 
 
+DECENTERING_GAIN = 0.98  # the decentred model is kept when its held-out rms is below this share of the plain's
+# ... and cross-validation is run only when decentring lowers even the in-sample rms below this share:
+# a real decentring's held-out gain was at most about twice its in-sample gain (synthetic decentring
+# 1e-4 - 6e-4 on 160 - 200 degree lenses, the GMSL sets), so a quarter of the 2 % leaves a margin of
+# two; no decentring at all gains ~0.05 % in-sample (two parameters' worth of fitted noise)
+DECENTERING_SCREEN = 0.995
+
+
+def _in_sample_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _Opts) -> float:
+    """Rms (px) of ``lens`` fitted to the plain fit's points, warm-started from its poses."""
+    prob = mono.prob
+    st = State([lens], [params.copy()], [_stages(lens, fix)[-1].copy()], prob.st.R_pose.copy(),
+               prob.st.t_pose.copy(), prob.st.free_pose.copy())
+    if prob.st.warp is not None:
+        st.warp, st.warp_frame, st.free_warp = prob.st.warp.copy(), prob.st.warp_frame, True
+    o = _sub(prob.obs, prob.active)
+    st, _ = levenberg_marquardt(st, o, None, opts.max_iter, CV_FTOL)
+    norms, valid = residual_norms(st, o)
+    return float(np.sqrt(np.mean(norms[valid] ** 2))) if valid.any() else float("nan")
+
+
 def _choose_decentering(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_terms, fix, opts,
                         side: str | None = None):
+    """Decentring kept only where 5-fold cross-validation over views says it pays (by 2 %).
+
+    Screened first on the fitted points themselves: where decentring lowers even their rms by less
+    than 0.5 % (:data:`DECENTERING_SCREEN`), the plain model is kept without the cross-validation's
+    ten refits.
+    """
     lens_p = mono.lens
     lens_d = _lens_for(DECENTERED, n_terms)
     params_d = _from_camera(lens_d, cal.camera)
+    m = mono.prob.active
+    norms, valid = residual_norms(mono.prob.st, _sub(mono.prob.obs, m))
+    in_plain = float(np.sqrt(np.mean(norms[valid] ** 2))) if valid.any() else float("nan")
+    in_dec = _in_sample_rms(mono, lens_d, params_d, fix, opts)
+    screen = {"kannala_brandt": in_plain, DECENTERED: in_dec}
+    if np.isfinite(in_plain) and not in_dec < DECENTERING_SCREEN * in_plain:
+        choice = {"criterion": "in-sample rms (px) of the decentred fit not 0.5 % below the plain fit's: "
+                               "cross-validation (2 % held-out gain needed) not run",
+                  "in_sample": screen, "chosen": "kannala_brandt"}
+        cal.info["model_choice"] = choice
+        cal.camera.meta["calibration"]["model_choice"] = choice
+        return cal
     h_plain = _holdout_rms(mono, lens_p, cal.camera.params, fix, opts)
     h_dec = _holdout_rms(mono, lens_d, params_d, fix, opts)
     choice = {"criterion": "5-fold cross-validation over views (held-out rms, px)",
-              "kannala_brandt": h_plain, DECENTERED: h_dec}
-    if np.isfinite(h_dec) and h_dec < 0.98 * h_plain:
+              "kannala_brandt": h_plain, DECENTERED: h_dec, "in_sample": screen}
+    if np.isfinite(h_dec) and h_dec < DECENTERING_GAIN * h_plain:
         mono_d = _calibrate_mono(vw, target, lens_d, fix, cal.camera, None, opts, side)
         new = _finish_mono(mono_d, target, opts, side)
         choice["chosen"] = DECENTERED

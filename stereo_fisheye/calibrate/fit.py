@@ -192,7 +192,8 @@ class _Problem:
                 f"mislabelled ids): a bent board or corners biased by blur{where}")
 
     def refine(self, stages: list[list[np.ndarray]], max_rounds: int = 5, last_rounds: int = 2) -> None:
-        """Staged robust fits, k-sigma rejection rounds, then least squares on the inliers."""
+        """Staged robust fits, k-sigma rejection rounds, then least squares on the inliers (no
+        stages: the robust fit is done, straight to the rejection rounds)."""
         for j, free in enumerate(stages):
             last = j == len(stages) - 1
             # the early stages only warm up the last one: a few steps are enough

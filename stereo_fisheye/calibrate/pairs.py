@@ -75,7 +75,7 @@ def _poses_alone(lens: LensModel, params: np.ndarray, subsets: list, inits: list
     st = State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)],
                     np.stack([np.asarray(r, float) for r, _ in inits]).copy(),
                     np.stack([np.asarray(t, float) for _, t in inits]).copy(), np.ones(len(subsets), dtype=bool))
-    st, _ = levenberg_marquardt(st, obs, None, 30, 1e-12)
+    st, _ = levenberg_marquardt(st, obs, None, 30, 1e-10)
     _, valid, B = evaluate(st, obs, True)
     out = []
     for k in range(len(subsets)):
@@ -111,16 +111,36 @@ def _relative_with_cov(pl, pr):
     return R, t, Jl @ Cl @ Jl.T + Jr @ Cr @ Jr.T
 
 
+def _stacked(rel: dict):
+    """The pairs of ``rel`` as arrays: keys, R (n, 3, 3), t (n, 3), covariances (n, 6, 6)."""
+    keys = list(rel)
+    return (keys, np.array([rel[i][0] for i in keys]), np.array([rel[i][1] for i in keys]),
+            np.array([rel[i][2] for i in keys]))
+
+
+def _residuals(Rs, ts, R, t) -> np.ndarray:
+    """(n, 6): each pair's rotation (left increment) and translation away from the rig ``(R, t)``."""
+    return np.concatenate([rotation_vector(Rs @ R.T), ts - t], axis=1)
+
+
+def _mahalanobis2(r: np.ndarray, Cs: np.ndarray) -> np.ndarray:
+    """``r_k^T C_k^-1 r_k`` per pair; inf where a covariance is singular."""
+    out = np.full(len(r), np.inf)
+    for k in range(len(r)):  # a singular covariance costs only its own pair
+        try:
+            out[k] = float(r[k] @ np.linalg.solve(Cs[k], r[k]))
+        except np.linalg.LinAlgError:
+            pass
+    return out
+
+
 def _pair_distances(rel: dict, R, t) -> dict[int, float]:
     """Squared Mahalanobis distance of each pair's relative pose from the rig ``(R, t)``."""
-    out = {}
-    for i, (Ri, ti, C) in rel.items():
-        r = np.r_[rotation_vector(Ri @ R.T), ti - t]
-        try:
-            out[i] = float(r @ np.linalg.solve(C, r))
-        except np.linalg.LinAlgError:
-            out[i] = float("inf")
-    return out
+    keys, Rs, ts, Cs = _stacked(rel)
+    if not keys:
+        return {}
+    d2 = _mahalanobis2(_residuals(Rs, ts, R, t), Cs)
+    return {i: float(v) for i, v in zip(keys, d2)}
 
 
 def _pair_test(rel: dict, R, t, refit: bool = True, rounds: int = 5, scale: float | None = None):
@@ -136,35 +156,36 @@ def _pair_test(rel: dict, R, t, refit: bool = True, rounds: int = 5, scale: floa
     """
     from ..geometry.so3 import rodrigues
 
-    keys = list(rel)
-    bad: dict = {}
+    keys, Rs, ts, Cs = _stacked(rel)
+    if not keys:
+        return R, t, {}, 1.0 if scale is None else scale
+    info = np.linalg.pinv(Cs) if refit else None  # each pair's information, for the refit
+    bad_k = np.zeros(len(keys), dtype=bool)
+    d2 = np.zeros(len(keys))
     fixed = scale
     for _ in range(rounds if refit else 1):
-        d2 = _pair_distances(rel, R, t)
-        fin = [v for v in d2.values() if np.isfinite(v)]
+        r = _residuals(Rs, ts, R, t)
+        d2 = _mahalanobis2(r, Cs)
+        fin = d2[np.isfinite(d2)]
         scale = fixed if fixed is not None else (
-            max(1.0, float(np.median(fin)) / CHI2_6_MEDIAN) if len(fin) >= 3 else 1.0)
-        inl = [i for i in keys if d2[i] / scale <= CHI2_6_PAIR]
-        bad = {i: d2[i] for i in keys if i not in inl}
-        if not refit or not inl:
+            max(1.0, float(np.median(fin)) / CHI2_6_MEDIAN) if fin.size >= 3 else 1.0)
+        inl = d2 / scale <= CHI2_6_PAIR
+        bad_k = ~inl
+        if not refit or not inl.any():
             break
-        A = np.zeros((6, 6))
-        g = np.zeros(6)
-        for i in inl:
-            Ri, ti, C = rel[i]
-            Ci = np.linalg.pinv(C)
-            A += Ci
-            g += Ci @ np.r_[rotation_vector(Ri @ R.T), ti - t]
+        A = info[inl].sum(axis=0)
+        g = np.einsum("kij,kj->i", info[inl], r[inl])
         dx = np.linalg.lstsq(A, g, rcond=None)[0]
         R = rodrigues(dx[:3]) @ R
         t = t + dx[3:]
         if np.linalg.norm(dx[:3]) < 1e-9 and np.linalg.norm(dx[3:]) < 1e-9:
             break
     out = {}
-    for i, v in bad.items():
-        Ri, ti, _ = rel[i]
-        out[i] = (float(np.degrees(np.linalg.norm(rotation_vector(Ri @ R.T)))), float(np.linalg.norm(ti - t)),
-                  float(np.sqrt(v / scale)))
+    if bad_k.any():
+        r = _residuals(Rs[bad_k], ts[bad_k], R, t)
+        for k, rk, v in zip(np.flatnonzero(bad_k), r, d2[bad_k]):
+            out[keys[k]] = (float(np.degrees(np.linalg.norm(rk[:3]))), float(np.linalg.norm(rk[3:])),
+                            float(np.sqrt(v / scale)))
     return R, t, out, scale
 
 

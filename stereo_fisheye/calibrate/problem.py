@@ -219,7 +219,8 @@ def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | No
     e = np.full((N, 2), np.nan)
     valid = np.zeros(N, dtype=bool)
     X = board_points(st, obs.X)
-    pb = (st.R_pose[obs.pose] @ X[:, :, None])[:, :, 0]  # rotated board points
+    Rb = st.R_pose[obs.pose]
+    pb = np.einsum("nij,nj->ni", Rb, X)  # rotated board points
     p0 = pb + st.t_pose[obs.pose]
     if jac:
         layout = layout or Layout(st)
@@ -227,39 +228,45 @@ def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | No
         J_pose = np.zeros((N, 2, 6))
         if layout.warp_col >= 0:
             # d p0 / d c_k = (board normal in camera 0) * basis_k
-            normal = st.R_pose[obs.pose][:, :, 2]
+            normal = Rb[:, :, 2]
             basis = warp_basis(st.warp_frame, obs.X)
     for c in range(st.n_cams):
         sel = np.flatnonzero(obs.cam == c)
         if sel.size == 0:
             continue
-        pc = p0[sel] if c == 0 else p0[sel] @ st.R_rig.T + st.t_rig
+        # one camera's rows are usually one block (the joint fit stacks the cameras): a view, no copy
+        rows = slice(sel[0], sel[-1] + 1) if sel[-1] - sel[0] + 1 == sel.size else sel
+        pc = p0[rows] if c == 0 else p0[rows] @ st.R_rig.T + st.t_rig
         lens, params = st.lenses[c], st.intr[c]
         if jac:
             q, Jp, Jk, ok = lens.project_jacobians(pc, params)
         else:
             q, ok = lens.project(pc, params)
-        e[sel] = q - obs.q[sel]
-        ok = ok & np.all(np.isfinite(e[sel]), axis=1)
-        valid[sel] = ok
+        ec = q - obs.q[rows]
+        e[rows] = ec
+        ok = ok & np.isfinite(ec).all(axis=1)
+        valid[rows] = ok
         if not jac:
             continue
-        Jp = np.where(ok[:, None, None], Jp, 0.0)
-        Jk = np.where(ok[:, None, None], Jk, 0.0)
+        if not ok.all():
+            Jp = np.where(ok[:, None, None], Jp, 0.0)
+            Jk = np.where(ok[:, None, None], Jk, 0.0)
         icols = layout.intr_cols[c]
         free = icols >= 0
         cols = [icols[free]]
-        parts = [Jk[:, :, free]]
+        parts = [Jk if free.all() else Jk[:, :, free]]
         Jp_pose = Jp if c == 0 else Jp @ st.R_rig
-        J_pose[sel] = np.concatenate([_cross_rows(pb[sel], Jp_pose), Jp_pose], axis=2)
+        J_pose[rows, :, :3] = _cross_rows(pb[rows], Jp_pose)
+        J_pose[rows, :, 3:] = Jp_pose
         if c > 0 and layout.rig_col >= 0:
             parts.append(np.concatenate([_cross_rows(pc - st.t_rig, Jp), Jp], axis=2))
             cols.append(layout.rig_col + np.arange(6))
         if layout.warp_col >= 0:
-            gn = np.einsum("nij,nj->ni", Jp_pose, normal[sel])  # (n, 2): pixels per metre along the normal
-            parts.append(gn[:, :, None] * basis[sel][:, None, :])
+            gn = np.einsum("nij,nj->ni", Jp_pose, normal[rows])  # (n, 2): pixels per metre along the normal
+            parts.append(gn[:, :, None] * basis[rows][:, None, :])
             cols.append(layout.warp_col + np.arange(2))
-        groups.append((sel, np.concatenate(cols), np.concatenate(parts, axis=2)))
+        groups.append((sel, np.concatenate(cols) if len(cols) > 1 else cols[0],
+                       np.concatenate(parts, axis=2) if len(parts) > 1 else parts[0]))
     if not jac:
         return e, valid, None
     return e, valid, Blocks(groups, J_pose, layout.pose_index[obs.pose])

@@ -54,7 +54,7 @@ from .pairs import (
 from .problem import Observations, State
 from .results import CameraCalibration, RigCalibration, _block, _inflation, _joint_columns
 from .uncertainty import uncertainty
-from .views import _check_target, _detect_pairs, _load, _validate, _Views
+from .views import _check_target, _detect_pairs, _load, _run_forked, _validate, _Views
 
 
 def calibrate_rig(
@@ -193,12 +193,32 @@ def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _O
     the spline grid, None for the default -- the model), then the joint adjustment."""
     il, ir = initial if initial is not None else (None, None)
     fix_l = tuple(f for f in fix if f in lens.param_names)
-    cal_l = _finish_mono(_calibrate_mono(vl, target, lens, fix_l, il, fov_guess, opts, "left"), target, opts, "left")
-    cal_r = _finish_mono(_calibrate_mono(vr, target, lens, fix_l, ir, fov_guess, opts, "right"), target, opts, "right")
+
+    def side_job(v: _Views, init, side: str):
+        """One camera alone, with its own model choice: independent of the other side."""
+        def job():
+            cal = _finish_mono(_calibrate_mono(v, target, lens, fix_l, init, fov_guess, opts, side), target, opts,
+                               side)
+            ch = None
+            if auto_model is not False:
+                ch = _choose_model(cal, cal.info["_mono"], v, target, n_terms, fix, opts, side, auto_model)
+            elif auto_decentering:
+                ch = _choose_decentering(cal, cal.info["_mono"], v, target, n_terms, fix, opts, side=side)
+            if os.getpid() != parent:  # in a child: the views stay with the parent
+                for c in (cal, ch):
+                    if c is not None:
+                        c.info["_mono"].views = None
+            return cal, ch
+        return job
+
+    parent = os.getpid()
+    # the two cameras at once, each in its own process where there are two cores
+    (cal_l, ch_l), (cal_r, ch_r) = _run_forked([side_job(vl, il, "left"), side_job(vr, ir, "right")])
+    for c, v in ((cal_l, vl), (ch_l, vl), (cal_r, vr), (ch_r, vr)):
+        if c is not None:
+            c.info["_mono"].views = v
     choice = None
     if auto_model is not False:  # model="auto": each side's choice; both sides get the more flexible one
-        ch_l = _choose_model(cal_l, cal_l.info["_mono"], vl, target, n_terms, fix, opts, "left", auto_model)
-        ch_r = _choose_model(cal_r, cal_r.info["_mono"], vr, target, n_terms, fix, opts, "right", auto_model)
         choice = {"left": ch_l.info["model_choice"], "right": ch_r.info["model_choice"]}
         order = [c.camera.model for c in (cal_l, ch_l, ch_r)]
         best = max(order, key=lambda m: (m == DECENTERED) + 2 * (m == SPLINE))
@@ -208,8 +228,6 @@ def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _O
             _calibrate_mono(v, target, lens, fix, c.camera, None, opts, side), target, opts, side)
             for c, v, side in ((ch_l, vl, "left"), (ch_r, vr, "right"))]
     elif auto_decentering:
-        ch_l = _choose_decentering(cal_l, cal_l.info["_mono"], vl, target, n_terms, fix, opts, side="left")
-        ch_r = _choose_decentering(cal_r, cal_r.info["_mono"], vr, target, n_terms, fix, opts, side="right")
         choice = {"left": ch_l.info["model_choice"], "right": ch_r.info["model_choice"]}
         if DECENTERED in (ch_l.camera.model, ch_r.camera.model):
             lens = _lens_for(DECENTERED, n_terms)
@@ -353,13 +371,15 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
                                   "reason": _pair_reason(da, dt, ns, " after refitting the rig")})
 
     # refit the rig on the agreeing pairs and test the pairs again until none is left over
+    settled = False
     for _ in range(3):
         prob.fit(free, robust=True, ftol=1e-7)
         found = _joint_retest(prob, pose_l, pose_r, sig, scale)
         if not found:
+            settled = True
             break
         split(found)
-    prob.refine([free], last_rounds=1)
+    prob.refine([] if settled else [free], last_rounds=1)  # settled: the robust fit is the one just done
     found = _joint_retest(prob, pose_l, pose_r, sig, scale)
     if found:
         split(found)

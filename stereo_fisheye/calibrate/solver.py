@@ -29,7 +29,12 @@ class Normal:
 
 
 class _Plan:
-    """What stays fixed during one LM run: the rows that count, grouped by camera and board pose."""
+    """What stays fixed during one LM run: the rows that count, grouped by camera and board pose.
+
+    Per camera group: the boards its rows see (``p_of``) and ``pad`` (S, M), each board's row
+    indices into the group (its observations, in order), padded with the index one past the end,
+    where the products read a zero row: every board's block in one batched product.
+    """
 
     def __init__(self, B: Blocks, w: np.ndarray, layout: Layout):
         self.use = w > 0
@@ -39,20 +44,28 @@ class _Plan:
             rows = np.flatnonzero((pidx >= 0) & self.use[sel])
             order = rows[np.argsort(pidx[rows], kind="stable")]
             k = pidx[order]
-            if k.size:
-                starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-                ends = np.r_[starts[1:], k.size]
-                segs = list(zip(k[starts].tolist(), starts.tolist(), ends.tolist()))
-            else:
-                segs = []
-            self.groups.append((order, segs))
+            if not k.size:
+                self.groups.append(None)
+                continue
+            starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+            counts = np.diff(np.r_[starts, k.size])
+            pad = np.full((starts.size, counts.max()), sel.size, dtype=np.int64)
+            seg = np.repeat(np.arange(starts.size), counts)
+            pad[seg, np.arange(k.size) - starts[seg]] = order
+            self.groups.append((k[starts], pad))
+
+
+def _padded(a: np.ndarray, pad: np.ndarray) -> np.ndarray:
+    """``a`` (n, ...) gathered as ``pad`` says, index n reading zeros: (S, M, ...)."""
+    return np.concatenate([a, np.zeros((1,) + a.shape[1:])])[pad]
 
 
 def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, plan: _Plan | None = None) -> Normal:
     """``J^T W J`` and ``J^T W e`` in blocks: camera block U, pose blocks V, cross terms W.
 
-    One small matrix product per (camera, board) segment of rows: the sparse structure is used
-    without ever forming the full Jacobian.
+    The camera block is one product per camera; the pose blocks and the cross terms are one
+    batched product over the boards (:class:`_Plan`): the sparse structure is used without ever
+    forming the full Jacobian.
     """
     plan = plan or _Plan(B, w, layout)
     use = plan.use
@@ -65,7 +78,7 @@ def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, pl
     W = np.zeros((P, nc, 6))
     V = np.zeros((P, 6, 6))
     gp = np.zeros((P, 6))
-    for (sel, cols, J), (order, segs) in zip(B.cam_groups, plan.groups):
+    for (sel, cols, J), grp in zip(B.cam_groups, plan.groups):
         k = cols.size
         ws = np.where(use[sel], w[sel], 0.0)
         if k:
@@ -76,19 +89,18 @@ def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, pl
             else:
                 U[np.ix_(cols, cols)] += (J * ws[:, None, None]).reshape(-1, k).T @ J2
             gc[cols] += J2.T @ ew[sel].reshape(-1)
-        if not segs:
+        if grp is None:
             continue
-        Jp = B.J_pose[sel][order]
-        Jpw = (Jp * ws[order][:, None, None]).reshape(-1, 6)
-        Jp = Jp.reshape(-1, 6)
-        es = ew[sel][order].reshape(-1)
-        Jc = J[order].reshape(-1, k) if k else None
-        for p, a, b in segs:
-            a2, b2 = 2 * a, 2 * b
-            V[p] += Jpw[a2:b2].T @ Jp[a2:b2]
-            gp[p] += Jp[a2:b2].T @ es[a2:b2]
-            if k:
-                W[p, cols, :] += Jc[a2:b2].T @ Jpw[a2:b2]
+        p_of, pad = grp
+        S, M = pad.shape
+        Jp = _padded(B.J_pose[sel], pad).reshape(S, 2 * M, 6)
+        Jpw = Jp * np.repeat(_padded(ws, pad), 2, axis=1)[:, :, None]
+        JpT = np.swapaxes(Jp, 1, 2)
+        V[p_of] += np.swapaxes(Jpw, 1, 2) @ Jp
+        gp[p_of] += (JpT @ _padded(ew[sel], pad).reshape(S, 2 * M, 1))[:, :, 0]
+        if k:
+            Jc = _padded(J, pad).reshape(S, 2 * M, k)
+            W[np.ix_(p_of, cols)] += np.swapaxes(Jc, 1, 2) @ Jpw
     return Normal(U, W, V, gc, gp, cost)
 
 

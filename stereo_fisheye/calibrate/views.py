@@ -250,6 +250,65 @@ def _map_views(fn, n: int, progress=None, parallel: bool = True) -> list:
     return out
 
 
+def _can_fork() -> bool:
+    """Work may go to forked children: more than one core, fork available, and not inside a worker
+    already (a detection worker, or a Dask / multiprocessing daemon, which may not have children)."""
+    import multiprocessing as mp
+
+    return (detection_workers() >= 2 and "fork" in mp.get_all_start_methods() and not _JOB
+            and not mp.current_process().daemon)
+
+
+def _child(fn, conn) -> None:  # pragma: no cover - runs in the forked child
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent hears Ctrl-C and ends the child
+    try:
+        out = (True, fn())
+    except BaseException as exc:  # noqa: BLE001 - every failure goes back to the parent, raised there
+        out = (False, exc)
+    try:
+        conn.send(out)
+    except Exception as exc:  # noqa: BLE001 - e.g. an unpicklable result: said, not hung
+        conn.send((False, RuntimeError(f"a forked calibration job's result could not be sent back: {exc}")))
+    conn.close()
+
+
+def _run_forked(fns: Sequence) -> list:
+    """``[fn() for fn in fns]``: the first here, the others at once in forked children (one each) where
+    :func:`_can_fork`, else in turn here.  The first exception, in the order of ``fns``, is raised."""
+    if len(fns) < 2 or not _can_fork():
+        return [fn() for fn in fns]
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    kids = []
+    try:
+        for fn in fns[1:]:
+            recv, send = ctx.Pipe(duplex=False)
+            proc = ctx.Process(target=_child, args=(fn, send), daemon=True)
+            proc.start()
+            send.close()
+            kids.append((proc, recv))
+        out = [fns[0]()]
+        for proc, recv in kids:
+            try:
+                ok, val = recv.recv()
+            except EOFError:
+                raise RuntimeError(f"a forked calibration job ended without a result (exit code "
+                                   f"{proc.exitcode})") from None
+            if not ok:
+                raise val
+            out.append(val)
+        return out
+    finally:
+        for proc, recv in kids:
+            recv.close()
+            if proc.is_alive():
+                proc.terminate()
+            proc.join()
+
+
 def _redetect(raw: Detection | None, src, target, camera, detector):
     """One view detected with ``camera`` (bias-corrected centres): the first detection's correction
     redone on its kept edges where it has them (the same result without the image work:

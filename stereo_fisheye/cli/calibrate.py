@@ -152,8 +152,14 @@ def _print_camera(cal, title: str = "") -> None:
     print(table(_param_rows(cal), ["parameter", "value", "std", "std/formal"]))
     ch = cal.info.get("model_choice")
     if ch:
-        print(f"model choice: {ch['chosen']} (held-out rms, 5-fold over views: "
-              + ", ".join(f"{k} {v:.4f} px" for k, v in ch.items() if isinstance(v, float)) + ")")
+        held = {k: v for k, v in ch.items() if isinstance(v, float)}
+        if held:
+            print(f"model choice: {ch['chosen']} (held-out rms, 5-fold over views: "
+                  + ", ".join(f"{k} {v:.4f} px" for k, v in held.items()) + ")")
+        elif ch.get("in_sample"):
+            print(f"model choice: {ch['chosen']} (in-sample rms: "
+                  + ", ".join(f"{k} {v:.4f} px" for k, v in ch["in_sample"].items())
+                  + "; decentring gains less than 0.5 % on the fitted points: cross-validation not run)")
     line = _uncertainty_line(cal.info.get("uncertainty"), "pairs" if title else "views")
     if line:
         print(line)

@@ -113,28 +113,49 @@ class RadialModel(LensModel):
         return self._radial.dr_dtheta(np.asarray(theta, float), params[: len(self.radial_names)])
 
     # -- projection --------------------------------------------------------------------------
-    def _geometry(self, p: np.ndarray, params: np.ndarray):
+    def _geometry(self, p: np.ndarray, params: np.ndarray, derivative: bool = False):
+        """The shared part of projection: incidence angle, r(theta), s = r / rho, validity (and with
+        ``derivative`` r'(theta) too, in the same pass where the model has one).
+
+        The common case (every point valid, none on the axis) costs no masking at all.
+        """
         kr, mu, mv, u0, v0 = self.split(params)
         x, y, z = p[..., 0], p[..., 1], p[..., 2]
         rho = np.sqrt(x * x + y * y)  # (faster than np.hypot; coordinates are far from overflow)
         n2 = rho * rho + z * z
         theta = np.arctan2(rho, z)
         tmax = self.theta_limit(params)
-        valid = (theta <= tmax) & (n2 > 0) & np.isfinite(theta)
-        th = np.where(valid, theta, 0.0)
-        r = self._radial.r(th, kr)
+        valid = (theta <= tmax) & (n2 > 0)  # NaN theta compares False: invalid
+        all_valid = bool(valid.all())
+        th = theta if all_valid else np.where(valid, theta, 0.0)
+        both = self._radial.r_and_dr
+        if derivative and both is not None:
+            r, drdt = both(th, kr)
+        else:
+            r = self._radial.r(th, kr)
+            drdt = self._radial.dr_dtheta(th, kr) if derivative else None
         on_axis = rho <= 0
-        rho_s = np.where(on_axis, 1.0, rho)
-        # s = r(theta) / rho; on the axis the limit r'(0) / z
+        axis = bool(on_axis.any())
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.where(on_axis, self._radial.dr_dtheta(np.zeros_like(th), kr) / np.where(z > 0, z, np.nan), r / rho_s)
-        return kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, s, on_axis, valid
+            if axis:  # s = r(theta) / rho; on the axis the limit r'(0) / z
+                rho_s = np.where(on_axis, 1.0, rho)
+                s = np.where(on_axis, self._radial.dr_dtheta(np.zeros_like(th), kr) / np.where(z > 0, z, np.nan),
+                             r / rho_s)
+            else:
+                rho_s = rho
+                s = r / rho
+        if not (all_valid and np.isfinite(s).all()):
+            valid = valid & np.isfinite(s)
+            all_valid = False
+        return kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, drdt, s, on_axis, axis, valid, all_valid
 
     def project(self, p: np.ndarray, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, s, on_axis, valid = self._geometry(p, params)
-        valid = valid & np.isfinite(s)
-        q = np.stack([mu * s * x + u0, mv * s * y + v0], axis=-1)
-        q[~valid] = np.nan
+        kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, _, s, _, _, valid, all_valid = self._geometry(p, params)
+        q = np.empty(p.shape[:-1] + (2,))
+        q[..., 0] = mu * s * x + u0
+        q[..., 1] = mv * s * y + v0
+        if not all_valid:
+            q[~valid] = np.nan
         return q, valid
 
     def project_jacobians(self, p: np.ndarray, params: np.ndarray, with_params: bool = True):
@@ -143,50 +164,52 @@ class RadialModel(LensModel):
         ``with_params=False`` skips the parameter Jacobian (returned as None), e.g. for
         triangulation, which moves only the point.
         """
-        kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, s, on_axis, valid = self._geometry(p, params)
-        valid = valid & np.isfinite(s)
-        drdt = self._radial.dr_dtheta(th, kr)
-        n2s = np.where(n2 > 0, n2, 1.0)
+        (kr, mu, mv, u0, v0, x, y, z, rho, rho_s, n2, th, r, drdt, s, on_axis, axis, valid,
+         all_valid) = self._geometry(p, params, derivative=True)
+        n2s = n2 if all_valid else np.where(n2 > 0, n2, 1.0)
         # s(rho, z) = r(theta(rho, z)) / rho
-        ds_drho_over_rho = np.where(on_axis, 0.0, (drdt * z * rho / n2s - r) / (rho_s**3))
+        ds_drho_over_rho = (drdt * z * rho / n2s - r) / (rho_s * rho_s * rho_s)
+        if axis:
+            ds_drho_over_rho = np.where(on_axis, 0.0, ds_drho_over_rho)
         ds_dz = -drdt / n2s
+        mx, my = mu * x, mv * y
         ds_dx = ds_drho_over_rho * x
         ds_dy = ds_drho_over_rho * y
         shape = p.shape[:-1]
         J_p = np.empty(shape + (2, 3))
-        J_p[..., 0, 0] = mu * (s + x * ds_dx)
-        J_p[..., 0, 1] = mu * x * ds_dy
-        J_p[..., 0, 2] = mu * x * ds_dz
-        J_p[..., 1, 0] = mv * y * ds_dx
-        J_p[..., 1, 1] = mv * (s + y * ds_dy)
-        J_p[..., 1, 2] = mv * y * ds_dz
-        q = np.stack([mu * s * x + u0, mv * s * y + v0], axis=-1)
+        J_p[..., 0, 0] = mu * s + mx * ds_dx
+        J_p[..., 0, 1] = mx * ds_dy
+        J_p[..., 0, 2] = mx * ds_dz
+        J_p[..., 1, 0] = my * ds_dx
+        J_p[..., 1, 1] = mv * s + my * ds_dy
+        J_p[..., 1, 2] = my * ds_dz
+        q = np.empty(shape + (2,))
+        q[..., 0] = mx * s + u0
+        q[..., 1] = my * s + v0
         if not with_params:
-            for a in (q, J_p):
-                a[~valid] = np.nan
+            if not all_valid:
+                for a in (q, J_p):
+                    a[~valid] = np.nan
             return q, J_p, None, valid
         nr = len(self.radial_names)
-        J_k = np.empty(shape + (2, self.n_params))
+        J_k = np.zeros(shape + (2, self.n_params))
         # d s / d k = (d r / d k) / rho  (on the axis: d r'(0) / d k / z)
         dr_dk = self._radial.dr_dparams(th, kr)
-        # every radial function here has r'(0) = its first parameter (k1 or f)
-        e0 = np.zeros(nr)
-        e0[0] = 1.0
         with np.errstate(divide="ignore", invalid="ignore"):
-            on_axis_dk = e0 / z[..., None]
-            ds_dk = np.where(on_axis[..., None], on_axis_dk, dr_dk / rho_s[..., None])
-        J_k[..., 0, :nr] = mu * x[..., None] * ds_dk
-        J_k[..., 1, :nr] = mv * y[..., None] * ds_dk
+            ds_dk = dr_dk / rho_s[..., None]
+            if axis:  # every radial function here has r'(0) = its first parameter (k1 or f)
+                e0 = np.zeros(nr)
+                e0[0] = 1.0
+                ds_dk = np.where(on_axis[..., None], e0 / z[..., None], ds_dk)
+        J_k[..., 0, :nr] = mx[..., None] * ds_dk
+        J_k[..., 1, :nr] = my[..., None] * ds_dk
         J_k[..., 0, nr] = s * x
-        J_k[..., 1, nr] = 0.0
-        J_k[..., 0, nr + 1] = 0.0
         J_k[..., 1, nr + 1] = s * y
         J_k[..., 0, nr + 2] = 1.0
-        J_k[..., 1, nr + 2] = 0.0
-        J_k[..., 0, nr + 3] = 0.0
         J_k[..., 1, nr + 3] = 1.0
-        for a in (q, J_p, J_k):
-            a[~valid] = np.nan
+        if not all_valid:
+            for a in (q, J_p, J_k):
+                a[~valid] = np.nan
         return q, J_p, J_k, valid
 
     # -- unprojection ------------------------------------------------------------------------
@@ -362,9 +385,15 @@ def _kb_model(n: int) -> RadialModel:
         r_ *= t
         return r_, d_
 
-    def drdk(t, k):
+    def drdk(t, k):  # theta, theta^3, ..., by repeated products (no pow)
         t = np.asarray(t, float)
-        return np.stack([t**pw for pw in powers], axis=-1)
+        out = np.empty(t.shape + (n,))
+        out[..., 0] = t
+        if n > 1:
+            t2 = t * t
+            for j in range(1, n):
+                np.multiply(out[..., j - 1], t2, out=out[..., j])
+        return out
 
     return RadialModel(
         "kannala_brandt",
