@@ -968,3 +968,32 @@ def test_cli_calibrate_board_warp_prints_the_deflection(tmp_path, capsys):
     assert c == pytest.approx([2.0, -1.0], abs=0.05)
     rms = [sf.load_camera(tmp_path / f).meta["calibration"]["rms_px"] for f in ("flat.json", "cam.json")]
     assert rms[1] < rms[0] / 5
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_rig_sides_in_processes_same_result_and_errors(monkeypatch, workers):
+    """The two cameras' own fits run in forked processes where there are cores: the result is the
+    one-process result, and a side that cannot be calibrated is reported by name from its process."""
+    from stereo_fisheye.calibrate import views
+
+    ds = _data(n=8)
+    L, R = _dets(ds, "left"), _dets(ds, "right", seed=3)
+    monkeypatch.setenv("STEREO_FISHEYE_WORKERS", "1")
+    one = sf.calibrate_rig(L, R, TARGET)
+    monkeypatch.setenv("STEREO_FISHEYE_WORKERS", workers)
+    forked = []
+    real = views._run_forked
+
+    def spy(fns):
+        forked.append(views._can_fork())
+        return real(fns)
+
+    monkeypatch.setattr("stereo_fisheye.calibrate.rig._run_forked", spy)
+    rc = sf.calibrate_rig(L, R, TARGET)
+    assert forked == [workers == "2"]
+    np.testing.assert_allclose(rc.rig.right.params, one.rig.right.params, rtol=1e-9)
+    np.testing.assert_allclose(rc.rig.t, one.rig.t, atol=1e-12)
+    assert rc.info["model_choice"] == one.info["model_choice"]
+    bad = [None] * 6 + list(R[6:])  # the right camera sees the board in 2 pairs only
+    with pytest.raises(sf.CalibrationError, match=r"right camera: only 2 usable view"):
+        sf.calibrate_rig(L, bad, TARGET)

@@ -268,3 +268,19 @@ def test_classic_unit_radius_is_the_registry_formula():
     assert np.allclose(r[:3], np.tan(th[:3])) and np.isnan(r[3])
     with pytest.raises(sf.ModelError):
         classic_unit_radius("kannala_brandt", th)
+
+
+def test_models_pickle_as_their_registry_entries():
+    """A model crosses to another process (the rig calibration's forked sides) as its registry entry; a
+    memoising copy (the solver's) pickles to the entry too and never changes it."""
+    import pickle
+
+    from stereo_fisheye.calibrate.problem import fast_lens
+    from stereo_fisheye.models.registry import REGISTRY, model_variants
+
+    for name, entry in REGISTRY.items():
+        for m in [entry, *model_variants(name).values()]:
+            assert pickle.loads(pickle.dumps(m)) is m
+            fast = fast_lens(m)
+            assert fast is not m and "theta_limit" in vars(fast) and "theta_limit" not in vars(m)
+            assert pickle.loads(pickle.dumps(fast)) is m
