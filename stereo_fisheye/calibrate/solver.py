@@ -241,7 +241,8 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
 
     Observations that do not project at the start are left out (weight 0); a step that makes any
     of the others invalid, or a camera's parameters physically invalid, is refused like a step
-    that raises the cost.  Stops when a step lowers the cost by less than ``ftol`` (relative).
+    that raises the cost.  Stops when a step lowers the cost by less than ``ftol`` (relative), or
+    when the next Gauss-Newton step would (its predicted decrease).
     """
     w = np.ones(obs.n) if weights is None else np.asarray(weights, float)
     layout = Layout(st)
@@ -256,6 +257,7 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
     lam = 1e-4
     it = 0
     reason = "max_iter"
+    at_min = None
     while it < max_iter:
         it += 1
         improved = False
@@ -287,10 +289,17 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
         rel = (Ne.cost - cost2) / max(Ne.cost, 1e-300)
         st, e, valid, B = cand, e2, valid2, B2
         Ne = add_prior(normal_equations(e, B, w, layout, plan), st, layout)
+        at_min = None
         lam = max(lam / 10, 1e-9)
         if rel < ftol:
             reason = "ftol"
             break
-    g, dec = _at_minimum(Ne)
+        # a full Gauss-Newton step would gain less than ftol: stop without taking it (one solve, not
+        # one more evaluation of the model)
+        at_min = _at_minimum(Ne)
+        if at_min[1] < ftol:
+            reason = "ftol"
+            break
+    g, dec = at_min if at_min is not None else _at_minimum(Ne)
     converged = dec < CONVERGED_DECREASE or (reason == "ftol" and dec < 1e3 * max(ftol, CONVERGED_DECREASE))
     return st, LMInfo(Ne.cost, it, bool(converged), int((~valid).sum()), reason, g, dec)
