@@ -204,6 +204,8 @@ def _rig_pipeline(vl: _Views, vr: _Views, target, lens, fix, fov_guess, opts: _O
                 ch = _choose_model(cal, cal.info["_mono"], v, target, n_terms, fix, opts, side, auto_model)
             elif auto_decentering:
                 ch = _choose_decentering(cal, cal.info["_mono"], v, target, n_terms, fix, opts, side=side)
+            final = cal if ch is None else ch
+            final.info["_pose_covs"] = _mono_pose_covs(final)  # the pair test's input, while the other side runs
             if os.getpid() != parent:  # in a child: the views stay with the parent
                 for c in (cal, ch):
                     if c is not None:
@@ -304,7 +306,8 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
         pr.obs.ids[m] = perm[pr.obs.ids[m]]
         pr.obs.X[m] = target.points()[pr.obs.ids[m]]
     # the pair test proper: relative poses with their covariances from the two monocular fits
-    cl, cr = _mono_pose_covs(cal_l), _mono_pose_covs(cal_r)
+    cl = cal_l.info.get("_pose_covs") or _mono_pose_covs(cal_l)
+    cr = _mono_pose_covs(cal_r) if relabelled or "_pose_covs" not in cal_r.info else cal_r.info["_pose_covs"]
     relc = {i: _relative_with_cov(cl[i], cr[i]) for i in rel if i in cl and i in cr}
     bad: dict = {}
     scale = 1.0
