@@ -152,6 +152,7 @@ def test_every_pair_measured_once_with_summary_csv_and_report(tmp_path, client):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["counts"]["ok"] == 6 and summary["pairing_rule"] == "equal names"
     assert [r["pair"] for r in summary["pairs"]] == [f"{i:04d}" for i in range(6)]
+    assert res.rows == summary["pairs"] and res.failures == [] and res.flagged == []
     lines = (tmp_path / "out" / "summary.csv").read_text().splitlines()
     header = lines[0].split(",")
     assert len(lines) == 7 and "distances.rms_mm" in header and "mean_left" in header
@@ -163,6 +164,46 @@ def test_every_pair_measured_once_with_summary_csv_and_report(tmp_path, client):
     assert man["rig_fingerprint"] == rig_fingerprint(rig) and sf.StereoRig.from_dict(man["rig"]).baseline > 0
     # no temporary files, no lock left behind
     assert not list((tmp_path / "out").rglob(".*"))
+
+
+def test_summary_rows_are_spooled_not_kept(tmp_path):
+    """The client's share of a batch is flat in the number of pairs: the rows go to a spool on disk
+    (read back in any order, the file gone on close) and the summaries' statistics keep 8 bytes per
+    figure, not the rows; the streamed summary files equal the ones made from a list of the rows."""
+    import tracemalloc
+
+    from stereo_fisheye.io.files import JsonSpool
+    from stereo_fisheye.measure.batch.records import (RowStats, _csv_chunks, _csv_text, report_html,
+                                                      report_html_chunks, summary_json_chunks)
+
+    def row(i):
+        r = {"pair": f"{i:05d}", "status": "ok" if i % 50 else "failed", "left": f"{i:05d}.png", "elapsed_s": 0.1}
+        r.update({f"figure.{k}": float(i + k) for k in range(60)})
+        return r
+
+    n = 3000
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    spool = JsonSpool(tmp_path, "rows")
+    for i in reversed(range(n)):
+        spool.put(f"{i:05d}", row(i))
+    stats = RowStats(spool.iter(f"{i:05d}" for i in range(n)))
+    held = tracemalloc.get_traced_memory()[0] - base
+    tracemalloc.stop()
+    # a row is ~9 KB as a Python dict; what stays is the offsets, 60 figures x 8 bytes and the failures
+    print(f"held {held / n:.0f} B per row")
+    assert held < n * (60 * 8 + 400) + len(stats.failed) * 12000, held
+    assert spool.get("00007") == row(7) and len(stats.failed) == n // 50
+    rows = [row(i) for i in range(n)]
+    head = {"counts": {"total": n}}
+    ids = [f"{i:05d}" for i in range(n)]
+    assert json.loads("".join(summary_json_chunks(head, spool.iter(ids)))) == {**head, "pairs": rows}
+    assert "".join(_csv_chunks(stats.columns, spool.iter(ids))) == _csv_text(rows)
+    assert "".join(report_html_chunks(head, stats, spool.iter(ids))) == report_html({**head, "pairs": rows})
+    path = spool.path
+    assert path.name.startswith(".rows.") and path.name.endswith(".part")  # a killed run's leftover is removed
+    spool.close()
+    assert not path.exists()
 
 
 def test_rig_fingerprint_ignores_provenance_but_not_numbers(tmp_path):

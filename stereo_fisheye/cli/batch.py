@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"failed: {r['pair']}: {r.get('failure_type')}: {r.get('reason')}")
     if len(res.failures) > 20:
         print(f"... and {len(res.failures) - 20} more failures (see {res.files['summary_csv']})")
-    flagged = [r for r in res.rows if r.get("status") == "ok" and r.get("pair_check.uncertainty_holds") is False]
+    flagged = res.flagged
     for r in flagged[:20]:
         print(f"flagged: {r['pair']}: {r.get('pair_check.reasons')}")
     if len(flagged) > 20:

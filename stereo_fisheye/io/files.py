@@ -11,7 +11,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
@@ -42,6 +42,13 @@ def natural_key(path: str | os.PathLike) -> list:
 
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write bytes atomically: a temporary file in the same folder, then ``os.replace``."""
+    return write_chunks(path, (data,))
+
+
+def write_chunks(path: str | os.PathLike, chunks: Iterable[bytes | str]) -> Path:
+    """Write ``chunks`` (bytes, or text as UTF-8) one after the other, atomically (as :func:`write_bytes`):
+    a large file written as it is made, never held whole in memory.  An exception from ``chunks``
+    leaves nothing behind."""
     p = Path(path)
     new_dirs = _make_parents(p)
     existed = p.exists()
@@ -49,7 +56,8 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
         with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
+            for c in chunks:
+                fh.write(c.encode("utf-8") if isinstance(c, str) else c)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, p)
@@ -157,3 +165,45 @@ def read_structured(path: str | os.PathLike, what: str = "file") -> Any:
         return yaml.safe_load(text)
     except (yaml.YAMLError, RecursionError) as exc:
         raise FileFormatError(f"{path}: not valid YAML/JSON for a {what} ({exc})") from exc
+
+
+class JsonSpool:
+    """Records (JSON-able dicts) kept on disk instead of in memory: appended as they come, read
+    back by key in any order.  The file is hidden (``.<name>.part``: a killed run's leftover is
+    removed with the other partial writes) and deleted by :meth:`close`.  Only the key -> offset
+    table stays in memory."""
+
+    def __init__(self, folder: str | os.PathLike, name: str):
+        fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".part", dir=str(folder))
+        self.path = Path(tmp)
+        self._fh = os.fdopen(fd, "w+b")
+        self._at: dict[str, int] = {}
+
+    def put(self, key: str, record: dict) -> None:
+        """Store ``record`` under ``key`` (a later put of the same key replaces it)."""
+        self._fh.seek(0, os.SEEK_END)
+        self._at[key] = self._fh.tell()
+        self._fh.write(json.dumps(_nan_to_none(record), default=_json_default, allow_nan=False).encode("utf-8") + b"\n")
+
+    def __contains__(self, key: str) -> bool:
+        return key in self._at
+
+    def get(self, key: str) -> dict:
+        self._fh.flush()
+        self._fh.seek(self._at[key])
+        return json.loads(self._fh.readline())
+
+    def iter(self, keys: Iterable[str]) -> Iterator[dict]:
+        """The records of ``keys``, in that order."""
+        for k in keys:
+            yield self.get(k)
+
+    def close(self) -> None:
+        try:
+            self._fh.close()
+        finally:
+            try:
+                self.path.unlink()
+            except OSError:
+                pass
+

@@ -10,15 +10,16 @@ import io as _stdio
 import json
 import math
 import os
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
 from ...errors import FileFormatError, InputError
-from ...io.files import read_json, to_json
-from ..report.html import _table, page
+from ...io.files import _json_default, _nan_to_none, read_json, to_json
+from ..report.html import _table, _table_ends, _table_row, page
 
 BATCH_FORMAT = "stereo-fisheye/batch"
 
@@ -301,33 +302,88 @@ def _column_key(k: str) -> tuple:
 
 
 def _columns(rows: Sequence[Mapping]) -> list[str]:
-    extra = sorted({k for r in rows for k in r} - set(_SUMMARY_FIRST), key=_column_key)
-    return list(_SUMMARY_FIRST) + extra
+    return _ordered_columns({k for r in rows for k in r})
 
 
-def _csv_text(rows: Sequence[Mapping]) -> str:
+def _ordered_columns(keys) -> list[str]:
+    return list(_SUMMARY_FIRST) + sorted(set(keys) - set(_SUMMARY_FIRST), key=_column_key)
+
+
+def _is_figure(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class RowStats:
+    """What the summary files need of every row, gathered in one pass over them: the columns, each
+    numeric figure of the good pairs (compact arrays, 8 bytes a value), the failed rows and the
+    pairs whose uncertainty does not hold.  The rows themselves are not kept."""
+
+    def __init__(self, rows: Iterable[Mapping] = ()):
+        self.keys: set = set()
+        self.values: dict[str, array] = {}
+        self.failed: list[dict] = []
+        self.flagged: list[dict] = []
+        for r in rows:
+            self.add(r)
+
+    def add(self, r: Mapping) -> Mapping:
+        self.keys.update(r)
+        if r.get("status") != "ok":
+            self.failed.append(dict(r))
+            return r
+        for k, v in r.items():
+            if _is_figure(v) and (k not in _SUMMARY_FIRST or k == "elapsed_s"):
+                self.values.setdefault(k, array("d")).append(float(v))
+        if r.get("pair_check.uncertainty_holds") is False:
+            self.flagged.append({k: r.get(k) for k in ("pair", "pair_check.reasons")})
+        return r
+
+    @property
+    def columns(self) -> list[str]:
+        return _ordered_columns(self.keys)
+
+    def numeric(self) -> list[tuple[str, int, float, float, float, float]]:
+        """(column, n, mean, median, min, max) of every numeric measurement column over the ok pairs."""
+        out = []
+        for col in self.columns:
+            x = self.values.get(col)
+            if x:
+                a = np.frombuffer(x, dtype=float)
+                out.append((col, int(a.size), float(a.mean()), float(np.median(a)), float(a.min()), float(a.max())))
+        return out
+
+
+def _csv_chunks(columns: Sequence[str], rows: Iterable[Mapping]) -> Iterator[str]:
+    """The summary CSV, a row at a time."""
     buf = _stdio.StringIO()
-    w = csv.DictWriter(buf, fieldnames=_columns(rows), lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=list(columns), lineterminator="\n")
     w.writeheader()
     for r in rows:
         w.writerow({k: ("" if v is None else v) for k, v in r.items()})
-    return buf.getvalue()
+        yield buf.getvalue()
+        buf.seek(0)
+        buf.truncate()
+    yield buf.getvalue()
+
+
+def _csv_text(rows: Sequence[Mapping]) -> str:
+    return "".join(_csv_chunks(_columns(rows), rows))
 
 
 def _numeric_stats(rows: Sequence[Mapping]) -> list[tuple[str, int, float, float, float, float]]:
     """(column, n, mean, median, min, max) of every numeric measurement column over the ok pairs."""
-    ok = [r for r in rows if r.get("status") == "ok"]
-    out = []
-    for col in _columns(rows):
-        if col in _SUMMARY_FIRST and col != "elapsed_s":
-            continue
-        vals = [r.get(col) for r in ok]
-        x = np.array([v for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool) and v is not None],
-                     dtype=float)
-        x = x[np.isfinite(x)]
-        if x.size:
-            out.append((col, int(x.size), float(x.mean()), float(np.median(x)), float(x.min()), float(x.max())))
-    return out
+    return RowStats(rows).numeric()
+
+
+def summary_json_chunks(head: Mapping, rows: Iterable[Mapping]) -> Iterator[str]:
+    """``summary.json`` (``head`` plus ``"pairs"``: the rows), a row at a time."""
+    text = to_json(dict(head))
+    yield text[: text.rindex("}")].rstrip() + (",\n" if head else "") + '  "pairs": ['
+    sep = "\n"
+    for r in rows:
+        yield sep + "    " + json.dumps(_nan_to_none(r), default=_json_default, allow_nan=False)
+        sep = ",\n"
+    yield "\n  ]\n}\n"
 
 
 def _fmt(v: Any) -> str:
@@ -336,10 +392,12 @@ def _fmt(v: Any) -> str:
     return "" if v is None else str(v)
 
 
-def report_html(summary: Mapping) -> str:
-    """A self-contained HTML page over a batch summary: counts, statistics of every figure over the
-    measured pairs, the failures with their reasons, and one line per pair."""
-    rows = summary.get("pairs", [])
+_ROWS_HERE = "\x00rows\x00"  # where the pairs' rows go in the page
+
+
+def report_html_chunks(summary: Mapping, stats: RowStats, rows: Iterable[Mapping]) -> Iterator[str]:
+    """The batch report (:func:`report_html`), its table of pairs written a row at a time from ``rows``
+    (the figures over the pairs and the failures come from ``stats``, gathered over the same rows)."""
     c = summary.get("counts", {})
     e = html.escape
     parts = [
@@ -355,20 +413,29 @@ def report_html(summary: Mapping) -> str:
     if um.get("left") or um.get("right"):
         parts.append(f"<p><b>Without a partner</b> (not measured): left {e(', '.join(um.get('left', [])))}; "
                      f"right {e(', '.join(um.get('right', [])))}</p>")
-    stats = _numeric_stats(rows)
-    if stats:
+    numeric = stats.numeric()
+    if numeric:
         parts.append("<h2>Figures over the measured pairs</h2>")
         parts.append(_table(["figure", "n", "mean", "median", "min", "max"],
                             [[e(col), str(n)] + [_fmt(v) for v in (mean, med, lo, hi)]
-                             for col, n, mean, med, lo, hi in stats]))
-    failed = [r for r in rows if r.get("status") != "ok"]
-    if failed:
+                             for col, n, mean, med, lo, hi in numeric]))
+    if stats.failed:
         parts.append("<h2>Failed pairs</h2>")
         parts.append(_table(["pair", "kind", "error", "reason"],
                             [[e(_fmt(r.get(k))) for k in ("pair", "failure_kind", "failure_type", "reason")]
-                             for r in failed], ["failed"] * len(failed)))
-    cols = [k for k in _columns(rows) if k not in ("failure_kind", "failure_type", "reason")][:24]
+                             for r in stats.failed], ["failed"] * len(stats.failed)))
+    cols = [k for k in stats.columns if k not in ("failure_kind", "failure_type", "reason")][:24]
     parts.append("<h2>Pairs</h2>")
-    parts.append(_table(cols, [[e(_fmt(r.get(k))) for k in cols] for r in rows],
-                        ["" if r.get("status") == "ok" else "failed" for r in rows]))
-    return page("stereo-fisheye batch report", parts)
+    start, end = _table_ends(cols)
+    head, tail = page("stereo-fisheye batch report", [*parts, _ROWS_HERE]).split(_ROWS_HERE)
+    yield head + start
+    for r in rows:
+        yield _table_row([e(_fmt(r.get(k))) for k in cols], "" if r.get("status") == "ok" else "failed")
+    yield end + tail
+
+
+def report_html(summary: Mapping) -> str:
+    """A self-contained HTML page over a batch summary: counts, statistics of every figure over the
+    measured pairs, the failures with their reasons, and one line per pair."""
+    rows = summary.get("pairs", [])
+    return "".join(report_html_chunks(summary, RowStats(rows), rows))

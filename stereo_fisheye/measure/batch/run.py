@@ -33,7 +33,8 @@ How it stays correct at scale
 * **Memory bounded.** Tasks carry file paths, never pixels: the workers read the images. The rig and
   target travel once, in a worker plugin that every worker — also one started later to replace a
   lost one — receives once. At most a few tasks per worker are in flight at a time, and the client
-  keeps only one small summary row per pair.
+  keeps no summary row in memory: each goes to a spool file as it arrives (only the pair's status
+  stays), and the summary files are written from it a row at a time.
 * **One rig per output folder.** A folder holding results of another rig is refused unless
   ``force=True`` (which removes those results).
 
@@ -48,6 +49,7 @@ torch path, several pairs per call.
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import os
 import time
 import uuid
@@ -56,7 +58,7 @@ from pathlib import Path
 from typing import Callable, Iterable, Mapping
 
 from ...errors import InputError
-from ...io.files import write_json, write_text
+from ...io.files import JsonSpool, write_chunks, write_json
 from .cluster import (
     check_workers,
     DEFAULT_SCHEDULER_TIMEOUT,
@@ -78,15 +80,17 @@ from .records import (
     SUMMARY_FORMAT,
     SUMMARY_JSON,
     PairTask,
-    _csv_text,
+    RowStats,
+    _csv_chunks,
     _describe,
     _digest,
     _settings_fingerprint,
     code_fingerprint,
     collect_pairs,
     read_result,
-    report_html,
+    report_html_chunks,
     rig_fingerprint,
+    summary_json_chunks,
     summary_row,
 )
 from .worker import (
@@ -122,25 +126,31 @@ class BatchResult:
     Attributes
     ----------
     out_dir : the output folder
-    rows : one summary row per pair (see :func:`summary_row`), in the pairing's order
     counts : ``total``, ``ok``, ``failed``, ``measured`` (this run), ``skipped`` (reused)
     unmatched : file names without a partner (``left``, ``right``)
     elapsed_s, workers, pairs_per_s : this run's wall time, worker threads and throughput
     files : paths of ``summary_json``, ``summary_csv``, ``report_html``, ``manifest``
+    failures : the summary rows of the pairs that failed
+    flagged : ``pair`` and ``pair_check.reasons`` of the measured pairs whose uncertainty does not hold
+    rows : one summary row per pair (see :func:`summary_row`), in the pairing's order: read from
+        ``summary.json`` when first asked for (a batch keeps no row in memory)
     """
 
     out_dir: Path
-    rows: list[dict]
     counts: dict
     unmatched: dict
     elapsed_s: float
     workers: int
     pairs_per_s: float | None
     files: dict = field(default_factory=dict)
+    failures: list[dict] = field(default_factory=list)
+    flagged: list[dict] = field(default_factory=list)
 
-    @property
-    def failures(self) -> list[dict]:
-        return [r for r in self.rows if r.get("status") != "ok"]
+    @functools.cached_property
+    def rows(self) -> list[dict]:
+        from ...io.files import read_json
+
+        return list(read_json(self.files["summary_json"], "batch summary").get("pairs", []))
 
     @property
     def all_ok(self) -> bool:
@@ -285,6 +295,7 @@ def measure_batch(
     lock.acquire()
     own_cluster = own_client = None
     plugin_name = None
+    spool = None
     try:
         _check_folder_rig(out, rig_fp, force)
         _remove_partial_writes(out)
@@ -300,16 +311,20 @@ def measure_batch(
                    reuse_other_versions=bool(reuse_other_versions))
 
         # what earlier runs left that is still good (read before any cluster: a finished batch
-        # run again starts none)
-        rows: dict[str, dict] = {}
+        # run again starts none); every pair's summary row goes to a spool on disk, only its
+        # status stays in memory (the client stays flat over thousands of pairs)
+        spool = JsonSpool(out, "summary-rows")
+        ok_of: dict[str, bool] = {}
         todo: list[PairTask] = []
         for t in tasks:
             rec = read_result(out / RESULTS / f"{t.pair_id}.json")
             if _reusable(rec, t, job, retry_failed):
-                rows[t.pair_id] = summary_row(rec)  # type: ignore[arg-type]
+                row = summary_row(rec)  # type: ignore[arg-type]
+                spool.put(t.pair_id, row)
+                ok_of[t.pair_id] = row["status"] == "ok"
             else:
                 todo.append(t)
-        skipped = len(rows)
+        skipped = len(ok_of)
 
         if todo and client is None:
             if scheduler is not None:
@@ -330,8 +345,8 @@ def measure_batch(
             "made_by": made, "started": _now(),
         }
         write_json(out / MANIFEST, manifest)
-        state = BatchProgress(total=len(tasks), done=sum(r["status"] == "ok" for r in rows.values()),
-                              failed=sum(r["status"] != "ok" for r in rows.values()), skipped=skipped)
+        state = BatchProgress(total=len(tasks), done=sum(ok_of.values()), failed=len(ok_of) - sum(ok_of.values()),
+                              skipped=skipped)
         if progress:
             progress(state)
 
@@ -344,7 +359,8 @@ def measure_batch(
             chunks = [todo[i:i + csize] for i in range(0, len(todo), csize)]
             for chunk_rows in _run_chunks(client, chunks, job, window=2 * nthreads + 2):
                 for r in chunk_rows:
-                    rows[r["pair"]] = r
+                    spool.put(r["pair"], r)
+                    ok_of[r["pair"]] = r["status"] == "ok"
                     if r["status"] == "ok":
                         state.done += 1
                     else:
@@ -354,9 +370,9 @@ def measure_batch(
         run_s = time.perf_counter() - t_run
         measured = len(todo)
 
-        ordered = [rows[t.pair_id] for t in tasks]
-        counts = {"total": len(tasks), "ok": sum(r["status"] == "ok" for r in ordered),
-                  "failed": sum(r["status"] != "ok" for r in ordered), "measured": measured, "skipped": skipped}
+        n_ok = sum(ok_of[t.pair_id] for t in tasks)
+        counts = {"total": len(tasks), "ok": n_ok, "failed": len(tasks) - n_ok, "measured": measured,
+                  "skipped": skipped}
         elapsed = time.perf_counter() - t_start
         pps = measured / run_s if measured and run_s > 0 else None
         summary = {
@@ -365,19 +381,26 @@ def measure_batch(
             "pairing_rule": pairing["rule"],
             "unmatched": {"left": pairing["unmatched_left"], "right": pairing["unmatched_right"]},
             "counts": counts, "workers": nthreads, "elapsed_s": round(elapsed, 3),
-            "pairs_per_s": None if pps is None else round(pps, 3), "pairs": ordered,
+            "pairs_per_s": None if pps is None else round(pps, 3),
         }
         files = {"summary_json": out / SUMMARY_JSON, "summary_csv": out / SUMMARY_CSV,
                  "report_html": out / REPORT_HTML, "manifest": out / MANIFEST}
-        write_json(files["summary_json"], summary)
-        write_text(files["summary_csv"], _csv_text(ordered))
-        write_text(files["report_html"], report_html(summary))
+        ids = [t.pair_id for t in tasks]
+        # three passes over the spool, in the pairing's order, each file written as it is made: the
+        # JSON (gathering what the others need), the CSV (its columns known), the report
+        stats = RowStats()
+        write_chunks(files["summary_json"], summary_json_chunks(summary, map(stats.add, spool.iter(ids))))
+        write_chunks(files["summary_csv"], _csv_chunks(stats.columns, spool.iter(ids)))
+        write_chunks(files["report_html"], report_html_chunks(summary, stats, spool.iter(ids)))
         manifest["finished"] = summary["finished"]
         manifest["counts"] = counts
         write_json(out / MANIFEST, manifest)
-        return BatchResult(out_dir=out, rows=ordered, counts=counts, unmatched=summary["unmatched"],
-                           elapsed_s=elapsed, workers=nthreads, pairs_per_s=pps, files=files)
+        return BatchResult(out_dir=out, counts=counts, unmatched=summary["unmatched"], elapsed_s=elapsed,
+                           workers=nthreads, pairs_per_s=pps, files=files, failures=stats.failed,
+                           flagged=stats.flagged)
     finally:
+        if spool is not None:
+            spool.close()
         if plugin_name is not None and own_cluster is None:
             try:
                 client.unregister_worker_plugin(plugin_name)

@@ -40,11 +40,19 @@ def _fmt(v, nd: int = 3) -> str:
 
 def _table(header: Sequence[str], rows: Sequence[Sequence], row_classes: Sequence[str] | None = None) -> str:
     """A table of already-escaped cell strings; ``row_classes`` gives each row a CSS class ("" for none)."""
-    h = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
     cls = list(row_classes) if row_classes is not None else [""] * len(rows)
-    body = "".join((f"<tr class='{c}'>" if c else "<tr>") + "".join(f"<td>{x}</td>" for x in r) + "</tr>"
-                   for r, c in zip(rows, cls))
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+    start, end = _table_ends(header)
+    return start + "".join(_table_row(r, c) for r, c in zip(rows, cls)) + end
+
+
+def _table_ends(header: Sequence[str]) -> tuple[str, str]:
+    """The HTML before and after a table's rows (to write the rows one at a time)."""
+    h = "".join(f"<th>{html.escape(str(c))}</th>" for c in header)
+    return f"<table><thead><tr>{h}</tr></thead><tbody>", "</tbody></table>"
+
+
+def _table_row(cells: Sequence, cls: str = "") -> str:
+    return (f"<tr class='{cls}'>" if cls else "<tr>") + "".join(f"<td>{x}</td>" for x in cells) + "</tr>"
 
 
 def page(title: str, parts: Sequence[str]) -> str:
