@@ -52,21 +52,7 @@ class LensModel:
     def n_params(self) -> int:
         return len(self.param_names)
 
-    # -- pickling: a model is its registry entry (its functions may be closures) -----------------------
-    def __reduce__(self):
-        import pickle
-
-        from .registry import get_model
-
-        try:
-            entry = get_model(self.name, n_params=self.n_params)
-        except Exception:  # noqa: BLE001 - any failure means: not a registry entry
-            entry = None
-        if entry is None or type(entry) is not type(self) or entry.param_names != self.param_names:
-            raise pickle.PicklingError(f"lens model {self.name!r} ({self.n_params} parameters) is not a registry "
-                                       "entry: it cannot be sent to another process")
-        return _registry_entry, (self.name, self.n_params)
-
+    # -- copies: a shallow copy shares the functions (pickling: see registry.register_model) ---------
     def __copy__(self):
         new = type(self).__new__(type(self))
         new.__dict__.update(self.__dict__)
@@ -278,10 +264,3 @@ def _as_array(a, last: int, what: str, nan_ok: bool) -> np.ndarray:
         n = int(np.sum(~np.all(np.isfinite(arr), axis=-1)))
         raise InputError(f"{what}: {n} rows are not finite (NaN or inf)")
     return arr
-
-
-def _registry_entry(name: str, n_params: int) -> "LensModel":
-    """The registry's model of that name and size (how a pickled model is restored)."""
-    from .registry import get_model
-
-    return get_model(name, n_params=n_params)

@@ -8,6 +8,9 @@ covers every entry without being edited.
 
 from __future__ import annotations
 
+import copyreg
+import pickle
+
 from ..errors import ModelError
 from .base import LensModel
 
@@ -17,12 +20,29 @@ _VARIANTS: dict[str, dict[int, LensModel]] = {}
 
 
 def register_model(model: LensModel, variants: dict[int, LensModel] | None = None) -> None:
-    """Add a model to the registry (optionally with variants keyed by parameter count)."""
+    """Add a model to the registry (optionally with variants keyed by parameter count).
+
+    A registered model pickles as its name and size (its functions may be closures): another
+    process gets its own registry's entry (e.g. the rig calibration's forked sides send results back).
+    """
     if not isinstance(model, LensModel):
         raise ModelError(f"a registry entry must be a LensModel, got {type(model).__name__}")
     REGISTRY[model.name] = model
     if variants:
         _VARIANTS[model.name] = dict(variants)
+    for m in (model, *(variants or {}).values()):
+        copyreg.pickle(type(m), _reduce_model)
+
+
+def _reduce_model(model: LensModel):
+    try:
+        entry = get_model(model.name, n_params=model.n_params)
+    except ModelError:
+        entry = None
+    if entry is None or type(entry) is not type(model) or entry.param_names != model.param_names:
+        raise pickle.PicklingError(f"lens model {model.name!r} ({model.n_params} parameters) is not a registry entry: "
+                                   "it cannot be sent to another process")
+    return get_model, (model.name, model.n_params)
 
 
 def model_variants(name: str) -> dict[int, LensModel]:
