@@ -154,9 +154,10 @@ class SplineKB(OnePassModel, RadialModel):
         return p
 
     # -- the field ---------------------------------------------------------------------------
-    def _field(self, ab: np.ndarray, params: np.ndarray, derivs: bool = True):
+    def _field(self, ab: np.ndarray, params: np.ndarray, derivs: bool = True, weights: bool = True):
         """Dx, Dy (...), their derivatives (..., 2, 2) w.r.t. (a, b), the flat control indices (..., 16),
-        the weights (..., 16) and the derivative with respect to the extent (..., 2)."""
+        the weights (..., 16) and the derivative with respect to the extent (..., 2); without
+        ``weights`` (unprojection: no parameter Jacobian) the indices and weights are None."""
         T = self.extent(params)
         S = self.n_seg
         n = self.grid
@@ -165,19 +166,26 @@ class SplineKB(OnePassModel, RadialModel):
         gv = np.clip((ab[..., 1] / T + 1.0) * (S / 2.0), 0.0, S)
         iu, wu, dwu = _basis(gu, S)
         iv, wv, dwv = _basis(gv, S)
+        shape = ab.shape[:-1]
         k = np.arange(4)
-        rows = iv[..., None] + k  # (..., 4) along b
-        cols = iu[..., None] + k  # (..., 4) along a
-        idx = (rows[..., :, None] * n + cols[..., None, :]).reshape(ab.shape[:-1] + (16,))
-        w = (wv[..., :, None] * wu[..., None, :]).reshape(ab.shape[:-1] + (16,))
-        C = np.stack([sx.ravel(), sy.ravel()], -1)[idx]  # (..., 16, 2) the control values in reach
-        D = np.einsum("...k,...kc->...c", w, C)
+        # the 4 x 4 control values in reach, as flat (N, 4, 4) per component
+        lin = ((iv.reshape(-1, 1) + k)[:, :, None] * n + (iu.reshape(-1, 1) + k)[:, None, :])
+        Cx, Cy = sx.ravel()[lin], sy.ravel()[lin]
+        wu2, wv2 = wu.reshape(-1, 4), wv.reshape(-1, 4)
+
+        def comb(w_rows, w_cols):  # (..., 2): sum_ij w_rows_i w_cols_j C_ij per component (separable)
+            return np.stack([np.einsum("ni,ni->n", w_rows, np.einsum("nij,nj->ni", C, w_cols)) for C in (Cx, Cy)],
+                            -1).reshape(shape + (2,))
+
+        D = comb(wv2, wu2)
+        idx = w = None
+        if weights:
+            idx = lin.reshape(shape + (16,))
+            w = (wv[..., :, None] * wu[..., None, :]).reshape(shape + (16,))
         if not derivs:
             return D, None, idx, w, None
         scale = S / (2.0 * T)
-        wa = (wv[..., :, None] * dwu[..., None, :]).reshape(idx.shape) * scale  # d w / d a
-        wb = (dwv[..., :, None] * wu[..., None, :]).reshape(idx.shape) * scale  # d w / d b
-        dD = np.stack([np.einsum("...k,...kc->...c", wa, C), np.einsum("...k,...kc->...c", wb, C)], -1)
+        dD = np.stack([comb(wv2, dwu.reshape(-1, 4)), comb(dwv.reshape(-1, 4), wu2)], -1) * scale
         dT = -(dD @ ab[..., :, None])[..., 0] / T
         return D, dD, idx, w, dT
 
@@ -185,7 +193,7 @@ class SplineKB(OnePassModel, RadialModel):
         """The correction in pixels ``(mu Dx, mv Dy)`` (..., 2) at unit rays (NaN outside the valid range)."""
         ab, ok = EQUIDISTANT.project(np.asarray(rays, float), _AXIS_EQ)
         ok &= np.arctan2(np.hypot(rays[..., 0], rays[..., 1]), rays[..., 2]) <= self.theta_limit(params)
-        D, *_ = self._field(np.where(ok[..., None], ab, 0.0), params, derivs=False)
+        D, *_ = self._field(np.where(ok[..., None], ab, 0.0), params, derivs=False, weights=False)
         D = D * np.array([params[len(self.radial_names)], params[len(self.radial_names) + 1]])
         D[~ok] = np.nan
         return D
@@ -307,7 +315,7 @@ class SplineKB(OnePassModel, RadialModel):
         small = th < 1e-8
         ths = np.where(small, 1.0, th)
         g = np.where(small, kr[0], r / ths)
-        D, dD, *_ = self._field(ab, params, derivs=derivs)
+        D, dD, *_ = self._field(ab, params, derivs=derivs, weights=False)
         F = g[..., None] * ab + D
         if not derivs:
             return F
