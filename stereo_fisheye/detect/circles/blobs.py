@@ -179,15 +179,17 @@ def find_blobs(grey: np.ndarray, lo: float, hi: float, window: int, max_area: fl
     win = int(window) | 1
     mean = cv2.boxFilter(gs, -1, (win, win), borderType=cv2.BORDER_REFLECT)
     off = offset * (hi - lo)
+    # the threshold overwrites the mean (full-image temporaries cost page faults, not only time)
     if grey.dtype == np.float32:
-        mask = ((gs < mean - np.float32(off)) * 255).astype(np.uint8)
+        np.subtract(mean, np.float32(off), out=mean)
     else:
-        thr = cv2.subtract(mean, np.full_like(mean, max(1, int(round(off)))))
-        mask = cv2.compare(gs, thr, cv2.CMP_LT)
+        cv2.subtract(mean, max(1, int(round(off))), dst=mean)  # saturating, as the image type
+    mask = cv2.compare(gs, mean, cv2.CMP_LT)
     empty = Blobs(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0))
     # tracing contours costs time in proportion to their length: for noise or clutter (a long
-    # total boundary) label connected components instead, whose cost is bounded by the pixels
-    boundary = cv2.countNonZero(cv2.subtract(mask, cv2.erode(mask, np.ones((3, 3), np.uint8))))
+    # total boundary) label connected components instead, whose cost is bounded by the pixels;
+    # boundary pixels = mask pixels less those of its erosion (which lies inside the mask)
+    boundary = cv2.countNonZero(mask) - cv2.countNonZero(cv2.erode(mask, np.ones((3, 3), np.uint8)))
     if boundary > CONTOUR_PIXELS:
         cen, cov, area, rects = _component_moments(mask, max_area)
     else:
