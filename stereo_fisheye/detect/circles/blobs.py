@@ -97,6 +97,49 @@ class Blobs:
         return Blobs(self.centres[idx], self.cov[idx], self.area[idx])
 
 
+def _filled_moments(contours: list, rects: np.ndarray) -> np.ndarray:
+    """Raw pixel moments ``(m00, m10, m01, m20, m11, m02)`` (n, 6) of filled contours, each in the
+    frame of its bounding rectangle ``rects`` (n, 4: x, y, w, h).
+
+    All contours are drawn in one call, side by side on shelves of one canvas (one pixel apart, so
+    no two fills touch), and the moments are summed from the canvas' column sums: integer sums,
+    exact in float64, the same numbers as ``cv2.moments(..., binaryImage=True)`` of each contour
+    drawn alone.
+    """
+    import cv2
+
+    n = len(contours)
+    ww, hh = rects[:, 2].tolist(), rects[:, 3].tolist()
+    width = max(1024, max(ww) + 1)
+    order = np.argsort(-rects[:, 3], kind="stable").tolist()  # tallest first: little waste per shelf
+    pos = np.zeros((n, 2), np.int64)
+    shelves = []  # (top, height, first slot in ``order``)
+    x = top = shelf_h = 0
+    for r, i in enumerate(order):
+        if r == 0 or x + ww[i] > width:
+            top += shelf_h
+            x, shelf_h = 0, hh[i]
+            shelves.append((top, shelf_h, r))
+        pos[i] = (x, top)
+        x += ww[i] + 1
+    canvas = np.zeros((top + shelf_h, width), np.uint8)
+    shift = pos - rects[:, :2]
+    cv2.drawContours(canvas, [c + shift[i] for i, c in enumerate(contours)], -1, 1, -1)
+    out = np.zeros((n, 6))
+    order_a = np.asarray(order, np.int64)
+    for k, (t0, sh, r0) in enumerate(shelves):
+        r1 = shelves[k + 1][2] if k + 1 < len(shelves) else n
+        idx = order_a[r0:r1]  # left to right on this shelf
+        band = canvas[t0:t0 + sh].astype(np.float64)
+        y = np.arange(sh, dtype=np.float64)
+        c0, c1, c2 = band.sum(0), y @ band, (y * y) @ band  # per column: count, sum y, sum y^2
+        starts = pos[idx, 0]
+        xl = np.arange(width, dtype=np.float64) - np.repeat(starts, np.diff(np.append(starts, width)))
+        sums = np.add.reduceat(np.stack([c0, xl * c0, c1, xl * xl * c0, xl * c1, c2], 0), starts, axis=1)
+        out[idx] = sums.T
+    return out
+
+
 def _contour_moments(mask: np.ndarray, max_area: float):
     """Pixel moments of the filled outer contours of a mask (holes filled)."""
     import cv2
@@ -106,7 +149,12 @@ def _contour_moments(mask: np.ndarray, max_area: float):
     if hier is None or len(contours) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros((0, 4), np.int64)
     outer = np.flatnonzero(hier[0][:, 3] < 0)
-    rects = np.array([cv2.boundingRect(contours[i]) for i in outer], dtype=np.int64).reshape(-1, 4)
+    # bounding rectangles of all outer contours at once (as cv2.boundingRect of integer points)
+    sizes = np.array([len(contours[i]) for i in outer], np.int64)
+    pts = np.concatenate([contours[i] for i in outer]).reshape(-1, 2).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    lo, hi = np.minimum.reduceat(pts, starts, axis=0), np.maximum.reduceat(pts, starts, axis=0)
+    rects = np.concatenate([lo, hi - lo + 1], axis=1)
     x, y, bw, bh = rects.T
     ok = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (bw * bh >= MIN_AREA) & (bw * bh <= 2 * max_area)
     keep = outer[ok]
@@ -114,22 +162,23 @@ def _contour_moments(mask: np.ndarray, max_area: float):
     if keep.size > 3 * MAX_CANDIDATES:  # clutter: keep the largest, bounded work
         sel = np.argsort(-(rects[:, 2] * rects[:, 3]), kind="stable")[: 3 * MAX_CANDIDATES]
         keep, rects = keep[sel], rects[sel]
-    m = keep.size
-    cen = np.zeros((m, 2))
-    cov = np.zeros((m, 2, 2))
-    area = np.zeros(m)
-    for r, (ci, (x0, y0, ww, hh)) in enumerate(zip(keep, rects)):
-        roi = np.zeros((hh, ww), np.uint8)
-        cv2.drawContours(roi, [contours[ci]], 0, 1, -1, offset=(-int(x0), -int(y0)))
-        mo = cv2.moments(roi, binaryImage=True)
-        m00 = mo["m00"]
-        if m00 <= 0:
-            continue
-        area[r] = m00
-        cen[r] = (x0 + mo["m10"] / m00, y0 + mo["m01"] / m00)
-        cov[r, 0, 0] = mo["mu20"] / m00 + 1.0 / 12
-        cov[r, 1, 1] = mo["mu02"] / m00 + 1.0 / 12
-        cov[r, 0, 1] = cov[r, 1, 0] = mo["mu11"] / m00
+    if keep.size == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), rects
+    m00, m10, m01, m20, m11, m02 = _filled_moments([contours[i] for i in keep], rects).T
+    # central moments as cv2.moments forms them, then per pixel (+ 1/12: a pixel's own spread)
+    area = m00
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.where(m00 > 0, 1.0 / m00, 0.0)
+        cx, cy = m10 * inv, m01 * inv
+        mu20, mu11, mu02 = m20 - m10 * cx, m11 - m10 * cy, m02 - m01 * cy
+        m00s = np.where(m00 > 0, m00, 1.0)
+        cen = rects[:, :2] + np.stack([m10, m01], -1) / m00s[:, None]
+        cov = np.empty((keep.size, 2, 2))
+        cov[:, 0, 0] = mu20 / m00s + 1.0 / 12
+        cov[:, 1, 1] = mu02 / m00s + 1.0 / 12
+        cov[:, 0, 1] = cov[:, 1, 0] = mu11 / m00s
+    empty = m00 <= 0
+    cen[empty], cov[empty] = 0.0, 0.0
     return cen, cov, area, rects
 
 
