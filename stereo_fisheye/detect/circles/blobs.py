@@ -454,30 +454,46 @@ def ellipse_params(centre: np.ndarray, A: np.ndarray) -> np.ndarray:
     return np.stack([centre[:, 0], centre[:, 1], np.sqrt(l1), np.sqrt(l2), ang], -1)
 
 
+def _inliers(ok: np.ndarray, res: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weights (n, K) of the rays kept: valid and within 5 mean absolute residuals (under weights
+    ``w``, at least 0.15 px) of their ellipse."""
+    r_abs = np.abs(np.nan_to_num(res, nan=0.0))
+    mad = (r_abs * w).sum(1) / np.maximum(w.sum(1), 1)  # mean absolute residual
+    thr = np.maximum(5.0 * mad, 0.15)
+    return (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
+
+
 def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iterations: int = 1):
     """Sub-pixel ellipses fitted to edge points, with outlier rays dropped.
+
+    Each iteration samples edge points about the current ellipses, fits conics, then twice drops
+    the outlier rays (:func:`_inliers`) and fits again.  Fits are per circle, so after a
+    reweighting only the circles whose weights changed are fitted again (most keep all rays).
 
     Returns ``(centre (n, 2), A (n, 2, 2), edge points (n, K, 2), weights (n, K), rms (n,),
     levels (n, 2), ok (n,))``; ``levels`` are the dark and bright grey levels of each circle.
     """
     c, Ac = centres.astype(np.float64), A.astype(np.float64)
     ok_all = np.ones(c.shape[0], bool)
-    pts = w = levels = None
+    pts = w = levels = res = None
     for it in range(iterations):
         pts, ok, levels = edge_points(g, c, Ac, half_width=2.5 if it == 0 else 2.0)
         w = ok.astype(np.float64)
-        for _ in range(2):
-            cn, An, _, okf = fit_conics(pts, w)
-            res = ellipse_residuals(pts, cn, An)
-            r_abs = np.abs(np.nan_to_num(res, nan=0.0))
-            mad = (r_abs * w).sum(1) / np.maximum(w.sum(1), 1)  # mean absolute residual
-            thr = np.maximum(5.0 * mad, 0.15)
-            w = (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
         cn, An, _, okf = fit_conics(pts, w)
+        res = ellipse_residuals(pts, cn, An)
+        for _ in range(2):
+            w_new = _inliers(ok, res, w)
+            ch = np.flatnonzero(np.any(w_new != w, axis=1))
+            w = w_new
+            if ch.size:
+                cn[ch], An[ch], _, okf[ch] = fit_conics(pts[ch], w[ch])
+                res[ch] = ellipse_residuals(pts[ch], cn[ch], An[ch])
         good = okf & (w.sum(1) >= 0.6 * w.shape[1])
         ok_all &= good
+        bad = np.flatnonzero(~good)
+        if bad.size:  # these keep the ellipse they came with
+            res[bad] = ellipse_residuals(pts[bad], c[bad], Ac[bad])
         c = np.where(good[:, None], cn, c)
         Ac = np.where(good[:, None, None], An, Ac)
-    res = ellipse_residuals(pts, c, Ac)
     rms = np.sqrt((res**2 * w).sum(1) / np.maximum(w.sum(1), 1))
     return c, Ac, pts, w, rms, levels, ok_all
