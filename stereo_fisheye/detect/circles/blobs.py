@@ -66,17 +66,17 @@ def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
     h, w = img.shape
     if h < 16 or w < 16:
         raise InputError(f"image of {w} x {h} pixels is too small to hold a circle grid (at least 16 x 16)")
-    g = img.astype(np.float32)
-    if img.dtype.kind == "f" and not np.all(np.isfinite(g)):
+    if img.dtype.kind == "f" and not np.all(np.isfinite(img)):
         raise InputError("image has non-finite (NaN or inf) pixel values")
     step = max(1, int(np.sqrt(h * w / 40_000)))
-    sub = g[::step, ::step]
+    sub = img[::step, ::step].astype(np.float32)
     lo, hi = np.percentile(sub, [0.5, 99.5])
     full = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(img.dtype, max(abs(hi), abs(lo), 1e-12))
     info = {"level_low": float(lo), "level_high": float(hi), "dtype": str(img.dtype)}
     # a grid needs contrast: at least ~3 % of the full scale (8 grey levels of an 8-bit image)
     if not np.isfinite(hi - lo) or (hi - lo) < 0.03 * full:
         return img, None, info
+    g = img.astype(np.float32)
     g -= np.float32(lo)
     g *= np.float32(1.0 / (hi - lo))
     return np.ascontiguousarray(img), g, info
@@ -238,7 +238,9 @@ def find_blobs(grey: np.ndarray, lo: float, hi: float, window: int, max_area: fl
     # tracing contours costs time in proportion to their length: for noise or clutter (a long
     # total boundary) label connected components instead, whose cost is bounded by the pixels;
     # boundary pixels = mask pixels less those of its erosion (which lies inside the mask)
-    boundary = cv2.countNonZero(mask) - cv2.countNonZero(cv2.erode(mask, np.ones((3, 3), np.uint8)))
+    # (the erosion goes into the mean's buffer, no longer needed, where it is 8-bit too)
+    eroded = cv2.erode(mask, np.ones((3, 3), np.uint8), dst=mean if mean.dtype == np.uint8 else None)
+    boundary = cv2.countNonZero(mask) - cv2.countNonZero(eroded)
     if boundary > CONTOUR_PIXELS:
         cen, cov, area, rects = _component_moments(mask, max_area)
     else:
