@@ -30,21 +30,9 @@ N_RAYS = 64  # edge samples per circle
 AREA_HALF_WIDTH = 1.0  # pixels either side of an edge integrated to place it (see edge_points)
 
 
-def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
-    """``(grey, g, info)``: the grey image (input dtype) and a float32 copy scaled so that the
-    robust dark/bright levels (0.5 and 99.5 percentiles, in ``info``) are 0 and 1.
-
-    Accepts (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA arrays of uint8, uint16, float32 or
-    float64 (finite; float64 becomes float32).  ``g`` is None for an image without usable contrast
-    (all black, all white, constant).
-
-    Raises
-    ------
-    InputError
-        Not an array, empty, wrong number of dimensions or channels, unsupported dtype, non-finite
-        float values, or smaller than 16 x 16 pixels.
-    """
-
+def _levels(image):
+    """``(grey, lo, hi, info)``: the checked grey image and its robust dark / bright levels (``lo``
+    None for an image without usable contrast); see :func:`normalise_image`."""
     if image is None:
         raise InputError("image is None (was the file read?)")
     try:
@@ -75,11 +63,96 @@ def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
     info = {"level_low": float(lo), "level_high": float(hi), "dtype": str(img.dtype)}
     # a grid needs contrast: at least ~3 % of the full scale (8 grey levels of an 8-bit image)
     if not np.isfinite(hi - lo) or (hi - lo) < 0.03 * full:
-        return img, None, info
-    g = img.astype(np.float32)
+        return img, None, None, info
+    return np.ascontiguousarray(img), lo, hi, info
+
+
+def _to_unit(grey: np.ndarray, lo, hi) -> np.ndarray:
+    """float32 copy of (part of) a grey image scaled so that the levels ``lo, hi`` become 0 and 1."""
+    g = grey.astype(np.float32)
     g -= np.float32(lo)
     g *= np.float32(1.0 / (hi - lo))
-    return np.ascontiguousarray(img), g, info
+    return g
+
+
+def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """``(grey, g, info)``: the grey image (input dtype) and a float32 copy scaled so that the
+    robust dark/bright levels (0.5 and 99.5 percentiles, in ``info``) are 0 and 1.
+
+    Accepts (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA arrays of uint8, uint16, float32 or
+    float64 (finite; float64 becomes float32).  ``g`` is None for an image without usable contrast
+    (all black, all white, constant).
+
+    Raises
+    ------
+    InputError
+        Not an array, empty, wrong number of dimensions or channels, unsupported dtype, non-finite
+        float values, or smaller than 16 x 16 pixels.
+    """
+    grey, lo, hi, info = _levels(image)
+    return grey, None if lo is None else _to_unit(grey, lo, hi), info
+
+
+def unit_image(image) -> tuple[np.ndarray, "UnitImage | None", dict]:
+    """As :func:`normalise_image`, with ``g`` a :class:`UnitImage` (converted where it is sampled)."""
+    grey, lo, hi, info = _levels(image)
+    return grey, None if lo is None else UnitImage(grey, lo, hi), info
+
+
+class UnitImage:
+    """:func:`normalise_image`'s ``g`` -- the grey image scaled so that its robust levels are 0 and 1
+    (float32) -- converted only where it is sampled.
+
+    A full-size float copy costs more than the conversion itself (page faults of fresh memory)
+    and a detection samples only about its circles.  :meth:`remap` and :meth:`sample` give, bit for
+    bit, what :func:`remap_bicubic` and :func:`sample` (bicubic, border replicated) give on the
+    full copy: each converts the window that holds the 4 x 4 supports of its points (two pixels
+    more each side, so OpenCV takes the same interior path; clipped to the image, so the border
+    replicated is the image's; from the origin when a point is not finite) and samples it at the
+    float32 positions shifted by whole pixels, which is exact.  (Points more than ~20 pixels
+    outside the image, where OpenCV clamps coordinates, get the replicated border value to within
+    a float32 rounding; the detector uses no samples from outside the image.)  The first window is
+    kept and serves the calls whose windows it holds (the edge samples of one refinement).
+    """
+
+    def __init__(self, grey: np.ndarray, lo, hi):
+        self.grey, self.lo, self.hi = grey, lo, hi
+        self.shape = grey.shape
+        self._kept = None  # (x0, y0, x1, y1, window)
+
+    def window(self, x: np.ndarray, y: np.ndarray) -> tuple[int, int, np.ndarray]:
+        """``(x0, y0, window)``: the converted pixels ``[y0:y1 + 1, x0:x1 + 1]`` that float32
+        positions ``x, y`` need."""
+        h, w = self.shape
+        if x.size == 0:
+            lo_xy, hi_xy = np.zeros(2), np.zeros(2)
+        else:
+            lo_xy = np.array([np.min(x), np.min(y)], np.float64)
+            hi_xy = np.array([np.max(x), np.max(y)], np.float64)
+        if not (np.all(np.isfinite(lo_xy)) and np.all(np.isfinite(hi_xy))):
+            x0, y0, x1, y1 = 0, 0, w - 1, h - 1
+        else:
+            x0, y0 = (int(np.clip(np.floor(v) - 2, 0, n - 1)) for v, n in zip(lo_xy, (w, h)))
+            x1, y1 = (int(np.clip(np.floor(v) + 4, 0, n - 1)) for v, n in zip(hi_xy, (w, h)))
+        k = self._kept
+        if k is not None and k[0] <= x0 and k[1] <= y0 and x1 <= k[2] and y1 <= k[3]:
+            return k[0], k[1], k[4]
+        win = _to_unit(self.grey[y0:y1 + 1, x0:x1 + 1], self.lo, self.hi)
+        if k is None:
+            self._kept = (x0, y0, x1, y1, win)
+        return x0, y0, win
+
+    def remap(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """As :func:`remap_bicubic` on the full float image (maps of any shape, float32)."""
+        px, py = np.asarray(px, np.float32), np.asarray(py, np.float32)
+        x0, y0, win = self.window(px, py)
+        return remap_bicubic(win, px - np.float32(x0), py - np.float32(y0))
+
+    def sample(self, q: np.ndarray) -> np.ndarray:
+        """As :func:`sample` (bicubic, ``replicate=True``) on the full float image."""
+        q32 = np.asarray(q, np.float64).astype(np.float32)  # what sample() samples at
+        x0, y0, win = self.window(q32[..., 0], q32[..., 1])
+        return sample(win, q32 - np.array([x0, y0], np.float32), replicate=True)
 
 
 @dataclass
@@ -233,7 +306,7 @@ def find_blobs(grey: np.ndarray, lo: float, hi: float, window: int, max_area: fl
         np.subtract(mean, np.float32(off), out=mean)
     else:
         cv2.subtract(mean, max(1, int(round(off))), dst=mean)  # saturating, as the image type
-    mask = cv2.compare(gs, mean, cv2.CMP_LT)
+    mask = cv2.compare(gs, mean, cv2.CMP_LT, dst=gs if gs.dtype == np.uint8 else None)  # 8-bit: in place
     empty = Blobs(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0))
     # tracing contours costs time in proportion to their length: for noise or clutter (a long
     # total boundary) label connected components instead, whose cost is bounded by the pixels;
@@ -311,13 +384,13 @@ def inv_2x2(M: np.ndarray) -> np.ndarray:
     return out
 
 
-def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
+def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
                 half_width: float = 2.5, step: float = 0.25, area_half_width: float | None = AREA_HALF_WIDTH):
     """Sub-pixel edge points of dark ellipses on rays through their centres.
 
     Parameters
     ----------
-    g : normalised grey image (float32)
+    g : UnitImage, the normalised grey image
     centres : (n, 2) approximate centres (pixels)
     A : (n, 2, 2) maps the unit circle onto the approximate ellipse: ``x = c + A @ (cos t, sin t)``
     half_width : pixels searched either side of the approximate edge along each ray
@@ -349,8 +422,8 @@ def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int =
     dist = np.maximum(rad[..., None] + offs, 0.15 * rad[..., None])  # (n, K, S) distance from centre
     px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * n_rays, S)
     py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * n_rays, S)
-    prof = remap_bicubic(g, px, py)  # (n K, S)
-    inner = sample(g, centres[:, None, :] + 0.35 * dirs, replicate=True)  # (n, K)
+    prof = g.remap(px, py)  # (n K, S)
+    inner = g.sample(centres[:, None, :] + 0.35 * dirs)  # (n, K)
     dark = np.median(inner, axis=1)
     bright = np.median(prof.max(axis=1).reshape(n, n_rays), axis=1)
     level = (0.5 * (dark + bright)).astype(np.float32)
@@ -376,7 +449,7 @@ def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int =
     return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
 
 
-def _area_edges(g: np.ndarray, centres: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
+def _area_edges(g: UnitImage, centres: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
                 bright: np.ndarray, w: float) -> np.ndarray:
     """Edge distances (n, K) from the centres: where a sharp dark-to-bright step along each ray
     ``u`` (n, K, 2) would leave the same dark area in ``de +- w`` as the normalised profile."""
@@ -385,7 +458,7 @@ def _area_edges(g: np.ndarray, centres: np.ndarray, u: np.ndarray, de: np.ndarra
     n, k = de.shape
     px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * k, -1)
     py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * k, -1)
-    prof = remap_bicubic(g, px, py).reshape(n, k, -1).astype(np.float64)
+    prof = g.remap(px, py).reshape(n, k, -1).astype(np.float64)
     span = np.maximum(bright - dark, 1e-6)[:, None, None]
     p = np.clip((prof - dark[:, None, None]) / span, 0.0, 1.0)
     h = offs[1] - offs[0]
@@ -465,7 +538,7 @@ def _inliers(ok: np.ndarray, res: np.ndarray, w: np.ndarray) -> np.ndarray:
     return (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
 
 
-def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iterations: int = 1):
+def refine_ellipses(g: UnitImage, centres: np.ndarray, A: np.ndarray, iterations: int = 1):
     """Sub-pixel ellipses fitted to edge points, with outlier rays dropped.
 
     Each iteration samples edge points about the current ellipses, fits conics, then twice drops

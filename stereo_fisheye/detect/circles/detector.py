@@ -36,17 +36,17 @@ import numpy as np
 
 from ...camera import CameraModel
 from ...errors import DetectionError, InputError
-from ...imaging.sample import sample
 from ...targets import CircleGridTarget
 from ..detection import Detection
 from .bias import board_pose, fit_circles_in_space
 from .blobs import (
+    UnitImage,
     ellipse_params,
     find_blobs,
     merge_blobs,
-    normalise_image,
     refine_ellipses,
     sqrtm_2x2,
+    unit_image,
 )
 from .grid import ROTATIONS, cell_support, check_smoothness, grid_direction, label_lattice
 
@@ -133,7 +133,7 @@ def _side_closed(g, centres, levels, cr, axis: int, sign: int, r_over_p: float) 
     base = centres[ii][:, None, :] + s[None, :, None] * v[:, None, :]  # (m, S, 2)
     pts = np.stack([base - perp[:, None, :], base, base + perp[:, None, :]], 0)
     inside = np.all((pts[..., 0] >= 2) & (pts[..., 0] <= w - 3) & (pts[..., 1] >= 2) & (pts[..., 1] <= h - 3), axis=(0, 2))
-    raw = sample(g, pts, replicate=True).mean(0)  # (m, S), the mean of three parallel rays
+    raw = g.sample(pts).mean(0)  # (m, S), the mean of three parallel rays
     dark, bright = levels[ii, 0], levels[ii, 1]
     val = (raw - dark[:, None]) / np.maximum(bright - dark, 1e-6)[:, None]
     gap = (s >= 0.449) & (s <= 0.551)
@@ -215,7 +215,7 @@ def _other_boards(blobs, used: np.ndarray, ratio: float, target: CircleGridTarge
     return int(other is not None and other.index.size >= target.n_points // 2)
 
 
-def _detect(grey: np.ndarray, g: np.ndarray, target: CircleGridTarget, camera: CameraModel | None,
+def _detect(grey: np.ndarray, g: UnitImage, target: CircleGridTarget, camera: CameraModel | None,
             info: dict) -> Detection | None:
     h, w = g.shape
     ratio = target.pitch / target.radius
@@ -426,7 +426,7 @@ def detect_circle_grid_explain(image, target: CircleGridTarget, camera: CameraMo
     info = {} if info is None else info
     info.setdefault("method", METHOD)
     target = _check_target(target)
-    grey, g, ninfo = normalise_image(image)
+    grey, g, ninfo = unit_image(image)
     info.update(ninfo)
     h, w = np.asarray(image).shape[:2]
     camera = _check_camera(camera, (h, w))
