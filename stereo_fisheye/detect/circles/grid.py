@@ -137,7 +137,9 @@ def grow_lattice(nbrs: list, allowed: np.ndarray, seed: int, ref: float):
     while q:
         v = q.popleft()
         r = refs[v]
-        hits = []  # (slot, deviation, neighbour, angle)
+        count = [0, 0, 0, 0]  # neighbours that fit each direction
+        hit = [None, None, None, None]  # (neighbour, angle) of the last of them
+        s_sin = s_cos = 0.0
         for w, a in nbrs[v]:
             if not ok[w]:
                 continue
@@ -145,18 +147,21 @@ def grow_lattice(nbrs: list, allowed: np.ndarray, seed: int, ref: float):
             m = round(rel / half_pi)
             dev = rel - m * half_pi
             if abs(dev) < ANGLE_TOL:
-                hits.append((m % 4, dev, w, a))
-        if not hits:
+                slot = m % 4
+                count[slot] += 1
+                hit[slot] = (w, a)
+                s_sin += math.sin(dev)
+                s_cos += math.cos(dev)
+        if not any(count):
             continue
         # local refinement of the reference angle from all neighbours that fit
-        r = r + math.atan2(sum(math.sin(h[1]) for h in hits), sum(math.cos(h[1]) for h in hits))
+        r = r + math.atan2(s_sin, s_cos)
         refs[v] = r
         la, lb = label[v]
         for slot in range(4):
-            cand = [h for h in hits if h[0] == slot]
-            if len(cand) != 1:  # none, or two neighbours in one direction: ambiguous, skip it
+            if count[slot] != 1:  # none, or two neighbours in one direction: ambiguous, skip it
                 continue
-            _, _, w, a = cand[0]
+            w, a = hit[slot]
             lab = (la + steps[slot][0], lb + steps[slot][1])
             if w in label:
                 if label[w] != lab:
