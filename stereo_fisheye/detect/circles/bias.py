@@ -47,20 +47,28 @@ def _refine_pose(R, t, B, V, iterations: int = 15):
     return R, t
 
 
-def board_pose(camera: CameraModel, board_pts: np.ndarray, centres: np.ndarray, edges: np.ndarray,
+def edge_rays(camera: CameraModel, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(rays (n, K, 3), valid (n, K))``: ``camera.unproject_valid`` of edge points (n, K, 2), the
+    one unprojection that :func:`board_pose` and :func:`fit_circles_in_space` share."""
+    n, K = edges.shape[:2]
+    r, ok = camera.unproject_valid(edges.reshape(-1, 2), nan_ok=True)
+    return r.reshape(n, K, 3), ok.reshape(n, K)
+
+
+def board_pose(camera: CameraModel, board_pts: np.ndarray, centres: np.ndarray, erays: tuple,
                w: np.ndarray, radius: float):
     """Pose ``(R, t)`` of the board (``X_cam = R X_board + t``) from circle centres and edges.
 
-    Initial guess: each circle's distance from its angular radius (largest over its edge rays),
-    then a rigid fit of the board points to those 3-D points; refined by least squares on the
-    angles between the rays of the ellipse centres and of the posed board points.  Returns
-    ``(R, t, rms_px)`` or ``None`` when too few rays are valid or the fit fails.
+    ``erays``: the edge points' :func:`edge_rays`.  Initial guess: each circle's distance from its
+    angular radius (largest over its edge rays), then a rigid fit of the board points to those 3-D
+    points; refined by least squares on the angles between the rays of the ellipse centres and of
+    the posed board points.  Returns ``(R, t, rms_px)`` or ``None`` when too few rays are valid or
+    the fit fails.
     """
+    er, eok = erays
     rays, ok = camera.unproject_valid(centres, nan_ok=True)
-    n, K = edges.shape[:2]
-    er, eok = camera.unproject_valid(edges.reshape(-1, 2), nan_ok=True)
-    er = er.reshape(n, K, 3)
-    eok = eok.reshape(n, K) & (w > 0)
+    n, K = er.shape[:2]
+    eok = eok & (w > 0)
     cosang = np.einsum("nkc,nc->nk", np.nan_to_num(er), np.nan_to_num(rays))
     ang = np.arccos(np.clip(cosang, -1, 1))
     ang = np.where(eok, ang, np.nan)
@@ -83,18 +91,19 @@ def board_pose(camera: CameraModel, board_pts: np.ndarray, centres: np.ndarray, 
     return R, t, rms
 
 
-def fit_circles_in_space(camera: CameraModel, edges: np.ndarray, w: np.ndarray, C0: np.ndarray,
-                         normal: np.ndarray, radius: float, iterations: int = 8):
+def fit_circles_in_space(erays: tuple, w: np.ndarray, C0: np.ndarray, normal: np.ndarray, radius: float,
+                         iterations: int = 8):
     """3-D centres (n, 3) of circles of ``radius`` in planes of ``normal`` fitted to edge rays.
 
-    Minimises, per circle, the sum over its edge points of ``(|X_k - C| - radius)^2`` where
-    ``X_k`` is the intersection of edge ray ``k`` with the plane through ``C`` (normal
-    ``normal``), by batched Gauss-Newton from ``C0``.  Returns ``(C, ok)``.
+    ``erays``: the edge points' :func:`edge_rays`.  Minimises, per circle, the sum over its edge
+    points of ``(|X_k - C| - radius)^2`` where ``X_k`` is the intersection of edge ray ``k`` with
+    the plane through ``C`` (normal ``normal``), by batched Gauss-Newton from ``C0``.  Returns
+    ``(C, ok)``.
     """
-    n, K = edges.shape[:2]
-    e, eok = camera.unproject_valid(edges.reshape(-1, 2), nan_ok=True)
-    e = np.nan_to_num(e.reshape(n, K, 3))
-    wk = w * eok.reshape(n, K)
+    e, eok = erays
+    n, K = e.shape[:2]
+    e = np.nan_to_num(e)
+    wk = w * eok
     nrm = normal / np.linalg.norm(normal)
     ne = e @ nrm  # (n, K)
     wk = np.where(np.abs(ne) > 1e-6, wk, 0.0)

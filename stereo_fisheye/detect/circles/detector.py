@@ -38,7 +38,7 @@ from ...camera import CameraModel
 from ...errors import DetectionError, InputError
 from ...targets import CircleGridTarget
 from ..detection import Detection
-from .bias import board_pose, fit_circles_in_space
+from .bias import board_pose, edge_rays, fit_circles_in_space
 from .blobs import (
     UnitImage,
     ellipse_params,
@@ -288,12 +288,13 @@ def _corrected(raw: Detection, target: CircleGridTarget, camera: CameraModel, in
     info["bias_corrected"] = False
     info.pop("bias_note", None)
     bp = target.points()[ids]
-    pose = board_pose(camera, bp, c, edges, wts, target.radius)
+    rays = edge_rays(camera, edges)
+    pose = board_pose(camera, bp, c, rays, wts, target.radius)
     if pose is None:
         info["bias_note"] = "board pose fit failed; centres are ellipse centres"
     else:
         R, t, prms = pose
-        C, okc = fit_circles_in_space(camera, edges, wts, bp @ R.T + t, R[:, 2], target.radius)
+        C, okc = fit_circles_in_space(rays, wts, bp @ R.T + t, R[:, 2], target.radius)
         q = camera.project(np.where(okc[:, None], C, 1.0), nan_ok=True)
         okc &= np.all(np.isfinite(q), axis=1)
         okc &= np.linalg.norm(np.nan_to_num(q, nan=1e9) - c, axis=1) < 0.2 * ellipses[:, 3] + 0.5
