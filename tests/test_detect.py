@@ -450,3 +450,24 @@ def test_centre_covariance_shapes_from_the_ellipses():
     assert np.isnan(got[1]).all()
     np.testing.assert_allclose(got[2], centre_covariance(ell[:1])[0])
     assert sf.Detection([[1.0, 1.0]], [0], (64, 64)).centre_covariance() is None
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+def test_unit_image_windows_sample_as_the_full_float_image(dtype):
+    """The detector samples a UnitImage (windows converted on demand): the same values, bit for bit,
+    as the full normalised copy, inside the image and up to 20 px outside it (replicated border)."""
+    from stereo_fisheye.detect.circles.blobs import normalise_image, unit_image
+    from stereo_fisheye.imaging.sample import remap_bicubic, sample
+
+    rng = np.random.default_rng(4)
+    for _ in range(40):
+        h, w = (int(v) for v in rng.integers(16, 200, 2))
+        img = (rng.random((h, w)) * (255 if dtype == np.uint8 else 4000)).astype(dtype)
+        _, g, _ = normalise_image(img)
+        _, u, _ = unit_image(img)
+        for _ in range(3):
+            q = rng.uniform(0, [w - 1, h - 1]) + rng.normal(0, rng.uniform(0.5, 40), (200, 2))
+            q = np.clip(q, -20, [w + 19, h + 19])
+            assert np.array_equal(u.sample(q), sample(g, q, replicate=True))
+            px, py = (q[:, i].astype(np.float32).reshape(20, 10) for i in (0, 1))
+            assert np.array_equal(u.remap(px, py), remap_bicubic(g, px, py))
