@@ -30,21 +30,9 @@ N_RAYS = 64  # edge samples per circle
 AREA_HALF_WIDTH = 1.0  # pixels either side of an edge integrated to place it (see edge_points)
 
 
-def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
-    """``(grey, g, info)``: the grey image (input dtype) and a float32 copy scaled so that the
-    robust dark/bright levels (0.5 and 99.5 percentiles, in ``info``) are 0 and 1.
-
-    Accepts (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA arrays of uint8, uint16, float32 or
-    float64 (finite; float64 becomes float32).  ``g`` is None for an image without usable contrast
-    (all black, all white, constant).
-
-    Raises
-    ------
-    InputError
-        Not an array, empty, wrong number of dimensions or channels, unsupported dtype, non-finite
-        float values, or smaller than 16 x 16 pixels.
-    """
-
+def _levels(image):
+    """``(grey, lo, hi, info)``: the checked grey image and its robust dark / bright levels (``lo``
+    None for an image without usable contrast); see :func:`normalise_image`."""
     if image is None:
         raise InputError("image is None (was the file read?)")
     try:
@@ -66,20 +54,105 @@ def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
     h, w = img.shape
     if h < 16 or w < 16:
         raise InputError(f"image of {w} x {h} pixels is too small to hold a circle grid (at least 16 x 16)")
-    g = img.astype(np.float32)
-    if img.dtype.kind == "f" and not np.all(np.isfinite(g)):
+    if img.dtype.kind == "f" and not np.all(np.isfinite(img)):
         raise InputError("image has non-finite (NaN or inf) pixel values")
     step = max(1, int(np.sqrt(h * w / 40_000)))
-    sub = g[::step, ::step]
+    sub = img[::step, ::step].astype(np.float32)
     lo, hi = np.percentile(sub, [0.5, 99.5])
     full = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(img.dtype, max(abs(hi), abs(lo), 1e-12))
     info = {"level_low": float(lo), "level_high": float(hi), "dtype": str(img.dtype)}
     # a grid needs contrast: at least ~3 % of the full scale (8 grey levels of an 8-bit image)
     if not np.isfinite(hi - lo) or (hi - lo) < 0.03 * full:
-        return img, None, info
+        return img, None, None, info
+    return np.ascontiguousarray(img), lo, hi, info
+
+
+def _to_unit(grey: np.ndarray, lo, hi) -> np.ndarray:
+    """float32 copy of (part of) a grey image scaled so that the levels ``lo, hi`` become 0 and 1."""
+    g = grey.astype(np.float32)
     g -= np.float32(lo)
     g *= np.float32(1.0 / (hi - lo))
-    return np.ascontiguousarray(img), g, info
+    return g
+
+
+def normalise_image(image) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    """``(grey, g, info)``: the grey image (input dtype) and a float32 copy scaled so that the
+    robust dark/bright levels (0.5 and 99.5 percentiles, in ``info``) are 0 and 1.
+
+    Accepts (H, W), (H, W, 1), (H, W, 3) BGR or (H, W, 4) BGRA arrays of uint8, uint16, float32 or
+    float64 (finite; float64 becomes float32).  ``g`` is None for an image without usable contrast
+    (all black, all white, constant).
+
+    Raises
+    ------
+    InputError
+        Not an array, empty, wrong number of dimensions or channels, unsupported dtype, non-finite
+        float values, or smaller than 16 x 16 pixels.
+    """
+    grey, lo, hi, info = _levels(image)
+    return grey, None if lo is None else _to_unit(grey, lo, hi), info
+
+
+def unit_image(image) -> tuple[np.ndarray, "UnitImage | None", dict]:
+    """As :func:`normalise_image`, with ``g`` a :class:`UnitImage` (converted where it is sampled)."""
+    grey, lo, hi, info = _levels(image)
+    return grey, None if lo is None else UnitImage(grey, lo, hi), info
+
+
+class UnitImage:
+    """:func:`normalise_image`'s ``g`` -- the grey image scaled so that its robust levels are 0 and 1
+    (float32) -- converted only where it is sampled.
+
+    A full-size float copy costs more than the conversion itself (page faults of fresh memory)
+    and a detection samples only about its circles.  :meth:`remap` and :meth:`sample` give, bit for
+    bit, what :func:`remap_bicubic` and :func:`sample` (bicubic, border replicated) give on the
+    full copy: each converts the window that holds the 4 x 4 supports of its points (two pixels
+    more each side, so OpenCV takes the same interior path; clipped to the image, so the border
+    replicated is the image's; from the origin when a point is not finite) and samples it at the
+    float32 positions shifted by whole pixels, which is exact.  (Points more than ~20 pixels
+    outside the image, where OpenCV clamps coordinates, get the replicated border value to within
+    a float32 rounding; the detector uses no samples from outside the image.)  The first window is
+    kept and serves the calls whose windows it holds (the edge samples of one refinement).
+    """
+
+    def __init__(self, grey: np.ndarray, lo, hi):
+        self.grey, self.lo, self.hi = grey, lo, hi
+        self.shape = grey.shape
+        self._kept = None  # (x0, y0, x1, y1, window)
+
+    def window(self, x: np.ndarray, y: np.ndarray) -> tuple[int, int, np.ndarray]:
+        """``(x0, y0, window)``: the converted pixels ``[y0:y1 + 1, x0:x1 + 1]`` that float32
+        positions ``x, y`` need."""
+        h, w = self.shape
+        if x.size == 0:
+            lo_xy, hi_xy = np.zeros(2), np.zeros(2)
+        else:
+            lo_xy = np.array([np.min(x), np.min(y)], np.float64)
+            hi_xy = np.array([np.max(x), np.max(y)], np.float64)
+        if not (np.all(np.isfinite(lo_xy)) and np.all(np.isfinite(hi_xy))):
+            x0, y0, x1, y1 = 0, 0, w - 1, h - 1
+        else:
+            x0, y0 = (int(np.clip(np.floor(v) - 2, 0, n - 1)) for v, n in zip(lo_xy, (w, h)))
+            x1, y1 = (int(np.clip(np.floor(v) + 4, 0, n - 1)) for v, n in zip(hi_xy, (w, h)))
+        k = self._kept
+        if k is not None and k[0] <= x0 and k[1] <= y0 and x1 <= k[2] and y1 <= k[3]:
+            return k[0], k[1], k[4]
+        win = _to_unit(self.grey[y0:y1 + 1, x0:x1 + 1], self.lo, self.hi)
+        if k is None:
+            self._kept = (x0, y0, x1, y1, win)
+        return x0, y0, win
+
+    def remap(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """As :func:`remap_bicubic` on the full float image (maps of any shape, float32)."""
+        px, py = np.asarray(px, np.float32), np.asarray(py, np.float32)
+        x0, y0, win = self.window(px, py)
+        return remap_bicubic(win, px - np.float32(x0), py - np.float32(y0))
+
+    def sample(self, q: np.ndarray) -> np.ndarray:
+        """As :func:`sample` (bicubic, ``replicate=True``) on the full float image."""
+        q32 = np.asarray(q, np.float64).astype(np.float32)  # what sample() samples at
+        x0, y0, win = self.window(q32[..., 0], q32[..., 1])
+        return sample(win, q32 - np.array([x0, y0], np.float32), replicate=True)
 
 
 @dataclass
@@ -97,6 +170,49 @@ class Blobs:
         return Blobs(self.centres[idx], self.cov[idx], self.area[idx])
 
 
+def _filled_moments(contours: list, rects: np.ndarray) -> np.ndarray:
+    """Raw pixel moments ``(m00, m10, m01, m20, m11, m02)`` (n, 6) of filled contours, each in the
+    frame of its bounding rectangle ``rects`` (n, 4: x, y, w, h).
+
+    All contours are drawn in one call, side by side on shelves of one canvas (one pixel apart, so
+    no two fills touch), and the moments are summed from the canvas' column sums: integer sums,
+    exact in float64, the same numbers as ``cv2.moments(..., binaryImage=True)`` of each contour
+    drawn alone.
+    """
+    import cv2
+
+    n = len(contours)
+    ww, hh = rects[:, 2].tolist(), rects[:, 3].tolist()
+    width = max(1024, max(ww) + 1)
+    order = np.argsort(-rects[:, 3], kind="stable").tolist()  # tallest first: little waste per shelf
+    pos = np.zeros((n, 2), np.int64)
+    shelves = []  # (top, height, first slot in ``order``)
+    x = top = shelf_h = 0
+    for r, i in enumerate(order):
+        if r == 0 or x + ww[i] > width:
+            top += shelf_h
+            x, shelf_h = 0, hh[i]
+            shelves.append((top, shelf_h, r))
+        pos[i] = (x, top)
+        x += ww[i] + 1
+    canvas = np.zeros((top + shelf_h, width), np.uint8)
+    shift = pos - rects[:, :2]
+    cv2.drawContours(canvas, [c + shift[i] for i, c in enumerate(contours)], -1, 1, -1)
+    out = np.zeros((n, 6))
+    order_a = np.asarray(order, np.int64)
+    for k, (t0, sh, r0) in enumerate(shelves):
+        r1 = shelves[k + 1][2] if k + 1 < len(shelves) else n
+        idx = order_a[r0:r1]  # left to right on this shelf
+        band = canvas[t0:t0 + sh].astype(np.float64)
+        y = np.arange(sh, dtype=np.float64)
+        c0, c1, c2 = band.sum(0), y @ band, (y * y) @ band  # per column: count, sum y, sum y^2
+        starts = pos[idx, 0]
+        xl = np.arange(width, dtype=np.float64) - np.repeat(starts, np.diff(np.append(starts, width)))
+        sums = np.add.reduceat(np.stack([c0, xl * c0, c1, xl * xl * c0, xl * c1, c2], 0), starts, axis=1)
+        out[idx] = sums.T
+    return out
+
+
 def _contour_moments(mask: np.ndarray, max_area: float):
     """Pixel moments of the filled outer contours of a mask (holes filled)."""
     import cv2
@@ -106,7 +222,12 @@ def _contour_moments(mask: np.ndarray, max_area: float):
     if hier is None or len(contours) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros((0, 4), np.int64)
     outer = np.flatnonzero(hier[0][:, 3] < 0)
-    rects = np.array([cv2.boundingRect(contours[i]) for i in outer], dtype=np.int64).reshape(-1, 4)
+    # bounding rectangles of all outer contours at once (as cv2.boundingRect of integer points)
+    sizes = np.array([len(contours[i]) for i in outer], np.int64)
+    pts = np.concatenate([contours[i] for i in outer]).reshape(-1, 2).astype(np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    lo, hi = np.minimum.reduceat(pts, starts, axis=0), np.maximum.reduceat(pts, starts, axis=0)
+    rects = np.concatenate([lo, hi - lo + 1], axis=1)
     x, y, bw, bh = rects.T
     ok = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (bw * bh >= MIN_AREA) & (bw * bh <= 2 * max_area)
     keep = outer[ok]
@@ -114,22 +235,23 @@ def _contour_moments(mask: np.ndarray, max_area: float):
     if keep.size > 3 * MAX_CANDIDATES:  # clutter: keep the largest, bounded work
         sel = np.argsort(-(rects[:, 2] * rects[:, 3]), kind="stable")[: 3 * MAX_CANDIDATES]
         keep, rects = keep[sel], rects[sel]
-    m = keep.size
-    cen = np.zeros((m, 2))
-    cov = np.zeros((m, 2, 2))
-    area = np.zeros(m)
-    for r, (ci, (x0, y0, ww, hh)) in enumerate(zip(keep, rects)):
-        roi = np.zeros((hh, ww), np.uint8)
-        cv2.drawContours(roi, [contours[ci]], 0, 1, -1, offset=(-int(x0), -int(y0)))
-        mo = cv2.moments(roi, binaryImage=True)
-        m00 = mo["m00"]
-        if m00 <= 0:
-            continue
-        area[r] = m00
-        cen[r] = (x0 + mo["m10"] / m00, y0 + mo["m01"] / m00)
-        cov[r, 0, 0] = mo["mu20"] / m00 + 1.0 / 12
-        cov[r, 1, 1] = mo["mu02"] / m00 + 1.0 / 12
-        cov[r, 0, 1] = cov[r, 1, 0] = mo["mu11"] / m00
+    if keep.size == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), rects
+    m00, m10, m01, m20, m11, m02 = _filled_moments([contours[i] for i in keep], rects).T
+    # central moments as cv2.moments forms them, then per pixel (+ 1/12: a pixel's own spread)
+    area = m00
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = np.where(m00 > 0, 1.0 / m00, 0.0)
+        cx, cy = m10 * inv, m01 * inv
+        mu20, mu11, mu02 = m20 - m10 * cx, m11 - m10 * cy, m02 - m01 * cy
+        m00s = np.where(m00 > 0, m00, 1.0)
+        cen = rects[:, :2] + np.stack([m10, m01], -1) / m00s[:, None]
+        cov = np.empty((keep.size, 2, 2))
+        cov[:, 0, 0] = mu20 / m00s + 1.0 / 12
+        cov[:, 1, 1] = mu02 / m00s + 1.0 / 12
+        cov[:, 0, 1] = cov[:, 1, 0] = mu11 / m00s
+    empty = m00 <= 0
+    cen[empty], cov[empty] = 0.0, 0.0
     return cen, cov, area, rects
 
 
@@ -179,15 +301,19 @@ def find_blobs(grey: np.ndarray, lo: float, hi: float, window: int, max_area: fl
     win = int(window) | 1
     mean = cv2.boxFilter(gs, -1, (win, win), borderType=cv2.BORDER_REFLECT)
     off = offset * (hi - lo)
+    # the threshold overwrites the mean (full-image temporaries cost page faults, not only time)
     if grey.dtype == np.float32:
-        mask = ((gs < mean - np.float32(off)) * 255).astype(np.uint8)
+        np.subtract(mean, np.float32(off), out=mean)
     else:
-        thr = cv2.subtract(mean, np.full_like(mean, max(1, int(round(off)))))
-        mask = cv2.compare(gs, thr, cv2.CMP_LT)
+        cv2.subtract(mean, max(1, int(round(off))), dst=mean)  # saturating, as the image type
+    mask = cv2.compare(gs, mean, cv2.CMP_LT, dst=gs if gs.dtype == np.uint8 else None)  # 8-bit: in place
     empty = Blobs(np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0))
     # tracing contours costs time in proportion to their length: for noise or clutter (a long
-    # total boundary) label connected components instead, whose cost is bounded by the pixels
-    boundary = cv2.countNonZero(cv2.subtract(mask, cv2.erode(mask, np.ones((3, 3), np.uint8))))
+    # total boundary) label connected components instead, whose cost is bounded by the pixels;
+    # boundary pixels = mask pixels less those of its erosion (which lies inside the mask)
+    # (the erosion goes into the mean's buffer, no longer needed, where it is 8-bit too)
+    eroded = cv2.erode(mask, np.ones((3, 3), np.uint8), dst=mean if mean.dtype == np.uint8 else None)
+    boundary = cv2.countNonZero(mask) - cv2.countNonZero(eroded)
     if boundary > CONTOUR_PIXELS:
         cen, cov, area, rects = _component_moments(mask, max_area)
     else:
@@ -258,13 +384,13 @@ def inv_2x2(M: np.ndarray) -> np.ndarray:
     return out
 
 
-def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
+def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
                 half_width: float = 2.5, step: float = 0.25, area_half_width: float | None = AREA_HALF_WIDTH):
     """Sub-pixel edge points of dark ellipses on rays through their centres.
 
     Parameters
     ----------
-    g : normalised grey image (float32)
+    g : UnitImage, the normalised grey image
     centres : (n, 2) approximate centres (pixels)
     A : (n, 2, 2) maps the unit circle onto the approximate ellipse: ``x = c + A @ (cos t, sin t)``
     half_width : pixels searched either side of the approximate edge along each ray
@@ -296,8 +422,8 @@ def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int =
     dist = np.maximum(rad[..., None] + offs, 0.15 * rad[..., None])  # (n, K, S) distance from centre
     px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * n_rays, S)
     py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * n_rays, S)
-    prof = remap_bicubic(g, px, py)  # (n K, S)
-    inner = sample(g, centres[:, None, :] + 0.35 * dirs, replicate=True)  # (n, K)
+    prof = g.remap(px, py)  # (n K, S)
+    inner = g.sample(centres[:, None, :] + 0.35 * dirs)  # (n, K)
     dark = np.median(inner, axis=1)
     bright = np.median(prof.max(axis=1).reshape(n, n_rays), axis=1)
     level = (0.5 * (dark + bright)).astype(np.float32)
@@ -323,7 +449,7 @@ def edge_points(g: np.ndarray, centres: np.ndarray, A: np.ndarray, n_rays: int =
     return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
 
 
-def _area_edges(g: np.ndarray, centres: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
+def _area_edges(g: UnitImage, centres: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
                 bright: np.ndarray, w: float) -> np.ndarray:
     """Edge distances (n, K) from the centres: where a sharp dark-to-bright step along each ray
     ``u`` (n, K, 2) would leave the same dark area in ``de +- w`` as the normalised profile."""
@@ -332,7 +458,7 @@ def _area_edges(g: np.ndarray, centres: np.ndarray, u: np.ndarray, de: np.ndarra
     n, k = de.shape
     px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * k, -1)
     py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * k, -1)
-    prof = remap_bicubic(g, px, py).reshape(n, k, -1).astype(np.float64)
+    prof = g.remap(px, py).reshape(n, k, -1).astype(np.float64)
     span = np.maximum(bright - dark, 1e-6)[:, None, None]
     p = np.clip((prof - dark[:, None, None]) / span, 0.0, 1.0)
     h = offs[1] - offs[0]
@@ -403,30 +529,46 @@ def ellipse_params(centre: np.ndarray, A: np.ndarray) -> np.ndarray:
     return np.stack([centre[:, 0], centre[:, 1], np.sqrt(l1), np.sqrt(l2), ang], -1)
 
 
-def refine_ellipses(g: np.ndarray, centres: np.ndarray, A: np.ndarray, iterations: int = 1):
+def _inliers(ok: np.ndarray, res: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weights (n, K) of the rays kept: valid and within 5 mean absolute residuals (under weights
+    ``w``, at least 0.15 px) of their ellipse."""
+    r_abs = np.abs(np.nan_to_num(res, nan=0.0))
+    mad = (r_abs * w).sum(1) / np.maximum(w.sum(1), 1)  # mean absolute residual
+    thr = np.maximum(5.0 * mad, 0.15)
+    return (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
+
+
+def refine_ellipses(g: UnitImage, centres: np.ndarray, A: np.ndarray, iterations: int = 1):
     """Sub-pixel ellipses fitted to edge points, with outlier rays dropped.
+
+    Each iteration samples edge points about the current ellipses, fits conics, then twice drops
+    the outlier rays (:func:`_inliers`) and fits again.  Fits are per circle, so after a
+    reweighting only the circles whose weights changed are fitted again (most keep all rays).
 
     Returns ``(centre (n, 2), A (n, 2, 2), edge points (n, K, 2), weights (n, K), rms (n,),
     levels (n, 2), ok (n,))``; ``levels`` are the dark and bright grey levels of each circle.
     """
     c, Ac = centres.astype(np.float64), A.astype(np.float64)
     ok_all = np.ones(c.shape[0], bool)
-    pts = w = levels = None
+    pts = w = levels = res = None
     for it in range(iterations):
         pts, ok, levels = edge_points(g, c, Ac, half_width=2.5 if it == 0 else 2.0)
         w = ok.astype(np.float64)
-        for _ in range(2):
-            cn, An, _, okf = fit_conics(pts, w)
-            res = ellipse_residuals(pts, cn, An)
-            r_abs = np.abs(np.nan_to_num(res, nan=0.0))
-            mad = (r_abs * w).sum(1) / np.maximum(w.sum(1), 1)  # mean absolute residual
-            thr = np.maximum(5.0 * mad, 0.15)
-            w = (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
         cn, An, _, okf = fit_conics(pts, w)
+        res = ellipse_residuals(pts, cn, An)
+        for _ in range(2):
+            w_new = _inliers(ok, res, w)
+            ch = np.flatnonzero(np.any(w_new != w, axis=1))
+            w = w_new
+            if ch.size:
+                cn[ch], An[ch], _, okf[ch] = fit_conics(pts[ch], w[ch])
+                res[ch] = ellipse_residuals(pts[ch], cn[ch], An[ch])
         good = okf & (w.sum(1) >= 0.6 * w.shape[1])
         ok_all &= good
+        bad = np.flatnonzero(~good)
+        if bad.size:  # these keep the ellipse they came with
+            res[bad] = ellipse_residuals(pts[bad], c[bad], Ac[bad])
         c = np.where(good[:, None], cn, c)
         Ac = np.where(good[:, None, None], An, Ac)
-    res = ellipse_residuals(pts, c, Ac)
     rms = np.sqrt((res**2 * w).sum(1) / np.maximum(w.sum(1), 1))
     return c, Ac, pts, w, rms, levels, ok_all
