@@ -776,6 +776,13 @@ def test_calibrate_from_rendered_images_with_redetection(rendered_rig_dir):
     assert (cal.info["redetect_rounds"] == 0) == (cal.rms == once.rms)
     # six small views: a weak calibration, still well under a pixel over the whole field
     assert _projection_difference(rig.left, cal.camera, 85.0)["rms"] < 0.4
+    # the model is chosen on the final (bias-corrected) detections, and the choice is kept with the result
+    choice = cal.camera.meta["calibration"]["model_choice"]
+    assert choice == cal.info["model_choice"] and choice["chosen"] == cal.camera.model
+    assert cal.camera.meta["calibration"]["redetect_rounds"] == cal.info["redetect_rounds"]
+    rc = sf.calibrate_rig(paths, sorted((d / "right").glob("*.png")), target)
+    assert set(rc.rig.meta["calibration"]["model_choice"]) == {"left", "right"}
+    assert rc.rig.meta["calibration"]["model_choice"] == rc.info["model_choice"]
 
 
 # -- command line -------------------------------------------------------------------------------------------

@@ -448,12 +448,17 @@ def calibrate_camera(
     _check_warp_views(opts, vw)
     mono = _calibrate_mono(vw, target, lens, tuple(f for f in fix if f in lens.param_names), initial, fov_guess, opts)
     cal = _finish_mono(mono, target, opts)
-    if model == "auto":
-        cal = _choose_model(cal, mono, vw, target, n_terms, fix, opts, spline_grid=spline_grid)
-    elif decentering == "auto" and model == "kannala_brandt":
-        cal = _choose_decentering(cal, mono, vw, target, n_terms, fix, opts)
-    if redetect and any(s is not None for s in vw.sources):
+    if redetect and any(s is not None for s in vw.sources):  # the model is chosen on the final detections
         cal = _redetect_loop(cal, vw, target, cal.camera.lens, fix, opts, detector, None)
+    rounds = cal.info.get("redetect_rounds")
+    mono = cal.info["_mono"]
+    if model == "auto":
+        cal = _choose_model(cal, mono, mono.views, target, n_terms, fix, opts, spline_grid=spline_grid)
+    elif decentering == "auto" and model == "kannala_brandt":
+        cal = _choose_decentering(cal, mono, mono.views, target, n_terms, fix, opts)
+    if rounds is not None:
+        cal.info["redetect_rounds"] = rounds
+        cal.camera.meta["calibration"]["redetect_rounds"] = rounds
     cal.info.pop("_mono", None)  # the solver's internals
     return cal
 

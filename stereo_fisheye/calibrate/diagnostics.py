@@ -112,7 +112,7 @@ class ResidualField:
 def residual_field(detections, residuals, image_size, principal_point, cells: tuple[int, int] = (8, 6),
                    min_points: int = 10) -> ResidualField:
     """The residual field of a calibration's inlier residuals (see :class:`ResidualField`)."""
-    from scipy.stats import chi2 as chi2_dist
+    from scipy.special import chdtrc  # the chi-square tail (scipy.stats costs ~1 s to import)
 
     from .outliers import robust_sigma
 
@@ -149,7 +149,7 @@ def residual_field(detections, residuals, image_size, principal_point, cells: tu
     stderr = np.stack([se, se], axis=1)
     chi2 = float(np.sum(n * np.sum(mean**2, axis=1)) / sigma**2) if n.size and sigma > 0 else 0.0
     dof = int(2 * n.size)
-    p = float(chi2_dist.sf(chi2, dof)) if dof else 1.0
+    p = float(chdtrc(dof, chi2)) if dof else 1.0
     d = centres - np.asarray(principal_point, float)
     rad_dir = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
     tan_dir = np.stack([rad_dir[:, 1], -rad_dir[:, 0]], axis=1)  # counter-clockwise as seen (v down)

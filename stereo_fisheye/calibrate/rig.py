@@ -152,11 +152,15 @@ def calibrate_rig(
     vr = _validate(dr, names_r, src_r, target, sizes[1], "right ", skip_bad_input, notes_r)
     _check_warp_views(opts, vl, "left ")
     _check_warp_views(opts, vr, "right ")
-    rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None, auto, n_terms,
-                       spline_grid if model == "auto" else False)
+    images = redetect and any(s is not None for s in src_l + src_r)
+    auto_model = spline_grid if model == "auto" else False
+    choose = auto or auto_model is not False
+    # with images the model is chosen once the detections are final (bias-corrected through the rig)
+    rc = _rig_pipeline(vl, vr, target, lens, fix, fov_guess, opts, None, auto and not images, n_terms,
+                       False if images else auto_model)
     lens = get_model(rc.rig.left.model, n_params=rc.rig.left.params.size)  # the model chosen
     rounds = 0
-    if redetect and any(s is not None for s in src_l + src_r):
+    if images:
         for _ in range(2):
             dl, dr = _detect_pairs(items_l, items_r, src_l, src_r, target, detector, rc.rig, raw=raw)
             try:
@@ -167,7 +171,10 @@ def calibrate_rig(
                 break
             if not new.rms < rc.rms:
                 break
-            rc, rounds = new, rounds + 1
+            rc, rounds, vl, vr = new, rounds + 1, vl2, vr2
+        if choose:
+            rc = _rig_pipeline(vl, vr, target, lens, fix, None, opts, (rc.rig.left, rc.rig.right), auto, n_terms,
+                               auto_model)
     rc.info["redetect_rounds"] = rounds
     rc.rig.meta["calibration"]["redetect_rounds"] = rounds
     problem = rc.rig.implausible()
