@@ -175,9 +175,14 @@ def memory_run(n: int, cache: Path) -> int:
 
         def progress(state):
             k = state.done + state.failed
-            if k in marks and (not samples or samples[-1][0] != k):
+            if not samples and k == 0:
+                print(f"  peak RSS when the batch starts measuring: "
+                      f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB", flush=True)
+            if any(m <= k for m in marks):  # the first report at or past each mark (tasks hold several pairs)
+                marks.difference_update({m for m in marks if m <= k})
                 samples.append((k, me.memory_info().rss / 2**20))
 
+        peak0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         t0 = time.perf_counter()
         res = sf.measure_batch(rig, work / "survey", target, out_dir=work / "out", workers=2, progress=progress)
         wall = time.perf_counter() - t0
@@ -189,7 +194,7 @@ def memory_run(n: int, cache: Path) -> int:
         if len(samples) >= 2:
             print(f"growth from {samples[0][0]} to {samples[-1][0]} pairs: {samples[-1][1] - samples[0][1]:+.1f} MiB "
                   f"({1024 * (samples[-1][1] - samples[0][1]) / max(samples[-1][0] - samples[0][0], 1):+.1f} KiB/pair); "
-                  f"peak RSS of the client {peak:.0f} MiB")
+                  f"peak RSS of the client {peak:.0f} MiB ({peak0:.0f} MiB before the batch)")
     finally:
         shutil.rmtree(work, ignore_errors=True)
     return 0

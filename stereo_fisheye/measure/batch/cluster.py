@@ -52,6 +52,12 @@ _QUIET_CLUSTER = {
     # work); it also freezes glibc's mmap threshold, so that every image-sized array is a fresh mmap:
     # 4x the page faults of a plain process and ~7 ms more system time per pair measured. Unset here.
     "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+    # the dashboard's task stream keeps the last 100 000 tasks by default (in the scheduler, which a
+    # local cluster runs in the client's process: the client would grow with the batch); the last
+    # 1 000 are what the dashboard shows
+    "distributed.scheduler.dashboard.tasks.task-stream-length": 1000,
+    # ... and every submission's graph for its last 100 "computations" (one per chunk submitted here)
+    "distributed.diagnostics.computations.max-history": 4,
 }
 
 
