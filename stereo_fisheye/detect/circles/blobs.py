@@ -384,6 +384,18 @@ def inv_2x2(M: np.ndarray) -> np.ndarray:
     return out
 
 
+def _ray_samples(g: UnitImage, c: np.ndarray, u: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Bicubic samples of ``g`` at ``c + u * dist`` (float32 positions): ``c``, ``u`` (m, 2) a start
+    and a unit direction per ray, ``dist`` (S, m) distances along each; (S, m) float32.
+
+    Samples lie along the first axis, rays along the second: every elementwise step then runs
+    over long rows (m rays) rather than short ones (S samples), several times faster in numpy.
+    """
+    px = np.add(c[:, 0], u[:, 0] * dist, out=np.empty(dist.shape, np.float32), casting="same_kind")
+    py = np.add(c[:, 1], u[:, 1] * dist, out=np.empty(dist.shape, np.float32), casting="same_kind")
+    return g.remap(px, py)
+
+
 def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
                 half_width: float = 2.5, step: float = 0.25, area_half_width: float | None = AREA_HALF_WIDTH):
     """Sub-pixel edge points of dark ellipses on rays through their centres.
@@ -412,57 +424,59 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
     levels : (n, 2) dark and bright levels
     """
     n = centres.shape[0]
+    m = n * n_rays
     t = np.arange(n_rays) * (2 * np.pi / n_rays)
     unit = np.stack([np.cos(t), np.sin(t)], 0)  # (2, K)
     dirs = np.matmul(A, unit).transpose(0, 2, 1)  # (n, K, 2) centre -> approximate edge
     rad = np.hypot(dirs[..., 0], dirs[..., 1])  # (n, K) pixels
-    u = dirs / rad[..., None]
+    u = (dirs / rad[..., None]).reshape(m, 2)  # one row per ray
+    c = np.repeat(centres, n_rays, axis=0)  # (n K, 2)
+    rad = rad.reshape(m)
     offs = np.arange(-half_width, half_width + 1e-9, step)  # (S,)
     S = offs.size
-    dist = np.maximum(rad[..., None] + offs, 0.15 * rad[..., None])  # (n, K, S) distance from centre
-    px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * n_rays, S)
-    py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * n_rays, S)
-    prof = g.remap(px, py)  # (n K, S)
-    inner = g.sample(centres[:, None, :] + 0.35 * dirs)  # (n, K)
+    dist = np.maximum(rad + offs[:, None], 0.15 * rad)  # (S, n K) distance from centre
+    prof = _ray_samples(g, c, u, dist)  # (S, n K)
+    inner = g.remap(centres[:, None, 0] + 0.35 * dirs[..., 0], centres[:, None, 1] + 0.35 * dirs[..., 1])  # (n, K)
     dark = np.median(inner, axis=1)
-    bright = np.median(prof.max(axis=1).reshape(n, n_rays), axis=1)
+    bright = np.median(prof.max(axis=0).reshape(n, n_rays), axis=1)
     level = (0.5 * (dark + bright)).astype(np.float32)
     lev = np.repeat(level, n_rays)
-    above = prof >= lev[:, None]
-    first = np.argmax(above, axis=1)  # first sample at or above the level
-    ok = above[np.arange(n * n_rays), first] & (first > 0) & (first < S - 1)
+    above = prof >= lev
+    first = np.argmax(above, axis=0)  # first sample at or above the level
+    ray = np.arange(m)
+    ok = above[first, ray] & (first > 0) & (first < S - 1)
     ok &= np.repeat((bright - dark) > 0.15, n_rays)
     i1 = np.clip(first, 1, S - 1)
-    flat = prof.reshape(-1)
-    base = np.arange(n * n_rays) * S
-    p0 = flat[base + i1 - 1].astype(np.float64)
-    p1 = flat[base + i1].astype(np.float64)
-    dflat = dist.reshape(-1)
-    d0, d1 = dflat[base + i1 - 1], dflat[base + i1]
+    p0 = prof[i1 - 1, ray].astype(np.float64)
+    p1 = prof[i1, ray].astype(np.float64)
+    d0, d1 = dist[i1 - 1, ray], dist[i1, ray]
     with np.errstate(invalid="ignore", divide="ignore"):
         f = (lev - p0) / (p1 - p0)
     f = np.clip(np.nan_to_num(f, nan=0.5), 0, 1)
-    de = (d0 + f * (d1 - d0)).reshape(n, n_rays)
+    de = d0 + f * (d1 - d0)
     if area_half_width is not None:
-        de = _area_edges(g, centres, u, de, dark, bright, float(area_half_width))
-    edge = centres[:, None, :] + u * de[..., None]
+        de = _area_edges(g, c, u, de, np.repeat(dark, n_rays), np.repeat(bright, n_rays), float(area_half_width))
+    # (n, K, 2), stored as (n, 2, K): the layout whose sums fit_conics has always been given
+    edge = np.stack([(c[:, i] + u[:, i] * de).reshape(n, n_rays) for i in (0, 1)], 1).transpose(0, 2, 1)
     return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
 
 
-def _area_edges(g: UnitImage, centres: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
+def _area_edges(g: UnitImage, c: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
                 bright: np.ndarray, w: float) -> np.ndarray:
-    """Edge distances (n, K) from the centres: where a sharp dark-to-bright step along each ray
-    ``u`` (n, K, 2) would leave the same dark area in ``de +- w`` as the normalised profile."""
+    """Edge distances (m,) along rays from ``c`` in directions ``u`` (m, 2): where a sharp
+    dark-to-bright step would leave the same dark area in ``de +- w`` as the profile normalised by
+    the ray's ``dark`` and ``bright`` levels (m,)."""
     offs = np.linspace(-w, w, int(round(16 * w)) + 1)  # 1/8 pixel
-    dist = np.maximum(de[..., None] + offs, 0.0)  # (n, K, S); clamped only where de <= w (not used)
-    n, k = de.shape
-    px = (centres[:, None, None, 0] + u[..., None, 0] * dist).astype(np.float32).reshape(n * k, -1)
-    py = (centres[:, None, None, 1] + u[..., None, 1] * dist).astype(np.float32).reshape(n * k, -1)
-    prof = g.remap(px, py).reshape(n, k, -1).astype(np.float64)
-    span = np.maximum(bright - dark, 1e-6)[:, None, None]
-    p = np.clip((prof - dark[:, None, None]) / span, 0.0, 1.0)
+    dist = np.maximum(de + offs[:, None], 0.0)  # (S, m); clamped only where de <= w (not used)
+    prof = _ray_samples(g, c, u, dist).astype(np.float64)
+    prof -= dark
+    prof /= np.maximum(bright - dark, 1e-6)
+    p = np.clip(prof, 0.0, 1.0, out=prof)
     h = offs[1] - offs[0]
-    dark_len = h * (np.sum(1.0 - p, axis=-1) - 0.5 * (2.0 - p[..., 0] - p[..., -1]))  # trapezoid rule
+    ends = 2.0 - p[0] - p[-1]
+    np.subtract(1.0, p, out=p)  # dark fraction
+    # trapezoid rule, each ray's samples summed as one contiguous row (numpy's summation order)
+    dark_len = h * (np.sum(p.T.copy(), axis=-1) - 0.5 * ends)
     return np.where(de > w, de - w + dark_len, de)  # tiny circles: the window would cross the centre
 
 
