@@ -471,3 +471,17 @@ def test_unit_image_windows_sample_as_the_full_float_image(dtype):
             assert np.array_equal(u.sample(q), sample(g, q, replicate=True))
             px, py = (q[:, i].astype(np.float32).reshape(20, 10) for i in (0, 1))
             assert np.array_equal(u.remap(px, py), remap_bicubic(g, px, py))
+
+
+def test_image_levels_are_numpys_percentiles():
+    """The robust levels come from one sort of the image sample: bit for bit ``np.percentile``
+    (linear interpolation) of the sample, for 8-bit, 16-bit and float data of any size."""
+    from stereo_fisheye.detect.circles.blobs import _percentiles
+
+    rng = np.random.default_rng(7)
+    for k in range(400):
+        n = int(rng.integers(1, 50_000))
+        x = [rng.integers(0, 256, n), rng.integers(0, 65536, n), rng.normal(0, 1, n)][k % 3].astype(np.float32)
+        got = _percentiles(np.sort(x), (0.5, 99.5))
+        want = np.percentile(x, [0.5, 99.5])
+        assert got.dtype == want.dtype and np.array_equal(got, want)

@@ -30,6 +30,22 @@ N_RAYS = 64  # edge samples per circle
 AREA_HALF_WIDTH = 1.0  # pixels either side of an edge integrated to place it (see edge_points)
 
 
+def _percentiles(s: np.ndarray, q) -> np.ndarray:
+    """``np.percentile(s, q)`` (linear interpolation, bit for bit) of sorted float values ``s``.
+
+    numpy's percentile selects the ranks by partitioning, several times slower than a sort of a
+    float32 image sample; the interpolation between the two order statistics about each virtual
+    rank ``(n - 1) q / 100`` is numpy's: ``a + (b - a) g``, or ``b - (b - a)(1 - g)`` from ``g = 0.5`` on.
+    """
+    n = s.size
+    v = (n - 1) * (np.asarray(q, np.float64) / 100)
+    k = np.floor(v).astype(np.intp)
+    a, b = s[k], s[np.minimum(k + 1, n - 1)]
+    g = v - k
+    d = b - a
+    return np.where(g >= 0.5, b - d * (1 - g), a + d * g)
+
+
 def _levels(image):
     """``(grey, lo, hi, info)``: the checked grey image and its robust dark / bright levels (``lo``
     None for an image without usable contrast); see :func:`normalise_image`."""
@@ -57,8 +73,7 @@ def _levels(image):
     if img.dtype.kind == "f" and not np.all(np.isfinite(img)):
         raise InputError("image has non-finite (NaN or inf) pixel values")
     step = max(1, int(np.sqrt(h * w / 40_000)))
-    sub = img[::step, ::step].astype(np.float32)
-    lo, hi = np.percentile(sub, [0.5, 99.5])
+    lo, hi = _percentiles(np.sort(img[::step, ::step].astype(np.float32), axis=None), (0.5, 99.5))
     full = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(img.dtype, max(abs(hi), abs(lo), 1e-12))
     info = {"level_low": float(lo), "level_high": float(hi), "dtype": str(img.dtype)}
     # a grid needs contrast: at least ~3 % of the full scale (8 grey levels of an 8-bit image)
