@@ -128,19 +128,17 @@ def opencv_rig(rig, ds, L, R, max_theta=None, fit_d=False):
 
 def _projection_difference(truth, cam, theta_max_deg):
     """Field error of ``cam`` against ``truth`` up to ``theta_max_deg`` (no rotation fitted), and the
-    rays of ``truth`` there that ``cam`` cannot project at all."""
+    rays of ``truth`` there that ``cam`` cannot project at all (``compare_cameras``' count)."""
     try:
         c = sf.compare_cameras(truth, cam, fit_rotation=False, theta_max_deg=theta_max_deg, step_px=8.0,
                                uncertainty=False)
-        rms, mx = c.rms, c.max
-    except sf.InputError:
-        rms = mx = float("inf")
-    w, h = truth.image_size
-    uu, vv = np.meshgrid(np.arange(0, w, 8.0), np.arange(0, h, 8.0))
-    ray, ok = truth.unproject_valid(np.stack([uu.ravel(), vv.ravel()], -1))
-    ok &= np.degrees(np.arccos(np.clip(ray[:, 2], -1, 1))) <= theta_max_deg
-    _, ok_b = cam.project_valid(ray[ok])
-    return {"rms": rms, "max": mx, "n_invalid": int((~ok_b).sum())}
+    except sf.InputError:  # no ray in common: every ray of the field is one it cannot project
+        w, h = truth.image_size
+        uu, vv = np.meshgrid(np.arange(0, w, 8.0), np.arange(0, h, 8.0))
+        ray, ok = truth.unproject_valid(np.stack([uu.ravel(), vv.ravel()], -1))
+        ok &= np.degrees(np.arccos(np.clip(ray[:, 2], -1, 1))) <= theta_max_deg
+        return {"rms": float("inf"), "max": float("inf"), "n_invalid": int(ok.sum())}
+    return {"rms": c.rms, "max": c.max, "n_invalid": c.n_unprojectable}
 
 
 def errors(rig, left, right, R, t):

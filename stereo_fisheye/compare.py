@@ -107,6 +107,10 @@ class CameraComparison:
     consistency : dict
         ``mean_chi2`` (2 when consistent), ``frac_within_95`` (0.95 when consistent),
         ``median_sigma_px``; empty without covariances.
+    n_unprojectable : int
+        Grid points of A's field (within ``theta_max_deg``) whose ray B cannot project at all
+        (beyond B's valid range, or invalid inside it): left out of the statistics, which are over
+        the field both cover -- a difference of their own (B's model ends there).
     """
 
     u: np.ndarray
@@ -124,12 +128,13 @@ class CameraComparison:
     sigma: np.ndarray | None = None
     chi2: np.ndarray | None = None
     consistency: dict = field(default_factory=dict)
+    n_unprojectable: int = 0
 
     def summary(self) -> dict:
         """JSON-friendly statistics (no maps)."""
         d = {"rms_px": self.rms, "median_px": self.median, "p95_px": self.p95, "max_px": self.max,
              "n": self.n, "fit_rotation": self.fit_rotation, "rotation_deg": self.rotation_deg,
-             "theta_max_deg": self.theta_max_deg}
+             "theta_max_deg": self.theta_max_deg, "n_unprojectable": self.n_unprojectable}
         if self.consistency:
             d["consistency"] = dict(self.consistency)
         return d
@@ -307,7 +312,7 @@ def compare_cameras(
     step = float(step_px) if step_px is not None else max(w / 64.0, 1.0)
     if not (np.isfinite(step) and 0.5 <= step <= max(w, h)):
         raise InputError(f"step_px must be between 0.5 and the image size, got {step_px}")
-    tmax = min(cam_a.theta_max, cam_b.theta_max)
+    tmax_a = cam_a.theta_max  # A's field asked for; the statistics are over the part B covers too
     if theta_max_deg is None:
         seen = [_observed_deg(c) for c in (cam_a, cam_b)]
         if all(x is not None for x in seen):
@@ -316,21 +321,25 @@ def compare_cameras(
         t = float(theta_max_deg)
         if not (0 < t <= 180):
             raise InputError(f"theta_max_deg must be in (0, 180], got {theta_max_deg}")
-        tmax = min(tmax, np.radians(t))
+        tmax_a = min(tmax_a, np.radians(t))
+    tmax = min(tmax_a, cam_b.theta_max)
     u = np.arange(0.0, w - 0.5, step)
     v = np.arange(0.0, h - 0.5, step)
     uu, vv = np.meshgrid(u, v)
     q = np.stack([uu.ravel(), vv.ravel()], -1)
-    rays, ok = cam_a.unproject_valid(q)
+    rays, ok_a = cam_a.unproject_valid(q)
     with np.errstate(invalid="ignore"):
-        ok &= np.arccos(np.clip(rays[:, 2], -1, 1)) <= tmax
+        th = np.arccos(np.clip(rays[:, 2], -1, 1))
+        ok = ok_a & (th <= tmax)
+        ok_a &= th <= tmax_a
     if ok.sum() < 3:
         raise InputError("no grid point has a ray both cameras can project")
     R = np.eye(3)
     if fit_rotation:
         R = _fit_rotation(cam_b, rays[ok], q[ok])
-    rb = np.where(ok[:, None], rays, [0.0, 0.0, 1.0]) @ R.T
+    rb = np.where(ok_a[:, None], rays, [0.0, 0.0, 1.0]) @ R.T
     qb, okb = cam_b.project_valid(rb, nan_ok=True)
+    n_unprojectable = int((ok_a & ~okb).sum())  # beyond B's valid range, or where B fails inside it
     ok &= okb
     if ok.sum() < 3:
         raise InputError("no grid point has a ray both cameras can project")
@@ -364,5 +373,5 @@ def compare_cameras(
         u=u, v=v, difference=d.reshape(uu.shape), rms=float(np.sqrt(np.mean(dd**2))), median=float(np.median(dd)),
         p95=float(np.percentile(dd, 95)), max=float(dd.max()), n=int(ok.sum()), rotation=R, rotation_deg=ang,
         theta_max_deg=float(np.degrees(tmax)), fit_rotation=bool(fit_rotation), sigma=sigma, chi2=chi2,
-        consistency=consistency,
+        consistency=consistency, n_unprojectable=n_unprojectable,
     )

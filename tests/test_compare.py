@@ -186,6 +186,24 @@ def test_other_models_compare(cam):
     assert c.max > 1 and np.isfinite(c.rms)
 
 
+def test_rays_the_other_model_cannot_project_are_counted(cam):
+    """A 190 degree lens against a perspective model (nothing at or beyond 90 degrees): those rays are
+    counted, not silently dropped; the statistics are over the rest."""
+    from stereo_fisheye.synthetic.render import classic_camera
+
+    wide = classic_camera("equisolid", 190.0, SIZE)
+    pin = sf.CameraModel("perspective", [1.0, 150.0, 150.0, 399.5, 299.5], SIZE)
+    c = sf.compare_cameras(wide, pin, fit_rotation=False, theta_max_deg=95.0)
+    uu, vv = np.meshgrid(c.u, c.v)
+    rays, ok = wide.unproject_valid(np.stack([uu.ravel(), vv.ravel()], -1))
+    th = np.degrees(np.arccos(np.clip(rays[:, 2], -1, 1)))
+    beyond = ok & (th <= 95.0) & (th >= 90.0)
+    assert beyond.sum() > 0 and c.n_unprojectable == int(beyond.sum())
+    assert c.n == int((ok & (th < 90.0)).sum()) and c.summary()["n_unprojectable"] == c.n_unprojectable
+    assert c.theta_max_deg < 90.0  # the statistics: over the field both cover
+    assert sf.compare_cameras(cam, cam).n_unprojectable == 0
+
+
 def test_bad_input(cam):
     other = sf.CameraModel("equidistant", [1.0, 200.0, 200.0, 399.5, 299.5], (800, 600))
     with pytest.raises(sf.InputError, match="image sizes"):

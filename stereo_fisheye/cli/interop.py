@@ -125,6 +125,9 @@ def run_compare(args: argparse.Namespace) -> int:
     print(f"projection difference {args.a} -> {args.b} over {c.n} grid points up to {c.theta_max_deg:.1f} deg"
           + (f", after a fitted rotation of {c.rotation_deg:.4f} deg" if c.fit_rotation else ", no rotation fitted"))
     print(table(rows, ["statistic", "px"]))
+    if c.n_unprojectable:
+        print(f"{c.n_unprojectable} grid points of {args.a} have a ray {args.b} cannot project (its model ends "
+              "there): left out of the statistics above")
     if c.consistency:
         k = c.consistency
         verdict = "agree" if c.within_uncertainty() else "do NOT agree"
