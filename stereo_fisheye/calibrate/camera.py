@@ -517,6 +517,15 @@ def _holdout_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _O
     return float(np.sqrt(sq / max(n, 1)))
 
 
+def _warm_state(prob: _Problem, lens: LensModel, params: np.ndarray, free: np.ndarray) -> State:
+    """``lens`` with ``params`` (``free`` fitted) on a fit's board poses and (fitted) board deflection."""
+    st = State([lens], [params.copy()], [free.copy()], prob.st.R_pose.copy(), prob.st.t_pose.copy(),
+               prob.st.free_pose.copy())
+    if prob.st.warp is not None:  # every view sees the same board
+        st.warp, st.warp_frame, st.free_warp = prob.st.warp.copy(), prob.st.warp_frame, True
+    return st
+
+
 def _holdout_errors(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _Opts,
                     k: int = 5) -> dict[int, tuple[float, int]]:
     """Per held-out view: (sum of squared errors px^2, number of points) of :func:`_holdout_rms`."""
@@ -531,10 +540,7 @@ def _holdout_errors(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts:
     for fold in folds:
         test = np.isin(prob.obs.view, fold) & prob.active
         train = ~np.isin(prob.obs.view, fold) & prob.active
-        st = State([lens], [params.copy()], [stages[-1].copy()], prob.st.R_pose.copy(),
-                        prob.st.t_pose.copy(), prob.st.free_pose.copy())
-        if prob.st.warp is not None:  # the held-out views see the same (fitted) board
-            st.warp, st.warp_frame, st.free_warp = prob.st.warp.copy(), prob.st.warp_frame, True
+        st = _warm_state(prob, lens, params, stages[-1])
         # warm-started from the fit on every view; a held-out rms needs no more than 1e-6 of the cost
         st_tr, _ = levenberg_marquardt(st, _sub(prob.obs, train), None, opts.max_iter, CV_FTOL)
         st_te = st_tr.copy()
@@ -603,10 +609,7 @@ DECENTERING_SCREEN = 0.995
 def _in_sample_rms(mono: _Mono, lens: LensModel, params: np.ndarray, fix, opts: _Opts) -> float:
     """Rms (px) of ``lens`` fitted to the plain fit's points, warm-started from its poses."""
     prob = mono.prob
-    st = State([lens], [params.copy()], [_stages(lens, fix)[-1].copy()], prob.st.R_pose.copy(),
-               prob.st.t_pose.copy(), prob.st.free_pose.copy())
-    if prob.st.warp is not None:
-        st.warp, st.warp_frame, st.free_warp = prob.st.warp.copy(), prob.st.warp_frame, True
+    st = _warm_state(prob, lens, params, _stages(lens, fix)[-1])
     o = _sub(prob.obs, prob.active)
     st, _ = levenberg_marquardt(st, o, None, opts.max_iter, CV_FTOL)
     norms, valid = residual_norms(st, o)
@@ -624,9 +627,7 @@ def _choose_decentering(cal: CameraCalibration, mono: _Mono, vw: _Views, target,
     lens_p = mono.lens
     lens_d = _lens_for(DECENTERED, n_terms)
     params_d = _from_camera(lens_d, cal.camera)
-    m = mono.prob.active
-    norms, valid = residual_norms(mono.prob.st, _sub(mono.prob.obs, m))
-    in_plain = float(np.sqrt(np.mean(norms[valid] ** 2))) if valid.any() else float("nan")
+    in_plain = cal.rms  # the plain fit's rms over its active, valid points
     in_dec = _in_sample_rms(mono, lens_d, params_d, fix, opts)
     screen = {"kannala_brandt": in_plain, DECENTERED: in_dec}
     if np.isfinite(in_plain) and not in_dec < DECENTERING_SCREEN * in_plain:

@@ -228,9 +228,7 @@ def _map_views(fn, n: int, progress=None, parallel: bool = True) -> list:
 
     workers = min(detection_workers(), n) if parallel else 1
     out: list = [None] * n
-    # serial: one core, no fork on this platform, inside a worker already, or in a daemonic process
-    # (a Dask or multiprocessing worker, which may not have children)
-    if workers < 2 or "fork" not in mp.get_all_start_methods() or _JOB or mp.current_process().daemon:
+    if workers < 2 or not _can_fork():
         it: Iterable = range(n) if progress is None else progress(range(n))
         for i in it:
             out[i] = fn(i)

@@ -370,11 +370,6 @@ def _csv_text(rows: Sequence[Mapping]) -> str:
     return "".join(_csv_chunks(_columns(rows), rows))
 
 
-def _numeric_stats(rows: Sequence[Mapping]) -> list[tuple[str, int, float, float, float, float]]:
-    """(column, n, mean, median, min, max) of every numeric measurement column over the ok pairs."""
-    return RowStats(rows).numeric()
-
-
 def summary_json_chunks(head: Mapping, rows: Iterable[Mapping]) -> Iterator[str]:
     """``summary.json`` (``head`` plus ``"pairs"``: the rows), a row at a time."""
     text = to_json(dict(head))
