@@ -89,6 +89,61 @@ def _sigint_ignored_by_children():
         signal.signal(signal.SIGINT, old)
 
 
+class _Interrupts:
+    """Ctrl-C held back while the client is inside a Dask call, and raised as soon as it returns.
+
+    ``distributed`` answers a KeyboardInterrupt that lands inside one of its blocking calls by
+    cancelling the call from its event loop; where the interrupt comes before the call has started,
+    that cancel fails and its traceback is printed from the loop's thread (distributed 2026.11) — a
+    Ctrl-C must end a batch with one line.  So for the batch (``watching``) SIGINT gets a handler
+    that raises at once outside ``shielded()`` sections and, inside one, marks the interrupt and
+    raises when the section ends; the clean-up's sections (``deliver=False``) only swallow it.  The
+    waits for results (``as_completed``) poll in Python and stay outside: Ctrl-C there is immediate.
+    Only in the main thread; elsewhere, and where someone else handles SIGINT, nothing changes."""
+
+    def __init__(self) -> None:
+        self.depth = 0
+        self.pending = False
+
+    @contextlib.contextmanager
+    def watching(self):
+        import signal
+        import threading
+
+        if (threading.current_thread() is not threading.main_thread()
+                or signal.getsignal(signal.SIGINT) is not signal.default_int_handler):
+            yield
+            return
+
+        def handler(signum, frame):
+            if self.depth:
+                self.pending = True
+            else:
+                raise KeyboardInterrupt
+
+        old = signal.signal(signal.SIGINT, handler)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, old)
+            self.depth, self.pending = 0, False
+
+    @contextlib.contextmanager
+    def shielded(self, deliver: bool = True):
+        self.depth += 1
+        try:
+            yield
+        finally:
+            self.depth -= 1
+            if self.depth == 0 and self.pending:
+                self.pending = False
+                if deliver:
+                    raise KeyboardInterrupt
+
+
+interrupts = _Interrupts()
+
+
 def check_workers(workers) -> int:
     """The local cluster's process count: ``workers``, or one per core; a bad value is InputError."""
     n = default_workers() if workers is None else workers

@@ -66,6 +66,7 @@ from .cluster import (
     _device_name,
     _wait_for_a_worker,
     connect,
+    interrupts,
     local_cluster,
 )
 from .lock import _check_folder_rig, _FolderLock, _remove_partial_writes
@@ -160,6 +161,16 @@ class BatchResult:
         return self.out_dir / RESULTS / f"{pair_id}.json"
 
 
+def _interrupts_watched(fn):
+    """Run ``fn`` with Ctrl-C held back inside its Dask calls (see :class:`.cluster._Interrupts`)."""
+    @functools.wraps(fn)
+    def watched(*args, **kwargs):
+        with interrupts.watching():
+            return fn(*args, **kwargs)
+    return watched
+
+
+@_interrupts_watched
 def measure_batch(
     rig,
     pairs,
@@ -327,14 +338,16 @@ def measure_batch(
         skipped = len(ok_of)
 
         if todo and client is None:
-            if scheduler is not None:
-                client = own_client = connect(scheduler, scheduler_timeout)
-                _wait_for_a_worker(client, scheduler, scheduler_timeout)
-            else:
-                own_cluster, client = local_cluster(workers)
-                own_client = client
+            with interrupts.shielded():
+                if scheduler is not None:
+                    client = own_client = connect(scheduler, scheduler_timeout)
+                    _wait_for_a_worker(client, scheduler, scheduler_timeout)
+                else:
+                    own_cluster, client = local_cluster(workers)
+                    own_client = client
         if todo and rectified:
-            job = replace(job, device=_check_device(client, device))
+            with interrupts.shielded():
+                job = replace(job, device=_check_device(client, device))
         dev = job.device
         manifest = {
             "format": BATCH_FORMAT, "version": FORMAT_VERSION, "rig_fingerprint": rig_fp,
@@ -350,11 +363,13 @@ def measure_batch(
         if progress:
             progress(state)
 
-        nthreads = max(1, sum(client.nthreads().values())) if client is not None else 0
+        with interrupts.shielded():
+            nthreads = max(1, sum(client.nthreads().values())) if client is not None else 0
         t_run = time.perf_counter()
         if todo:
             plugin_name = key
-            client.register_plugin(_worker_plugin_class()(key, rig, target), name=plugin_name)
+            with interrupts.shielded():
+                client.register_plugin(_worker_plugin_class()(key, rig, target), name=plugin_name)
             csize = chunk_size or _default_chunk(len(todo), nthreads, job)
             chunks = [todo[i:i + csize] for i in range(0, len(todo), csize)]
             for chunk_rows in _run_chunks(client, chunks, job, window=2 * nthreads + 2):
@@ -401,22 +416,23 @@ def measure_batch(
     finally:
         if spool is not None:
             spool.close()
-        if plugin_name is not None and own_cluster is None:
-            try:
-                client.unregister_worker_plugin(plugin_name)
-            except Exception:  # the client may be gone (interrupt); the plugin dies with the cluster
-                pass
-        if own_client is not None:
-            try:
-                own_client.close(timeout=10)
-            except Exception:
-                pass
-        if own_cluster is not None:
-            try:
-                own_cluster.close(timeout=10)
-            except Exception:
-                pass
-        lock.release()
+        with interrupts.shielded(deliver=False):  # a second Ctrl-C does not cut the clean-up short
+            if plugin_name is not None and own_cluster is None:
+                try:
+                    client.unregister_worker_plugin(plugin_name)
+                except Exception:  # the client may be gone (interrupt); the plugin dies with the cluster
+                    pass
+            if own_client is not None:
+                try:
+                    own_client.close(timeout=10)
+                except Exception:
+                    pass
+            if own_cluster is not None:
+                try:
+                    own_cluster.close(timeout=10)
+                except Exception:
+                    pass
+            lock.release()
 
 
 def _check_outputs(out: Path, tasks: list[PairTask], rig_path, target_path, *, ply: bool, full: bool,
@@ -471,28 +487,35 @@ def _run_chunks(client, chunks: list[list[PairTask]], job: _Job, window: int) ->
     ac = as_completed(loop=client.loop)
 
     def submit(chunk: list[PairTask]):
-        f = client.submit(_run_chunk, chunk, job, pure=False,
-                          key=f"measure-pair-{job.key[-8:]}-{chunk[0].pair_id}-{uuid.uuid4().hex[:6]}")
+        with interrupts.shielded():
+            f = client.submit(_run_chunk, chunk, job, pure=False,
+                              key=f"measure-pair-{job.key[-8:]}-{chunk[0].pair_id}-{uuid.uuid4().hex[:6]}")
         of[f.key] = chunk
         return f
+
+    def result(f):
+        """A finished future's rows (or its exception), released after; Ctrl-C held back meanwhile."""
+        with interrupts.shielded():
+            try:
+                return f.result()
+            finally:
+                f.release()
 
     suspects: list[PairTask] = []
     it = iter(chunks)
     try:
         for chunk in islice(it, window):
             ac.add(submit(chunk))
-        for f in ac:
+        for f in ac:  # waits in Python: Ctrl-C here is immediate
             chunk = of.pop(f.key)
             rows = None
             try:
-                rows = f.result()
+                rows = result(f)
             except Exception as exc:
                 if _worker_lost(exc):
                     suspects.extend(chunk)
                 else:
                     rows = [_record_lost(t, job, exc) for t in chunk]
-            finally:
-                f.release()
             nxt = next(it, None)
             if nxt is not None:
                 ac.add(submit(nxt))
@@ -500,17 +523,19 @@ def _run_chunks(client, chunks: list[list[PairTask]], job: _Job, window: int) ->
                 yield rows
         for t in suspects:
             f = submit([t])
+            for _ in as_completed([f], loop=client.loop):
+                pass
             try:
-                rows = f.result()
+                rows = result(f)
             except Exception as exc:
                 rows = [_record_lost(t, job, exc)]
             finally:
                 of.pop(f.key, None)
-                f.release()
             yield rows
     finally:
-        for f in list(ac.futures):
-            f.cancel()
+        with interrupts.shielded(deliver=False):
+            for f in list(ac.futures):
+                f.cancel()
 
 
 def _worker_lost(exc: BaseException) -> bool:
