@@ -278,6 +278,23 @@ def test_two_boards_in_view_are_refused_not_mixed_up():
         sf.measure_pair(rig, left, right, t)
 
 
+def test_two_checkerboards_in_view_are_refused_one_is_measured():
+    # before: no second-board check for checkerboards, so each side could pick a different board
+    from stereo_fisheye.synthetic import RenderOptions, make_rig, render_view
+
+    rig = make_rig("equisolid", 185, (640, 480), 0.12, seed=1)
+    t = sf.CheckerboardTarget(5, 7, 0.03)
+    c = np.array([0.09, 0.06, 0.0])
+    sides = []
+    for cam, R, tr in ((rig.left, np.eye(3), np.zeros(3)), (rig.right, rig.R, rig.t)):
+        sides.append([render_view(cam, t, R, R @ (np.array(off) - c) + tr, RenderOptions(), seed=0)
+                      for off in ((0, -0.1, 0.35), (0, 0.1, 0.35))])
+    one = sf.measure_pair(rig, sides[0][0], sides[1][0], t)
+    assert one.summary["distances"]["mean_abs_mm"] < 0.5
+    with pytest.raises(sf.MeasurementError, match="more than one checkerboard is in view"):
+        sf.measure_pair(rig, np.minimum(*sides[0]), np.minimum(*sides[1]), t)
+
+
 def test_grazing_views_say_the_uncertainty_is_not_backed():
     from stereo_fisheye.geometry.so3 import rodrigues
     from stereo_fisheye.synthetic import RenderOptions, make_rig, render_view

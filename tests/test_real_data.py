@@ -82,6 +82,16 @@ def test_every_image_is_detected_with_the_whole_board(mono, stereo, target):
         assert np.mean([len(d) == target.n_points for d in dets]) > 0.95
 
 
+def test_no_second_checkerboard_is_seen_in_the_real_views(mono, stereo, target):
+    # the second-board check measure_pair runs must not refuse real single-board views (clutter,
+    # ceiling lights, windows); every third view of each set
+    from stereo_fisheye.detect.checkerboard.detector import other_checkerboards
+
+    for (dets, names), folder in zip((mono, *stereo), (MONO, LEFT, RIGHT)):
+        for d, n in list(zip(dets, names))[::3]:
+            assert other_checkerboards(read_image(folder / n, grey=True), d, target) == 0, n
+
+
 def test_cli_calibrate_mono_set(tmp_path, capsys):
     out = tmp_path / "mono.json"
     rc = main(["calibrate", "--images", str(MONO), "--target", str(TARGET), "-o", str(out), "--no-redetect"])

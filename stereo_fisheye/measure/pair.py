@@ -60,6 +60,7 @@ from .checks import (
 )
 from .plausibility import (
     SWAPPED_HINT,
+    count_other_boards,
     looks_swapped,
     model_sigma,
     pair_check,
@@ -331,11 +332,10 @@ def _check_size(x, cam, name: str, side: str) -> None:
 def default_detector(left, right, target: PlanarTarget, rig: StereoRig):
     """Detect ``target`` in both images with labels that agree.
 
-    Circle grids go through :func:`stereo_fisheye.detect_circle_grid_pair` (bias-corrected with
-    the rig's cameras, right labels matched to the left's); other targets through
-    :func:`stereo_fisheye.detection.detect` on each image.  Returns ``(Detection | None,
-    Detection | None)``.
-    """
+    Circle grids go through :func:`stereo_fisheye.detect_circle_grid_pair` (bias-corrected with the rig's
+    cameras, right labels matched to the left's); other targets through :func:`stereo_fisheye.detection.detect`
+    on each image, a second board in view noted (:func:`.plausibility.count_other_boards`).
+    Returns ``(Detection | None, Detection | None)``."""
     if isinstance(target, CircleGridTarget):
         from ..detect.labels import detect_circle_grid_pair
 
@@ -343,6 +343,7 @@ def default_detector(left, right, target: PlanarTarget, rig: StereoRig):
     from ..detect import detect
 
     dl, dr = detect(left, target, camera=rig.left), detect(right, target, camera=rig.right)
+    count_other_boards((dl, dr), (left, right), target)
     if dl is not None and dr is not None:
         try:
             from ..detect.labels import align_pair_labels

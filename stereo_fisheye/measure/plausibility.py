@@ -55,6 +55,21 @@ def refuse_identical_pixels(left, right, names: tuple[str, str]) -> None:
                                "one image of each camera")
 
 
+def count_other_boards(dets: tuple[Detection | None, Detection | None], images, target) -> None:
+    """Checkerboards: note in each detection's ``info["other_boards"]`` whether its image shows a
+    second whole board (:func:`stereo_fisheye.detect.checkerboard.detector.other_checkerboards`);
+    the circle-grid detector counts them itself."""
+    from ..targets import CheckerboardTarget
+
+    if not isinstance(target, CheckerboardTarget):
+        return
+    from ..detect.checkerboard.detector import other_checkerboards
+
+    for d, img in zip(dets, images):
+        if d is not None:
+            d.info["other_boards"] = other_checkerboards(img, d, target)
+
+
 def refuse_two_boards(dets: tuple[Detection, Detection], names: tuple[str, str], kind: str) -> None:
     for d, name in zip(dets, names):
         if int(d.info.get("other_boards", 0) or 0) > 0:

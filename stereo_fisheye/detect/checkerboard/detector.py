@@ -160,6 +160,50 @@ def detect_checkerboard_verbose(
     return det, diag
 
 
+def other_checkerboards(image: np.ndarray, detection: Detection, target: CheckerboardTarget) -> int:
+    """How many more whole boards of ``target``'s size ``image`` shows beside ``detection``'s (0 or 1).
+
+    A second board in view makes a pair ambiguous: each side may have picked a different one.  The
+    board found is masked (the hull of its corners grown by one and a half of its largest corner
+    spacing, which covers the outer squares).  Outside the mask, saddle points at least a quarter as
+    strong as the board's own corners that show a clean X on a ring (the tests of our own lattice
+    grower) are counted; fewer than half the target's corners (its outer corners, next to the board's
+margin, may fail the ring test) cannot be a second board.  Otherwise the
+    mask is painted with the grey of the rest of the image and OpenCV's lattice search runs on what
+    is left.  Only a second *whole* board is found (the search needs every inner corner).  Run where
+    a pair is measured, not in every detection.
+    """
+    import cv2
+    from scipy.spatial import cKDTree
+
+    if not isinstance(detection, Detection) or len(detection) < 2:
+        return 0
+    grey, g8 = _prepare(image)
+    pts = np.asarray(detection.points, np.float64)
+    tree = cKDTree(pts)
+    gap = float(tree.query(pts, 2)[0][:, 1].max())
+    hull = np.full(g8.shape, 255, np.uint8)
+    cv2.fillConvexPoly(hull, np.round(cv2.convexHull(pts.astype(np.float32))).astype(np.int32), 0)
+    mask = cv2.distanceTransform(hull, cv2.DIST_L2, 3) <= 1.5 * gap
+    if mask.all():
+        return 0
+    smooth = cv2.GaussianBlur(grey, (0, 0), 1.0)
+    cand, strength = _saddle_candidates(smooth, 1.2)
+    if len(cand) < target.n_points:
+        return 0
+    on_board = tree.query(cand)[0] <= 2.5
+    ref = float(np.median(strength[on_board])) if on_board.any() else float(strength.max())
+    outside = ~mask[cand[:, 1].astype(int), cand[:, 0].astype(int)] & (strength >= 0.25 * ref)
+    if outside.sum() < target.n_points:
+        return 0
+    x_ok, _, _ = _ring_test(smooth, cand[outside], 5.0)
+    if x_ok.sum() < target.n_points // 2:  # a board's outer corners may fail the ring test
+        return 0
+    rest = g8.copy()
+    rest[mask] = np.uint8(np.median(g8[~mask]))
+    return int(_opencv_lattice(rest, target, slow=False) is not None)
+
+
 def _own_lattice(smooth: np.ndarray, target: CheckerboardTarget, camera=None) -> _Lattice | None:
     """Our lattice grower: saddle candidates at three scales, the X test, growth from seeds."""
     from scipy.spatial import cKDTree
