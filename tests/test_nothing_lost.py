@@ -256,7 +256,7 @@ def _two_board_pair(offsets):
     from stereo_fisheye.geometry.so3 import rodrigues
     from stereo_fisheye.synthetic import RenderOptions, make_rig, render_view
 
-    rig = make_rig("equisolid", 185, (1280, 960), 0.12, seed=1)
+    rig = make_rig("equisolid", 185, (800, 600), 0.12, seed=1)
     t = sf.CircleGridTarget(7, 9, 0.04, 0.012)
     c = np.array([0.16, 0.12, 0.0])
     sides = []
@@ -299,13 +299,13 @@ def test_grazing_views_say_the_uncertainty_is_not_backed():
     from stereo_fisheye.geometry.so3 import rodrigues
     from stereo_fisheye.synthetic import RenderOptions, make_rig, render_view
 
-    rig = make_rig("equisolid", 185, (1280, 960), 0.12, seed=1)
+    rig = make_rig("equisolid", 185, (800, 600), 0.12, seed=1)
     t = sf.CircleGridTarget(7, 9, 0.04, 0.012)
     c = np.array([0.16, 0.12, 0.0])
     out = {}
     for tilt in (0.0, 76.0):
         R = rodrigues(np.radians([tilt, 0.0, 0.0]))
-        tt = np.array([0.0, 0.0, 0.5]) - R @ c
+        tt = np.array([0.0, 0.0, 0.35]) - R @ c
         imgs = [render_view(rig.left, t, R, tt, RenderOptions(), seed=1),
                 render_view(rig.right, t, rig.R @ R, rig.R @ tt + rig.t, RenderOptions(), seed=1)]
         out[tilt] = sf.measure_pair(rig, *imgs, t)
