@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -19,54 +20,63 @@ from stereo_fisheye.measure.batch.lock import _FolderLock
 from stereo_fisheye.measure.batch.records import LOCK
 
 
-def _contender(folder: str, start: float, results) -> None:
-    """Try to take the lock once at ``start``; inside it, claim a marker that only one may hold."""
+def _contender(trials: list[tuple[str, float]], results) -> None:
+    """For each trial ``(folder, start)``: try to take the lock once at ``start``; inside it, claim a
+    marker that only one may hold.  Puts ``(trial, outcome)``."""
     from pathlib import Path
 
-    lock = _FolderLock(Path(folder))
-    while time.time() < start:
+    for k, (folder, start) in enumerate(trials):
+        results.put((k, _attempt(Path(folder), start)))
+
+
+def _attempt(folder, start: float) -> str:
+    lock = _FolderLock(folder)
+    time.sleep(max(0.0, start - time.time() - 0.05))
+    while time.time() < start:  # the last 50 ms spun, so that the contenders start together
         pass
     try:
         lock.acquire()
     except InputError:
-        results.put("refused")
-        return
+        return "refused"
     marker = os.path.join(folder, "inside")
     try:
         fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
     except FileExistsError:
-        results.put("TWO HOLDERS")
         lock.release()
-        return
+        return "TWO HOLDERS"
     time.sleep(0.2)
     os.close(fd)
     os.unlink(marker)
     lock.release()
-    results.put("held")
+    return "held"
 
 
 def test_concurrent_processes_take_a_stale_lock_one_at_a_time(tmp_path):
+    # 10 trials, each a stale lock (a dead process's) that 8 processes try to take at the same moment;
+    # the same 8 processes run every trial (spawning 8 per trial cost most of the test's time)
     ctx = mp.get_context("spawn")
-    outcomes = []
+    trials = []
+    t0 = time.time() + 4.0  # the contenders' start-up (a fresh interpreter each, the package imported)
     for trial in range(10):
         folder = tmp_path / f"t{trial}"
         folder.mkdir()
         dead = subprocess.Popen([sys.executable, "-c", "pass"])
         dead.wait()
         (folder / LOCK).write_text(json.dumps({"host": socket.gethostname(), "pid": dead.pid}))  # stale
-        q = ctx.Queue()
-        start = time.time() + 1.5
-        procs = [ctx.Process(target=_contender, args=(str(folder), start, q)) for _ in range(8)]
-        for p in procs:
-            p.start()
-        for p in procs:
-            p.join(30)
-        got = [q.get(timeout=5) for _ in procs]
-        outcomes += got
-        assert "TWO HOLDERS" not in got
-        assert "held" in got  # the stale lock was taken over
-        assert not (folder / LOCK).exists()  # the last holder removed it
-    assert outcomes.count("held") >= 6
+        trials.append((str(folder), t0 + 0.6 * trial))
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_contender, args=(trials, q)) for _ in range(8)]
+    for p in procs:
+        p.start()
+    got = [q.get(timeout=60) for _ in range(len(procs) * len(trials))]
+    for p in procs:
+        p.join(30)
+    for k, (folder, _) in enumerate(trials):
+        mine = [o for t, o in got if t == k]
+        assert len(mine) == len(procs)
+        assert "TWO HOLDERS" not in mine
+        assert "held" in mine  # the stale lock was taken over
+        assert not (Path(folder) / LOCK).exists()  # the last holder removed it
 
 
 def test_a_live_holder_is_refused_by_name_and_a_killed_one_leaves_no_lock(tmp_path):
