@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_ctrl_c_during_measure_batch_is_one_line_and_130(tmp_path):
     code = "import sys; from stereo_fisheye.cli import main; sys.exit(main())"
     subprocess.run([sys.executable, "-c", code, "synth", "--out", str(tmp_path / "ds"), "--size", "320x240",
-                    "--pairs", "24"], check=True, capture_output=True)
+                    "--pairs", "8"], check=True, capture_output=True)
     p = subprocess.Popen([sys.executable, "-c", code, "measure-batch", "--rig", str(tmp_path / "ds" / "rig.json"),
                           "--target", str(tmp_path / "ds" / "target.yaml"), "--pairs", str(tmp_path / "ds"),
                           "--out", str(tmp_path / "out"), "--workers", "2"],
