@@ -7,6 +7,7 @@ conic.  Pure maths on arrays; no file I/O.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -135,20 +136,22 @@ class UnitImage:
         self.shape = grey.shape
         self._kept = None  # (x0, y0, x1, y1, window)
 
-    def window(self, x: np.ndarray, y: np.ndarray) -> tuple[int, int, np.ndarray]:
+    def window(self, x: np.ndarray, y: np.ndarray, bounds=None) -> tuple[int, int, np.ndarray]:
         """``(x0, y0, window)``: the converted pixels ``[y0:y1 + 1, x0:x1 + 1]`` that float32
-        positions ``x, y`` need."""
+        positions ``x, y`` need; ``bounds`` ``(x_min, y_min, x_max, y_max)``, when given, must hold
+        every position (a window that holds more gives the same samples) and saves finding them."""
         h, w = self.shape
-        if x.size == 0:
-            lo_xy, hi_xy = np.zeros(2), np.zeros(2)
+        if bounds is not None:
+            ends = tuple(float(v) for v in bounds)
+        elif x.size == 0:
+            ends = (0.0, 0.0, 0.0, 0.0)
         else:
-            lo_xy = np.array([np.min(x), np.min(y)], np.float64)
-            hi_xy = np.array([np.max(x), np.max(y)], np.float64)
-        if not (np.all(np.isfinite(lo_xy)) and np.all(np.isfinite(hi_xy))):
+            ends = (float(np.min(x)), float(np.min(y)), float(np.max(x)), float(np.max(y)))
+        if not all(math.isfinite(v) for v in ends):
             x0, y0, x1, y1 = 0, 0, w - 1, h - 1
         else:
-            x0, y0 = (int(np.clip(np.floor(v) - 2, 0, n - 1)) for v, n in zip(lo_xy, (w, h)))
-            x1, y1 = (int(np.clip(np.floor(v) + 4, 0, n - 1)) for v, n in zip(hi_xy, (w, h)))
+            x0, y0 = (min(max(math.floor(v) - 2, 0), n - 1) for v, n in zip(ends[:2], (w, h)))
+            x1, y1 = (min(max(math.floor(v) + 4, 0), n - 1) for v, n in zip(ends[2:], (w, h)))
         k = self._kept
         if k is not None and k[0] <= x0 and k[1] <= y0 and x1 <= k[2] and y1 <= k[3]:
             return k[0], k[1], k[4]
@@ -157,10 +160,18 @@ class UnitImage:
             self._kept = (x0, y0, x1, y1, win)
         return x0, y0, win
 
-    def remap(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        """As :func:`remap_bicubic` on the full float image (maps of any shape, float32)."""
+    def remap(self, px: np.ndarray, py: np.ndarray, bounds=None, *, shift_maps: bool = False) -> np.ndarray:
+        """As :func:`remap_bicubic` on the full float image (maps of any shape, float32).
+
+        ``bounds``: see :meth:`window`.  ``shift_maps``: the maps (float32 temporaries of the
+        caller) may be moved to the window's origin in place instead of copied.
+        """
         px, py = np.asarray(px, np.float32), np.asarray(py, np.float32)
-        x0, y0, win = self.window(px, py)
+        x0, y0, win = self.window(px, py, bounds)
+        if shift_maps:
+            px -= np.float32(x0)
+            py -= np.float32(y0)
+            return remap_bicubic(win, px, py)
         return remap_bicubic(win, px - np.float32(x0), py - np.float32(y0))
 
     def sample(self, q: np.ndarray) -> np.ndarray:
@@ -399,16 +410,30 @@ def inv_2x2(M: np.ndarray) -> np.ndarray:
     return out
 
 
-def _ray_samples(g: UnitImage, c: np.ndarray, u: np.ndarray, dist: np.ndarray) -> np.ndarray:
+def _ray_samples(g: UnitImage, c: np.ndarray, u: np.ndarray, dist: np.ndarray, bounds=None) -> np.ndarray:
     """Bicubic samples of ``g`` at ``c + u * dist`` (float32 positions): ``c``, ``u`` (m, 2) a start
     and a unit direction per ray, ``dist`` (S, m) distances along each; (S, m) float32.
+    ``bounds``: a box that holds every position, or None (:meth:`UnitImage.window`).
 
     Samples lie along the first axis, rays along the second: every elementwise step then runs
     over long rows (m rays) rather than short ones (S samples), several times faster in numpy.
     """
-    px = np.add(c[:, 0], u[:, 0] * dist, out=np.empty(dist.shape, np.float32), casting="same_kind")
-    py = np.add(c[:, 1], u[:, 1] * dist, out=np.empty(dist.shape, np.float32), casting="same_kind")
-    return g.remap(px, py)
+    step = np.multiply(u[:, 0], dist)  # float64, rounded once to float32 with the start added
+    px = np.add(c[:, 0], step, out=np.empty(dist.shape, np.float32), casting="same_kind")
+    py = np.add(c[:, 1], np.multiply(u[:, 1], dist, out=step), out=np.empty(dist.shape, np.float32),
+                casting="same_kind")
+    return g.remap(px, py, bounds, shift_maps=True)
+
+
+def _median_rows(x: np.ndarray) -> np.ndarray:
+    """``np.median(x, axis=1)`` of finite values (n, k), bit for bit, from one sort: the middle
+    value, or the two middle ones added and halved in the array's type, as numpy's median does
+    (its partition costs more than a sort on rows this short)."""
+    k = x.shape[1]
+    s = np.sort(x, axis=1)
+    if k % 2:
+        return s[:, k // 2]
+    return (s[:, k // 2 - 1] + s[:, k // 2]) / 2
 
 
 def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
@@ -450,10 +475,18 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
     offs = np.arange(-half_width, half_width + 1e-9, step)  # (S,)
     S = offs.size
     dist = np.maximum(rad + offs[:, None], 0.15 * rad)  # (S, n K) distance from centre
-    prof = _ray_samples(g, c, u, dist)  # (S, n K)
-    inner = g.remap(centres[:, None, 0] + 0.35 * dirs[..., 0], centres[:, None, 1] + 0.35 * dirs[..., 1])  # (n, K)
-    dark = np.median(inner, axis=1)
-    bright = np.median(prof.max(axis=0).reshape(n, n_rays), axis=1)
+    # every sample of the refinement lies within the longest ray's reach of a centre: its edge
+    # search, then +- area_half_width about a point of it (+ 1 px: float32 rounding of positions)
+    bounds = None
+    if m:
+        reach = float(np.max(rad)) + half_width + (area_half_width or 0.0) + 1.0
+        bounds = (*(centres.min(axis=0) - reach), *(centres.max(axis=0) + reach))
+    prof = _ray_samples(g, c, u, dist, bounds)  # (S, n K)
+    inner = g.remap(centres[:, None, 0] + 0.35 * dirs[..., 0], centres[:, None, 1] + 0.35 * dirs[..., 1], bounds,
+                    shift_maps=True)  # (n, K)
+    # samples are finite (finite image, bicubic weights), so the medians need no NaN rule
+    dark = _median_rows(inner)
+    bright = _median_rows(prof.max(axis=0).reshape(n, n_rays))
     level = (0.5 * (dark + bright)).astype(np.float32)
     lev = np.repeat(level, n_rays)
     above = prof >= lev
@@ -470,28 +503,48 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
     f = np.clip(np.nan_to_num(f, nan=0.5), 0, 1)
     de = d0 + f * (d1 - d0)
     if area_half_width is not None:
-        de = _area_edges(g, c, u, de, np.repeat(dark, n_rays), np.repeat(bright, n_rays), float(area_half_width))
+        de = _area_edges(g, c, u, de, np.repeat(dark, n_rays), np.repeat(bright, n_rays), float(area_half_width),
+                         bounds)
     # (n, K, 2), stored as (n, 2, K): the layout whose sums fit_conics has always been given
     edge = np.stack([(c[:, i] + u[:, i] * de).reshape(n, n_rays) for i in (0, 1)], 1).transpose(0, 2, 1)
     return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
 
 
+def _column_sums(p: np.ndarray) -> np.ndarray:
+    """Sums over the first axis of ``p`` (n, m) float64, added in the order numpy's ``sum`` adds a
+    contiguous row of n values (pairwise: eight running sums combined as a tree, then the rest),
+    so each ray's sum is what summing its samples alone gives, bit for bit, without a transposed copy.
+    """
+    n = p.shape[0]
+    if n < 8 or n > 128:  # numpy sums these as one plain loop or in blocks of 128: its own sum, row by row
+        return np.sum(np.ascontiguousarray(p.T), axis=-1)
+    k = n - n % 8
+    r = p[:8].copy()
+    for i in range(8, k, 8):
+        r += p[i:i + 8]
+    r = r[0::2] + r[1::2]  # ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    r = r[0::2] + r[1::2]
+    out = r[0] + r[1]
+    for i in range(k, n):
+        out += p[i]
+    return out
+
+
 def _area_edges(g: UnitImage, c: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
-                bright: np.ndarray, w: float) -> np.ndarray:
+                bright: np.ndarray, w: float, bounds=None) -> np.ndarray:
     """Edge distances (m,) along rays from ``c`` in directions ``u`` (m, 2): where a sharp
     dark-to-bright step would leave the same dark area in ``de +- w`` as the profile normalised by
-    the ray's ``dark`` and ``bright`` levels (m,)."""
+    the ray's ``dark`` and ``bright`` levels (m,).  ``bounds``: as :func:`_ray_samples`."""
     offs = np.linspace(-w, w, int(round(16 * w)) + 1)  # 1/8 pixel
     dist = np.maximum(de + offs[:, None], 0.0)  # (S, m); clamped only where de <= w (not used)
-    prof = _ray_samples(g, c, u, dist).astype(np.float64)
+    prof = _ray_samples(g, c, u, dist, bounds).astype(np.float64)
     prof -= dark
     prof /= np.maximum(bright - dark, 1e-6)
     p = np.clip(prof, 0.0, 1.0, out=prof)
     h = offs[1] - offs[0]
     ends = 2.0 - p[0] - p[-1]
     np.subtract(1.0, p, out=p)  # dark fraction
-    # trapezoid rule, each ray's samples summed as one contiguous row (numpy's summation order)
-    dark_len = h * (np.sum(p.T.copy(), axis=-1) - 0.5 * ends)
+    dark_len = h * (_column_sums(p) - 0.5 * ends)  # trapezoid rule
     return np.where(de > w, de - w + dark_len, de)  # tiny circles: the window would cross the centre
 
 

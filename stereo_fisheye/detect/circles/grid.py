@@ -72,9 +72,9 @@ def neighbour_edges(blobs: Blobs, ratio: float, k: int = 8):
     area_ratio = blobs.area[a] / blobs.area[b]
     ok = (dist > DIST_LO) & (dist < DIST_HI) & (area_ratio < 3.0) & (area_ratio > 1 / 3.0)
     # each blob's own ellipse must agree on the distance too (guards against odd pairs)
+    W_own = inv_2x2(sqrtm_2x2(4.0 * blobs.cov))  # once per blob, not per pair
     for s in (a, b):
-        Ws = inv_2x2(sqrtm_2x2(4.0 * blobs.cov[s]))
-        ds = np.linalg.norm(np.einsum("nij,nj->ni", Ws, d), axis=1) / ratio
+        ds = np.linalg.norm(np.einsum("nij,nj->ni", W_own[s], d), axis=1) / ratio
         ok &= (ds > DIST_LO * 0.9) & (ds < DIST_HI * 1.1)
     a, b, dn, dist = a[ok], b[ok], dn[ok], dist[ok]
     ang = np.arctan2(dn[:, 1], dn[:, 0])
@@ -125,8 +125,11 @@ def grow_lattice(nbrs: list, allowed: np.ndarray, seed: int, ref: float):
     Returns ``(index, ab, bad)``: the labelled blobs, their lattice coordinates and the blobs
     involved in a conflict (reached with two labels, or two blobs for one label).
     """
-    half_pi = math.pi / 2
-    two_pi = 2 * math.pi
+    pi = math.pi
+    half_pi = pi / 2
+    two_pi = 2 * pi
+    tol = float(ANGLE_TOL)  # a Python float: comparisons with a numpy scalar are slow
+    sin, cos = math.sin, math.cos
     ok = allowed.tolist()
     label: dict[int, tuple[int, int]] = {seed: (0, 0)}
     owner: dict[tuple[int, int], int] = {(0, 0): seed}
@@ -143,15 +146,15 @@ def grow_lattice(nbrs: list, allowed: np.ndarray, seed: int, ref: float):
         for w, a in nbrs[v]:
             if not ok[w]:
                 continue
-            rel = (a - r + math.pi) % two_pi - math.pi
+            rel = (a - r + pi) % two_pi - pi
             m = round(rel / half_pi)
             dev = rel - m * half_pi
-            if abs(dev) < ANGLE_TOL:
+            if -tol < dev < tol:
                 slot = m % 4
                 count[slot] += 1
                 hit[slot] = (w, a)
-                s_sin += math.sin(dev)
-                s_cos += math.cos(dev)
+                s_sin += sin(dev)
+                s_cos += cos(dev)
         if not any(count):
             continue
         # local refinement of the reference angle from all neighbours that fit
