@@ -196,45 +196,59 @@ class Blobs:
         return Blobs(self.centres[idx], self.cov[idx], self.area[idx])
 
 
-def _filled_moments(contours: list, rects: np.ndarray) -> np.ndarray:
+def _shelves(ww: np.ndarray, hh: np.ndarray, width: int):
+    """Top-left corners (n, 2) of rectangles ``ww x hh`` packed on shelves of ``width`` (tallest
+    first, left to right, one pixel apart), the shelves ``[(top, height, items)]`` and the height."""
+    n = ww.size
+    order = np.argsort(-hh, kind="stable")
+    ends = np.cumsum(ww[order] + 1)  # one past each right end, were they all in one row
+    pos = np.zeros((n, 2), np.int64)
+    shelves = []
+    r0 = top = base = 0
+    while r0 < n:  # a shelf takes the items whose right end stays within the width (at least one)
+        r1 = max(r0 + 1, int(np.searchsorted(ends, base + width + 1, side="right")))
+        idx = order[r0:r1]
+        pos[idx, 0] = ends[r0:r1] - (ww[idx] + 1) - base
+        pos[idx, 1] = top
+        sh = int(hh[order[r0]])
+        shelves.append((top, sh, idx))
+        top += sh
+        base = int(ends[r1 - 1])
+        r0 = r1
+    return pos, shelves, top
+
+
+def _filled_moments(pts: np.ndarray, starts: np.ndarray, sizes: np.ndarray, rects: np.ndarray) -> np.ndarray:
     """Raw pixel moments ``(m00, m10, m01, m20, m11, m02)`` (n, 6) of filled contours, each in the
-    frame of its bounding rectangle ``rects`` (n, 4: x, y, w, h).
+    frame of its bounding rectangle ``rects`` (n, 4: x, y, w, h); contour ``i`` is
+    ``pts[starts[i]:starts[i] + sizes[i]]`` (int32 points (N, 2)).
 
     All contours are drawn in one call, side by side on shelves of one canvas (one pixel apart, so
     no two fills touch), and the moments are summed from the canvas' column sums: integer sums,
-    exact in float64, the same numbers as ``cv2.moments(..., binaryImage=True)`` of each contour
-    drawn alone.
+    exact in float64 (so the layout does not matter), the same numbers as
+    ``cv2.moments(..., binaryImage=True)`` of each contour drawn alone.
     """
     import cv2
 
-    n = len(contours)
-    ww, hh = rects[:, 2].tolist(), rects[:, 3].tolist()
-    width = max(1024, max(ww) + 1)
-    order = np.argsort(-rects[:, 3], kind="stable").tolist()  # tallest first: little waste per shelf
-    pos = np.zeros((n, 2), np.int64)
-    shelves = []  # (top, height, first slot in ``order``)
-    x = top = shelf_h = 0
-    for r, i in enumerate(order):
-        if r == 0 or x + ww[i] > width:
-            top += shelf_h
-            x, shelf_h = 0, hh[i]
-            shelves.append((top, shelf_h, r))
-        pos[i] = (x, top)
-        x += ww[i] + 1
-    canvas = np.zeros((top + shelf_h, width), np.uint8)
-    shift = pos - rects[:, :2]
-    cv2.drawContours(canvas, [c + shift[i] for i, c in enumerate(contours)], -1, 1, -1)
+    n = rects.shape[0]
+    ww, hh = rects[:, 2], rects[:, 3]
+    width = max(1024, int(ww.max()) + 1)
+    pos, shelves, height = _shelves(ww, hh, width)
+    canvas = np.zeros((height, width), np.uint8)
+    # every contour moved to its place (one addition over all points), drawn as views of one array
+    sel = np.repeat(starts, sizes) + (np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes))
+    moved = pts[sel] + np.repeat((pos - rects[:, :2]).astype(np.int32), sizes, axis=0)
+    cuts = np.cumsum(sizes).tolist()
+    cv2.drawContours(canvas, [moved[a:b] for a, b in zip([0] + cuts[:-1], cuts)], -1, 1, -1)
     out = np.zeros((n, 6))
-    order_a = np.asarray(order, np.int64)
-    for k, (t0, sh, r0) in enumerate(shelves):
-        r1 = shelves[k + 1][2] if k + 1 < len(shelves) else n
-        idx = order_a[r0:r1]  # left to right on this shelf
-        band = canvas[t0:t0 + sh].astype(np.float64)
+    x_all = np.arange(width, dtype=np.float64)
+    for top, sh, idx in shelves:  # idx: the shelf's contours, left to right
+        band = canvas[top:top + sh].astype(np.float64)
         y = np.arange(sh, dtype=np.float64)
         c0, c1, c2 = band.sum(0), y @ band, (y * y) @ band  # per column: count, sum y, sum y^2
-        starts = pos[idx, 0]
-        xl = np.arange(width, dtype=np.float64) - np.repeat(starts, np.diff(np.append(starts, width)))
-        sums = np.add.reduceat(np.stack([c0, xl * c0, c1, xl * xl * c0, xl * c1, c2], 0), starts, axis=1)
+        left = pos[idx, 0]
+        xl = x_all - np.repeat(left, np.diff(np.append(left, width)))
+        sums = np.add.reduceat(np.stack([c0, xl * c0, c1, xl * xl * c0, xl * c1, c2], 0), left, axis=1)
         out[idx] = sums.T
     return out
 
@@ -247,12 +261,14 @@ def _contour_moments(mask: np.ndarray, max_area: float):
     contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if hier is None or len(contours) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros((0, 4), np.int64)
+    # every contour's points in one array; bounding rectangles of the outer ones at once (as
+    # cv2.boundingRect of integer points)
+    sizes = np.fromiter(map(len, contours), np.int64, len(contours))
+    starts = np.cumsum(sizes) - sizes
+    pts = np.concatenate(contours).reshape(-1, 2)
     outer = np.flatnonzero(hier[0][:, 3] < 0)
-    # bounding rectangles of all outer contours at once (as cv2.boundingRect of integer points)
-    sizes = np.array([len(contours[i]) for i in outer], np.int64)
-    pts = np.concatenate([contours[i] for i in outer]).reshape(-1, 2).astype(np.int64)
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    lo, hi = np.minimum.reduceat(pts, starts, axis=0), np.maximum.reduceat(pts, starts, axis=0)
+    lo = np.minimum.reduceat(pts, starts, axis=0)[outer].astype(np.int64)
+    hi = np.maximum.reduceat(pts, starts, axis=0)[outer].astype(np.int64)
     rects = np.concatenate([lo, hi - lo + 1], axis=1)
     x, y, bw, bh = rects.T
     ok = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (bw * bh >= MIN_AREA) & (bw * bh <= 2 * max_area)
@@ -263,7 +279,7 @@ def _contour_moments(mask: np.ndarray, max_area: float):
         keep, rects = keep[sel], rects[sel]
     if keep.size == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), rects
-    m00, m10, m01, m20, m11, m02 = _filled_moments([contours[i] for i in keep], rects).T
+    m00, m10, m01, m20, m11, m02 = _filled_moments(pts, starts[keep], sizes[keep], rects).T
     # central moments as cv2.moments forms them, then per pixel (+ 1/12: a pixel's own spread)
     area = m00
     with np.errstate(invalid="ignore", divide="ignore"):
