@@ -252,11 +252,11 @@ def _detect(grey: np.ndarray, g: UnitImage, target: CircleGridTarget, camera: Ca
     A0 = 2.0 * sqrtm_2x2(blobs.cov[idx])
     c, A, edges, wts, rms, levels, ok = refine_ellipses(g, blobs.centres[idx], A0)
     # the sub-pixel centre must stay close to the blob's: otherwise the edges were not this circle's
-    minor = ellipse_params(c, A)[:, 3]
-    ok &= np.linalg.norm(c - blobs.centres[idx], axis=1) < 0.25 * minor + 0.5
+    ellipses = ellipse_params(c, A)  # row by row: those of the circles kept are these rows
+    ok &= np.linalg.norm(c - blobs.centres[idx], axis=1) < 0.25 * ellipses[:, 3] + 0.5
     # edges that do not fit an ellipse: a circle partly hidden (occluder, glare) -- its centre is off
     ok &= rms < max(MAX_EDGE_RMS, 4.0 * float(np.median(rms[ok])) if ok.any() else MAX_EDGE_RMS)
-    c, A, edges, wts, rms, levels, ab = c[ok], A[ok], edges[ok], wts[ok], rms[ok], levels[ok], ab[ok]
+    c, A, edges, wts, rms, levels, ab, ellipses = (x[ok] for x in (c, A, edges, wts, rms, levels, ab, ellipses))
     if len(c) < MIN_POINTS:
         info["reason"] = "too few circles with clean edges"
         return None
@@ -268,11 +268,11 @@ def _detect(grey: np.ndarray, g: UnitImage, target: CircleGridTarget, camera: Ca
     ids = cr[:, 1] * target.cols + cr[:, 0]
     info["label_options"] = int(n_options)
     order = np.argsort(ids)
-    ids, c, A, edges, wts, rms = ids[order], c[order], A[order], edges[order], wts[order], rms[order]
+    ids, c, edges, wts, rms, ellipses = (x[order] for x in (ids, c, edges, wts, rms, ellipses))
     quality = 1.0 / (1.0 + rms / 0.05)
     info["edge_rms_px_median"] = float(np.median(rms))
     info["bias_corrected"] = False
-    raw = Detection(c, ids, (w, h), quality=quality, ellipses=ellipse_params(c, A), info=info, edges=(edges, wts))
+    raw = Detection(c, ids, (w, h), quality=quality, ellipses=ellipses, info=info, edges=(edges, wts))
     if camera is None:
         return raw
     return _corrected(raw, target, camera, info)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .blobs import Blobs, inv_2x2, sqrtm_2x2
+from .blobs import Blobs, _median_rows, inv_2x2, sqrtm_2x2
 
 # lattice steps in the order of their direction angle: +a, +b, -a, -b (b = a turned by +90 deg in
 # (u, v) coordinates, i.e. clockwise on the screen)
@@ -88,12 +88,21 @@ def _wrap(x):
     return (x + np.pi) % (2 * np.pi) - np.pi
 
 
-def _adjacency(n, ii, jj, aa, dd):
-    order = np.argsort(ii, kind="stable")
-    ii, jj, aa, dd = ii[order], jj[order], aa[order], dd[order]
-    starts = np.searchsorted(ii, np.arange(n + 1))
-    return [(jj[starts[v]:starts[v + 1]], aa[starts[v]:starts[v + 1]], dd[starts[v]:starts[v + 1]])
-            for v in range(n)]
+class _Adjacency:
+    """The edges ``(ii -> jj, angle aa, distance dd)`` grouped by their first blob: ``adj[v]`` is
+    ``(neighbours, angles, distances)`` of blob ``v`` (arrays), ``lists[v]`` its ``(neighbour,
+    angle)`` pairs as Python numbers (what :func:`grow_lattice` walks)."""
+
+    def __init__(self, n, ii, jj, aa, dd):
+        order = np.argsort(ii, kind="stable")
+        self.jj, self.aa, self.dd = jj[order], aa[order], dd[order]
+        self.starts = np.searchsorted(ii[order], np.arange(n + 1)).tolist()
+        j, a, st = self.jj.tolist(), self.aa.tolist(), self.starts
+        self.lists = [list(zip(j[st[v]:st[v + 1]], a[st[v]:st[v + 1]])) for v in range(n)]
+
+    def __getitem__(self, v):
+        a, b = self.starts[v], self.starts[v + 1]
+        return self.jj[a:b], self.aa[a:b], self.dd[a:b]
 
 
 def _cross_score(nbrs, angs, dists):
@@ -193,8 +202,8 @@ def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int =
         return None
     allowed = np.ones(n, bool)
     degree = np.bincount(ii, minlength=n)
-    adj = _adjacency(n, ii, jj, aa, dd)
-    nbrs = [list(zip(a[0].tolist(), a[1].tolist())) for a in adj]
+    adj = _Adjacency(n, ii, jj, aa, dd)
+    nbrs = adj.lists
     # seeds: blobs with a full cross of neighbours, nearest the middle of the well-connected blobs
     # first (scores computed lazily: most images need one seed)
     cand = np.flatnonzero(degree >= 4)
@@ -205,7 +214,7 @@ def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int =
     best: Lattice | None = None
     tried = 0
     visited = np.zeros(n, bool)
-    med = np.median(blobs.centres[cand], axis=0)
+    med = _median_rows(blobs.centres[cand].T)
     order = cand[np.argsort(np.linalg.norm(blobs.centres[cand] - med, axis=1))]
     refs = np.zeros(n)
     scored = 0
