@@ -442,14 +442,20 @@ def _ray_samples(g: UnitImage, c: np.ndarray, u: np.ndarray, dist: np.ndarray, b
 
 
 def _median_rows(x: np.ndarray) -> np.ndarray:
-    """``np.median(x, axis=1)`` of finite values (n, k), bit for bit, from one sort: the middle
-    value, or the two middle ones added and halved in the array's type, as numpy's median does
-    (its partition costs more than a sort on rows this short)."""
-    k = x.shape[1]
-    s = np.sort(x, axis=1)
-    if k % 2:
-        return s[:, k // 2]
-    return (s[:, k // 2 - 1] + s[:, k // 2]) / 2
+    """``np.median(x, axis=-1)`` of rows (..., k), k >= 1, bit for bit, from one sort: the middle
+    value, or the two middle ones added and halved in the array's type, as numpy's median does (its
+    partition costs more than a sort on rows this short); NaN where a row holds a NaN."""
+    k = x.shape[-1]
+    s = np.sort(x, axis=-1)  # NaNs last
+    med = s[..., k // 2] if k % 2 else (s[..., k // 2 - 1] + s[..., k // 2]) / 2
+    return np.where(np.isnan(s[..., -1]), s[..., -1], med)
+
+
+def _nan_to_num(x: np.ndarray, nan: float) -> np.ndarray:
+    """``np.nan_to_num(x, nan=nan)`` of a float array (infinities to the largest finite values),
+    the same numbers in three array operations instead of numpy's general ones."""
+    big = np.finfo(x.dtype).max
+    return np.clip(np.where(np.isnan(x), nan, x), -big, big)
 
 
 def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
@@ -500,7 +506,6 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
     prof = _ray_samples(g, c, u, dist, bounds)  # (S, n K)
     inner = g.remap(centres[:, None, 0] + 0.35 * dirs[..., 0], centres[:, None, 1] + 0.35 * dirs[..., 1], bounds,
                     shift_maps=True)  # (n, K)
-    # samples are finite (finite image, bicubic weights), so the medians need no NaN rule
     dark = _median_rows(inner)
     bright = _median_rows(prof.max(axis=0).reshape(n, n_rays))
     level = (0.5 * (dark + bright)).astype(np.float32)
@@ -516,7 +521,7 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
     d0, d1 = dist[i1 - 1, ray], dist[i1, ray]
     with np.errstate(invalid="ignore", divide="ignore"):
         f = (lev - p0) / (p1 - p0)
-    f = np.clip(np.nan_to_num(f, nan=0.5), 0, 1)
+    f = np.clip(_nan_to_num(f, 0.5), 0, 1)
     de = d0 + f * (d1 - d0)
     if area_half_width is not None:
         de = _area_edges(g, c, u, de, np.repeat(dark, n_rays), np.repeat(bright, n_rays), float(area_half_width),
@@ -630,10 +635,10 @@ def ellipse_params(centre: np.ndarray, A: np.ndarray) -> np.ndarray:
 def _inliers(ok: np.ndarray, res: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weights (n, K) of the rays kept: valid and within 5 mean absolute residuals (under weights
     ``w``, at least 0.15 px) of their ellipse."""
-    r_abs = np.abs(np.nan_to_num(res, nan=0.0))
+    r_abs = np.abs(_nan_to_num(res, 0.0))
     mad = (r_abs * w).sum(1) / np.maximum(w.sum(1), 1)  # mean absolute residual
     thr = np.maximum(5.0 * mad, 0.15)
-    return (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
+    return (ok & (np.abs(_nan_to_num(res, 1e9)) < thr[:, None])).astype(np.float64)
 
 
 def refine_ellipses(g: UnitImage, centres: np.ndarray, A: np.ndarray, iterations: int = 1):

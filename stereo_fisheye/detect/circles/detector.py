@@ -41,6 +41,7 @@ from ..detection import Detection
 from .bias import board_pose, edge_rays, fit_circles_in_space
 from .blobs import (
     UnitImage,
+    _median_rows,
     ellipse_params,
     find_blobs,
     merge_blobs,
@@ -255,7 +256,7 @@ def _detect(grey: np.ndarray, g: UnitImage, target: CircleGridTarget, camera: Ca
     ellipses = ellipse_params(c, A)  # row by row: those of the circles kept are these rows
     ok &= np.linalg.norm(c - blobs.centres[idx], axis=1) < 0.25 * ellipses[:, 3] + 0.5
     # edges that do not fit an ellipse: a circle partly hidden (occluder, glare) -- its centre is off
-    ok &= rms < max(MAX_EDGE_RMS, 4.0 * float(np.median(rms[ok])) if ok.any() else MAX_EDGE_RMS)
+    ok &= rms < max(MAX_EDGE_RMS, 4.0 * float(_median_rows(rms[ok])) if ok.any() else MAX_EDGE_RMS)
     c, A, edges, wts, rms, levels, ab, ellipses = (x[ok] for x in (c, A, edges, wts, rms, levels, ab, ellipses))
     if len(c) < MIN_POINTS:
         info["reason"] = "too few circles with clean edges"
@@ -270,7 +271,7 @@ def _detect(grey: np.ndarray, g: UnitImage, target: CircleGridTarget, camera: Ca
     order = np.argsort(ids)
     ids, c, edges, wts, rms, ellipses = (x[order] for x in (ids, c, edges, wts, rms, ellipses))
     quality = 1.0 / (1.0 + rms / 0.05)
-    info["edge_rms_px_median"] = float(np.median(rms))
+    info["edge_rms_px_median"] = float(_median_rows(rms))
     info["bias_corrected"] = False
     raw = Detection(c, ids, (w, h), quality=quality, ellipses=ellipses, info=info, edges=(edges, wts))
     if camera is None:
