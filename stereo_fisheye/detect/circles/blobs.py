@@ -243,14 +243,9 @@ def _filled_moments(pts: np.ndarray, starts: np.ndarray, sizes: np.ndarray, rect
     out = np.zeros((n, 6))
     x_all = np.arange(width, dtype=np.float64)
     for top, sh, idx in shelves:  # idx: the shelf's contours, left to right
-        band = canvas[top:top + sh]
-        # per column: count, sum y, sum y^2 -- integers, exact in float32 while below 2^24
-        # (sum y^2 < sh^3 / 3: shelves up to 360 rows), else summed in float64
-        ft = np.float32 if sh <= 360 else np.float64
-        y = np.arange(sh, dtype=ft)
-        bf = band.astype(ft)
-        c0 = cv2.reduce(band, 0, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel().astype(np.float64)
-        c1, c2 = (y @ bf).astype(np.float64), ((y * y) @ bf).astype(np.float64)
+        band = canvas[top:top + sh].astype(np.float64)
+        y = np.arange(sh, dtype=np.float64)
+        c0, c1, c2 = band.sum(0), y @ band, (y * y) @ band  # per column: count, sum y, sum y^2
         left = pos[idx, 0]
         xl = x_all - np.repeat(left, np.diff(np.append(left, width)))
         sums = np.add.reduceat(np.stack([c0, xl * c0, c1, xl * xl * c0, xl * c1, c2], 0), left, axis=1)
