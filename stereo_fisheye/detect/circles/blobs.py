@@ -427,18 +427,21 @@ def inv_2x2(M: np.ndarray) -> np.ndarray:
 
 
 def _ray_samples(g: UnitImage, c: np.ndarray, u: np.ndarray, dist: np.ndarray, bounds=None) -> np.ndarray:
-    """Bicubic samples of ``g`` at ``c + u * dist`` (float32 positions): ``c``, ``u`` (m, 2) a start
-    and a unit direction per ray, ``dist`` (S, m) distances along each; (S, m) float32.
-    ``bounds``: a box that holds every position, or None (:meth:`UnitImage.window`).
+    """Bicubic samples of ``g`` at ``c + u * dist`` (float32 positions): ``c``, ``u`` (2, m) a start
+    and a unit direction per ray (x and y rows, each contiguous), ``dist`` (S, m) distances along
+    each; (S, m) float32.  ``bounds``: a box that holds every position, or None
+    (:meth:`UnitImage.window`).
 
     Samples lie along the first axis, rays along the second: every elementwise step then runs
     over long rows (m rays) rather than short ones (S samples), several times faster in numpy.
     """
-    step = np.multiply(u[:, 0], dist)  # float64, rounded once to float32 with the start added
-    px = np.add(c[:, 0], step, out=np.empty(dist.shape, np.float32), casting="same_kind")
-    py = np.add(c[:, 1], np.multiply(u[:, 1], dist, out=step), out=np.empty(dist.shape, np.float32),
-                casting="same_kind")
-    return g.remap(px, py, bounds, shift_maps=True)
+    maps = []
+    step = np.empty(dist.shape)
+    for i in (0, 1):  # in float64, rounded once to float32
+        np.multiply(u[i], dist, out=step)
+        step += c[i]
+        maps.append(step.astype(np.float32))
+    return g.remap(maps[0], maps[1], bounds, shift_maps=True)
 
 
 def _median_rows(x: np.ndarray) -> np.ndarray:
@@ -491,8 +494,8 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
     unit = np.stack([np.cos(t), np.sin(t)], 0)  # (2, K)
     dirs = np.matmul(A, unit).transpose(0, 2, 1)  # (n, K, 2) centre -> approximate edge
     rad = np.hypot(dirs[..., 0], dirs[..., 1])  # (n, K) pixels
-    u = (dirs / rad[..., None]).reshape(m, 2)  # one row per ray
-    c = np.repeat(centres, n_rays, axis=0)  # (n K, 2)
+    u = np.ascontiguousarray((dirs / rad[..., None]).reshape(m, 2).T)  # (2, n K): x and y of each ray
+    c = np.repeat(centres.T, n_rays, axis=1)  # (2, n K)
     rad = rad.reshape(m)
     offs = np.arange(-half_width, half_width + 1e-9, step)  # (S,)
     S = offs.size
@@ -527,7 +530,7 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
         de = _area_edges(g, c, u, de, np.repeat(dark, n_rays), np.repeat(bright, n_rays), float(area_half_width),
                          bounds)
     # (n, K, 2), stored as (n, 2, K): the layout whose sums fit_conics has always been given
-    edge = np.stack([(c[:, i] + u[:, i] * de).reshape(n, n_rays) for i in (0, 1)], 1).transpose(0, 2, 1)
+    edge = np.stack([(c[i] + u[i] * de).reshape(n, n_rays) for i in (0, 1)], 1).transpose(0, 2, 1)
     return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
 
 
@@ -553,7 +556,7 @@ def _column_sums(p: np.ndarray) -> np.ndarray:
 
 def _area_edges(g: UnitImage, c: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
                 bright: np.ndarray, w: float, bounds=None) -> np.ndarray:
-    """Edge distances (m,) along rays from ``c`` in directions ``u`` (m, 2): where a sharp
+    """Edge distances (m,) along rays from ``c`` in directions ``u`` (2, m): where a sharp
     dark-to-bright step would leave the same dark area in ``de +- w`` as the profile normalised by
     the ray's ``dark`` and ``bright`` levels (m,).  ``bounds``: as :func:`_ray_samples`."""
     offs = np.linspace(-w, w, int(round(16 * w)) + 1)  # 1/8 pixel
