@@ -115,3 +115,20 @@ def test_unit_image_bounds_and_shifted_maps_give_the_same_samples():
         px, py = q[0].copy(), q[1].copy()
         assert np.array_equal(u.remap(px, py, bounds, shift_maps=True), want)
         assert np.array_equal(u.remap(q[0], q[1], bounds), want)  # the kept window serves it
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+def test_image_levels_are_the_percentiles_of_the_subsample(dtype):
+    """8- and 16-bit images are sorted as integers (radix sort), floats as float32: either way the
+    levels are np.percentile (0.5, 99.5) of the float32 subsample, bit for bit."""
+    from stereo_fisheye.detect.circles.blobs import _levels
+
+    rng = np.random.default_rng(9)
+    for k in range(12):
+        h, w = (int(v) for v in rng.integers(16, 700, 2))
+        top = {np.uint8: 255, np.uint16: 65535, np.float32: 3.0}[dtype]
+        img = (rng.beta(0.5, 0.5, (h, w)) * top).astype(dtype)
+        _, lo, hi, _ = _levels(img)
+        step = max(1, int(np.sqrt(h * w / 40_000)))
+        want = np.percentile(img[::step, ::step].astype(np.float32), [0.5, 99.5])
+        assert lo == want[0] and hi == want[1]
