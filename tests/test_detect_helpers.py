@@ -119,8 +119,8 @@ def test_unit_image_bounds_and_shifted_maps_give_the_same_samples():
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
 def test_image_levels_are_the_percentiles_of_the_subsample(dtype):
-    """8- and 16-bit images are sorted as integers (radix sort), floats as float32: either way the
-    levels are np.percentile (0.5, 99.5) of the float32 subsample, bit for bit."""
+    """The levels are np.percentile (0.5, 99.5) of the float32 subsample, bit for bit, for 8-bit,
+    16-bit and float images."""
     from stereo_fisheye.detect.circles.blobs import _levels
 
     rng = np.random.default_rng(9)

@@ -74,12 +74,7 @@ def _levels(image):
     if img.dtype.kind == "f" and not np.all(np.isfinite(img)):
         raise InputError("image has non-finite (NaN or inf) pixel values")
     step = max(1, int(np.sqrt(h * w / 40_000)))
-    sub = img[::step, ::step]
-    if img.dtype.kind == "u":  # 8 and 16 bits: numpy's radix sort, then exactly to float32 (same order)
-        s = np.sort(sub, axis=None, kind="stable").astype(np.float32)
-    else:
-        s = np.sort(sub.astype(np.float32), axis=None)
-    lo, hi = _percentiles(s, (0.5, 99.5))
+    lo, hi = _percentiles(np.sort(img[::step, ::step].astype(np.float32), axis=None), (0.5, 99.5))
     full = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(img.dtype, max(abs(hi), abs(lo), 1e-12))
     info = {"level_low": float(lo), "level_high": float(hi), "dtype": str(img.dtype)}
     # a grid needs contrast: at least ~3 % of the full scale (8 grey levels of an 8-bit image)
