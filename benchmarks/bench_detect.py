@@ -12,7 +12,8 @@ image in one process:
 and prints: full-board detection rate (every circle found, every label right), centre error
 against the true image of each circle centre (RMS and max over correctly labelled circles), time
 per image (median of ``--repeat`` runs) and partial boards' labelled circles and wrong labels,
-with ratios against OpenCV.  A label counts as right when the labelled position is nearer to that
+with ratios against OpenCV -- of the medians over the images, and of the best of the ``--repeat``
+runs per image (the figure least moved by other work on the machine; the load average is printed).  A label counts as right when the labelled position is nearer to that
 circle's true position than to any other circle's (up to the grid's symmetry, and for OpenCV also
 its mirror orderings, since it states no handedness).
 
@@ -24,6 +25,7 @@ its mirror orderings, since it states no handedness).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -159,7 +161,8 @@ def main() -> None:
         "ours (camera, bias-corrected)": (run_ours, True, False),
         "cv2.findCirclesGrid": (run_cv, False, True),
     }
-    stats = {m: dict(full_ok=0, full_n=0, err=[], times=[], p_lab=0, p_wrong=0, p_vis=0) for m in methods}
+    stats = {m: dict(full_ok=0, full_n=0, err=[], times=[], best=[], p_lab=0, p_wrong=0, p_vis=0) for m in methods}
+    load0 = os.getloadavg()[0]
     for v in views:
         for m, (fn, use_cam, mirror) in methods.items():
             ts = []
@@ -169,6 +172,7 @@ def main() -> None:
                 ts.append(time.perf_counter() - t1)
             s = stats[m]
             s["times"].append(float(np.median(ts)))
+            s["best"].append(min(ts))
             right, e = score(pts, ids, v["q"], mirror) if len(ids) else (np.zeros(0, bool), np.zeros(0))
             if v["full"]:
                 s["full_n"] += 1
@@ -191,13 +195,17 @@ def main() -> None:
     widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
     for r in [header, ["-" * w for w in widths]] + rows:
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+    print(f"load average (1 min) {load0:.2f} at the start, {os.getloadavg()[0]:.2f} at the end; "
+          f"best of {max(1, args.repeat)} per image, median over images: "
+          + ", ".join(f"{m} {1e3 * np.median(s['best']):.1f} ms" for m, s in stats.items()))
     cvs = stats["cv2.findCirclesGrid"]
     ecv = np.concatenate(cvs["err"]) if cvs["err"] else np.zeros(0)
     for m in list(methods)[:2]:
         s = stats[m]
         e = np.concatenate(s["err"]) if s["err"] else np.zeros(0)
         ratio_t = np.median(s["times"]) / np.median(cvs["times"])
-        line = f"{m}: time / cv2 = {ratio_t:.2f} (median per image)"
+        ratio_b = np.median(s["best"]) / np.median(cvs["best"])
+        line = f"{m}: time / cv2 = {ratio_t:.2f} (median per image), {ratio_b:.2f} (best of {max(1, args.repeat)} per image)"
         if e.size and ecv.size:
             line += f", RMS error / cv2 = {np.sqrt(np.mean(e ** 2)) / np.sqrt(np.mean(ecv ** 2)):.3f}"
         line += f", full-board rate {s['full_ok']}/{s['full_n']} vs cv2 {cvs['full_ok']}/{cvs['full_n']}"
