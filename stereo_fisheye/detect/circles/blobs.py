@@ -7,6 +7,7 @@ conic.  Pure maths on arrays; no file I/O.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -135,20 +136,22 @@ class UnitImage:
         self.shape = grey.shape
         self._kept = None  # (x0, y0, x1, y1, window)
 
-    def window(self, x: np.ndarray, y: np.ndarray) -> tuple[int, int, np.ndarray]:
+    def window(self, x: np.ndarray, y: np.ndarray, bounds=None) -> tuple[int, int, np.ndarray]:
         """``(x0, y0, window)``: the converted pixels ``[y0:y1 + 1, x0:x1 + 1]`` that float32
-        positions ``x, y`` need."""
+        positions ``x, y`` need; ``bounds`` ``(x_min, y_min, x_max, y_max)``, when given, must hold
+        every position (a window that holds more gives the same samples) and saves finding them."""
         h, w = self.shape
-        if x.size == 0:
-            lo_xy, hi_xy = np.zeros(2), np.zeros(2)
+        if bounds is not None:
+            ends = tuple(float(v) for v in bounds)
+        elif x.size == 0:
+            ends = (0.0, 0.0, 0.0, 0.0)
         else:
-            lo_xy = np.array([np.min(x), np.min(y)], np.float64)
-            hi_xy = np.array([np.max(x), np.max(y)], np.float64)
-        if not (np.all(np.isfinite(lo_xy)) and np.all(np.isfinite(hi_xy))):
+            ends = (float(np.min(x)), float(np.min(y)), float(np.max(x)), float(np.max(y)))
+        if not all(math.isfinite(v) for v in ends):
             x0, y0, x1, y1 = 0, 0, w - 1, h - 1
         else:
-            x0, y0 = (int(np.clip(np.floor(v) - 2, 0, n - 1)) for v, n in zip(lo_xy, (w, h)))
-            x1, y1 = (int(np.clip(np.floor(v) + 4, 0, n - 1)) for v, n in zip(hi_xy, (w, h)))
+            x0, y0 = (min(max(math.floor(v) - 2, 0), n - 1) for v, n in zip(ends[:2], (w, h)))
+            x1, y1 = (min(max(math.floor(v) + 4, 0), n - 1) for v, n in zip(ends[2:], (w, h)))
         k = self._kept
         if k is not None and k[0] <= x0 and k[1] <= y0 and x1 <= k[2] and y1 <= k[3]:
             return k[0], k[1], k[4]
@@ -157,10 +160,18 @@ class UnitImage:
             self._kept = (x0, y0, x1, y1, win)
         return x0, y0, win
 
-    def remap(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        """As :func:`remap_bicubic` on the full float image (maps of any shape, float32)."""
+    def remap(self, px: np.ndarray, py: np.ndarray, bounds=None, *, shift_maps: bool = False) -> np.ndarray:
+        """As :func:`remap_bicubic` on the full float image (maps of any shape, float32).
+
+        ``bounds``: see :meth:`window`.  ``shift_maps``: the maps (float32 temporaries of the
+        caller) may be moved to the window's origin in place instead of copied.
+        """
         px, py = np.asarray(px, np.float32), np.asarray(py, np.float32)
-        x0, y0, win = self.window(px, py)
+        x0, y0, win = self.window(px, py, bounds)
+        if shift_maps:
+            px -= np.float32(x0)
+            py -= np.float32(y0)
+            return remap_bicubic(win, px, py)
         return remap_bicubic(win, px - np.float32(x0), py - np.float32(y0))
 
     def sample(self, q: np.ndarray) -> np.ndarray:
@@ -185,45 +196,59 @@ class Blobs:
         return Blobs(self.centres[idx], self.cov[idx], self.area[idx])
 
 
-def _filled_moments(contours: list, rects: np.ndarray) -> np.ndarray:
+def _shelves(ww: np.ndarray, hh: np.ndarray, width: int):
+    """Top-left corners (n, 2) of rectangles ``ww x hh`` packed on shelves of ``width`` (tallest
+    first, left to right, one pixel apart), the shelves ``[(top, height, items)]`` and the height."""
+    n = ww.size
+    order = np.argsort(-hh, kind="stable")
+    ends = np.cumsum(ww[order] + 1)  # one past each right end, were they all in one row
+    pos = np.zeros((n, 2), np.int64)
+    shelves = []
+    r0 = top = base = 0
+    while r0 < n:  # a shelf takes the items whose right end stays within the width (at least one)
+        r1 = max(r0 + 1, int(np.searchsorted(ends, base + width + 1, side="right")))
+        idx = order[r0:r1]
+        pos[idx, 0] = ends[r0:r1] - (ww[idx] + 1) - base
+        pos[idx, 1] = top
+        sh = int(hh[order[r0]])
+        shelves.append((top, sh, idx))
+        top += sh
+        base = int(ends[r1 - 1])
+        r0 = r1
+    return pos, shelves, top
+
+
+def _filled_moments(pts: np.ndarray, starts: np.ndarray, sizes: np.ndarray, rects: np.ndarray) -> np.ndarray:
     """Raw pixel moments ``(m00, m10, m01, m20, m11, m02)`` (n, 6) of filled contours, each in the
-    frame of its bounding rectangle ``rects`` (n, 4: x, y, w, h).
+    frame of its bounding rectangle ``rects`` (n, 4: x, y, w, h); contour ``i`` is
+    ``pts[starts[i]:starts[i] + sizes[i]]`` (int32 points (N, 2)).
 
     All contours are drawn in one call, side by side on shelves of one canvas (one pixel apart, so
     no two fills touch), and the moments are summed from the canvas' column sums: integer sums,
-    exact in float64, the same numbers as ``cv2.moments(..., binaryImage=True)`` of each contour
-    drawn alone.
+    exact in float64 (so the layout does not matter), the same numbers as
+    ``cv2.moments(..., binaryImage=True)`` of each contour drawn alone.
     """
     import cv2
 
-    n = len(contours)
-    ww, hh = rects[:, 2].tolist(), rects[:, 3].tolist()
-    width = max(1024, max(ww) + 1)
-    order = np.argsort(-rects[:, 3], kind="stable").tolist()  # tallest first: little waste per shelf
-    pos = np.zeros((n, 2), np.int64)
-    shelves = []  # (top, height, first slot in ``order``)
-    x = top = shelf_h = 0
-    for r, i in enumerate(order):
-        if r == 0 or x + ww[i] > width:
-            top += shelf_h
-            x, shelf_h = 0, hh[i]
-            shelves.append((top, shelf_h, r))
-        pos[i] = (x, top)
-        x += ww[i] + 1
-    canvas = np.zeros((top + shelf_h, width), np.uint8)
-    shift = pos - rects[:, :2]
-    cv2.drawContours(canvas, [c + shift[i] for i, c in enumerate(contours)], -1, 1, -1)
+    n = rects.shape[0]
+    ww, hh = rects[:, 2], rects[:, 3]
+    width = max(1024, int(ww.max()) + 1)
+    pos, shelves, height = _shelves(ww, hh, width)
+    canvas = np.zeros((height, width), np.uint8)
+    # every contour moved to its place (one addition over all points), drawn as views of one array
+    sel = np.repeat(starts, sizes) + (np.arange(int(sizes.sum())) - np.repeat(np.cumsum(sizes) - sizes, sizes))
+    moved = pts[sel] + np.repeat((pos - rects[:, :2]).astype(np.int32), sizes, axis=0)
+    cuts = np.cumsum(sizes).tolist()
+    cv2.drawContours(canvas, [moved[a:b] for a, b in zip([0] + cuts[:-1], cuts)], -1, 1, -1)
     out = np.zeros((n, 6))
-    order_a = np.asarray(order, np.int64)
-    for k, (t0, sh, r0) in enumerate(shelves):
-        r1 = shelves[k + 1][2] if k + 1 < len(shelves) else n
-        idx = order_a[r0:r1]  # left to right on this shelf
-        band = canvas[t0:t0 + sh].astype(np.float64)
+    x_all = np.arange(width, dtype=np.float64)
+    for top, sh, idx in shelves:  # idx: the shelf's contours, left to right
+        band = canvas[top:top + sh].astype(np.float64)
         y = np.arange(sh, dtype=np.float64)
         c0, c1, c2 = band.sum(0), y @ band, (y * y) @ band  # per column: count, sum y, sum y^2
-        starts = pos[idx, 0]
-        xl = np.arange(width, dtype=np.float64) - np.repeat(starts, np.diff(np.append(starts, width)))
-        sums = np.add.reduceat(np.stack([c0, xl * c0, c1, xl * xl * c0, xl * c1, c2], 0), starts, axis=1)
+        left = pos[idx, 0]
+        xl = x_all - np.repeat(left, np.diff(np.append(left, width)))
+        sums = np.add.reduceat(np.stack([c0, xl * c0, c1, xl * xl * c0, xl * c1, c2], 0), left, axis=1)
         out[idx] = sums.T
     return out
 
@@ -236,12 +261,14 @@ def _contour_moments(mask: np.ndarray, max_area: float):
     contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if hier is None or len(contours) == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), np.zeros((0, 4), np.int64)
+    # every contour's points in one array; bounding rectangles of the outer ones at once (as
+    # cv2.boundingRect of integer points)
+    sizes = np.fromiter(map(len, contours), np.int64, len(contours))
+    starts = np.cumsum(sizes) - sizes
+    pts = np.concatenate(contours).reshape(-1, 2)
     outer = np.flatnonzero(hier[0][:, 3] < 0)
-    # bounding rectangles of all outer contours at once (as cv2.boundingRect of integer points)
-    sizes = np.array([len(contours[i]) for i in outer], np.int64)
-    pts = np.concatenate([contours[i] for i in outer]).reshape(-1, 2).astype(np.int64)
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    lo, hi = np.minimum.reduceat(pts, starts, axis=0), np.maximum.reduceat(pts, starts, axis=0)
+    lo = np.minimum.reduceat(pts, starts, axis=0)[outer].astype(np.int64)
+    hi = np.maximum.reduceat(pts, starts, axis=0)[outer].astype(np.int64)
     rects = np.concatenate([lo, hi - lo + 1], axis=1)
     x, y, bw, bh = rects.T
     ok = (x > 0) & (y > 0) & (x + bw < w) & (y + bh < h) & (bw * bh >= MIN_AREA) & (bw * bh <= 2 * max_area)
@@ -252,7 +279,7 @@ def _contour_moments(mask: np.ndarray, max_area: float):
         keep, rects = keep[sel], rects[sel]
     if keep.size == 0:
         return np.zeros((0, 2)), np.zeros((0, 2, 2)), np.zeros(0), rects
-    m00, m10, m01, m20, m11, m02 = _filled_moments([contours[i] for i in keep], rects).T
+    m00, m10, m01, m20, m11, m02 = _filled_moments(pts, starts[keep], sizes[keep], rects).T
     # central moments as cv2.moments forms them, then per pixel (+ 1/12: a pixel's own spread)
     area = m00
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -399,16 +426,39 @@ def inv_2x2(M: np.ndarray) -> np.ndarray:
     return out
 
 
-def _ray_samples(g: UnitImage, c: np.ndarray, u: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Bicubic samples of ``g`` at ``c + u * dist`` (float32 positions): ``c``, ``u`` (m, 2) a start
-    and a unit direction per ray, ``dist`` (S, m) distances along each; (S, m) float32.
+def _ray_samples(g: UnitImage, c: np.ndarray, u: np.ndarray, dist: np.ndarray, bounds=None) -> np.ndarray:
+    """Bicubic samples of ``g`` at ``c + u * dist`` (float32 positions): ``c``, ``u`` (2, m) a start
+    and a unit direction per ray (x and y rows, each contiguous), ``dist`` (S, m) distances along
+    each; (S, m) float32.  ``bounds``: a box that holds every position, or None
+    (:meth:`UnitImage.window`).
 
     Samples lie along the first axis, rays along the second: every elementwise step then runs
     over long rows (m rays) rather than short ones (S samples), several times faster in numpy.
     """
-    px = np.add(c[:, 0], u[:, 0] * dist, out=np.empty(dist.shape, np.float32), casting="same_kind")
-    py = np.add(c[:, 1], u[:, 1] * dist, out=np.empty(dist.shape, np.float32), casting="same_kind")
-    return g.remap(px, py)
+    maps = []
+    step = np.empty(dist.shape)
+    for i in (0, 1):  # in float64, rounded once to float32
+        np.multiply(u[i], dist, out=step)
+        step += c[i]
+        maps.append(step.astype(np.float32))
+    return g.remap(maps[0], maps[1], bounds, shift_maps=True)
+
+
+def _median_rows(x: np.ndarray) -> np.ndarray:
+    """``np.median(x, axis=-1)`` of rows (..., k), k >= 1, bit for bit, from one sort: the middle
+    value, or the two middle ones added and halved in the array's type, as numpy's median does (its
+    partition costs more than a sort on rows this short); NaN where a row holds a NaN."""
+    k = x.shape[-1]
+    s = np.sort(x, axis=-1)  # NaNs last
+    med = s[..., k // 2] if k % 2 else (s[..., k // 2 - 1] + s[..., k // 2]) / 2
+    return np.where(np.isnan(s[..., -1]), s[..., -1], med)
+
+
+def _nan_to_num(x: np.ndarray, nan: float) -> np.ndarray:
+    """``np.nan_to_num(x, nan=nan)`` of a float array (infinities to the largest finite values),
+    the same numbers in three array operations instead of numpy's general ones."""
+    big = np.finfo(x.dtype).max
+    return np.clip(np.where(np.isnan(x), nan, x), -big, big)
 
 
 def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = N_RAYS,
@@ -444,16 +494,23 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
     unit = np.stack([np.cos(t), np.sin(t)], 0)  # (2, K)
     dirs = np.matmul(A, unit).transpose(0, 2, 1)  # (n, K, 2) centre -> approximate edge
     rad = np.hypot(dirs[..., 0], dirs[..., 1])  # (n, K) pixels
-    u = (dirs / rad[..., None]).reshape(m, 2)  # one row per ray
-    c = np.repeat(centres, n_rays, axis=0)  # (n K, 2)
+    u = np.ascontiguousarray((dirs / rad[..., None]).reshape(m, 2).T)  # (2, n K): x and y of each ray
+    c = np.repeat(centres.T, n_rays, axis=1)  # (2, n K)
     rad = rad.reshape(m)
     offs = np.arange(-half_width, half_width + 1e-9, step)  # (S,)
     S = offs.size
     dist = np.maximum(rad + offs[:, None], 0.15 * rad)  # (S, n K) distance from centre
-    prof = _ray_samples(g, c, u, dist)  # (S, n K)
-    inner = g.remap(centres[:, None, 0] + 0.35 * dirs[..., 0], centres[:, None, 1] + 0.35 * dirs[..., 1])  # (n, K)
-    dark = np.median(inner, axis=1)
-    bright = np.median(prof.max(axis=0).reshape(n, n_rays), axis=1)
+    # every sample of the refinement lies within the longest ray's reach of a centre: its edge
+    # search, then +- area_half_width about a point of it (+ 1 px: float32 rounding of positions)
+    bounds = None
+    if m:
+        reach = float(np.max(rad)) + half_width + (area_half_width or 0.0) + 1.0
+        bounds = (*(centres.min(axis=0) - reach), *(centres.max(axis=0) + reach))
+    prof = _ray_samples(g, c, u, dist, bounds)  # (S, n K)
+    inner = g.remap(centres[:, None, 0] + 0.35 * dirs[..., 0], centres[:, None, 1] + 0.35 * dirs[..., 1], bounds,
+                    shift_maps=True)  # (n, K)
+    dark = _median_rows(inner)
+    bright = _median_rows(prof.max(axis=0).reshape(n, n_rays))
     level = (0.5 * (dark + bright)).astype(np.float32)
     lev = np.repeat(level, n_rays)
     above = prof >= lev
@@ -467,31 +524,51 @@ def edge_points(g: UnitImage, centres: np.ndarray, A: np.ndarray, n_rays: int = 
     d0, d1 = dist[i1 - 1, ray], dist[i1, ray]
     with np.errstate(invalid="ignore", divide="ignore"):
         f = (lev - p0) / (p1 - p0)
-    f = np.clip(np.nan_to_num(f, nan=0.5), 0, 1)
+    f = np.clip(_nan_to_num(f, 0.5), 0, 1)
     de = d0 + f * (d1 - d0)
     if area_half_width is not None:
-        de = _area_edges(g, c, u, de, np.repeat(dark, n_rays), np.repeat(bright, n_rays), float(area_half_width))
+        de = _area_edges(g, c, u, de, np.repeat(dark, n_rays), np.repeat(bright, n_rays), float(area_half_width),
+                         bounds)
     # (n, K, 2), stored as (n, 2, K): the layout whose sums fit_conics has always been given
-    edge = np.stack([(c[:, i] + u[:, i] * de).reshape(n, n_rays) for i in (0, 1)], 1).transpose(0, 2, 1)
+    edge = np.stack([(c[i] + u[i] * de).reshape(n, n_rays) for i in (0, 1)], 1).transpose(0, 2, 1)
     return edge, ok.reshape(n, n_rays), np.stack([dark, bright], -1).astype(np.float64)
 
 
+def _column_sums(p: np.ndarray) -> np.ndarray:
+    """Sums over the first axis of ``p`` (n, m) float64, added in the order numpy's ``sum`` adds a
+    contiguous row of n values (pairwise: eight running sums combined as a tree, then the rest),
+    so each ray's sum is what summing its samples alone gives, bit for bit, without a transposed copy.
+    """
+    n = p.shape[0]
+    if n < 8 or n > 128:  # numpy sums these as one plain loop or in blocks of 128: its own sum, row by row
+        return np.sum(np.ascontiguousarray(p.T), axis=-1)
+    k = n - n % 8
+    r = p[:8].copy()
+    for i in range(8, k, 8):
+        r += p[i:i + 8]
+    r = r[0::2] + r[1::2]  # ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    r = r[0::2] + r[1::2]
+    out = r[0] + r[1]
+    for i in range(k, n):
+        out += p[i]
+    return out
+
+
 def _area_edges(g: UnitImage, c: np.ndarray, u: np.ndarray, de: np.ndarray, dark: np.ndarray,
-                bright: np.ndarray, w: float) -> np.ndarray:
-    """Edge distances (m,) along rays from ``c`` in directions ``u`` (m, 2): where a sharp
+                bright: np.ndarray, w: float, bounds=None) -> np.ndarray:
+    """Edge distances (m,) along rays from ``c`` in directions ``u`` (2, m): where a sharp
     dark-to-bright step would leave the same dark area in ``de +- w`` as the profile normalised by
-    the ray's ``dark`` and ``bright`` levels (m,)."""
+    the ray's ``dark`` and ``bright`` levels (m,).  ``bounds``: as :func:`_ray_samples`."""
     offs = np.linspace(-w, w, int(round(16 * w)) + 1)  # 1/8 pixel
     dist = np.maximum(de + offs[:, None], 0.0)  # (S, m); clamped only where de <= w (not used)
-    prof = _ray_samples(g, c, u, dist).astype(np.float64)
+    prof = _ray_samples(g, c, u, dist, bounds).astype(np.float64)
     prof -= dark
     prof /= np.maximum(bright - dark, 1e-6)
     p = np.clip(prof, 0.0, 1.0, out=prof)
     h = offs[1] - offs[0]
     ends = 2.0 - p[0] - p[-1]
     np.subtract(1.0, p, out=p)  # dark fraction
-    # trapezoid rule, each ray's samples summed as one contiguous row (numpy's summation order)
-    dark_len = h * (np.sum(p.T.copy(), axis=-1) - 0.5 * ends)
+    dark_len = h * (_column_sums(p) - 0.5 * ends)  # trapezoid rule
     return np.where(de > w, de - w + dark_len, de)  # tiny circles: the window would cross the centre
 
 
@@ -561,10 +638,10 @@ def ellipse_params(centre: np.ndarray, A: np.ndarray) -> np.ndarray:
 def _inliers(ok: np.ndarray, res: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weights (n, K) of the rays kept: valid and within 5 mean absolute residuals (under weights
     ``w``, at least 0.15 px) of their ellipse."""
-    r_abs = np.abs(np.nan_to_num(res, nan=0.0))
+    r_abs = np.abs(_nan_to_num(res, 0.0))
     mad = (r_abs * w).sum(1) / np.maximum(w.sum(1), 1)  # mean absolute residual
     thr = np.maximum(5.0 * mad, 0.15)
-    return (ok & (np.abs(np.nan_to_num(res, nan=1e9)) < thr[:, None])).astype(np.float64)
+    return (ok & (np.abs(_nan_to_num(res, 1e9)) < thr[:, None])).astype(np.float64)
 
 
 def refine_ellipses(g: UnitImage, centres: np.ndarray, A: np.ndarray, iterations: int = 1):

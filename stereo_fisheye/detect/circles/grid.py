@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .blobs import Blobs, inv_2x2, sqrtm_2x2
+from .blobs import Blobs, _median_rows, inv_2x2, sqrtm_2x2
 
 # lattice steps in the order of their direction angle: +a, +b, -a, -b (b = a turned by +90 deg in
 # (u, v) coordinates, i.e. clockwise on the screen)
@@ -72,9 +72,9 @@ def neighbour_edges(blobs: Blobs, ratio: float, k: int = 8):
     area_ratio = blobs.area[a] / blobs.area[b]
     ok = (dist > DIST_LO) & (dist < DIST_HI) & (area_ratio < 3.0) & (area_ratio > 1 / 3.0)
     # each blob's own ellipse must agree on the distance too (guards against odd pairs)
+    W_own = inv_2x2(sqrtm_2x2(4.0 * blobs.cov))  # once per blob, not per pair
     for s in (a, b):
-        Ws = inv_2x2(sqrtm_2x2(4.0 * blobs.cov[s]))
-        ds = np.linalg.norm(np.einsum("nij,nj->ni", Ws, d), axis=1) / ratio
+        ds = np.linalg.norm(np.einsum("nij,nj->ni", W_own[s], d), axis=1) / ratio
         ok &= (ds > DIST_LO * 0.9) & (ds < DIST_HI * 1.1)
     a, b, dn, dist = a[ok], b[ok], dn[ok], dist[ok]
     ang = np.arctan2(dn[:, 1], dn[:, 0])
@@ -88,12 +88,21 @@ def _wrap(x):
     return (x + np.pi) % (2 * np.pi) - np.pi
 
 
-def _adjacency(n, ii, jj, aa, dd):
-    order = np.argsort(ii, kind="stable")
-    ii, jj, aa, dd = ii[order], jj[order], aa[order], dd[order]
-    starts = np.searchsorted(ii, np.arange(n + 1))
-    return [(jj[starts[v]:starts[v + 1]], aa[starts[v]:starts[v + 1]], dd[starts[v]:starts[v + 1]])
-            for v in range(n)]
+class _Adjacency:
+    """The edges ``(ii -> jj, angle aa, distance dd)`` grouped by their first blob: ``adj[v]`` is
+    ``(neighbours, angles, distances)`` of blob ``v`` (arrays), ``lists[v]`` its ``(neighbour,
+    angle)`` pairs as Python numbers (what :func:`grow_lattice` walks)."""
+
+    def __init__(self, n, ii, jj, aa, dd):
+        order = np.argsort(ii, kind="stable")
+        self.jj, self.aa, self.dd = jj[order], aa[order], dd[order]
+        self.starts = np.searchsorted(ii[order], np.arange(n + 1)).tolist()
+        j, a, st = self.jj.tolist(), self.aa.tolist(), self.starts
+        self.lists = [list(zip(j[st[v]:st[v + 1]], a[st[v]:st[v + 1]])) for v in range(n)]
+
+    def __getitem__(self, v):
+        a, b = self.starts[v], self.starts[v + 1]
+        return self.jj[a:b], self.aa[a:b], self.dd[a:b]
 
 
 def _cross_score(nbrs, angs, dists):
@@ -125,8 +134,11 @@ def grow_lattice(nbrs: list, allowed: np.ndarray, seed: int, ref: float):
     Returns ``(index, ab, bad)``: the labelled blobs, their lattice coordinates and the blobs
     involved in a conflict (reached with two labels, or two blobs for one label).
     """
-    half_pi = math.pi / 2
-    two_pi = 2 * math.pi
+    pi = math.pi
+    half_pi = pi / 2
+    two_pi = 2 * pi
+    tol = float(ANGLE_TOL)  # a Python float: comparisons with a numpy scalar are slow
+    sin, cos = math.sin, math.cos
     ok = allowed.tolist()
     label: dict[int, tuple[int, int]] = {seed: (0, 0)}
     owner: dict[tuple[int, int], int] = {(0, 0): seed}
@@ -143,15 +155,15 @@ def grow_lattice(nbrs: list, allowed: np.ndarray, seed: int, ref: float):
         for w, a in nbrs[v]:
             if not ok[w]:
                 continue
-            rel = (a - r + math.pi) % two_pi - math.pi
+            rel = (a - r + pi) % two_pi - pi
             m = round(rel / half_pi)
             dev = rel - m * half_pi
-            if abs(dev) < ANGLE_TOL:
+            if -tol < dev < tol:
                 slot = m % 4
                 count[slot] += 1
                 hit[slot] = (w, a)
-                s_sin += math.sin(dev)
-                s_cos += math.cos(dev)
+                s_sin += sin(dev)
+                s_cos += cos(dev)
         if not any(count):
             continue
         # local refinement of the reference angle from all neighbours that fit
@@ -190,8 +202,8 @@ def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int =
         return None
     allowed = np.ones(n, bool)
     degree = np.bincount(ii, minlength=n)
-    adj = _adjacency(n, ii, jj, aa, dd)
-    nbrs = [list(zip(a[0].tolist(), a[1].tolist())) for a in adj]
+    adj = _Adjacency(n, ii, jj, aa, dd)
+    nbrs = adj.lists
     # seeds: blobs with a full cross of neighbours, nearest the middle of the well-connected blobs
     # first (scores computed lazily: most images need one seed)
     cand = np.flatnonzero(degree >= 4)
@@ -202,7 +214,7 @@ def label_lattice(blobs: Blobs, ratio: float, max_points: int, min_points: int =
     best: Lattice | None = None
     tried = 0
     visited = np.zeros(n, bool)
-    med = np.median(blobs.centres[cand], axis=0)
+    med = _median_rows(blobs.centres[cand].T)
     order = cand[np.argsort(np.linalg.norm(blobs.centres[cand] - med, axis=1))]
     refs = np.zeros(n)
     scored = 0
