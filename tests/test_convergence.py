@@ -46,8 +46,8 @@ def test_lm_reports_max_iter_far_from_the_minimum(dets, monkeypatch):
     seen = []
     real = solver.levenberg_marquardt
 
-    def spy(st, obs, weights=None, max_iter=50, ftol=1e-10):
-        st2, info = real(st, obs, weights, max_iter, ftol)
+    def spy(st, obs, weights=None, max_iter=50, ftol=1e-10, *args, **kw):
+        st2, info = real(st, obs, weights, max_iter, ftol, *args, **kw)
         seen.append((max_iter, info))
         return st2, info
 

@@ -149,20 +149,50 @@ class Layout:
         self.n = off + 6 * nf
 
 
-@dataclass
 class Blocks:
-    """Per-observation Jacobian blocks: camera-block part and pose part."""
+    """Per-observation Jacobian blocks: camera-block part and pose part.
 
-    cam_groups: list  # per camera: (obs indices (n,), global camera columns (k,), J (n, 2, k))
-    J_pose: np.ndarray  # (N, 2, 6) w.r.t. the pose of each observation
-    pose_idx: np.ndarray  # (N,) local free-pose index, -1 when the pose is fixed
+    ``cam_groups``: per camera, (obs indices (n,), global camera columns (k,), J (n, 2, k));
+    ``pose_idx`` (N,): local free-pose index, -1 when the pose is fixed; ``J_pose`` (N, 2, 6): the
+    Jacobian w.r.t. the pose of each observation.  Each camera's rows are held in one array,
+    ``fused[i]`` (n + 1, 2, k + 7): its camera-block columns, its pose columns and its residual
+    (zero where the projection is invalid), the last row zero; J and J_pose are views of it.
+    """
+
+    def __init__(self, cam_groups: list, pose_idx: np.ndarray, fused: list, n: int):
+        self.cam_groups = cam_groups
+        self.pose_idx = pose_idx
+        self.fused = fused
+        self.n = n
+        self._J_pose: np.ndarray | None = None
+
+    def pose_rows(self, i: int) -> np.ndarray:
+        """Group ``i``'s rows of ``J_pose`` (n, 2, 6), a view."""
+        sel, cols, _ = self.cam_groups[i]
+        k = cols.size
+        return self.fused[i][:sel.size, :, k:k + 6]
+
+    @property
+    def J_pose(self) -> np.ndarray:
+        if self._J_pose is None:
+            J = np.zeros((self.n, 2, 6))
+            for i, (sel, _, _) in enumerate(self.cam_groups):
+                J[sel] = self.pose_rows(i)
+            self._J_pose = J
+        return self._J_pose
 
 
-def _cross_rows(a: np.ndarray, J: np.ndarray) -> np.ndarray:
-    """Rows ``a x J[k]`` for J (N, 2, 3): the Jacobian of pixels w.r.t. a left rotation increment."""
+def _cross_rows(a: np.ndarray, J: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Rows ``a x J[k]`` for J (N, 2, 3): the Jacobian of pixels w.r.t. a left rotation increment
+    (written into ``out`` (N, 2, 3) when given: no temporaries stacked)."""
     ax, ay, az = a[:, None, 0], a[:, None, 1], a[:, None, 2]
     gx, gy, gz = J[..., 0], J[..., 1], J[..., 2]
-    return np.stack([ay * gz - az * gy, az * gx - ax * gz, ax * gy - ay * gx], axis=-1)
+    if out is None:
+        out = np.empty(J.shape)
+    np.subtract(ay * gz, az * gy, out=out[..., 0])
+    np.subtract(az * gx, ax * gz, out=out[..., 1])
+    np.subtract(ax * gy, ay * gx, out=out[..., 2])
+    return out
 
 
 WARP_MODEL = ("z = c_x (1 - u^2) + c_y (1 - v^2) in the board frame, u, v the board coordinates "
@@ -224,8 +254,7 @@ def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | No
     p0 = pb + st.t_pose[obs.pose]
     if jac:
         layout = layout or Layout(st)
-        groups = []
-        J_pose = np.zeros((N, 2, 6))
+        groups, fused = [], []
         if layout.warp_col >= 0:
             # d p0 / d c_k = (board normal in camera 0) * basis_k
             normal = Rb[:, :, 2]
@@ -248,28 +277,38 @@ def evaluate(st: State, obs: Observations, jac: bool = True, layout: Layout | No
         valid[rows] = ok
         if not jac:
             continue
-        if not ok.all():
-            Jp = np.where(ok[:, None, None], Jp, 0.0)
-            Jk = np.where(ok[:, None, None], Jk, 0.0)
         icols = layout.intr_cols[c]
         free = icols >= 0
+        nf = int(free.sum())
         cols = [icols[free]]
-        parts = [Jk if free.all() else Jk[:, :, free]]
-        Jp_pose = Jp if c == 0 else Jp @ st.R_rig
-        J_pose[rows, :, :3] = _cross_rows(pb[rows], Jp_pose)
-        J_pose[rows, :, 3:] = Jp_pose
-        if c > 0 and layout.rig_col >= 0:
-            parts.append(np.concatenate([_cross_rows(pc - st.t_rig, Jp), Jp], axis=2))
+        rig = c > 0 and layout.rig_col >= 0
+        k = nf + 6 * rig + 2 * (layout.warp_col >= 0)
+        n = sel.size
+        # camera-block columns, pose columns, residual; the last row zero (see Blocks)
+        F = np.empty((n + 1, 2, k + 7))
+        F[n] = 0.0
+        F[:n, :, :nf] = Jk if free.all() else Jk[:, :, free]
+        Jp_pose = Jp if c == 0 else (Jp.reshape(-1, 3) @ st.R_rig).reshape(Jp.shape)  # one product, not n
+        _cross_rows(pb[rows], Jp_pose, F[:n, :, k:k + 3])
+        F[:n, :, k + 3:k + 6] = Jp_pose
+        F[:n, :, k + 6] = ec
+        o = nf
+        if rig:
+            _cross_rows(pc - st.t_rig, Jp, F[:n, :, o:o + 3])
+            F[:n, :, o + 3:o + 6] = Jp
             cols.append(layout.rig_col + np.arange(6))
+            o += 6
         if layout.warp_col >= 0:
             gn = np.einsum("nij,nj->ni", Jp_pose, normal[rows])  # (n, 2): pixels per metre along the normal
-            parts.append(gn[:, :, None] * basis[rows][:, None, :])
+            F[:n, :, o:o + 2] = gn[:, :, None] * basis[rows][:, None, :]
             cols.append(layout.warp_col + np.arange(2))
-        groups.append((sel, np.concatenate(cols) if len(cols) > 1 else cols[0],
-                       np.concatenate(parts, axis=2) if len(parts) > 1 else parts[0]))
+        if not ok.all():  # invalid rows: zero Jacobian (and residual, in the fused rows)
+            F[:n][~ok] = 0.0
+        groups.append((sel, np.concatenate(cols) if len(cols) > 1 else cols[0], F[:n, :, :k]))
+        fused.append(F)
     if not jac:
         return e, valid, None
-    return e, valid, Blocks(groups, J_pose, layout.pose_index[obs.pose])
+    return e, valid, Blocks(groups, layout.pose_index[obs.pose], fused, N)
 
 
 def jacobian_sparse(st: State, obs: Observations) -> sp.csr_matrix:

@@ -31,9 +31,10 @@ class Normal:
 class _Plan:
     """What stays fixed during one LM run: the rows that count, grouped by camera and board pose.
 
-    Per camera group: the boards its rows see (``p_of``) and ``pad`` (S, M), each board's row
-    indices into the group (its observations, in order), padded with the index one past the end,
-    where the products read a zero row: every board's block in one batched product.
+    Per camera group: the boards its rows see (``p_of``), ``pad`` (S, M), each board's row indices
+    into the group (its observations, in order), padded with the index one past the end, where the
+    products read a zero row: every board's block in one batched product; and ``fixed``, the rows
+    whose board pose is held (they add to the camera block only).
     """
 
     def __init__(self, B: Blocks, w: np.ndarray, layout: Layout):
@@ -41,18 +42,74 @@ class _Plan:
         self.groups = []
         for sel, _, _ in B.cam_groups:
             pidx = B.pose_idx[sel]
-            rows = np.flatnonzero((pidx >= 0) & self.use[sel])
+            use = self.use[sel]
+            rows = np.flatnonzero((pidx >= 0) & use)
+            fixed = np.flatnonzero((pidx < 0) & use)
             order = rows[np.argsort(pidx[rows], kind="stable")]
             k = pidx[order]
             if not k.size:
-                self.groups.append(None)
+                self.groups.append((None, None, fixed))
                 continue
             starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
             counts = np.diff(np.r_[starts, k.size])
             pad = np.full((starts.size, counts.max()), sel.size, dtype=np.int64)
             seg = np.repeat(np.arange(starts.size), counts)
             pad[seg, np.arange(k.size) - starts[seg]] = order
-            self.groups.append((k[starts], pad))
+            self.groups.append((k[starts], pad, fixed))
+
+
+def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, plan: _Plan | None = None) -> Normal:
+    """``J^T W J`` and ``J^T W e`` in blocks: camera block U, pose blocks V, cross terms W.
+
+    ``e`` and ``B`` from one :func:`evaluate`.  Per camera and board, the rows ``sqrt(w) [J_cam,
+    J_pose, e]`` (:attr:`Blocks.fused`) gathered as :class:`_Plan` says give every block of that
+    board at once in one batched Gram product (``J_cam^T J_cam`` summed over the boards is U,
+    ``J_pose^T J_pose`` V, ``J_cam^T J_pose`` W, the last column the gradient): the sparse
+    structure is used without ever forming the full Jacobian.  A camera block wider than
+    :data:`SPARSE_COLS` (a spline's control values) is multiplied as a sparse matrix instead
+    (:func:`_wide_group`).
+    """
+    plan = plan or _Plan(B, w, layout)
+    use = plan.use
+    e0 = np.where(use[:, None], e, 0.0)
+    cost = float(np.sum(e0 * (e0 * w[:, None])))
+    nc, P = layout.n_cam, layout.n_pose
+    U = np.zeros((nc, nc))
+    gc = np.zeros(nc)
+    W = np.zeros((P, nc, 6))
+    V = np.zeros((P, 6, 6))
+    gp = np.zeros((P, 6))
+    for i, ((sel, cols, J), (p_of, pad, fixed)) in enumerate(zip(B.cam_groups, plan.groups)):
+        k = cols.size
+        ws = np.where(use[sel], w[sel], 0.0)
+        if k > SPARSE_COLS:
+            _wide_group(U, gc, W, V, gp, cols, J, B.pose_rows(i), e0[sel], ws, p_of, pad)
+            continue
+        F = B.fused[i]
+        n = sel.size
+        A = np.empty(F.shape)  # sqrt(w) times the fused rows; the last row stays zero
+        np.multiply(F[:n], np.sqrt(ws)[:, None, None], out=A[:n])
+        A[n] = 0.0
+        Uk = np.zeros((k, k))
+        gk = np.zeros(k)
+        if p_of is not None:
+            S, M = pad.shape
+            Ap = A[pad].reshape(S, 2 * M, k + 7)
+            G = np.swapaxes(Ap, 1, 2) @ Ap  # (S, k + 7, k + 7)
+            V[p_of] += G[:, k:k + 6, k:k + 6]
+            gp[p_of] += G[:, k:k + 6, k + 6]
+            if k:
+                W[np.ix_(p_of, cols)] += G[:, :k, k:k + 6]
+                Uk += G[:, :k, :k].sum(axis=0)
+                gk += G[:, :k, k + 6].sum(axis=0)
+        if k and fixed.size:  # rows of held poses: the camera block only
+            Af = A[fixed].reshape(-1, k + 7)
+            Uk += Af[:, :k].T @ Af[:, :k]
+            gk += Af[:, :k].T @ Af[:, k + 6]
+        if k:
+            U[np.ix_(cols, cols)] += Uk
+            gc[cols] += gk
+    return Normal(U, W, V, gc, gp, cost)
 
 
 def _padded(a: np.ndarray, pad: np.ndarray) -> np.ndarray:
@@ -60,48 +117,24 @@ def _padded(a: np.ndarray, pad: np.ndarray) -> np.ndarray:
     return np.concatenate([a, np.zeros((1,) + a.shape[1:])])[pad]
 
 
-def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, plan: _Plan | None = None) -> Normal:
-    """``J^T W J`` and ``J^T W e`` in blocks: camera block U, pose blocks V, cross terms W.
-
-    The camera block is one product per camera; the pose blocks and the cross terms are one
-    batched product over the boards (:class:`_Plan`): the sparse structure is used without ever
-    forming the full Jacobian.
-    """
-    plan = plan or _Plan(B, w, layout)
-    use = plan.use
-    e0 = np.where(use[:, None], e, 0.0)
-    ew = e0 * w[:, None]  # W e
-    cost = float(np.sum(e0 * ew))
-    nc, P = layout.n_cam, layout.n_pose
-    U = np.zeros((nc, nc))
-    gc = np.zeros(nc)
-    W = np.zeros((P, nc, 6))
-    V = np.zeros((P, 6, 6))
-    gp = np.zeros((P, 6))
-    for (sel, cols, J), grp in zip(B.cam_groups, plan.groups):
-        k = cols.size
-        ws = np.where(use[sel], w[sel], 0.0)
-        if k:
-            J2 = J.reshape(-1, k)
-            if k > SPARSE_COLS:  # many columns, few non-zero per row (a spline's control values): sparse product
-                Js = sp.csr_matrix(J2)
-                U[np.ix_(cols, cols)] += (Js.T @ Js.multiply(np.repeat(ws, 2)[:, None]).tocsr()).toarray()
-            else:
-                U[np.ix_(cols, cols)] += (J * ws[:, None, None]).reshape(-1, k).T @ J2
-            gc[cols] += J2.T @ ew[sel].reshape(-1)
-        if grp is None:
-            continue
-        p_of, pad = grp
-        S, M = pad.shape
-        Jp = _padded(B.J_pose[sel], pad).reshape(S, 2 * M, 6)
-        Jpw = Jp * np.repeat(_padded(ws, pad), 2, axis=1)[:, :, None]
-        JpT = np.swapaxes(Jp, 1, 2)
-        V[p_of] += np.swapaxes(Jpw, 1, 2) @ Jp
-        gp[p_of] += (JpT @ _padded(ew[sel], pad).reshape(S, 2 * M, 1))[:, :, 0]
-        if k:
-            Jc = _padded(J, pad).reshape(S, 2 * M, k)
-            W[np.ix_(p_of, cols)] += np.swapaxes(Jc, 1, 2) @ Jpw
-    return Normal(U, W, V, gc, gp, cost)
+def _wide_group(U, gc, W, V, gp, cols, J, J_pose, e0, ws, p_of, pad) -> None:
+    """:func:`normal_equations`' share of one camera group with many columns, few non-zero per row
+    (a spline's control values): the camera block as a sparse product, the pose blocks batched."""
+    k = cols.size
+    J2 = J.reshape(-1, k)
+    Js = sp.csr_matrix(J2)
+    U[np.ix_(cols, cols)] += (Js.T @ Js.multiply(np.repeat(ws, 2)[:, None]).tocsr()).toarray()
+    ew = e0 * ws[:, None]
+    gc[cols] += J2.T @ ew.reshape(-1)
+    if p_of is None:
+        return
+    S, M = pad.shape
+    Jp = _padded(J_pose, pad).reshape(S, 2 * M, 6)
+    Jpw = Jp * np.repeat(_padded(ws, pad), 2, axis=1)[:, :, None]
+    V[p_of] += np.swapaxes(Jpw, 1, 2) @ Jp
+    gp[p_of] += (np.swapaxes(Jp, 1, 2) @ _padded(ew, pad).reshape(S, 2 * M, 1))[:, :, 0]
+    Jc = _padded(J, pad).reshape(S, 2 * M, k)
+    W[np.ix_(p_of, cols)] += np.swapaxes(Jc, 1, 2) @ Jpw
 
 
 def prior_cost(st: State) -> float:
@@ -184,6 +217,7 @@ def apply_step(st: State, dc: np.ndarray, dp: np.ndarray, layout: Layout) -> Sta
 
 # a fit has converged when the Gauss-Newton step would lower the cost by less than this share of it
 CONVERGED_DECREASE = 1e-8
+LAM0 = 1e-4  # Levenberg-Marquardt's starting damping (relative to the diagonal)
 
 
 @dataclass
@@ -206,6 +240,7 @@ class LMInfo:
     reason: str = ""
     grad_norm: float = 0.0
     predicted_decrease: float = 0.0
+    lam: float = LAM0  # the damping at the end: where a run continued from this point starts
 
     def to_dict(self) -> dict:
         return {"converged": bool(self.converged), "reason": self.reason, "iterations": int(self.iterations),
@@ -230,23 +265,33 @@ def _at_minimum(Ne: Normal) -> tuple[float, float]:
     sol = solve_damped(Ne, 1e-12)
     if sol is None:
         return g, float("inf")
+    return g, _decrease(Ne, sol)
+
+
+def _decrease(Ne: Normal, sol: tuple[np.ndarray, np.ndarray]) -> float:
+    """The decrease ``-g^T dx`` a step predicts, relative to the cost (``g^T (A + lam D)^-1 g``: it
+    shrinks as the damping grows, so a damped step's is at most the Gauss-Newton step's)."""
     dc, dp = sol
     dec = -(float(Ne.gc @ dc) + float(np.sum(Ne.gp * dp)))
-    return g, max(dec, 0.0) / max(Ne.cost, 1e-300)
+    return max(dec, 0.0) / max(Ne.cost, 1e-300)
 
 
 def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None = None,
-                        max_iter: int = 50, ftol: float = 1e-10) -> tuple[State, LMInfo]:
+                        max_iter: int = 50, ftol: float = 1e-10, lam: float = LAM0,
+                        start: tuple | None = None) -> tuple[State, LMInfo]:
     """Minimise ``sum_n w_n |e_n|^2`` (plus the lenses' quadratic priors) over the free parameters of ``st``.
 
     Observations that do not project at the start are left out (weight 0); a step that makes any
     of the others invalid, or a camera's parameters physically invalid, is refused like a step
     that raises the cost.  Stops when a step lowers the cost by less than ``ftol`` (relative), or
-    when the next Gauss-Newton step would (its predicted decrease).
+    when the next Gauss-Newton step would (its predicted decrease).  ``lam``: the starting damping;
+    a run started from another's end with its ``info.lam`` (and the same weights) takes the steps
+    the one run would have taken.  ``start``: :func:`evaluate` of ``st`` (with the Jacobian) when at
+    hand.
     """
     w = np.ones(obs.n) if weights is None else np.asarray(weights, float)
     layout = Layout(st)
-    e, valid, B = evaluate(st, obs, True, layout)
+    e, valid, B = evaluate(st, obs, True, layout) if start is None else start
     w = np.where(valid, w, 0.0)
     use = w > 0
     if layout.n == 0 or not use.any():
@@ -254,16 +299,28 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
         return st, LMInfo(cost, 0, True, int((~valid).sum()), "nothing_to_fit")
     plan = _Plan(B, w, layout)
     Ne = add_prior(normal_equations(e, B, w, layout, plan), st, layout)
-    lam = 1e-4
     it = 0
     reason = "max_iter"
     at_min = None
+    check = False  # a step was just taken: would the next Gauss-Newton step gain less than ftol?
     while it < max_iter:
+        sol = solve_damped(Ne, lam)
+        if check:
+            # stop without taking it (one solve, not one more evaluation of the model); the damped
+            # step's predicted decrease is at most the Gauss-Newton step's, so only when it is below
+            # ftol is the Gauss-Newton one needed
+            check = False
+            if sol is None or _decrease(Ne, sol) < ftol:
+                at_min = _at_minimum(Ne)
+                if at_min[1] < ftol:
+                    reason = "ftol"
+                    break
         it += 1
         improved = False
         blocked = True  # every refused step left the model's valid range (none merely raised the cost)
-        for _ in range(10):
-            sol = solve_damped(Ne, lam)
+        for attempt in range(10):
+            if attempt:
+                sol = solve_damped(Ne, lam)
             if sol is None:
                 lam *= 10
                 continue
@@ -294,12 +351,11 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
         if rel < ftol:
             reason = "ftol"
             break
-        # a full Gauss-Newton step would gain less than ftol: stop without taking it (one solve, not
-        # one more evaluation of the model)
+        check = True
+    if check:  # the last step taken: its Gauss-Newton check, as after every other
         at_min = _at_minimum(Ne)
         if at_min[1] < ftol:
             reason = "ftol"
-            break
     g, dec = at_min if at_min is not None else _at_minimum(Ne)
     converged = dec < CONVERGED_DECREASE or (reason == "ftol" and dec < 1e3 * max(ftol, CONVERGED_DECREASE))
-    return st, LMInfo(Ne.cost, it, bool(converged), int((~valid).sum()), reason, g, dec)
+    return st, LMInfo(Ne.cost, it, bool(converged), int((~valid).sum()), reason, g, dec, lam)
