@@ -66,7 +66,7 @@ from ..models.base import LensModel
 from ..models.radial import RadialModel
 from ..models.registry import get_model
 from ..targets import PlanarTarget
-from .fit import _Problem, _reseed_outlier_views
+from .fit import _Problem, _reseed_outlier_views, _seed_fov, _seed_state
 from ..models.spline import SPLINE
 from .options import (
     DECENTERED,
@@ -82,10 +82,9 @@ from .options import (
     _start_warp,
     _sub,
 )
-from .outliers import residual_norms, robust_sigma
-from .problem import Observations, State, evaluate
+from .outliers import residual_norms, residuals, robust_sigma
+from .problem import State
 from .results import CameraCalibration, _block, _deflection_info, _inflation
-from .seed import SEED_FOVS, seed_kannala_brandt, seed_poses
 from .solver import levenberg_marquardt
 from .uncertainty import Uncertainty, uncertainty
 from .views import _check_target, _prepare, _redetect, _validate, _Views
@@ -99,34 +98,6 @@ class _Mono:
     views: _Views
     pose_of_view: dict[int, int]
     seed_fov: float | None
-
-
-def _seed_state(lens: LensModel, params: np.ndarray, obs: Observations, n_poses: int,
-                pose_seed_lens: LensModel, pose_seed_params: np.ndarray):
-    R = np.tile(np.eye(3), (n_poses, 1, 1))
-    t = np.tile([0.0, 0.0, 1.0], (n_poses, 1))
-    ok = np.zeros(n_poses, dtype=bool)
-    views = [b for b in range(n_poses) if (obs.pose == b).sum() >= 4]
-    ms = [obs.pose == b for b in views]
-    for b, p in zip(views, seed_poses([obs.q[m] for m in ms], [obs.X[m] for m in ms],
-                                           pose_seed_lens, pose_seed_params)):
-        if p is not None:
-            R[b], t[b] = p
-            ok[b] = True
-    st = State([lens], [params.copy()], [np.zeros(lens.n_params, dtype=bool)], R, t, ok.copy())
-    return st, ok
-
-
-def _fov_candidates(fov_guesses) -> tuple[float, ...]:
-    if fov_guesses is None:
-        return SEED_FOVS
-    try:
-        fovs = tuple(float(f) for f in np.atleast_1d(fov_guesses))
-    except (TypeError, ValueError):
-        raise InputError(f"fov_guess must be a number or numbers of degrees, got {fov_guesses!r}") from None
-    if not fovs or any(not (10 < f < 360) for f in fovs):
-        raise InputError(f"fov_guess must be in (10, 360) degrees, got {fov_guesses!r}")
-    return fovs
 
 
 def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: tuple[str, ...],
@@ -166,20 +137,7 @@ def _calibrate_mono(views: _Views, target: PlanarTarget, lens: LensModel, fix: t
             params = _convert_seed(lens, _kb_from_camera(initial), 5)
         st, ok = _seed_state(lens, params, obs, nb, initial.lens, initial.params)
     else:
-        best = None
-        for fov in _fov_candidates(fov_guesses):
-            kb_lens, kb = seed_kannala_brandt(views.image_size, fov, 5)
-            # the seed polynomial is r = f theta: lift through the closed-form equidistant entry
-            eq, eqp = get_model("equidistant"), np.r_[kb[0], kb[5:9]]
-            st, ok = _seed_state(kb_lens, kb, obs, nb, eq, eqp)
-            if ok.sum() < 3:
-                continue
-            prob = _Problem(st, _sub(obs, ok[obs.pose]), [views.names], opts)
-            prob.fit(None, robust=True, max_iter=3, ftol=1e-4)
-            norms, valid = residual_norms(prob.st, prob.obs)
-            score = float(np.median(np.where(valid, norms, 1e6)))
-            if best is None or score < best[0]:
-                best = (score, fov, kb, prob.st, ok)
+        best = _seed_fov(views, obs, nb, fov_guesses, opts)
         if best is None:
             raise CalibrationError(
                 f"{side + ': ' if side else ''}no field-of-view guess gives a pose for 3 views; are these views of "
@@ -280,15 +238,15 @@ def _observed_theta_max(prob: _Problem, c: int) -> float:
 
 
 def _camera_result(prob: _Problem, c: int, unc: Uncertainty, views: _Views,
-                   target: PlanarTarget, image_size, extra_info: dict) -> CameraCalibration:
+                   target: PlanarTarget, image_size, extra_info: dict, res=None) -> CameraCalibration:
+    """``res``: :func:`residuals` of the problem at its solution when already at hand."""
     lens = prob.st.lenses[c]
     params = prob.st.intr[c].copy()
     cols = unc.layout.intr_cols[c]
     cov = _block(unc.stated, cols)
     cov_formal = _block(unc.formal, cols)
     std = np.sqrt(np.clip(np.diag(cov), 0, None))
-    norms, valid = residual_norms(prob.st, prob.obs)
-    e_all, _, _ = evaluate(prob.st, prob.obs, jac=False)
+    e_all, norms, valid = residuals(prob.st, prob.obs) if res is None else res
     m = prob.active & valid & (prob.obs.cam == c)
     rms = float(np.sqrt(np.mean(norms[m] ** 2))) if m.any() else float("nan")
     per_view, poses, resid = [], [None] * len(views.names), [None] * len(views.names)

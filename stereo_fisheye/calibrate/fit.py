@@ -5,13 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import CalibrationError
+from ..errors import CalibrationError, InputError
+from ..models.base import LensModel
+from ..models.registry import get_model
 from ..targets import PlanarTarget
 from .options import _merge_rejected, _Opts, _sub
-from .outliers import irls_weights, residual_norms, robust_sigma
-from .problem import Observations, State
-from .seed import pose_candidates
+from .outliers import irls_weights, residual_lengths, residual_norms, robust_sigma
+from .problem import Layout, Observations, State, evaluate
+from .seed import SEED_FOVS, pose_candidates, seed_kannala_brandt, seed_poses
 from .solver import LMInfo, levenberg_marquardt
+from .views import _Views
 
 
 class _Problem:
@@ -36,8 +39,9 @@ class _Problem:
         return {"view": self.names[c][v], "index": v, "side": self.sides[c], "reason": reason,
                 "ids": None if ids is None else [int(i) for i in ids]}
 
-    def weights(self, robust: bool) -> np.ndarray:
-        norms, valid = residual_norms(self.st, self.obs)
+    def weights(self, robust: bool, res: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+        """The fit's weights at the current state; ``res``: its :func:`residual_norms` when at hand."""
+        norms, valid = residual_norms(self.st, self.obs) if res is None else res
         w = self.active & valid
         base = self.cam_weight[self.obs.cam] * w
         if not robust or self.opts.loss == "linear":
@@ -50,6 +54,12 @@ class _Problem:
                 z[m] = norms[m] / max(s, 1e-6)
         return base * irls_weights(z, 3.0, self.opts.loss)
 
+    def prepared(self, robust: bool) -> tuple[np.ndarray, tuple]:
+        """The weights at the current state and its :func:`evaluate` (with the Jacobian): one
+        evaluation for both, the LM's ``start``."""
+        start = evaluate(self.st, self.obs, True, Layout(self.st))
+        return self.weights(robust, residual_lengths(start[0], start[1])), start
+
     def fit(self, free_intr: list[np.ndarray] | None = None, robust: bool = True, rounds: int = 1,
             max_iter: int | None = None, ftol: float = 1e-10) -> LMInfo:
         if free_intr is not None:
@@ -57,8 +67,9 @@ class _Problem:
         self._freeze_empty_poses()
         info = None
         for _ in range(rounds if robust and self.opts.loss != "linear" else 1):
-            w = self.weights(robust)
-            self.st, info = levenberg_marquardt(self.st, self.obs, w, max_iter or self.opts.max_iter, ftol)
+            w, start = self.prepared(robust)
+            self.st, info = levenberg_marquardt(self.st, self.obs, w, max_iter or self.opts.max_iter, ftol,
+                                                start=start)
         self.last_fit = info
         return info  # type: ignore[return-value]
 
@@ -89,8 +100,9 @@ class _Problem:
         seen[self.obs.pose[self.active]] = True
         self.st.free_pose = self.st.free_pose & seen
 
-    def image_stats(self) -> dict[int, tuple[int, float, float]]:
-        norms, valid = residual_norms(self.st, self.obs)
+    def image_stats(self, res: tuple[np.ndarray, np.ndarray] | None = None) -> dict[int, tuple[int, float, float]]:
+        """Per image of the active points: (n, rms, max); ``res``: :func:`residual_norms` when at hand."""
+        norms, valid = residual_norms(self.st, self.obs) if res is None else res
         out = {}
         m = self.active & valid
         for img in np.unique(self.image[m]):
@@ -153,7 +165,7 @@ class _Problem:
         changed = bool(np.any(new_active != self.active))
         self.active = new_active
         self.point_rejected = entries
-        stats = self.image_stats()
+        stats = self.image_stats((norms, valid))  # the same state: its residuals again
         for c in range(self.st.n_cams):
             imgs = [k for k in stats if k % 2 == c]
             if len(imgs) < 3:
@@ -280,3 +292,85 @@ def _reseed_outlier_views(prob: "_Problem", target: PlanarTarget, ratio: float =
             prob.st.R_pose[b], prob.st.t_pose[b] = best[1]
             changed = True
     return changed
+
+
+def _view_points(obs: Observations, n_poses: int) -> tuple[list[int], list[np.ndarray], list[np.ndarray]]:
+    """The boards with at least 4 points, and each one's pixels and board points (in order)."""
+    order = np.argsort(obs.pose, kind="stable")
+    counts = np.bincount(obs.pose, minlength=n_poses)
+    ends = np.cumsum(counts)
+    views = [b for b in range(n_poses) if counts[b] >= 4]
+    idx = [order[ends[b] - counts[b]:ends[b]] for b in views]
+    return views, [obs.q[i] for i in idx], [obs.X[i] for i in idx]
+
+
+def _seed_state(lens: LensModel, params: np.ndarray, obs: Observations, n_poses: int,
+                pose_seed_lens: LensModel, pose_seed_params: np.ndarray, points=None):
+    """``points``: :func:`_view_points` of ``obs`` when already at hand."""
+    R = np.tile(np.eye(3), (n_poses, 1, 1))
+    t = np.tile([0.0, 0.0, 1.0], (n_poses, 1))
+    ok = np.zeros(n_poses, dtype=bool)
+    views, qs, Xs = points if points is not None else _view_points(obs, n_poses)
+    for b, p in zip(views, seed_poses(qs, Xs, pose_seed_lens, pose_seed_params)):
+        if p is not None:
+            R[b], t[b] = p
+            ok[b] = True
+    st = State([lens], [params.copy()], [np.zeros(lens.n_params, dtype=bool)], R, t, ok.copy())
+    return st, ok
+
+
+SEED_ITERATIONS = 3  # pose-only LM steps that score a field-of-view guess
+SEED_SCREEN_KEEP = 2  # ... all of them taken only by the guesses best after the first step
+SEED_FTOL = 1e-4
+
+
+def _seed_fov(views: _Views, obs: Observations, nb: int, fov_guesses, opts: _Opts):
+    """The field-of-view guess whose seed fits best: ``(score, fov, kb params, state, ok)`` or None.
+
+    Each guess's board poses are fitted alone (robust, intrinsics held) and scored by the median
+    error after :data:`SEED_ITERATIONS` LM steps.  The guesses are screened after the first step:
+    only the :data:`SEED_SCREEN_KEEP` best go on, each continuing its own run (same weights, its
+    damping: the steps one run would have taken).  On every lens of bench_calibrate (three noise
+    seeds, both board sets) and the GMSL sets the guess best after three steps was among the best
+    two after one.
+    """
+    def score(prob):
+        norms, valid = residual_norms(prob.st, prob.obs)
+        return float(np.median(np.where(valid, norms, 1e6)))
+
+    runs = []  # [score, order, fov, kb, problem, ok, weights, LMInfo]
+    points = _view_points(obs, nb)
+    for fov in _fov_candidates(fov_guesses):
+        kb_lens, kb = seed_kannala_brandt(views.image_size, fov, 5)
+        # the seed polynomial is r = f theta: lift through the closed-form equidistant entry
+        eq, eqp = get_model("equidistant"), np.r_[kb[0], kb[5:9]]
+        st, ok = _seed_state(kb_lens, kb, obs, nb, eq, eqp, points)
+        if ok.sum() < 3:
+            continue
+        prob = _Problem(st, _sub(obs, ok[obs.pose]), [views.names], opts)
+        prob._freeze_empty_poses()
+        w, start = prob.prepared(True)
+        prob.st, info = levenberg_marquardt(prob.st, prob.obs, w, 1, SEED_FTOL, start=start)
+        runs.append([score(prob), len(runs), fov, kb, prob, ok, w, info])
+    if not runs:
+        return None
+    going = [r for r in runs if r[7].reason == "max_iter"]  # a run that stopped has its final score
+    going = sorted(going, key=lambda r: (r[0], r[1]))[:SEED_SCREEN_KEEP]
+    for r in going:
+        r[4].st, _ = levenberg_marquardt(r[4].st, r[4].obs, r[6], SEED_ITERATIONS - 1, SEED_FTOL, r[7].lam)
+        r[0] = score(r[4])
+    final = going + [r for r in runs if r[7].reason != "max_iter"]
+    best = min(final, key=lambda r: (r[0], r[1]))  # the first of equal scores, as the guesses are ordered
+    return best[0], best[2], best[3], best[4].st, best[5]
+
+
+def _fov_candidates(fov_guesses) -> tuple[float, ...]:
+    if fov_guesses is None:
+        return SEED_FOVS
+    try:
+        fovs = tuple(float(f) for f in np.atleast_1d(fov_guesses))
+    except (TypeError, ValueError):
+        raise InputError(f"fov_guess must be a number or numbers of degrees, got {fov_guesses!r}") from None
+    if not fovs or any(not (10 < f < 360) for f in fovs):
+        raise InputError(f"fov_guess must be in (10, 360) degrees, got {fov_guesses!r}")
+    return fovs

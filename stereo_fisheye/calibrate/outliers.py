@@ -12,7 +12,18 @@ RAYLEIGH_MEDIAN = float(np.sqrt(2 * np.log(2)))  # median of |e| / sigma for iso
 
 def residual_norms(st: State, obs: Observations) -> tuple[np.ndarray, np.ndarray]:
     """``(|e| (N,), valid (N,))``: reprojection-error length of every observation (px)."""
+    _, norms, valid = residuals(st, obs)
+    return norms, valid
+
+
+def residuals(st: State, obs: Observations) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(e (N, 2), |e| (N,), valid (N,))``: the residuals and their lengths (NaN where invalid)."""
     e, valid, _ = evaluate(st, obs, False)
+    return e, residual_lengths(e, valid)[0], valid
+
+
+def residual_lengths(e: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(|e| (N,), valid)`` of residuals ``e`` (N, 2) at hand (NaN where invalid)."""
     return np.where(valid, np.hypot(e[:, 0], e[:, 1]), np.nan), valid
 
 

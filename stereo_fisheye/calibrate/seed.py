@@ -98,8 +98,9 @@ def seed_poses(qs: list[np.ndarray], Xs: list[np.ndarray], lens: LensModel, para
     batch = [i for i, q in enumerate(qs) if q.shape[0] >= n_central]
     single = [i for i, q in enumerate(qs) if q.shape[0] < n_central]
     if batch:
-        sel_q = np.stack([qs[i][np.argsort(np.hypot(*(qs[i] - pp).T))[:n_central]] for i in batch])
-        sel_X = np.stack([Xs[i][np.argsort(np.hypot(*(qs[i] - pp).T))[:n_central]] for i in batch])
+        near = [np.argsort(np.hypot(*(qs[i] - pp).T))[:n_central] for i in batch]
+        sel_q = np.stack([qs[i][j] for i, j in zip(batch, near)])
+        sel_X = np.stack([Xs[i][j] for i, j in zip(batch, near)])
         V = len(batch)
         v, ok = lens.unproject(sel_q.reshape(-1, 2), params)
         v = v.reshape(V, n_central, 3)
