@@ -67,24 +67,41 @@ def _poses_alone(lens: LensModel, params: np.ndarray, subsets: list, inits: list
     rotation increment (rad), translation (m)), ``sigma^2 (J^T J)^-1`` conditional on the
     intrinsics, or None when the points do not fix the pose.
     """
-    if not subsets:
-        return []
-    parts = [Observations(np.zeros(o.n, dtype=np.int64), np.full(o.n, k, dtype=np.int64), o.X, o.q, o.view,
-                               o.ids) for k, o in enumerate(subsets)]
+    return _poses_alone_cams([(lens, params, subsets, inits, sigma)])[0]
+
+
+def _poses_alone_cams(jobs: list) -> list:
+    """:func:`_poses_alone` for several cameras in one adjustment: ``jobs`` of ``(lens, params,
+    subsets, inits, sigma)``, one list of ``(R, t, cov)`` per job.  Each camera sees its boards in
+    its own frame (the problem's rig transform is the identity and held)."""
+    parts, lenses, intr, Rs, ts, spans = [], [], [], [], [], []
+    for c, (lens, params, subsets, inits, _) in enumerate(jobs):
+        k0 = len(Rs)
+        parts += [Observations(np.full(o.n, c, dtype=np.int64), np.full(o.n, k0 + k, dtype=np.int64), o.X, o.q,
+                               o.view, o.ids) for k, o in enumerate(subsets)]
+        lenses.append(lens)
+        intr.append(np.asarray(params, float).copy())
+        Rs += [np.asarray(r, float) for r, _ in inits]
+        ts += [np.asarray(t, float) for _, t in inits]
+        spans.append(range(k0, len(Rs)))
+    if not Rs:
+        return [[] for _ in jobs]
     obs = Observations.concat(parts)
-    st = State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)],
-                    np.stack([np.asarray(r, float) for r, _ in inits]).copy(),
-                    np.stack([np.asarray(t, float) for _, t in inits]).copy(), np.ones(len(subsets), dtype=bool))
+    st = State(lenses, intr, [np.zeros(p.size, dtype=bool) for p in intr], np.stack(Rs), np.stack(ts),
+               np.ones(len(Rs), dtype=bool))
     st, _ = levenberg_marquardt(st, obs, None, 30, 1e-10)
     _, valid, B = evaluate(st, obs, True)
     out = []
-    for k in range(len(subsets)):
-        J = B.J_pose[valid & (obs.pose == k)].reshape(-1, 6)
-        try:
-            cov = np.linalg.inv(J.T @ J) * max(sigma, 1e-4) ** 2
-        except np.linalg.LinAlgError:
-            cov = None
-        out.append((st.R_pose[k], st.t_pose[k], cov))
+    for (_, _, _, _, sigma), span in zip(jobs, spans):
+        fitted = []
+        for k in span:
+            J = B.J_pose[valid & (obs.pose == k)].reshape(-1, 6)
+            try:
+                cov = np.linalg.inv(J.T @ J) * max(sigma, 1e-4) ** 2
+            except np.linalg.LinAlgError:
+                cov = None
+            fitted.append((st.R_pose[k], st.t_pose[k], cov))
+        out.append(fitted)
     return out
 
 

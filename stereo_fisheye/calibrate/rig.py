@@ -40,12 +40,13 @@ from .options import (
     _start_warp,
     _sub,
 )
-from .outliers import residual_norms
+from .outliers import residuals
 from .pairs import (
     CHI2_6_PAIR,
     _pair_reason,
     _pair_test,
     _poses_alone,
+    _poses_alone_cams,
     _relative_poses,
     _relative_with_cov,
     _resolve_symmetry,
@@ -284,10 +285,9 @@ def _joint_retest(prob: "_Problem", pose_l: dict, pose_r: dict, sigmas, scale: f
         ms = [prob.base & (prob.obs.view == i) & (prob.obs.cam == c) for c in (0, 1)]
         if all(m.sum() >= 4 for m in ms):
             pairs.append((i, b, ms))
-    fitted = []
-    for c in (0, 1):  # every view of one camera in one adjustment
-        fitted.append(_poses_alone(st.lenses[c], st.intr[c], [_sub(prob.obs, ms[c]) for _, _, ms in pairs],
-                                   [prob._pose_in_cam(b, c) for _, b, _ in pairs], sigmas[c]))
+    # every view of both cameras in one adjustment, each pose in its own camera's frame
+    fitted = _poses_alone_cams([(st.lenses[c], st.intr[c], [_sub(prob.obs, ms[c]) for _, _, ms in pairs],
+                                 [prob._pose_in_cam(b, c) for _, b, _ in pairs], sigmas[c]) for c in (0, 1)])
     rel = {}
     for k, (i, _, _) in enumerate(pairs):
         sides = (fitted[0][k], fitted[1][k])
@@ -400,8 +400,11 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     prob.require_convergence("rig")
     unc = uncertainty(prob.st, prob.obs, prob.active * w_cam[prob.obs.cam])
     s2 = unc.s2
-    left = _camera_result(prob, 0, unc, vl, target, vl.image_size, {"seed_fov_deg": cal_l.info.get("seed_fov_deg")})
-    right = _camera_result(prob, 1, unc, vr, target, vr.image_size, {"seed_fov_deg": cal_r.info.get("seed_fov_deg")})
+    res = residuals(prob.st, prob.obs)  # one evaluation for both cameras' results and the rms
+    left = _camera_result(prob, 0, unc, vl, target, vl.image_size, {"seed_fov_deg": cal_l.info.get("seed_fov_deg")},
+                          res)
+    right = _camera_result(prob, 1, unc, vr, target, vr.image_size, {"seed_fov_deg": cal_r.info.get("seed_fov_deg")},
+                           res)
     rcols = unc.layout.rig_col + np.arange(6)
     cov_rig = _block(unc.stated, rcols)
     cov_rig_formal = _block(unc.formal, rcols)
@@ -413,7 +416,7 @@ def _joint(cal_l: CameraCalibration, cal_r: CameraCalibration, vl: _Views, vr: _
     rig_names = ("rx", "ry", "rz", "tx", "ty", "tz")
     unc_rig = _inflation(cov_rig_formal, cov_rig, rig_names, unc)
     unc_rig["max_variance_ratio_joint"] = float(max(unc.ratios[0], 1.0)) if unc.ratios.size else 1.0
-    norms, valid = residual_norms(prob.st, prob.obs)
+    _, norms, valid = res
     m = prob.active & valid
     rms = float(np.sqrt(np.mean(norms[m] ** 2)))
     per_view, poses = [], [None] * n
