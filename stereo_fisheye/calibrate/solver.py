@@ -284,7 +284,8 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
     Observations that do not project at the start are left out (weight 0); a step that makes any
     of the others invalid, or a camera's parameters physically invalid, is refused like a step
     that raises the cost.  Stops when a step lowers the cost by less than ``ftol`` (relative), or
-    when the next Gauss-Newton step would (its predicted decrease).  ``lam``: the starting damping;
+    when the next Gauss-Newton step would (its predicted decrease; at the start too: an optimum
+    takes no step).  ``lam``: the starting damping;
     a run started from another's end with its ``info.lam`` (and the same weights) takes the steps
     the one run would have taken.  ``start``: :func:`evaluate` of ``st`` (with the Jacobian) when at
     hand.
@@ -302,7 +303,9 @@ def levenberg_marquardt(st: State, obs: Observations, weights: np.ndarray | None
     it = 0
     reason = "max_iter"
     at_min = None
-    check = False  # a step was just taken: would the next Gauss-Newton step gain less than ftol?
+    # at the start and after each step taken: would the next Gauss-Newton step gain less than ftol?
+    # (a start that is already there, e.g. poses refitted alone at a fit's optimum, takes no step)
+    check = True
     while it < max_iter:
         sol = solve_damped(Ne, lam)
         if check:
