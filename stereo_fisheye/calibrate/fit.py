@@ -12,7 +12,7 @@ from ..targets import PlanarTarget
 from .options import _merge_rejected, _Opts, _sub
 from .outliers import irls_weights, residual_lengths, residual_norms, robust_sigma
 from .problem import Layout, Observations, State, evaluate
-from .seed import SEED_FOVS, pose_candidates, seed_kannala_brandt, seed_poses
+from .seed import SEED_FOVS, pose_candidates, seed_kannala_brandt, seed_poses, seed_poses_many
 from .solver import LMInfo, levenberg_marquardt
 from .views import _Views
 
@@ -54,7 +54,7 @@ class _Problem:
                 z[m] = norms[m] / max(s, 1e-6)
         return base * irls_weights(z, 3.0, self.opts.loss)
 
-    def prepared(self, robust: bool) -> tuple[np.ndarray, tuple]:
+    def weights_and_start(self, robust: bool) -> tuple[np.ndarray, tuple]:
         """The weights at the current state and its :func:`evaluate` (with the Jacobian): one
         evaluation for both, the LM's ``start``."""
         start = evaluate(self.st, self.obs, True, Layout(self.st))
@@ -67,7 +67,7 @@ class _Problem:
         self._freeze_empty_poses()
         info = None
         for _ in range(rounds if robust and self.opts.loss != "linear" else 1):
-            w, start = self.prepared(robust)
+            w, start = self.weights_and_start(robust)
             self.st, info = levenberg_marquardt(self.st, self.obs, w, max_iter or self.opts.max_iter, ftol,
                                                 start=start)
         self.last_fit = info
@@ -305,13 +305,16 @@ def _view_points(obs: Observations, n_poses: int) -> tuple[list[int], list[np.nd
 
 
 def _seed_state(lens: LensModel, params: np.ndarray, obs: Observations, n_poses: int,
-                pose_seed_lens: LensModel, pose_seed_params: np.ndarray, points=None):
-    """``points``: :func:`_view_points` of ``obs`` when already at hand."""
+                pose_seed_lens: LensModel | None, pose_seed_params: np.ndarray | None, points=None, seeds=None):
+    """``points``: :func:`_view_points` of ``obs``, ``seeds``: their :func:`seed_poses` through the
+    pose-seed camera, when already at hand."""
     R = np.tile(np.eye(3), (n_poses, 1, 1))
     t = np.tile([0.0, 0.0, 1.0], (n_poses, 1))
     ok = np.zeros(n_poses, dtype=bool)
     views, qs, Xs = points if points is not None else _view_points(obs, n_poses)
-    for b, p in zip(views, seed_poses(qs, Xs, pose_seed_lens, pose_seed_params)):
+    if seeds is None:
+        seeds = seed_poses(qs, Xs, pose_seed_lens, pose_seed_params)
+    for b, p in zip(views, seeds):
         if p is not None:
             R[b], t[b] = p
             ok[b] = True
@@ -340,16 +343,18 @@ def _seed_fov(views: _Views, obs: Observations, nb: int, fov_guesses, opts: _Opt
 
     runs = []  # [score, order, fov, kb, problem, ok, weights, LMInfo]
     points = _view_points(obs, nb)
-    for fov in _fov_candidates(fov_guesses):
-        kb_lens, kb = seed_kannala_brandt(views.image_size, fov, 5)
-        # the seed polynomial is r = f theta: lift through the closed-form equidistant entry
-        eq, eqp = get_model("equidistant"), np.r_[kb[0], kb[5:9]]
-        st, ok = _seed_state(kb_lens, kb, obs, nb, eq, eqp, points)
+    fovs = _fov_candidates(fov_guesses)
+    kbs = [seed_kannala_brandt(views.image_size, fov, 5) for fov in fovs]
+    # the seed polynomial is r = f theta: lift through the closed-form equidistant entry
+    eq = get_model("equidistant")
+    seeds = seed_poses_many(points[1], points[2], [(eq, np.r_[kb[0], kb[5:9]]) for _, kb in kbs])
+    for fov, (kb_lens, kb), seed in zip(fovs, kbs, seeds):
+        st, ok = _seed_state(kb_lens, kb, obs, nb, None, None, points, seed)
         if ok.sum() < 3:
             continue
         prob = _Problem(st, _sub(obs, ok[obs.pose]), [views.names], opts)
         prob._freeze_empty_poses()
-        w, start = prob.prepared(True)
+        w, start = prob.weights_and_start(True)
         prob.st, info = levenberg_marquardt(prob.st, prob.obs, w, 1, SEED_FTOL, start=start)
         runs.append([score(prob), len(runs), fov, kb, prob, ok, w, info])
     if not runs:

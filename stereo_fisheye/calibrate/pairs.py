@@ -10,9 +10,9 @@ from ..geometry.so3 import nearest_rotation, rotation_vector, skew
 from ..models.base import LensModel
 from ..targets import PlanarTarget
 from .fit import _Problem
-from .problem import Observations, State, evaluate
+from .problem import Layout, Observations, State, evaluate
 from .results import CameraCalibration
-from .solver import levenberg_marquardt
+from .solver import levenberg_marquardt, normal_equations
 
 
 def _relative_poses(left: CameraCalibration, right: CameraCalibration):
@@ -67,18 +67,23 @@ def _poses_alone(lens: LensModel, params: np.ndarray, subsets: list, inits: list
     rotation increment (rad), translation (m)), ``sigma^2 (J^T J)^-1`` conditional on the
     intrinsics, or None when the points do not fix the pose.
     """
-    return _poses_alone_cams([(lens, params, subsets, inits, sigma)])[0]
+    if not subsets:
+        return []
+    obs = Observations.concat([Observations(o.cam, np.full(o.n, k, dtype=np.int64), o.X, o.q, o.view, o.ids)
+                               for k, o in enumerate(subsets)])
+    return _poses_alone_cams([(lens, params, obs, inits, sigma)])[0]
 
 
 def _poses_alone_cams(jobs: list) -> list:
-    """:func:`_poses_alone` for several cameras in one adjustment: ``jobs`` of ``(lens, params,
-    subsets, inits, sigma)``, one list of ``(R, t, cov)`` per job.  Each camera sees its boards in
-    its own frame (the problem's rig transform is the identity and held)."""
+    """:func:`_poses_alone` for several cameras in one adjustment: ``jobs`` of ``(lens, params, obs,
+    inits, sigma)``, ``obs.pose`` numbering the job's boards 0 .. len(inits) - 1; one list of ``(R, t,
+    cov)`` per job.  Each camera sees its boards in its own frame (the problem's rig transform is
+    the identity and held); the covariances come from the pose blocks of the normal matrix at the
+    solution (``J^T J`` of each board's valid points)."""
     parts, lenses, intr, Rs, ts, spans = [], [], [], [], [], []
-    for c, (lens, params, subsets, inits, _) in enumerate(jobs):
+    for c, (lens, params, o, inits, _) in enumerate(jobs):
         k0 = len(Rs)
-        parts += [Observations(np.full(o.n, c, dtype=np.int64), np.full(o.n, k0 + k, dtype=np.int64), o.X, o.q,
-                               o.view, o.ids) for k, o in enumerate(subsets)]
+        parts.append(Observations(np.full(o.n, c, dtype=np.int64), o.pose + k0, o.X, o.q, o.view, o.ids))
         lenses.append(lens)
         intr.append(np.asarray(params, float).copy())
         Rs += [np.asarray(r, float) for r, _ in inits]
@@ -90,18 +95,22 @@ def _poses_alone_cams(jobs: list) -> list:
     st = State(lenses, intr, [np.zeros(p.size, dtype=bool) for p in intr], np.stack(Rs), np.stack(ts),
                np.ones(len(Rs), dtype=bool))
     st, _ = levenberg_marquardt(st, obs, None, 30, 1e-10)
-    _, valid, B = evaluate(st, obs, True)
+    layout = Layout(st)
+    e, valid, B = evaluate(st, obs, True, layout)
+    V = normal_equations(e, B, valid.astype(float), layout).V
+    try:
+        Vinv = list(np.linalg.inv(V))
+    except np.linalg.LinAlgError:  # one board's points do not fix its pose: the others still do
+        Vinv = []
+        for Vk in V:
+            try:
+                Vinv.append(np.linalg.inv(Vk))
+            except np.linalg.LinAlgError:
+                Vinv.append(None)
     out = []
     for (_, _, _, _, sigma), span in zip(jobs, spans):
-        fitted = []
-        for k in span:
-            J = B.J_pose[valid & (obs.pose == k)].reshape(-1, 6)
-            try:
-                cov = np.linalg.inv(J.T @ J) * max(sigma, 1e-4) ** 2
-            except np.linalg.LinAlgError:
-                cov = None
-            fitted.append((st.R_pose[k], st.t_pose[k], cov))
-        out.append(fitted)
+        s2 = max(sigma, 1e-4) ** 2
+        out.append([(st.R_pose[k], st.t_pose[k], None if Vinv[k] is None else Vinv[k] * s2) for k in span])
     return out
 
 

@@ -277,19 +277,19 @@ def _joint_retest(prob: "_Problem", pose_l: dict, pose_r: dict, sigmas, scale: f
     held against the current rig (:func:`_pair_test` without re-estimating the rig), with the
     covariance scale of the first test.
     """
-    st = prob.st
-    pairs = []
-    for i, b in pose_l.items():
-        if pose_r.get(i) != b:
-            continue
-        ms = [prob.base & (prob.obs.view == i) & (prob.obs.cam == c) for c in (0, 1)]
-        if all(m.sum() >= 4 for m in ms):
-            pairs.append((i, b, ms))
-    # every view of both cameras in one adjustment, each pose in its own camera's frame
-    fitted = _poses_alone_cams([(st.lenses[c], st.intr[c], [_sub(prob.obs, ms[c]) for _, _, ms in pairs],
-                                 [prob._pose_in_cam(b, c) for _, b, _ in pairs], sigmas[c]) for c in (0, 1)])
+    st, obs = prob.st, prob.obs
+    n_img = np.bincount(obs.view[prob.base] * 2 + obs.cam[prob.base], minlength=2 * len(prob.names[0]))
+    pairs = [(i, b) for i, b in pose_l.items() if pose_r.get(i) == b and n_img[2 * i] >= 4 and n_img[2 * i + 1] >= 4]
+    local = np.full(len(prob.names[0]), -1, dtype=np.int64)  # view -> its board in the refit
+    local[[i for i, _ in pairs]] = np.arange(len(pairs))
+    jobs = []
+    for c in (0, 1):  # every view of both cameras in one adjustment, each pose in its own camera's frame
+        o = _sub(obs, prob.base & (obs.cam == c) & (local[obs.view] >= 0))
+        o.pose = local[o.view]
+        jobs.append((st.lenses[c], st.intr[c], o, [prob._pose_in_cam(b, c) for _, b in pairs], sigmas[c]))
+    fitted = _poses_alone_cams(jobs)
     rel = {}
-    for k, (i, _, _) in enumerate(pairs):
+    for k, (i, _) in enumerate(pairs):
         sides = (fitted[0][k], fitted[1][k])
         if sides[0][2] is not None and sides[1][2] is not None:
             rel[i] = _relative_with_cov(*sides)

@@ -93,71 +93,96 @@ def seed_poses(qs: list[np.ndarray], Xs: list[np.ndarray], lens: LensModel, para
     Views with fewer than ``n_central`` points, or whose central points are degenerate, go through
     :func:`seed_pose` one by one.  Returns ``(R, t)`` or None per view.
     """
-    out: list = [None] * len(qs)
-    pp = _principal_point(lens, params)
+    return seed_poses_many(qs, Xs, [(lens, params)], n_central)[0]
+
+
+def seed_poses_many(qs: list[np.ndarray], Xs: list[np.ndarray], cameras: list, n_central: int = N_CENTRAL) -> list:
+    """:func:`seed_poses` of the same views through each of several seed cameras ``(lens, params)``
+    (e.g. the field-of-view guesses), every camera's views in one batched DLT and decomposition.
+    Returns one list of ``(R, t)`` or None per view, per camera."""
+    outs: list = [[None] * len(qs) for _ in cameras]
     batch = [i for i, q in enumerate(qs) if q.shape[0] >= n_central]
-    single = [i for i, q in enumerate(qs) if q.shape[0] < n_central]
+    singles: list = [[i for i, q in enumerate(qs) if q.shape[0] < n_central] for _ in cameras]
     if batch:
-        near = [np.argsort(np.hypot(*(qs[i] - pp).T))[:n_central] for i in batch]
-        sel_q = np.stack([qs[i][j] for i, j in zip(batch, near)])
-        sel_X = np.stack([Xs[i][j] for i, j in zip(batch, near)])
-        V = len(batch)
-        v, ok = lens.unproject(sel_q.reshape(-1, 2), params)
-        v = v.reshape(V, n_central, 3)
-        ok = ok.reshape(V, n_central).all(axis=1)
-        m = np.nanmean(v, axis=1)
-        nm = np.linalg.norm(m, axis=1)
-        ok &= np.isfinite(nm) & (nm > 1e-6)
-        Rv = rotation_between(np.where(ok[:, None], m / np.where(ok, nm, 1.0)[:, None], _Z), _Z)
-        w = np.einsum("vij,vnj->vni", Rv, np.where(ok[:, None, None], v, [0.0, 0.0, 1.0]))
-        ok &= np.all(w[:, :, 2] > 0.05, axis=1)
-        xy = w[:, :, :2] / w[:, :, 2:]
-        src = sel_X[:, :, :2]
-        # Hartley normalisation per view
-        cs, cd = src.mean(1, keepdims=True), xy.mean(1, keepdims=True)
-        ss = np.sqrt(2) / np.maximum(np.sqrt(np.mean(np.sum((src - cs) ** 2, -1), 1)), 1e-300)[:, None, None]
-        sd = np.sqrt(2) / np.maximum(np.sqrt(np.mean(np.sum((xy - cd) ** 2, -1), 1)), 1e-300)[:, None, None]
-        a, b = (src - cs) * ss, (xy - cd) * sd
-        M = np.zeros((V, 2 * n_central, 9))
-        M[:, 0::2, 0:2] = a
-        M[:, 0::2, 2] = 1
-        M[:, 0::2, 6:8] = -b[:, :, :1] * a
-        M[:, 0::2, 8] = -b[:, :, 0]
-        M[:, 1::2, 3:5] = a
-        M[:, 1::2, 5] = 1
-        M[:, 1::2, 6:8] = -b[:, :, 1:] * a
-        M[:, 1::2, 8] = -b[:, :, 1]
-        _, sv, vt = np.linalg.svd(M, full_matrices=False)
-        ok &= sv[:, 7] > 1e-9 * sv[:, 0]
-        Hn = vt[:, -1].reshape(V, 3, 3)
+        near: dict = {}  # the central points of each view, per principal point
+        rays, oks, sel_X = [], [], []
+        for lens, params in cameras:
+            pp = _principal_point(lens, params)
+            key = tuple(pp)
+            if key not in near:
+                idx = [np.argsort(np.hypot(*(qs[i] - pp).T))[:n_central] for i in batch]
+                near[key] = (np.stack([qs[i][j] for i, j in zip(batch, idx)]),
+                             np.stack([Xs[i][j] for i, j in zip(batch, idx)]))
+            sel_q, sX = near[key]
+            v, ok = lens.unproject(sel_q.reshape(-1, 2), params)
+            rays.append(v.reshape(len(batch), n_central, 3))
+            oks.append(ok.reshape(len(batch), n_central).all(axis=1))
+            sel_X.append(sX)
+        Rc, tc, ok = _dlt_poses(np.concatenate(rays), np.concatenate(sel_X), np.concatenate(oks), n_central)
+        for c in range(len(cameras)):
+            for j, i in enumerate(batch):
+                k = c * len(batch) + j
+                if ok[k]:
+                    outs[c][i] = (Rc[k], tc[k])
+                else:
+                    singles[c].append(i)
+    for c, (lens, params) in enumerate(cameras):
+        for i in singles[c]:
+            outs[c][i] = seed_pose(qs[i], Xs[i], lens, params, n_central)
+    return outs
 
-        def T(c, s):
-            t = np.zeros((V, 3, 3))
-            t[:, 0, 0] = t[:, 1, 1] = s[:, 0, 0]
-            t[:, 0, 2], t[:, 1, 2] = -s[:, 0, 0] * c[:, 0, 0], -s[:, 0, 0] * c[:, 0, 1]
-            t[:, 2, 2] = 1
-            return t
 
-        H = np.linalg.inv(T(cd, sd)) @ Hn @ T(cs, ss)
-        h1, h2, h3 = H[:, :, 0], H[:, :, 1], H[:, :, 2]
-        lam = 2.0 / (np.linalg.norm(h1, axis=1) + np.linalg.norm(h2, axis=1))
-        lam = np.where(h3[:, 2] * lam < 0, -lam, lam)
-        r1, r2 = lam[:, None] * h1, lam[:, None] * h2
-        Mr = np.stack([r1, r2, np.cross(r1, r2)], axis=2)
-        u, _, wt = np.linalg.svd(Mr)
-        R = u @ wt
-        t = lam[:, None] * h3
-        Rc = np.swapaxes(Rv, 1, 2) @ R
-        tc = np.einsum("vji,vj->vi", Rv, t)
-        ok &= np.all(np.isfinite(Rc), axis=(1, 2)) & (np.linalg.det(R) > 0)
-        for j, i in enumerate(batch):
-            if ok[j]:
-                out[i] = (Rc[j], tc[j])
-            else:
-                single.append(i)
-    for i in single:
-        out[i] = seed_pose(qs[i], Xs[i], lens, params, n_central)
-    return out
+def _dlt_poses(v: np.ndarray, sel_X: np.ndarray, ok: np.ndarray, n_central: int):
+    """Board poses ``(R (V, 3, 3), t (V, 3), ok (V,))`` of V views from their central rays v (V, n, 3)
+    and board points (V, n, 3): rays turned onto a virtual axis, Hartley-normalised DLT, polar
+    decomposition (:func:`seed_pose`'s steps, batched)."""
+    V = v.shape[0]
+    m = np.nanmean(v, axis=1)
+    nm = np.linalg.norm(m, axis=1)
+    ok = ok & np.isfinite(nm) & (nm > 1e-6)
+    Rv = rotation_between(np.where(ok[:, None], m / np.where(ok, nm, 1.0)[:, None], _Z), _Z)
+    w = np.einsum("vij,vnj->vni", Rv, np.where(ok[:, None, None], v, [0.0, 0.0, 1.0]))
+    ok &= np.all(w[:, :, 2] > 0.05, axis=1)
+    xy = w[:, :, :2] / w[:, :, 2:]
+    src = sel_X[:, :, :2]
+    # Hartley normalisation per view
+    cs, cd = src.mean(1, keepdims=True), xy.mean(1, keepdims=True)
+    ss = np.sqrt(2) / np.maximum(np.sqrt(np.mean(np.sum((src - cs) ** 2, -1), 1)), 1e-300)[:, None, None]
+    sd = np.sqrt(2) / np.maximum(np.sqrt(np.mean(np.sum((xy - cd) ** 2, -1), 1)), 1e-300)[:, None, None]
+    a, b = (src - cs) * ss, (xy - cd) * sd
+    M = np.zeros((V, 2 * n_central, 9))
+    M[:, 0::2, 0:2] = a
+    M[:, 0::2, 2] = 1
+    M[:, 0::2, 6:8] = -b[:, :, :1] * a
+    M[:, 0::2, 8] = -b[:, :, 0]
+    M[:, 1::2, 3:5] = a
+    M[:, 1::2, 5] = 1
+    M[:, 1::2, 6:8] = -b[:, :, 1:] * a
+    M[:, 1::2, 8] = -b[:, :, 1]
+    _, sv, vt = np.linalg.svd(M, full_matrices=False)
+    ok &= sv[:, 7] > 1e-9 * sv[:, 0]
+    Hn = vt[:, -1].reshape(V, 3, 3)
+
+    def T(c, s):
+        t = np.zeros((V, 3, 3))
+        t[:, 0, 0] = t[:, 1, 1] = s[:, 0, 0]
+        t[:, 0, 2], t[:, 1, 2] = -s[:, 0, 0] * c[:, 0, 0], -s[:, 0, 0] * c[:, 0, 1]
+        t[:, 2, 2] = 1
+        return t
+
+    H = np.linalg.inv(T(cd, sd)) @ Hn @ T(cs, ss)
+    h1, h2, h3 = H[:, :, 0], H[:, :, 1], H[:, :, 2]
+    lam = 2.0 / (np.linalg.norm(h1, axis=1) + np.linalg.norm(h2, axis=1))
+    lam = np.where(h3[:, 2] * lam < 0, -lam, lam)
+    r1, r2 = lam[:, None] * h1, lam[:, None] * h2
+    Mr = np.stack([r1, r2, np.cross(r1, r2)], axis=2)
+    u, _, wt = np.linalg.svd(Mr)
+    R = u @ wt
+    t = lam[:, None] * h3
+    Rc = np.swapaxes(Rv, 1, 2) @ R
+    tc = np.einsum("vji,vj->vi", Rv, t)
+    ok &= np.all(np.isfinite(Rc), axis=(1, 2)) & (np.linalg.det(R) > 0)
+    return Rc, tc, ok
 
 
 def pose_candidates(q: np.ndarray, X: np.ndarray, lens: LensModel, params: np.ndarray,
