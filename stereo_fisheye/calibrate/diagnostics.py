@@ -136,15 +136,14 @@ def residual_field(detections, residuals, image_size, principal_point, cells: tu
     iv = np.clip((q[:, 1] + 0.5) * cy / h, 0, cy - 1e-9).astype(int)
     cell = iv * cx + iu
     sigma = robust_sigma(np.hypot(r[:, 0], r[:, 1]))
-    centres, mean, n = [], [], []
-    for k in np.unique(cell):
-        sel = cell == k
-        if sel.sum() < min_points:
-            continue
-        centres.append(q[sel].mean(axis=0))
-        mean.append(r[sel].mean(axis=0))
-        n.append(int(sel.sum()))
-    centres, mean, n = np.array(centres).reshape(-1, 2), np.array(mean).reshape(-1, 2), np.array(n, int)
+    count = np.bincount(cell, minlength=cx * cy)
+    keep = np.flatnonzero(count >= min_points)  # the cells with enough points, in order
+    n = count[keep].astype(int)
+
+    def cell_mean(a):
+        return np.stack([np.bincount(cell, a[:, j], cx * cy)[keep] for j in (0, 1)], axis=1) / np.maximum(n, 1)[:, None]
+
+    centres, mean = cell_mean(q), cell_mean(r)
     se = sigma / np.sqrt(np.maximum(n, 1))
     stderr = np.stack([se, se], axis=1)
     chi2 = float(np.sum(n * np.sum(mean**2, axis=1)) / sigma**2) if n.size and sigma > 0 else 0.0
