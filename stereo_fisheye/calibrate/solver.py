@@ -33,7 +33,8 @@ class _Plan:
 
     Per camera group: the boards its rows see (``p_of``), ``pad`` (S, M), each board's row indices
     into the group (its observations, in order), padded with the index one past the end, where the
-    products read a zero row: every board's block in one batched product; and ``fixed``, the rows
+    products read a zero row: every board's block in one batched product (``(None, (S, M))`` where
+    the rows are already S boards of M in order: a reshape, no gather); and ``fixed``, the rows
     whose board pose is held (they add to the camera block only).
     """
 
@@ -52,9 +53,12 @@ class _Plan:
                 continue
             starts = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
             counts = np.diff(np.r_[starts, k.size])
-            pad = np.full((starts.size, counts.max()), sel.size, dtype=np.int64)
-            seg = np.repeat(np.arange(starts.size), counts)
-            pad[seg, np.arange(k.size) - starts[seg]] = order
+            if order.size == sel.size and np.all(counts == counts[0]) and np.all(order == np.arange(sel.size)):
+                pad = None, (starts.size, int(counts[0]))  # every row, boards in order, all the same size
+            else:
+                pad = np.full((starts.size, counts.max()), sel.size, dtype=np.int64)
+                seg = np.repeat(np.arange(starts.size), counts)
+                pad[seg, np.arange(k.size) - starts[seg]] = order
             self.groups.append((k[starts], pad, fixed))
 
 
@@ -93,8 +97,12 @@ def normal_equations(e: np.ndarray, B: Blocks, w: np.ndarray, layout: Layout, pl
         Uk = np.zeros((k, k))
         gk = np.zeros(k)
         if p_of is not None:
-            S, M = pad.shape
-            Ap = A[pad].reshape(S, 2 * M, k + 7)
+            if isinstance(pad, tuple):
+                S, M = pad[1]
+                Ap = A[:n].reshape(S, 2 * M, k + 7)
+            else:
+                S, M = pad.shape
+                Ap = A[pad].reshape(S, 2 * M, k + 7)
             G = np.swapaxes(Ap, 1, 2) @ Ap  # (S, k + 7, k + 7)
             V[p_of] += G[:, k:k + 6, k:k + 6]
             gp[p_of] += G[:, k:k + 6, k + 6]
@@ -120,6 +128,8 @@ def _padded(a: np.ndarray, pad: np.ndarray) -> np.ndarray:
 def _wide_group(U, gc, W, V, gp, cols, J, J_pose, e0, ws, p_of, pad) -> None:
     """:func:`normal_equations`' share of one camera group with many columns, few non-zero per row
     (a spline's control values): the camera block as a sparse product, the pose blocks batched."""
+    if isinstance(pad, tuple):  # boards in order: the index form of the same gather
+        pad = np.arange(pad[1][0] * pad[1][1]).reshape(pad[1])
     k = cols.size
     J2 = J.reshape(-1, k)
     Js = sp.csr_matrix(J2)
