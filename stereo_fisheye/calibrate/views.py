@@ -281,6 +281,8 @@ def _run_forked(fns: Sequence) -> list:
 
     ctx = mp.get_context("fork")
     kids = []
+    done = set()  # children whose result is in: left to exit on their own (reaped by multiprocessing
+    # when the next child starts, or at exit), not waited for (a large process takes ~10 ms to end)
     try:
         for fn in fns[1:]:
             recv, send = ctx.Pipe(duplex=False)
@@ -295,6 +297,7 @@ def _run_forked(fns: Sequence) -> list:
             except EOFError:
                 raise RuntimeError(f"a forked calibration job ended without a result (exit code "
                                    f"{proc.exitcode})") from None
+            done.add(proc.pid)
             if not ok:
                 raise val
             out.append(val)
@@ -302,6 +305,8 @@ def _run_forked(fns: Sequence) -> list:
     finally:
         for proc, recv in kids:
             recv.close()
+            if proc.pid in done:
+                continue
             if proc.is_alive():
                 proc.terminate()
             proc.join()
