@@ -10,9 +10,9 @@ from ..geometry.so3 import nearest_rotation, rotation_vector, skew
 from ..models.base import LensModel
 from ..targets import PlanarTarget
 from .fit import _Problem
-from .problem import Observations, State, evaluate
+from .problem import Layout, Observations, State, evaluate
 from .results import CameraCalibration
-from .solver import levenberg_marquardt
+from .solver import levenberg_marquardt, normal_equations
 
 
 def _relative_poses(left: CameraCalibration, right: CameraCalibration):
@@ -69,22 +69,48 @@ def _poses_alone(lens: LensModel, params: np.ndarray, subsets: list, inits: list
     """
     if not subsets:
         return []
-    parts = [Observations(np.zeros(o.n, dtype=np.int64), np.full(o.n, k, dtype=np.int64), o.X, o.q, o.view,
-                               o.ids) for k, o in enumerate(subsets)]
+    obs = Observations.concat([Observations(o.cam, np.full(o.n, k, dtype=np.int64), o.X, o.q, o.view, o.ids)
+                               for k, o in enumerate(subsets)])
+    return _poses_alone_cams([(lens, params, obs, inits, sigma)])[0]
+
+
+def _poses_alone_cams(jobs: list) -> list:
+    """:func:`_poses_alone` for several cameras in one adjustment: ``jobs`` of ``(lens, params, obs,
+    inits, sigma)``, ``obs.pose`` numbering the job's boards 0 .. len(inits) - 1; one list of ``(R, t,
+    cov)`` per job.  Each camera sees its boards in its own frame (the problem's rig transform is
+    the identity and held); the covariances come from the pose blocks of the normal matrix at the
+    solution (``J^T J`` of each board's valid points)."""
+    parts, lenses, intr, Rs, ts, spans = [], [], [], [], [], []
+    for c, (lens, params, o, inits, _) in enumerate(jobs):
+        k0 = len(Rs)
+        parts.append(Observations(np.full(o.n, c, dtype=np.int64), o.pose + k0, o.X, o.q, o.view, o.ids))
+        lenses.append(lens)
+        intr.append(np.asarray(params, float).copy())
+        Rs += [np.asarray(r, float) for r, _ in inits]
+        ts += [np.asarray(t, float) for _, t in inits]
+        spans.append(range(k0, len(Rs)))
+    if not Rs:
+        return [[] for _ in jobs]
     obs = Observations.concat(parts)
-    st = State([lens], [params.copy()], [np.zeros(params.size, dtype=bool)],
-                    np.stack([np.asarray(r, float) for r, _ in inits]).copy(),
-                    np.stack([np.asarray(t, float) for _, t in inits]).copy(), np.ones(len(subsets), dtype=bool))
+    st = State(lenses, intr, [np.zeros(p.size, dtype=bool) for p in intr], np.stack(Rs), np.stack(ts),
+               np.ones(len(Rs), dtype=bool))
     st, _ = levenberg_marquardt(st, obs, None, 30, 1e-10)
-    _, valid, B = evaluate(st, obs, True)
+    layout = Layout(st)
+    e, valid, B = evaluate(st, obs, True, layout)
+    V = normal_equations(e, B, valid.astype(float), layout).V
+    try:
+        Vinv = list(np.linalg.inv(V))
+    except np.linalg.LinAlgError:  # one board's points do not fix its pose: the others still do
+        Vinv = []
+        for Vk in V:
+            try:
+                Vinv.append(np.linalg.inv(Vk))
+            except np.linalg.LinAlgError:
+                Vinv.append(None)
     out = []
-    for k in range(len(subsets)):
-        J = B.J_pose[valid & (obs.pose == k)].reshape(-1, 6)
-        try:
-            cov = np.linalg.inv(J.T @ J) * max(sigma, 1e-4) ** 2
-        except np.linalg.LinAlgError:
-            cov = None
-        out.append((st.R_pose[k], st.t_pose[k], cov))
+    for (_, _, _, _, sigma), span in zip(jobs, spans):
+        s2 = max(sigma, 1e-4) ** 2
+        out.append([(st.R_pose[k], st.t_pose[k], None if Vinv[k] is None else Vinv[k] * s2) for k in span])
     return out
 
 
