@@ -219,10 +219,11 @@ def main(argv=None) -> int:
     print(hdr)
     print("-" * len(hdr))
     ratios = []
-    from stereo_fisheye.calibrate.uncertainty import uncertainty
+    import stereo_fisheye.calibrate.camera as cal_camera
+    import stereo_fisheye.calibrate.rig as cal_rig
 
     unc_time = [0.0, 0]
-    plain_uncertainty = uncertainty
+    plain_uncertainty = cal_camera.uncertainty
 
     def timed_uncertainty(*args, **kw):  # the share of our time the covariances take
         t0 = time.perf_counter()
@@ -231,7 +232,22 @@ def main(argv=None) -> int:
         unc_time[1] += 1
         return out
 
-    uncertainty = timed_uncertainty
+    def with_timed_uncertainty(fn):
+        """``fn()`` in one process (the forked sides' calls would not be counted here) with the
+        calibration's covariance calls timed; returns the wall time of the whole call."""
+        old_env = os.environ.get("STEREO_FISHEYE_WORKERS")
+        os.environ["STEREO_FISHEYE_WORKERS"] = "1"
+        cal_camera.uncertainty = cal_rig.uncertainty = timed_uncertainty
+        try:
+            t0 = time.perf_counter()
+            fn()
+            return time.perf_counter() - t0
+        finally:
+            cal_camera.uncertainty = cal_rig.uncertainty = plain_uncertainty
+            if old_env is None:
+                os.environ.pop("STEREO_FISHEYE_WORKERS", None)
+            else:
+                os.environ["STEREO_FISHEYE_WORKERS"] = old_env
     fulls = {"both": (True, False), "full": (True,), "edges": (False,)}[a.cases]
     cases = [(kind, fov, full) for full in fulls for kind, fov in LENSES if a.lens in (None, kind)]
     for kind, fov, full in cases:
@@ -243,7 +259,7 @@ def main(argv=None) -> int:
         else:
             ours, err_o, t_o = timed(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET), a.repeat)
         unc_time[:] = [0.0, 0]
-        timed(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET), 1) if not a.render else None
+        t_serial = with_timed_uncertainty(lambda L=L, R=R: sf.calibrate_rig(L, R, TARGET)) if not a.render else np.nan
         t_unc, n_unc = unc_time
         cv, err_c, t_c = timed(lambda rig=rig, ds=ds, L=L, R=R: opencv_rig(rig, ds, L, R), a.repeat)
         note = ""
@@ -263,7 +279,7 @@ def main(argv=None) -> int:
             if n_unc:
                 u = ours.info["uncertainty"]
                 print(f"{'':<24}{'':<9}{'':<4}uncertainty: {n_unc} evaluations, {1000 * t_unc:.1f} ms in all "
-                      f"({100 * t_unc / t_o:.1f} % of ours); rig std stated / formal {min(u['std_ratio'].values()):.2f}"
+                      f"({100 * t_unc / t_serial:.1f} % of ours in one process); rig std stated / formal {min(u['std_ratio'].values()):.2f}"
                       f"..{max(u['std_ratio'].values()):.2f}")
         else:
             print(f"{name:<24}{'ours':<9}{'NO':<4}  {err_o}")

@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 import stereo_fisheye as sf
+from stereo_fisheye.geometry.so3 import rotation_vector
 from stereo_fisheye.imaging.read import read_image
 from stereo_fisheye.io.files import list_images, write_json
 
@@ -319,7 +320,7 @@ def stereo_section(data, target, report, cals):
                                                   gr["K"].copy(), gr["D"].reshape(4, 1).copy(), size, flags=fl,
                                                   criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-12))
                 R_cv, T_cv = res[5], res[6]
-                ang = float(np.degrees(np.linalg.norm(sf.rig.rotation_vector(rc.rig.R @ np.asarray(R_cv).T))))
+                ang = float(np.degrees(np.linalg.norm(rotation_vector(rc.rig.R @ np.asarray(R_cv).T))))
                 runs[f"{key}, {fl_name}"] = {"rms": float(res[0]), "pairs": len(obj), "points": int(sum(len(o) for o in obj)),
                                             "baseline_mm": float(1000 * np.linalg.norm(T_cv)), "rotation_diff_deg": ang,
                                             "time_s": time.perf_counter() - t0}
