@@ -8,6 +8,7 @@ written, so that a failed call can take its outputs back.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -112,8 +113,8 @@ def to_json(obj: Any) -> str:
 
 
 def _nan_to_none(o: Any):
-    if isinstance(o, float) and not np.isfinite(o):
-        return None
+    if isinstance(o, float):  # np.float64 too (a float subclass); math.isfinite: no NumPy call per number
+        return o if math.isfinite(o) else None
     if isinstance(o, np.ndarray):
         if o.dtype.kind == "f":
             return _nan_to_none(o.tolist())
