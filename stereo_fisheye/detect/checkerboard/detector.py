@@ -167,11 +167,11 @@ def other_checkerboards(image: np.ndarray, detection: Detection, target: Checker
     board found is masked (the hull of its corners grown by one and a half of its largest corner
     spacing, which covers the outer squares).  Outside the mask, saddle points at least a quarter as
     strong as the board's own corners that show a clean X on a ring (the tests of our own lattice
-    grower) are counted; fewer than half the target's corners (its outer corners, next to the board's
-margin, may fail the ring test) cannot be a second board.  Otherwise the
-    mask is painted with the grey of the rest of the image and OpenCV's lattice search runs on what
-    is left.  Only a second *whole* board is found (the search needs every inner corner).  Run where
-    a pair is measured, not in every detection.
+    grower) are counted; fewer than half the target's corners (a board's outer corners, next to its
+    margin, may fail the ring test) cannot be a second board.  Otherwise the mask is painted with
+    the grey of the rest of the image and OpenCV's lattice search runs on what is left.  Only a
+    second *whole* board is found (the search needs every inner corner).  Run where a pair is
+    measured, not in every detection (~35 ms an 800 x 503 image).
     """
     import cv2
     from scipy.spatial import cKDTree
