@@ -24,7 +24,7 @@ from stereo_fisheye.imaging.read import read_image, write_image
 from stereo_fisheye.io.files import write_text
 from stereo_fisheye.measure.batch.cluster import connect, default_workers, local_cluster
 from stereo_fisheye.measure.batch.records import FINAL_FAILURES, LOCK, rig_fingerprint
-from stereo_fisheye.measure.batch.run import _default_chunk, measure_batch
+from stereo_fisheye.measure.batch.run import _chunks, measure_batch
 from stereo_fisheye.measure.batch.worker import _WORKER_INPUTS, _failure, _figures, _Job
 from stereo_fisheye.synthetic.render import make_rig
 
@@ -541,16 +541,30 @@ def test_failure_kinds():
     assert FINAL_FAILURES == ("input",)
 
 
-def test_default_chunk_sizes():
+def test_default_chunks_are_guided():
     def job(rectified, device):
         return _Job(key="k", out_dir="/tmp", rig_fp="r", settings_fp="s", ply=False, full=False,
                       rectified=rectified, device=device, rectify_backend=None, rectify_kw={}, rectify_fp="x",
                       measure_kw={}, measure_fn=None, made_by="t")
 
     cpu = job(True, "cpu")
-    assert _default_chunk(10, 2, cpu) == 1 and _default_chunk(200, 2, cpu) == 4
-    assert _default_chunk(40, 2, cpu) == 2 and _default_chunk(40, 1, cpu) == 4
-    assert _default_chunk(10, 2, job(True, "cuda")) == 8 and _default_chunk(10, 2, job(False, "cuda")) == 1
+    for n, threads in [(0, 2), (1, 2), (10, 2), (120, 2), (120, 1), (1000, 8), (37, 3)]:
+        todo = list(range(n))
+        chunks = _chunks(todo, threads, cpu)
+        assert [p for c in chunks for p in c] == todo  # every pair once, in order
+        sizes = [len(c) for c in chunks]
+        assert all(a >= b for a, b in zip(sizes, sizes[1:])), sizes  # large first
+        assert all(1 <= s <= 8 for s in sizes)
+        if n:
+            # at the end single pairs; a task never takes more than a (2 x threads)-th of what is left
+            assert sizes[-1] == 1
+            left = n - np.cumsum([0] + sizes[:-1])
+            assert all(s <= max(1, r // (2 * threads)) for s, r in zip(sizes, left))
+    assert [len(c) for c in _chunks(list(range(120)), 2, cpu)][:11] == [8] * 11
+    assert len(_chunks(list(range(120)), 2, cpu)) < 30  # fewer tasks than 120 / 4
+    assert [len(c) for c in _chunks(list(range(10)), 2, job(True, "cuda"))] == [8, 2]
+    assert [len(c) for c in _chunks(list(range(10)), 2, cpu, chunk_size=3)] == [3, 3, 3, 1]
+    assert _chunks(list(range(10)), 2, job(False, "cuda")) == _chunks(list(range(10)), 2, cpu)
 
 
 def test_cli_bad_options(tmp_path, capsys):

@@ -231,7 +231,7 @@ def measure_batch(
     allow_unmatched : measure the pairs found even if some files have no partner
     scheduler_timeout : seconds to wait for the scheduler at ``scheduler``
     chunk_size : pairs per task (default: 8 when rectifying on a GPU, so that pairs go in batches;
-        otherwise 1 to 4, fewer tasks for many pairs while every worker gets >= 8 tasks)
+        otherwise guided: up to 8 at first, fewer as the pairs run out, single pairs at the end)
     measure_fn : ``fn(rig, left_path, right_path, target, **measure_kw)`` returning an object with
         ``to_dict()`` (and ``save_ply(path)`` for ``ply``); default :func:`stereo_fisheye.measure_pair`.
         It must be importable by the workers (a module-level function).
@@ -370,8 +370,7 @@ def measure_batch(
             plugin_name = key
             with interrupts.shielded():
                 client.register_plugin(_worker_plugin_class()(key, rig, target), name=plugin_name)
-            csize = chunk_size or _default_chunk(len(todo), nthreads, job)
-            chunks = [todo[i:i + csize] for i in range(0, len(todo), csize)]
+            chunks = _chunks(todo, nthreads, job, chunk_size)
             for chunk_rows in _run_chunks(client, chunks, job, window=2 * nthreads + 2):
                 for r in chunk_rows:
                     spool.put(r["pair"], r)
@@ -460,12 +459,20 @@ def _check_outputs(out: Path, tasks: list[PairTask], rig_path, target_path, *, p
                              "folder, or --overwrite to replace such files")
 
 
-def _default_chunk(n: int, nthreads: int, job: _Job) -> int:
-    """Pairs per task: 8 when rectifying on a GPU (one batched call), else up to 4 when there are
-    many pairs (fewer tasks: less scheduling per pair) while keeping >= 8 tasks per worker thread."""
-    if job.rectified and job.device.startswith("cuda"):
-        return 8
-    return int(max(1, min(4, n // (8 * max(1, nthreads)))))
+def _chunks(todo: list, nthreads: int, job: _Job, chunk_size: int | None = None) -> list[list]:
+    """The tasks' pairs, in order: ``chunk_size`` pairs each where given; 8 when rectifying on a GPU
+    (one batched call); otherwise guided, as in OpenMP's guided schedule — each task takes a
+    ``2 x nthreads``-th of the pairs left (at most 8), so that the first tasks are large (Dask's
+    client and scheduler spend ~4 ms of CPU per task, taken from the workers when every core
+    works) and the last ones single pairs (no worker waits long for the last task to finish)."""
+    if chunk_size is None and job.rectified and job.device.startswith("cuda"):
+        chunk_size = 8
+    out, i = [], 0
+    while i < len(todo):
+        size = chunk_size or int(max(1, min(8, (len(todo) - i) // (2 * max(1, nthreads)))))
+        out.append(todo[i:i + size])
+        i += size
+    return out
 
 
 def _now() -> str:
