@@ -145,7 +145,22 @@ def bench_babel(data: Path) -> dict:
             f"{k} {v['test_rms'] / test:.3f}" for k, v in out.items()))
         out[label] = {"test_rms": test}
     print("(board_warp: the deflection fitted on the training views is held fixed on the test views: the same board)")
+    for warp in (False, True):
+        cal = sf.calibrate_camera(sets["train"], target, model="auto", decentering=False, max_rms=None, outlier_k=1e9,
+                                  board_warp=warp)
+        ch = cal.info["model_choice"]
+        print(f"model=\"auto\"{' + board_warp' if warp else ''}: keeps {ch['chosen']}; " + _auto_line(ch))
+        out["auto" + (" + board_warp" if warp else "")] = ch["chosen"]
     return out
+
+
+def _auto_line(ch: dict) -> str:
+    """The held-out errors and the split-half check of a model="auto" choice, in one line."""
+    text = "held-out rms " + ", ".join(f"{m} {ch[m]:.4f}" for m in MODELS)
+    for m, h in (ch.get("split_halves") or {}).items():
+        text += (f"; {m}'s even / odd halves differ by {h['rms_px']:.3f} px rms, {h['frac_within_95']:.0%} of the "
+                 f"field within their stated 95 % bound -> " + ("determined" if h["agree"] else "not determined"))
+    return text
 
 
 # -- GMSL --------------------------------------------------------------------------------------------
@@ -165,8 +180,7 @@ def bench_gmsl(data: Path) -> dict:
         cal = sf.calibrate_camera(dets, target, model="auto")
         ch = cal.info["model_choice"]
         row = {m: ch[m] for m in MODELS}
-        print("  held-out rms (5-fold over views): " + ", ".join(f"{m} {ch[m]:.4f}" for m in MODELS)
-              + f"; auto keeps {ch['chosen']}")
+        print(f"  auto keeps {ch['chosen']}: 5-fold over views, " + _auto_line(ch))
         for m in (MODELS[0], MODELS[2]):
             s = sf.split_halves(dets, target, model=m, decentering=False)["difference"]
             row[f"split_{m}"] = s

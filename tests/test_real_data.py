@@ -161,6 +161,28 @@ def test_stereo_split_halves_agree_within_their_uncertainty(stereo, target):
         assert d["inflation"]["a"] > 2 and d["inflation"]["b"] > 2, d
 
 
+def test_auto_keeps_the_plain_model_where_the_spline_is_not_determined(tmp_path, capsys):
+    """The right camera of the stereo set, `calibrate --model auto`: the spline's held-out error is lower
+    than the plain model's (0.298 against 0.322 px), but its fits to the even and the odd views differ
+    beyond their stated uncertainty (0.66 px, ~0.57 expected); auto keeps kannala_brandt, says why, and
+    the camera file records it."""
+    out = tmp_path / "right.json"
+    rc = main(["calibrate", "--images", str(RIGHT), "--target", str(TARGET), "-o", str(out), "--no-redetect",
+               "--model", "auto"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    spline = "kannala_brandt_spline"
+    assert "model choice: kannala_brandt" in text
+    assert f"{spline}: its fits to the even and the odd views differ by" in text
+    assert "not determined by the data, not taken" in text
+    assert "--model auto found no more flexible model" in text  # the residual field's hint does not send back to it
+    cam = sf.load_camera(out)
+    ch = cam.meta["calibration"]["model_choice"]
+    assert cam.model == ch["chosen"] == "kannala_brandt", ch
+    assert ch[spline] < ch["kannala_brandt"]  # what the held-out error alone would have taken
+    assert ch["split_halves"][spline]["agree"] is False and ch["split_halves"][spline]["frac_within_95"] < 0.85
+
+
 def test_rig_halves_agree_within_their_uncertainty(stereo, target):
     """Two rig calibrations from the even and the odd pairs: cameras and rig transform.
 

@@ -1,7 +1,9 @@
 """kannala_brandt_spline: a lens with a known non-radial distortion (a swirl) recovered against ground
 truth, the prior in the solver and the covariance, model="auto", the camera file and the exports.
 
-Calibrations run on synthetic detections (``render=False`` truth plus Gaussian noise), not images.
+Calibrations run on synthetic detections (``render=False`` truth plus Gaussian noise), not images; and
+on the real ~185 degree lens of ../shared/data/babelcalib_ov_plane (corners supplied, BabelCalib's
+train / test split and protocol).
 """
 
 from __future__ import annotations
@@ -115,6 +117,32 @@ def test_auto_keeps_the_plain_model_on_a_plain_lens():
     assert cal.camera.meta["calibration"]["model_choice"] == ch
 
 
+def test_halves_agree_tells_one_lens_from_two():
+    """The determinacy check of model="auto" (calibrate.camera._halves_agree): the even and the odd
+    views of one lens agree within their stated uncertainty; when the odd views come from a lens whose
+    focal length is 0.3 % longer (~0.5 px at 150 px off centre: no rotation absorbs it), they do not."""
+    from stereo_fisheye.calibrate.camera import _calibrate_mono, _finish_mono, _halves_agree, _opts, _prepare
+    from stereo_fisheye.models.registry import get_model
+
+    cam = synthetic.classic_camera("equisolid", 185.0)
+    other = sf.CameraModel(cam.model, cam.params * np.where(np.arange(len(cam.params)) == 0, 1.003, 1.0),
+                           cam.image_size)
+    target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
+    one = _views(cam, target, 12, 11)
+    two = [v if i % 2 == 0 else w for i, (v, w) in enumerate(zip(one, _views(other, target, 12, 12)))]
+    opts = _opts("huber", 5.0, 6, 2.0)  # calibrate_camera's defaults
+    lens = get_model("kannala_brandt")
+    res = {}
+    for name, views in (("one", one), ("two", two)):
+        vw = _prepare(views, target, None, None)
+        full = _finish_mono(_calibrate_mono(vw, target, lens, (), None, None, opts), target, opts)
+        res[name] = _halves_agree(vw, target, lens, (), full.camera, opts)
+    assert res["one"]["agree"] is True and res["one"]["frac_within_95"] >= 0.95, res
+    assert res["two"]["agree"] is False and res["two"]["rms_px"] > 3 * res["one"]["rms_px"], res
+    few = _prepare(one[:5], target, None, None)
+    assert _halves_agree(few, target, lens, (), cam, opts) == {"agree": False, "why": "only 5 views (3 per half are needed)"}
+
+
 def test_bad_options_raise():
     target = sf.CircleGridTarget(7, 9, 0.04, 0.01)
     views = _views(synthetic.classic_camera("equisolid", 185.0), target, 4, 2)
@@ -159,3 +187,30 @@ def test_measure_through_a_spline_rig():
     Y = sf.triangulate(rig, ql, qr, method="optimal")
     np.testing.assert_allclose(np.linalg.norm(Y[1:] - Y[:-1], axis=1), np.linalg.norm(X[1:] - X[:-1], axis=1),
                                atol=1e-7)
+
+
+BABEL = Path(__file__).resolve().parents[2] / "shared" / "data" / "babelcalib_ov_plane"
+
+
+@pytest.mark.real
+@pytest.mark.slow
+@pytest.mark.skipif(not BABEL.is_dir(), reason=f"real data set not found at {BABEL}")
+def test_babelcalib_spline_with_board_warp_removes_the_structure():
+    """A real ~185 degree lens, every supplied corner (OpenCV's calibrator fails on them), BabelCalib's
+    protocol on the 7 test views (intrinsics frozen, each view's pose fitted): plain KB leaves a residual
+    field with structure and a test rms of ~0.475 px; KB + spline with the board's deflection fitted
+    reaches <= 0.40 px with no cell of the residual field beyond 4 standard errors."""
+    target, sets = bm.read_babel(BABEL)
+    kw = dict(decentering=False, max_rms=None, outlier_k=1e9)  # every corner: none is rejected
+    n_train, n_test = (sum(len(d) for d in sets[k]) for k in ("train", "test"))
+    kb = sf.calibrate_camera(sets["train"], target, **kw)
+    spl = sf.calibrate_camera(sets["train"], target, model="kannala_brandt_spline", board_warp=True, **kw)
+    for cal in (kb, spl):
+        assert sum(v["n"] for v in cal.per_view) == n_train
+    test_kb, m_kb = bm.frozen_test_rms(kb.camera, sets["test"], target)
+    test_spl, m_spl = bm.frozen_test_rms(spl.camera, sets["test"], target, spl.info["board_deflection"])
+    assert m_kb == m_spl == n_test
+    assert test_spl <= 0.40 and test_kb > 0.45
+    field_kb, field_spl = kb.residual_field(), spl.residual_field()
+    assert field_kb.structured and field_kb.n_significant >= 18
+    assert field_spl.n_significant == 0 and not field_spl.structured

@@ -518,10 +518,15 @@ AUTO_MODELS = ("kannala_brandt", DECENTERED, SPLINE)  # simplest first
 
 def _choose_model(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_terms, fix, opts,
                   side: str | None = None, spline_grid: int | None = None) -> CameraCalibration:
-    """``model="auto"``: the simplest of :data:`AUTO_MODELS` whose held-out error is within noise of the best.
+    """``model="auto"``: the simplest of :data:`AUTO_MODELS` whose held-out error is within noise of the
+    best, among the models the data determine.
 
     Within noise: its held-out rms is at most 2 % above the best's, or the excess is not significant
     (the paired per-view differences of squared errors sum to less than twice their standard error).
+    Determined: a model more flexible than plain Kannala-Brandt is taken only when its fits to the even
+    and to the odd views agree within their stated uncertainty (:func:`_halves_agree`); where they do
+    not, the flexible parts follow the noise of the views each half holds, and the choice is made again
+    without that model.
     """
     errs = {}
     for name in AUTO_MODELS:
@@ -530,21 +535,26 @@ def _choose_model(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_ter
         errs[name] = (lens, _holdout_errors(mono, lens, params, tuple(f for f in fix if f in lens.param_names), opts))
     rms = {n: (float(np.sqrt(sum(a for a, _ in e.values()) / max(sum(b for _, b in e.values()), 1))) if e else
                float("nan")) for n, (_, e) in errs.items()}
-    finite = [n for n in AUTO_MODELS if np.isfinite(rms[n])]
-    chosen = "kannala_brandt"
-    if finite:
-        best = min(finite, key=lambda n: rms[n])
-        for name in finite:  # simplest first
-            eb, en = errs[best][1], errs[name][1]
-            views = sorted(set(eb) & set(en))
-            d = np.array([en[v][0] - eb[v][0] for v in views])
-            se = float(np.sqrt(len(d)) * d.std(ddof=1)) if len(d) > 1 else np.inf
-            if name == best or rms[name] <= 1.02 * rms[best] or not d.sum() > 2 * se:
-                chosen = name
-                break
+    eligible = [n for n in AUTO_MODELS if np.isfinite(rms[n])]
+    chosen, halves = "kannala_brandt", {}
+    while eligible:
+        chosen = _within_noise(eligible, errs, rms)
+        if chosen == "kannala_brandt":
+            break
+        lens = errs[chosen][0]
+        halves[chosen] = _halves_agree(vw, target, lens, tuple(f for f in fix if f in lens.param_names), cal.camera,
+                                       opts)
+        if halves[chosen]["agree"]:
+            break
+        eligible.remove(chosen)
+        chosen = "kannala_brandt"
     choice = {"criterion": "5-fold cross-validation over views (held-out rms, px): the simplest model within "
-                           "noise of the best (within 2 %, or the paired per-view excess below 2 standard errors)",
+                           "noise of the best (within 2 %, or the paired per-view excess below 2 standard errors); "
+                           "a model beyond kannala_brandt only where its fits to the even and the odd views agree "
+                           "within their stated uncertainty",
               **rms, "chosen": chosen}
+    if halves:
+        choice["split_halves"] = halves
     new = cal
     if chosen != cal.camera.model:
         lens = errs[chosen][0]
@@ -554,6 +564,45 @@ def _choose_model(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_ter
     new.info["model_choice"] = choice
     new.camera.meta["calibration"]["model_choice"] = choice
     return new
+
+
+def _within_noise(names: list[str], errs: dict, rms: dict) -> str:
+    """The first (simplest) of ``names`` whose held-out error is within noise of the best's."""
+    best = min(names, key=lambda n: rms[n])
+    for name in names:
+        eb, en = errs[best][1], errs[name][1]
+        views = sorted(set(eb) & set(en))
+        d = np.array([en[v][0] - eb[v][0] for v in views])
+        se = float(np.sqrt(len(d)) * d.std(ddof=1)) if len(d) > 1 else np.inf
+        if name == best or rms[name] <= 1.02 * rms[best] or not d.sum() > 2 * se:
+            return name
+    return best
+
+
+def _halves_agree(vw: _Views, target, lens: LensModel, fix, initial: CameraModel, opts: _Opts) -> dict:
+    """Fit ``lens`` to the even and to the odd views apart (from ``initial``) and compare the two
+    cameras over the field both saw (:func:`stereo_fisheye.compare_cameras`, the rotation fitted, as
+    :func:`stereo_fisheye.split_halves` does): ``agree`` when they differ within their stated
+    uncertainty (:meth:`CameraComparison.within_uncertainty`); False when a half cannot be fitted
+    (fewer than 3 views, or its fit fails)."""
+    from ..compare import compare_cameras
+
+    seen = [i for i, d in enumerate(vw.dets) if d is not None]
+    if len(seen) < 6:
+        return {"agree": False, "why": f"only {len(seen)} views (3 per half are needed)"}
+    cams = []
+    for half in (seen[0::2], seen[1::2]):
+        sub = _Views([d if i in half else None for i, d in enumerate(vw.dets)], vw.names, [None] * len(vw.dets), [],
+                     vw.image_size)
+        try:
+            cams.append(_finish_mono(_calibrate_mono(sub, target, lens, fix, initial, None, opts), target, opts))
+        except (CalibrationError, ModelError) as exc:
+            return {"agree": False, "why": f"a half could not be fitted: {exc}"}
+    tmax = min(c.info["theta_max_observed_deg"] for c in cams)
+    c = compare_cameras(cams[0].camera, cams[1].camera, fit_rotation=True, theta_max_deg=tmax)
+    return {"agree": bool(c.within_uncertainty()), "rms_px": c.rms, "p95_px": c.p95,
+            "expected_median_px": c.consistency.get("median_sigma_px"),
+            "frac_within_95": c.consistency.get("frac_within_95")}
 
 
 DECENTERING_GAIN = 0.98  # the decentred model is kept when its held-out rms is below this share of the plain's

@@ -58,8 +58,8 @@ class ResidualField:
     def structured(self) -> bool:
         return bool(self.p_value < P_STRUCTURE)
 
-    def line(self, model: str) -> str:
-        """One line for the calibration output."""
+    def line(self, model: str, auto_tried: bool = False) -> str:
+        """One line for the calibration output (``auto_tried``: ``--model auto`` made this calibration)."""
         head = (f"residual field: {len(self.n)} cells, {self.n_significant} with a mean more than {CELL_Z:g} standard "
                 f"errors from zero; chi2 {self.chi2:.1f} on {self.dof} dof, p = {self.p_value:.2g}")
         if not self.structured:
@@ -67,6 +67,9 @@ class ResidualField:
         hint = ("--model auto (or kannala_brandt_spline: a smooth correction field), --decentering on, or "
                 "--board-warp (a bent board)" if model in ("kannala_brandt", "kannala_brandt_decentered")
                 else "--board-warp (a bent board), or a more flexible lens model")
+        if auto_tried:
+            hint = ("--board-warp (a bent board), or more views where the field is sparse (--model auto found no "
+                    "more flexible model that the data determine better)")
         tang = float(np.sqrt(np.mean(self.tangential**2))) if self.n.size else 0.0
         rad = float(np.sqrt(np.mean(self.radial**2))) if self.n.size else 0.0
         return (head + f": the residuals show structure (rms of the cell means: radial {rad:.3f} px, tangential "

@@ -156,6 +156,11 @@ def _print_camera(cal, title: str = "") -> None:
         if held:
             print(f"model choice: {ch['chosen']} (held-out rms, 5-fold over views: "
                   + ", ".join(f"{k} {v:.4f} px" for k, v in held.items()) + ")")
+            for m, h in (ch.get("split_halves") or {}).items():
+                print(f"  {m}: " + (f"its fits to the even and the odd views differ by {h['rms_px']:.3f} px rms, "
+                                    f"{h['frac_within_95']:.0%} of the field within their stated 95 % bound"
+                                    if "rms_px" in h else h.get("why", "")) + " -> "
+                      + ("determined by the data, taken" if h["agree"] else "not determined by the data, not taken"))
         elif ch.get("in_sample"):
             print(f"model choice: {ch['chosen']} (in-sample rms: "
                   + ", ".join(f"{k} {v:.4f} px" for k, v in ch["in_sample"].items())
@@ -165,7 +170,8 @@ def _print_camera(cal, title: str = "") -> None:
         print(line)
     field = _field(cal)
     if field is not None:
-        print(field.line(cal.camera.model))
+        ch = cal.info.get("model_choice") or {}
+        print(field.line(cal.camera.model, auto_tried="kannala_brandt_spline" in ch))  # --model auto ran
     _print_rejected(cal.rejected)
 
 
