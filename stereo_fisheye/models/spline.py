@@ -29,7 +29,7 @@ shift), are fixed by a quadratic prior, in the units of the pixel residuals of c
     prior = sum (mu s / RIDGE_PX)^2 + sum (mu d2(s) / SMOOTH_PX)^2
 
 (``d2``: second differences of the control values along each grid axis; ``RIDGE_PX`` = 10 px,
-``SMOOTH_PX`` = 1 px): a control value 10 px from zero costs as much as one 1 px residual, so a field
+``SMOOTH_PX`` = 5 px): a control value 10 px from zero costs as much as one 1 px residual, so a field
 the data see is shrunk by well under 1 %, and an unseen one is extrapolated smoothly to zero.
 The solver adds it to the normal equations and the covariance includes it.
 """
