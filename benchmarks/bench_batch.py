@@ -20,8 +20,10 @@ includes its scheduler, client, workers and their background threads). Every pro
 single-threaded (OpenCV and BLAS) so that 1 worker = 1 core; the load average is printed — other
 processes on the cores disturb the figures.
 
-Targets (issue 9): 2 workers >= 1.7x one worker on a 2-core machine; overhead <= 10 % of the
-single-pair time.
+Targets: 2 workers >= 1.8x one worker on a 2-core machine (issue 15; issue 9 asked 1.7x); overhead
+<= 10 % of the single-pair time.  Each round is one batch of ``pairs / rounds`` pairs on a fresh
+cluster: short batches pay their start and their last task more; ``--rounds 1`` measures one batch of
+every pair.
 
 Run:  python benchmarks/bench_batch.py [--pairs 200] [--size 480x360] [--cache DIR] [--rounds 4]
 """
@@ -298,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
     ov = wall[1] / wall["direct"] - 1
     ov_cpu = cpu[1] / cpu["direct"] - 1
     print(f"\n2 workers vs 1 worker:       {speedup:.2f}x, scaling efficiency {100 * speedup / 2:.0f} %  "
-          f"(target >= 1.70x); a plain process pool: {wall['pool1'] / wall['pool2']:.2f}x on the same cores "
+          f"(target >= 1.8x; batches of {n // args.rounds} pairs); a plain process pool: {wall['pool1'] / wall['pool2']:.2f}x on the same cores "
           f"-> Dask keeps {100 * speedup / (wall['pool1'] / wall['pool2']):.0f} % of it")
     print(f"batch overhead per pair:     {100 * ov:+.1f} % wall, {100 * ov_cpu:+.1f} % CPU "
           f"({1e3 * (cpu[1] - cpu['direct']) / n:+.1f} ms) of the direct measure_pair, 1 worker  (target <= 10 %)")
