@@ -585,7 +585,7 @@ def _halves_agree(vw: _Views, target, lens: LensModel, fix, initial: CameraModel
     :func:`stereo_fisheye.split_halves` does): ``agree`` when they differ within their stated
     uncertainty (:meth:`CameraComparison.within_uncertainty`); False when a half cannot be fitted
     (fewer than 3 views, or its fit fails)."""
-    from ..compare import compare_cameras
+    from .compare import compare_cameras
 
     seen = [i for i, d in enumerate(vw.dets) if d is not None]
     if len(seen) < 6:
