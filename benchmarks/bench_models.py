@@ -269,7 +269,9 @@ def bench_synthetic(seeds: int) -> dict:
                     fe, cov = field_error(cal.camera, truth, dist, views)
                     rows[m].append((cal.rms, fe, cov, distances(truth, dist, cal.camera, s)))
                 if s == 0:
-                    chosen.append(sf.calibrate_camera(views, big, model="auto").info["model_choice"]["chosen"])
+                    ch = sf.calibrate_camera(views, big, model="auto").info["model_choice"]
+                    chosen.append(ch["chosen"])
+                    print("  auto: " + _auto_line(ch))
             print(f"{'model':28s} {'rms':>7s} {'field err':>9s} {'cover95':>8s} {'dist rms mm':>11s}")
             for m in MODELS:
                 a = np.array(rows[m])
