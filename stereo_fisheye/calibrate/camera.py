@@ -583,8 +583,8 @@ def _halves_agree(vw: _Views, target, lens: LensModel, fix, initial: CameraModel
     """Fit ``lens`` to the even and to the odd views apart (from ``initial``) and compare the two
     cameras over the field both saw (:func:`stereo_fisheye.compare_cameras`, the rotation fitted, as
     :func:`stereo_fisheye.split_halves` does): ``agree`` when they differ within their stated
-    uncertainty (:meth:`CameraComparison.within_uncertainty`); False when a half cannot be fitted
-    (fewer than 3 views, or its fit fails)."""
+    uncertainty (:meth:`CameraComparison.within_uncertainty`); False, with ``why``, when a half cannot
+    be fitted (fewer than 3 views, or its fit fails) or the two cannot be compared."""
     from .compare import compare_cameras
 
     seen = [i for i, d in enumerate(vw.dets) if d is not None]
@@ -599,7 +599,10 @@ def _halves_agree(vw: _Views, target, lens: LensModel, fix, initial: CameraModel
         except (CalibrationError, ModelError) as exc:
             return {"agree": False, "why": f"a half could not be fitted: {exc}"}
     tmax = min(c.info["theta_max_observed_deg"] for c in cams)
-    c = compare_cameras(cams[0].camera, cams[1].camera, fit_rotation=True, theta_max_deg=tmax)
+    try:
+        c = compare_cameras(cams[0].camera, cams[1].camera, fit_rotation=True, theta_max_deg=tmax)
+    except InputError as exc:  # no ray both halves can project
+        return {"agree": False, "why": f"the halves cannot be compared: {exc}"}
     return {"agree": bool(c.within_uncertainty()), "rms_px": c.rms, "p95_px": c.p95,
             "expected_median_px": c.consistency.get("median_sigma_px"),
             "frac_within_95": c.consistency.get("frac_within_95")}
