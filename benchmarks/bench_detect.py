@@ -13,9 +13,10 @@ and prints: full-board detection rate (every circle found, every label right), c
 against the true image of each circle centre (RMS and max over correctly labelled circles), time
 per image (median of ``--repeat`` runs) and partial boards' labelled circles and wrong labels,
 with ratios against OpenCV -- of the medians over the images, and of the best of the ``--repeat``
-runs per image (the figure least moved by other work on the machine; the load average is printed).  A label counts as right when the labelled position is nearer to that
-circle's true position than to any other circle's (up to the grid's symmetry, and for OpenCV also
-its mirror orderings, since it states no handedness).
+runs per image (the figure least moved by other work on the machine; the load average is printed).
+A label counts as right when the labelled position is nearer to that circle's true position than to
+any other circle's (up to the grid's symmetry, and for OpenCV also its mirror orderings, since it
+states no handedness).
 
     python benchmarks/bench_detect.py                      # 1280x960, 6 full + 3 partial per lens
     python benchmarks/bench_detect.py --full 2 --partial 1 --size 640x480   # quick look

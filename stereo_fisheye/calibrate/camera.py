@@ -567,16 +567,17 @@ def _choose_model(cal: CameraCalibration, mono: _Mono, vw: _Views, target, n_ter
 
 
 def _within_noise(names: list[str], errs: dict, rms: dict) -> str:
-    """The first (simplest) of ``names`` whose held-out error is within noise of the best's."""
+    """The first (simplest) of ``names`` whose held-out error is within noise of the best's (the best
+    itself at the latest)."""
     best = min(names, key=lambda n: rms[n])
-    for name in names:
+
+    def within(name: str) -> bool:
         eb, en = errs[best][1], errs[name][1]
-        views = sorted(set(eb) & set(en))
-        d = np.array([en[v][0] - eb[v][0] for v in views])
+        d = np.array([en[v][0] - eb[v][0] for v in sorted(set(eb) & set(en))])
         se = float(np.sqrt(len(d)) * d.std(ddof=1)) if len(d) > 1 else np.inf
-        if name == best or rms[name] <= 1.02 * rms[best] or not d.sum() > 2 * se:
-            return name
-    return best
+        return name == best or rms[name] <= 1.02 * rms[best] or not d.sum() > 2 * se
+
+    return next(name for name in names if within(name))
 
 
 def _halves_agree(vw: _Views, target, lens: LensModel, fix, initial: CameraModel, opts: _Opts) -> dict:

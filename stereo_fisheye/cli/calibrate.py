@@ -170,8 +170,7 @@ def _print_camera(cal, title: str = "") -> None:
         print(line)
     field = _field(cal)
     if field is not None:
-        ch = cal.info.get("model_choice") or {}
-        print(field.line(cal.camera.model, auto_tried="kannala_brandt_spline" in ch))  # --model auto ran
+        print(field.line(cal.camera.model, auto_tried="kannala_brandt_spline" in (ch or {})))  # --model auto ran
     _print_rejected(cal.rejected)
 
 
