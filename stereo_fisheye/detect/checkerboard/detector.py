@@ -138,7 +138,7 @@ def detect_checkerboard_verbose(
         lat = _Lattice(lat.ij[ok2], pts2[ok2], lat.method)
         strength = strength2[ok2]
         diag["recovered_corners"] = int(len(lat.pts) - n_before)
-    lat.edges = _board_edges(smooth, lat, _image_circle_mask(smooth))
+    lat.edges = _board_edges(smooth, lat, _image_circle_mask(smooth, 2), mask_step=2)
     diag["beyond_borders"] = dict(lat.edges)
     if len(lat.pts) < min_corners or len(lat.pts) < 4:
         diag["reason"] = f"only {len(lat.pts)} corners survived refinement (need {min_corners})"
@@ -245,21 +245,21 @@ def _own_lattice(smooth: np.ndarray, target: CheckerboardTarget, camera=None) ->
     return None if lat is None else _trim_to_target(lat, target)
 
 
-def _image_circle_mask(smooth: np.ndarray) -> np.ndarray:
-    """Pixels that are not the dark surround of a fisheye image circle (nor a dark border)."""
+def _image_circle_mask(smooth: np.ndarray, step: int = 2) -> np.ndarray:
+    """Pixels that are not the dark surround of a fisheye image circle (nor a dark border), on the
+    image subsampled by ``step`` (pixel ``(u, v)`` of the image is ``[v // step, u // step]``)."""
     import cv2
 
-    dark = smooth < 0.08 * float(np.percentile(smooth[::4, ::4], 99))
+    sub = smooth[::step, ::step]
+    dark = sub < 0.08 * float(np.percentile(smooth[::4, ::4], 99))
     # keep only large dark regions touching the border (the area outside the image circle)
     n, lab, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=4)
-    h, w = smooth.shape
-    out = np.ones(smooth.shape, bool)
-    for k in range(1, n):
-        x, y, bw, bh, area = stats[k]
-        touches = x == 0 or y == 0 or x + bw == w or y + bh == h
-        if touches and area > 0.002 * h * w:
-            out[lab == k] = False
-    return out
+    h, w = sub.shape
+    x, y, bw, bh, area = stats.T
+    touches = (x == 0) | (y == 0) | (x + bw == w) | (y + bh == h)
+    outside = touches & (area > 0.002 * h * w)
+    outside[0] = False  # label 0: everything that is not dark
+    return ~outside[lab]
 
 
 def _line_directions(edges: np.ndarray) -> np.ndarray:

@@ -194,21 +194,26 @@ def _saddle_candidates(smooth: np.ndarray, sigma: float, max_n: int = 3000) -> t
     return np.stack([u[order], v[order]], 1).astype(np.float64), strength[order]
 
 
-def _ring_test(smooth: np.ndarray, pts: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _ring_test(smooth: np.ndarray, pts: np.ndarray, radius) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Check the X pattern on a ring around each point.
 
-    Returns ``(ok, contrast, edge_angles (N, 4))``: ok where the ring shows exactly four
-    alternating sectors (two dark, two bright, opposite sectors alike); the angles (rad) of the
-    four dark/bright transitions, in increasing order.
+    ``radius`` is one radius (px) or one per point.  Returns ``(ok, contrast, edge_angles (N, 4))``:
+    ok where the ring shows exactly four alternating sectors (two dark, two bright, opposite
+    sectors alike); the angles (rad) of the four dark/bright transitions, in increasing order.
     """
     n_a = 48
     ang = np.arange(n_a) * (2 * np.pi / n_a)
-    ring = np.stack([np.cos(ang), np.sin(ang)], -1) * radius
-    val = sample(smooth, pts[:, None, :] + ring[None], margin=1).astype(np.float64)
+    ring = np.stack([np.cos(ang), np.sin(ang)], -1)
+    rad = np.broadcast_to(np.asarray(radius, np.float64), (len(pts),))
+    val = sample(smooth, pts[:, None, :] + ring[None] * rad[:, None, None], margin=1).astype(np.float64)
     ok = np.all(np.isfinite(val), axis=1)
     val = np.nan_to_num(val)
-    lo = np.percentile(val, 10, axis=1)
-    hi = np.percentile(val, 90, axis=1)
+    # the 10th and 90th percentiles (linear interpolation, as np.percentile) from one partition
+    k10, k90 = 0.1 * (n_a - 1), 0.9 * (n_a - 1)
+    i10, i90 = int(k10), int(k90)
+    part = np.partition(val, (i10, i10 + 1, i90, i90 + 1), axis=1)
+    lo = part[:, i10] + (k10 - i10) * (part[:, i10 + 1] - part[:, i10])
+    hi = part[:, i90] + (k90 - i90) * (part[:, i90 + 1] - part[:, i90])
     contrast = hi - lo
     mid = (lo + hi) / 2
     b = val > mid[:, None]
@@ -219,13 +224,13 @@ def _ring_test(smooth: np.ndarray, pts: np.ndarray, radius: float) -> tuple[np.n
     opp = np.abs(val - np.roll(val, n_a // 2, axis=1)).mean(1)
     ok &= opp < 0.12 * contrast
     edges = np.full((len(pts), 4), np.nan)
-    for k in np.nonzero(ok)[0]:
-        idx = np.nonzero(trans[k])[0]
+    k = np.nonzero(ok)[0]
+    if k.size:
+        idx = np.nonzero(trans[k])[1].reshape(-1, 4)  # the four transitions of each, ascending
         # sub-sample the crossing of the mid level
-        a0 = val[k, idx] - mid[k]
-        a1 = val[k, (idx + 1) % n_a] - mid[k]
-        frac = a0 / (a0 - a1)
-        edges[k] = (idx + frac) * (2 * np.pi / n_a)
+        a0 = np.take_along_axis(val[k], idx, 1) - mid[k, None]
+        a1 = np.take_along_axis(val[k], (idx + 1) % n_a, 1) - mid[k, None]
+        edges[k] = (idx + a0 / (a0 - a1)) * (2 * np.pi / n_a)
     return ok, contrast, edges
 
 
@@ -377,18 +382,21 @@ def _trim_to_target(lat: _Lattice, target: CheckerboardTarget) -> _Lattice:
     return _Lattice(sub - sub.min(0), lat.pts[keep], lat.method, {})
 
 
-def _board_edges(smooth: np.ndarray, lat: _Lattice, valid_mask: np.ndarray | None) -> dict:
+def _board_edges(smooth: np.ndarray, lat: _Lattice, valid_mask: np.ndarray | None, mask_step: int = 1) -> dict:
     """What lies beyond each border of the lattice (keys ``i-``, ``i+``, ``j-``, ``j+``):
 
     ``"edge"``   the next row of corners would be well inside the image but shows no X junctions:
                  the board ends there;
     ``"more"``   most of the next row shows X junctions: the board goes on;
     ``"unseen"`` the next row is mostly outside the image (or its image circle), so nothing can be said.
+
+    ``valid_mask`` (optional) marks the image circle on the image subsampled by ``mask_step``.
     """
     key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
     imax, jmax = lat.ij.max(0)
     h, w = smooth.shape
     out = {}
+    tests = []  # (side, predicted corners inside the image, ring radius): one ring test for all
     for name, axis, val, sgn in (("i-", 0, 0, -1), ("i+", 0, imax, 1), ("j-", 1, 0, -1), ("j+", 1, jmax, 1)):
         preds, rads = [], []
         d = (sgn, 0) if axis == 0 else (0, sgn)
@@ -400,7 +408,7 @@ def _board_edges(smooth: np.ndarray, lat: _Lattice, valid_mask: np.ndarray | Non
                 continue
             step = lat.pts[k] - lat.pts[prev]
             preds.append(lat.pts[k] + step)
-            rads.append(np.linalg.norm(step))
+            rads.append(np.hypot(step[0], step[1]))
         if not preds:
             out[name] = "unseen"
             continue
@@ -409,12 +417,18 @@ def _board_edges(smooth: np.ndarray, lat: _Lattice, valid_mask: np.ndarray | Non
         m = 0.5 * rads
         inside = (preds[:, 0] > m) & (preds[:, 0] < w - 1 - m) & (preds[:, 1] > m) & (preds[:, 1] < h - 1 - m)
         if valid_mask is not None and np.any(inside):
-            qi = np.clip(np.round(preds).astype(int), 0, [w - 1, h - 1])
+            qi = np.clip(np.round(preds).astype(int), 0, [w - 1, h - 1]) // mask_step
             inside &= valid_mask[qi[:, 1], qi[:, 0]]
         if inside.sum() < max(2, 0.6 * len(preds)):
             out[name] = "unseen"
             continue
-        ok, _, _ = _ring_test(smooth, preds[inside], max(2.0, 0.3 * float(np.median(rads))))
-        frac = float(ok.mean())
-        out[name] = "edge" if frac < 0.2 else ("more" if frac > 0.6 else "unseen")
-    return out
+        tests.append((name, preds[inside], max(2.0, 0.3 * float(np.median(rads)))))
+    if tests:
+        ok = _ring_test(smooth, np.concatenate([t[1] for t in tests]),
+                        np.concatenate([np.full(len(t[1]), t[2]) for t in tests]))[0]
+        start = 0
+        for name, p, _ in tests:
+            frac = float(ok[start:start + len(p)].mean())
+            start += len(p)
+            out[name] = "edge" if frac < 0.2 else ("more" if frac > 0.6 else "unseen")
+    return {k: out[k] for k in ("i-", "i+", "j-", "j+")}

@@ -70,6 +70,30 @@ class _CameraMap:
         return self.camera.project(rays.reshape(-1, 3), nan_ok=True).reshape(shp)
 
 
+_D = np.arange(-2, 3)
+_DA, _DB = (x.ravel() for x in np.meshgrid(_D, _D, indexing="ij"))
+_LATTICE_A = np.stack([np.ones(25), _DA, _DB, _DA * _DA, _DA * _DB, _DB * _DB], 1).astype(float)
+_LATTICE_W = np.sqrt(np.exp(-(_DA * _DA + _DB * _DB) / 2.0))
+_PINV: dict[bytes, np.ndarray | None] = {}
+
+
+def _lattice_pinv(mask: np.ndarray) -> np.ndarray | None:
+    """The weighted pseudo-inverse (6, m) of the quadratic lattice map for the neighbours ``mask``
+    (25,) of a 5 x 5 neighbourhood, or None when they do not determine it; kept per pattern (a
+    board shows the same few patterns in every image)."""
+    key = mask.tobytes()
+    if key not in _PINV:
+        pinv = None
+        if mask.sum() >= 6:
+            A = _LATTICE_A[mask] * _LATTICE_W[mask, None]
+            if np.linalg.matrix_rank(A, tol=1e-6) == 6:
+                pinv = np.linalg.pinv(A)
+        if len(_PINV) < 4096:
+            _PINV[key] = pinv
+        return pinv
+    return _PINV[key]
+
+
 class _LatticeMap:
     """Windows sampled in board coordinates: a quadratic map from lattice offsets to pixels, fitted
     to the neighbouring corners (up to two steps away), straightens the board's curved edges
@@ -84,20 +108,14 @@ class _LatticeMap:
         shape = lat.ij.max(0) - lo + 3
         grid = np.full(tuple(shape), -1, int)
         grid[tuple((lat.ij - lo).T)] = np.arange(n)
-        d = np.arange(-2, 3)
-        da, db = (x.ravel() for x in np.meshgrid(d, d, indexing="ij"))
-        nb = grid[(lat.ij[:, 0:1] - lo[0] + da), (lat.ij[:, 1:2] - lo[1] + db)]
-        A_full = np.stack([np.ones(25), da, db, da * da, da * db, db * db], 1).astype(float)
-        w_full = np.sqrt(np.exp(-(da * da + db * db) / 2.0))
+        nb = grid[(lat.ij[:, 0:1] - lo[0] + _DA), (lat.ij[:, 1:2] - lo[1] + _DB)]
+        w_full = _LATTICE_W
         # points sharing a neighbourhood pattern share one weighted pseudo-inverse
         patterns, inverse = np.unique(nb >= 0, axis=0, return_inverse=True)
         for g, mask in enumerate(patterns):
-            if mask.sum() < 6:
+            pinv = _lattice_pinv(mask)
+            if pinv is None:
                 continue
-            A = A_full[mask] * w_full[mask, None]
-            if np.linalg.matrix_rank(A, tol=1e-6) < 6:
-                continue
-            pinv = np.linalg.pinv(A)  # (6, m)
             members = np.nonzero(inverse.ravel() == g)[0]
             tgt = lat.pts[nb[members][:, mask]] - lat.pts[members][:, None, :]  # (k, m, 2)
             self.coef[members] = np.einsum("cm,kmd->kcd", pinv, tgt * w_full[mask][None, :, None])
@@ -157,37 +175,43 @@ def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=Non
             continue
         off, wgt = _window(int(R))
         P = _quadratic_solver(off, wgt)
+        m = len(off)
+        kth = (m // 10, m // 2, (9 * m) // 10)
         c = mapper.start(sel)
         done = np.zeros(sel.size, bool)
         fail = np.zeros(sel.size, bool)
         det = np.zeros(sel.size)
         for _ in range(iters):
-            q = mapper.to_image(sel, c[:, None, :] + off[None])
+            act = np.nonzero(~(done | fail))[0]  # only windows still moving are sampled again
+            if act.size == 0:
+                break
+            q = mapper.to_image(sel[act], c[act][:, None, :] + off[None])
             val = sample(smooth, q, margin=1).astype(np.float64)
-            bad = ~np.all(np.isfinite(val), 1)
-            vv = np.nan_to_num(val)
-            srt = np.sort(vv, axis=1)
-            m = srt.shape[1]
-            mid = srt[:, m // 2: m // 2 + 1]
-            sc = SQUASH * (srt[:, (9 * m) // 10: (9 * m) // 10 + 1] - srt[:, m // 10: m // 10 + 1])
-            val = np.where(np.isfinite(val), np.tanh((vv - mid) / np.maximum(sc, 1e-6)), np.nan)
-            coef = np.nan_to_num(val) @ P.T  # (n, 6): a, b, c, d, e, g
+            finite = np.isfinite(val)
+            bad = ~np.all(finite, 1)
+            vv = np.where(finite, val, 0.0)
+            part = np.partition(vv, kth, axis=1)
+            mid = part[:, kth[1]:kth[1] + 1]
+            sc = SQUASH * (part[:, kth[2]:kth[2] + 1] - part[:, kth[0]:kth[0] + 1])
+            sq = np.tanh((vv - mid) / np.maximum(sc, 1e-6))
+            sq[~finite] = 0.0
+            coef = sq @ P.T  # (n, 6): a, b, c, d, e, g
             a_, b_, c_, d_, e_ = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
-            det = 4 * a_ * c_ - b_ * b_
+            dt = 4 * a_ * c_ - b_ * b_
             with np.errstate(divide="ignore", invalid="ignore"):
-                sx = (-2 * c_ * d_ + b_ * e_) / det
-                sy = (-2 * a_ * e_ + b_ * d_) / det
+                sx = (-2 * c_ * d_ + b_ * e_) / dt
+                sy = (-2 * a_ * e_ + b_ * d_) / dt
             step = np.stack([sx, sy], 1)
             sn = np.hypot(sx, sy)
-            fail |= bad | ~(det < 0) | ~np.isfinite(sn)
+            det[act] = dt
+            f_new = bad | ~(dt < 0) | ~np.isfinite(sn)
+            fail[act] |= f_new
             # a step beyond the window is not trusted: move half a window that way
             big = sn > R
             step[big] *= (R / sn[big])[:, None] * 0.5
-            step[fail | done] = 0
-            c = c + step
-            done |= sn < 1e-3
-            if np.all(done | fail):
-                break
+            step[f_new] = 0
+            c[act] += step
+            done[act] |= sn < 1e-3
         final = mapper.to_image(sel, c[:, None, :])[:, 0, :]
         moved = np.linalg.norm(final - pts[sel], axis=1)
         good_sel = ~fail & np.all(np.isfinite(final), 1) & (moved < max(2.0, 0.8 * R))
