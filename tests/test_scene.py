@@ -303,6 +303,57 @@ def test_calibration_covariance_enters_the_dense_sigma(rig, pair, rect, depth):
     np.testing.assert_allclose(extra[v, u], want, rtol=1e-6)
 
 
+def test_disparity_scatter_measures_white_noise_about_a_plane():
+    """On a plane plus white noise of known sigma (holes included) the scatter about the local plane
+    is the noise: over windows that do not overlap, sum((n - 3) s^2) / sigma^2 follows chi-square
+    with sum(n - 3) degrees of freedom."""
+    from scipy.stats import chi2
+
+    from stereo_fisheye.measure.scene.match import disparity_scatter
+
+    rng = np.random.default_rng(5)
+    h, w, size, sigma = 210, 252, 21, 0.07
+    vv, uu = np.mgrid[0:h, 0:w].astype(float)
+    d = 30.0 + 0.08 * uu - 0.03 * vv + rng.normal(0, sigma, (h, w))
+    valid = rng.random((h, w)) > 0.2
+    cv, cu = np.mgrid[size // 2:h - size // 2:size, size // 2:w - size // 2:size]
+    valid[cv, cu] = True  # only valid pixels carry a scatter
+    sc, measured = disparity_scatter(d, valid, size)
+    assert measured[cv, cu].all()
+    n = np.array([valid[v - 10:v + 11, u - 10:u + 11].sum() for v, u in zip(cv.ravel(), cu.ravel())])
+    stat = np.sum((n - 3) * sc[cv, cu].ravel() ** 2) / sigma**2
+    dof = int(np.sum(n - 3))
+    assert chi2.ppf(0.0005, dof) < stat < chi2.ppf(0.9995, dof), (stat, dof)
+    # a window with fewer than half its pixels valid is not measured
+    sparse = rng.random((h, w)) > 0.6
+    assert not disparity_scatter(d, sparse, size)[1].any()
+
+
+def test_sigma_holds_on_a_texture_it_was_not_set_on():
+    """Nothing in the sigma is fitted to rendered truth: on a room with half the texel size (a
+    different matching error: the formula's sigma alone is several times too small) the 95 %
+    intervals of dense depth and of points still cover 90-98 % of the range errors."""
+    rig = sf.synthetic.make_rig("equisolid", 185, SIZE, baseline=0.12)
+    rect = sf.rectify_rig(rig, "latlon")
+    room = room_scene(half_size=(1.0, 0.8, 1.0), seed=0, texel=0.003)
+    pair = room.render_pair(rig, RenderOptions(supersample=2), seed=0)
+    depth = sf.dense_depth(rig, *pair, rectified=rect)
+    assert depth.info["sigma_scatter_over_formula"] > 2
+    r_true = _dense_truth(depth, room)
+    sub = np.zeros_like(depth.valid)
+    sub[::13, ::13] = True
+    s = sub & depth.valid & np.isfinite(r_true)
+    z = (depth.range - r_true)[s] / depth.range_std[s]
+    assert _coverage_ok(int(np.sum(np.abs(z) < Z95)), int(s.sum())), np.mean(np.abs(z) < Z95)
+    rng = np.random.default_rng(4)
+    q = np.stack([rng.uniform(0, SIZE[0], 1000), rng.uniform(0, SIZE[1], 1000)], -1)
+    m = sf.measure_points(rig, *pair, q, rectified=rect)
+    ok = m.ok
+    z = (m.range - np.linalg.norm(_truth(room, rig, q), axis=1))[ok] / m.range_std[ok]
+    assert ok.sum() > 400
+    assert _coverage_ok(int(np.sum(np.abs(z) < Z95)), int(ok.sum())), np.mean(np.abs(z) < Z95)
+
+
 def test_latlon_keeps_at_least_twice_the_perspective_field(rig, pair, depth):
     persp = sf.dense_depth(rig, *pair, kind="perspective")
     c_ll, c_p = depth.coverage()["of_field"], persp.coverage()["of_field"]

@@ -6,7 +6,9 @@
 2. ``cv2.StereoSGBM`` on the rectified grey pair (8-bit; disparities up to the parallax of a point
    ``min_range`` from the rig), with its left-right and uniqueness checks and speckle filter.
 3. Sub-pixel refinement of every valid disparity by Gauss-Newton on its window
-   (:func:`.match.refine_disparity`), which also gives each pixel's disparity sigma.
+   (:func:`.match.refine_disparity`), which also gives each pixel's disparity sigma from the image
+   noise; the sigma is at least the disparities' own scatter about a local plane over twice that
+   window (:func:`.match.disparity_scatter`), which measures the matching error whatever its cause.
 4. Disparity to 3-D with the exact geometry of the rectified view
    (:meth:`~stereo_fisheye.RectifiedRig.points_from_disparity`: the two rays intersected in their
    epipolar plane), back in the left camera frame; the range sigma is ``|d range / d disparity|``
@@ -31,11 +33,11 @@ from ...io.files import write_bytes, write_json
 from ...io.guard import guard_write
 from ...rectify.rig import RectifiedRig
 from ..triangulate import triangulate
-from .match import refine_disparity
+from .match import disparity_scatter, refine_disparity
 from .rectified import max_disparity, rectified_pair
 
 DEPTH_FORMAT = "stereo-fisheye/depth"
-DENSE_SIGMA_FLOOR = 0.15  # px, with the refinement's sigma (rendered truth: 95 % intervals cover 96 %)
+DENSE_SIGMA_FLOOR = 0.0  # px: an optional floor added in quadrature to each pixel's disparity sigma
 
 
 @dataclass
@@ -289,8 +291,9 @@ def dense_depth(rig, left_image, right_image, kind: str = "latlon", *, min_range
     window : odd side (px) of the refinement's window
     min_score : NCC the refined windows need (lower: invalid)
     refine : sub-pixel Gauss-Newton refinement of SGBM's disparities (and their sigma); without it the
-        sigma is SGBM's quarter-pixel grid with ``sigma_floor``
-    sigma_floor : px added in quadrature to each pixel's disparity sigma
+        sigma is SGBM's 1/16 px grid's; either way the sigma is at least the disparities' measured
+        local scatter (:func:`.match.disparity_scatter`)
+    sigma_floor : px added in quadrature to each pixel's disparity sigma (default none)
     fov, size : of the rectified view (:func:`~stereo_fisheye.rectify_rig`)
     rectified : a RectifiedRig of this rig and ``kind``, made once for many pairs
 
@@ -344,11 +347,21 @@ def dense_depth(rig, left_image, right_image, kind: str = "latlon", *, min_range
     uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
     ok = (d > 0) & np.isfinite(L)
     if refine:
-        d, sd, ok = refine_disparity(L, R, d, ok, half=int(window) // 2, noise=pair.noise, sigma_floor=sigma_floor,
+        d, sd, ok = refine_disparity(L, R, d, ok, half=int(window) // 2, noise=pair.noise, sigma_floor=0.0,
                                      min_score=min_score)
     else:
-        sd = np.where(ok, np.sqrt((1 / 16) ** 2 / 12 * 16 + sigma_floor**2), np.nan)  # SGBM's 1/16 px steps
+        sd = np.where(ok, np.sqrt((1 / 16) ** 2 / 12), np.nan)  # SGBM's 1/16 px steps
         d = np.where(ok, d, np.nan)
+    # the matching error measured on the disparities: their scatter about a local plane over twice
+    # the refinement's window (match module docstring); each pixel takes the larger sigma
+    scatter_px = 2 * int(window) - 1
+    sc, measured = disparity_scatter(d, ok, scatter_px)
+    ratio = float(np.median(sc[measured] / sd[measured])) if measured.any() else 1.0
+    if not np.isfinite(ratio) or ratio < 1:
+        ratio = 1.0
+    # too few valid neighbours for a plane: the image's median ratio of the two sigmas
+    sd = np.where(measured, np.maximum(sd, sc), sd * ratio)
+    sd = np.sqrt(sd**2 + sigma_floor**2)
     # the match must be inside the right field
     ur = np.round(uu - np.nan_to_num(d)).astype(int)
     inside = (ur >= 0) & (ur < W)
@@ -381,6 +394,8 @@ def dense_depth(rig, left_image, right_image, kind: str = "latlon", *, min_range
     dstd = np.where(valid, sd, np.nan)
     info = {"kind": kind, "size": [W, H], "min_range_m": min_range, "num_disparities": num, "block_px": int(block),
             "refined": bool(refine), "sigma_floor_px": sigma_floor, "noise_grey": pair.noise,
+            "scatter_window_px": scatter_px, "scatter_measured": float(measured.sum() / max(ok.sum(), 1)),
+            "sigma_scatter_over_formula": round(ratio, 3),
             "calibration_covariance": cal_std is not None,
             "baseline_m": rect.baseline, "rectification": {k: v for k, v in rect.info.items() if k != "maps"}}
     return DepthMap(points, rng, rstd, valid, disp, dstd, rect, L, info, pair.names)

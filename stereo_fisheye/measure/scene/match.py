@@ -11,11 +11,19 @@ Matching a window whose pixels differ between the two images by independent erro
 ``s^2`` (grey levels^2: the noise of both images and what the match leaves unexplained, the
 window's variance times ``1 - NCC^2``, at least twice the image noise) determines ``d`` to first
 order with variance ``s^2 / sum(g^2)``, ``g`` the image gradient along the row over the window (the
-Gauss-Newton normal equation of the window's sum of squared differences).  On rendered scenes with
-known depth the errors are larger than that (the two views see a slanted surface's texture
-stretched and sheared differently, resampling changes it): a floor ``sigma_floor`` (px, 0.1 by
-default, where the 95 % intervals of points on the rendered room cover 94 % of their range errors) is
-added in quadrature.  The test suite checks the coverage on scenes it renders (binomial bounds).
+Gauss-Newton normal equation of the window's sum of squared differences).  That assumes what the
+match leaves unexplained is white; it is not: the two views sample a texture at different phases
+and stretch a slanted surface's texture differently, and the rectification resamples both, so the
+residual is correlated over the window and the formula understates the error (on rendered rooms
+with known depth, 95 % intervals from it alone cover about 30 % of the errors).
+
+So the error is also *measured*, on the disparities themselves (:func:`disparity_scatter`): over a
+window twice the match window, a plane is fitted to the matched disparities (a plane in the
+rectified view is what a smooth surface gives locally) and the scatter about it is the matching
+error of that neighbourhood, whatever its cause.  Each match's sigma is the larger of the two.  No
+constant is fitted to truth; the tests check the coverage on rendered scenes of two texture scales
+and two resolutions (binomial bounds).  Where a surface bends or ends inside the window the scatter
+grows: the sigma is conservative there.
 """
 
 from __future__ import annotations
@@ -24,7 +32,7 @@ import numpy as np
 
 from ...imaging.sample import sample
 
-SIGMA_FLOOR = 0.1  # px added in quadrature to the residual-driven disparity sigma (set on rendered truth)
+SIGMA_FLOOR = 0.0  # px: an optional floor added in quadrature to each match's sigma (none by default)
 
 
 def noise_sigma(img: np.ndarray, mask: np.ndarray | None = None) -> float:
@@ -105,7 +113,8 @@ def match_points(left: np.ndarray, right: np.ndarray, q: np.ndarray, d_max: floa
 
     Returns a dict of (n,) arrays: ``disparity`` (px, NaN unless ok), ``score``, ``second`` (the best
     other peak), ``status`` (str), ``sigma`` (px: the disparity's standard deviation, module
-    docstring).
+    docstring: the larger of the noise formula's and the measured scatter about the point),
+    ``scatter`` (px, NaN where not measured).
     """
     n = len(q)
     u, v = q[:, 0].astype(np.float64), q[:, 1].astype(np.float64)
@@ -121,6 +130,7 @@ def match_points(left: np.ndarray, right: np.ndarray, q: np.ndarray, d_max: floa
     if idx.size == 0:
         return {"disparity": disp, "score": score, "second": second, "status": status, "sigma": sigma}
     shifts = np.arange(0, int(np.ceil(d_max)) + 1, dtype=np.float64)
+    scatter = np.full(n, np.nan)
     for s0 in range(0, idx.size, 64):
         ii = idx[s0:s0 + 64]
         c = _curve(left, right, u[ii], v[ii], np.broadcast_to(shifts, (ii.size, shifts.size)), half, -1.0)
@@ -153,14 +163,63 @@ def match_points(left: np.ndarray, right: np.ndarray, q: np.ndarray, d_max: floa
         var_l = np.nanvar(a[ii], axis=(1, 2))
         var_res = np.maximum(var_l * (1.0 - np.clip(sc, -1, 1) ** 2), 2.0 * noise**2)
         with np.errstate(divide="ignore", invalid="ignore"):
-            sig = np.sqrt(var_res / sg + sigma_floor**2)
+            sig = np.sqrt(var_res / sg)
         st[(st == "ok") & ~np.isfinite(sig)] = "no_match"
+        # the matching error measured about the point: the scatter of its neighbours' disparities
+        good = st == "ok"
+        if good.any():
+            scatter[ii[good]] = _point_scatter(left, right, u[ii][good], v[ii][good], d[good], half, min_score)
         disp[ii] = np.where(st == "ok", d, np.nan)
         score[ii] = np.where(np.isfinite(sc), sc, np.nan)
         second[ii] = np.where(np.isfinite(sec), sec, np.nan)
         status[ii] = st
         sigma[ii] = np.where(st == "ok", sig, np.nan)
-    return {"disparity": disp, "score": score, "second": second, "status": status, "sigma": sigma}
+    # each match takes the larger of the two sigmas; where its neighbours could not be matched, the
+    # formula's sigma times the median ratio of the two over the points that could
+    meas = np.isfinite(scatter) & np.isfinite(sigma)
+    ratio = float(np.median(scatter[meas] / sigma[meas])) if meas.any() else 1.0
+    sigma = np.where(meas, np.maximum(sigma, scatter), sigma * max(ratio, 1.0))
+    sigma = np.sqrt(sigma**2 + sigma_floor**2)
+    return {"disparity": disp, "score": score, "second": second, "status": status, "sigma": sigma,
+            "scatter": scatter}
+
+
+# neighbours of a point whose disparities measure its matching error: a 5 x 5 grid spanning twice
+# the match window (as the dense map's scatter window)
+_GRID = 5
+
+
+def _point_scatter(left, right, u, v, d, half: int, min_score: float) -> np.ndarray:
+    """The matching error (px) about each matched point: its neighbours on a 5 x 5 grid spanning
+    twice the match window are matched by Gauss-Newton from the point's disparity, and the rms
+    scatter of the grid's disparities about their least-squares plane (``n - 3`` degrees of
+    freedom) is returned; NaN where fewer than half the grid could be matched."""
+    n = len(u)
+    step = 4 * half / (_GRID - 1)  # the grid spans 4 half + 1 = 2 (2 half + 1) - 1 pixels, as the dense window
+    g = (np.arange(_GRID) - (_GRID - 1) / 2) * step
+    gx, gy = (a.ravel() for a in np.meshgrid(g, g))
+    cu, cv = u[:, None] + gx[None], v[:, None] + gy[None]  # (n, 25)
+    a = _patches(left, cu, cv, half)  # (n, 25, p, p)
+    az = a - np.mean(a, axis=(-2, -1), keepdims=True)
+    dd = np.repeat(d[:, None], gx.size, 1)
+    for _ in range(4):
+        b = _patches(right, cu - dd, cv, half)
+        gb = 0.5 * (_patches(right, cu - dd + 1, cv, half) - _patches(right, cu - dd - 1, cv, half))
+        e = az - (b - np.mean(b, axis=(-2, -1), keepdims=True))
+        gz = gb - np.mean(gb, axis=(-2, -1), keepdims=True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dd = dd + np.clip(-np.sum(gz * e, axis=(-2, -1)) / np.sum(gz * gz, axis=(-2, -1)), -1, 1)
+    b = _patches(right, cu - dd, cv, half)
+    ok = np.isfinite(dd) & (np.abs(dd - d[:, None]) < 2 * half) & (_ncc(a.reshape(-1, 1, *a.shape[2:]),
+                                                                    b.reshape(-1, 1, *b.shape[2:]))[:, 0].reshape(n, -1) >= min_score)
+    out = np.full(n, np.nan)
+    A = np.stack([np.ones_like(gx), gx, gy], 1)
+    for k in np.nonzero(ok.sum(1) >= (gx.size + 1) // 2)[0]:
+        m = ok[k]
+        coef, *_ = np.linalg.lstsq(A[m], dd[k, m], rcond=None)
+        r = dd[k, m] - A[m] @ coef
+        out[k] = np.sqrt(np.sum(r * r) / (m.sum() - 3))
+    return out
 
 
 def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, valid: np.ndarray, *,
@@ -210,3 +269,38 @@ def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray,
         ncc = box(Lz * Rz) / np.sqrt(box(Lz * Lz) * box(Rz * Rz))
     ok = valid & np.isfinite(sig) & (den > 0) & (np.abs(d - d0) <= 1.0) & (ncc >= min_score)
     return np.where(ok, d, np.nan), np.where(ok, sig, np.nan), ok
+
+
+def disparity_scatter(disparity: np.ndarray, valid: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The local matching error of a disparity map (module docstring): at every pixel, the rms
+    scatter (px) of the valid disparities of the ``size x size`` window about their least-squares
+    plane (``n - 3`` degrees of freedom).  Returns ``(scatter (H, W), measured (H, W) bool)``;
+    ``measured`` is False where fewer than half the window's pixels are valid."""
+    import cv2
+
+    h, w = disparity.shape
+    vv, uu = np.mgrid[0:h, 0:w].astype(np.float64)
+    m = np.asarray(valid, bool) & np.isfinite(disparity)
+    wt = m.astype(np.float64)
+    d = np.where(m, disparity, 0.0).astype(np.float64)
+
+    def bsum(a):
+        return cv2.boxFilter(a, cv2.CV_64F, (size, size), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+    # window moments, taken about each window's centre (x = u - u0, y = v - v0)
+    n, su, sv = bsum(wt), bsum(wt * uu), bsum(wt * vv)
+    suu, suv, svv = bsum(wt * uu * uu), bsum(wt * uu * vv), bsum(wt * vv * vv)
+    sd, sdu, sdv, sdd = bsum(d), bsum(d * uu), bsum(d * vv), bsum(d * d)
+    x1, y1 = su - uu * n, sv - vv * n
+    xx = suu - 2 * uu * su + uu * uu * n
+    yy = svv - 2 * vv * sv + vv * vv * n
+    xy = suv - uu * sv - vv * su + uu * vv * n
+    dx, dy = sdu - uu * sd, sdv - vv * sd
+    measured = m & (n >= 0.5 * size * size)
+    A = np.stack([np.stack([n, x1, y1], -1), np.stack([x1, xx, xy], -1), np.stack([y1, xy, yy], -1)], -2)[measured]
+    b = np.stack([sd, dx, dy], -1)[measured]
+    beta = np.linalg.solve(A, b[..., None])[..., 0]
+    rss = sdd[measured] - np.sum(beta * b, -1)
+    out = np.full((h, w), np.nan)
+    out[measured] = np.sqrt(np.maximum(rss, 0.0) / (n[measured] - 3))
+    return out, measured

@@ -7,7 +7,9 @@ along its epipolar curve -- a row of the lat-lon rectified pair (:func:`~stereo_
 :func:`~stereo_fisheye.triangulate` (optimal method) with
 
 * the pixel noise of the match: the left pixel defines the point (a tiny variance), the right one
-  is uncertain along the rectified row by the match's ``sigma`` (px), mapped to the fisheye image
+  is uncertain along the rectified row by the match's ``sigma`` (px: the larger of the image-noise
+  formula's and the scatter of the neighbours' matches about their plane, see :mod:`.match`),
+  mapped to the fisheye image
   through the rectification (so the triangulation's first-order covariance moves the point along
   the left ray, as a disparity error does);
 * the rig's calibration covariance (joint, or per camera and rig transform), which correlates
@@ -237,7 +239,7 @@ def measure_points(rig, left_image, right_image, points_left, points_right=None,
     min_score, margin : float
         A match needs NCC >= ``min_score`` and no other peak within ``margin`` of its score.
     pixel_sigma : px, the noise of given right pixels (and of the left ones when right ones are given)
-    sigma_floor : px added in quadrature to every match's noise-driven sigma
+    sigma_floor : px added in quadrature to every match's sigma (default none)
     rectified : RectifiedRig, optional
         ``sf.rectify_rig(rig, 'latlon')`` made once for many pairs of this rig.
 
