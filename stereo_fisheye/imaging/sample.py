@@ -53,20 +53,21 @@ def sample(img: np.ndarray, q: np.ndarray, method: str = "bicubic", *, replicate
     q = np.asarray(q, dtype=np.float64)
     h, w = img.shape[:2]
     x, y = q[..., 0], q[..., 1]
+    fx, fy = np.isfinite(x), np.isfinite(y)
     with np.errstate(invalid="ignore"):
-        inside = (np.isfinite(x) & np.isfinite(y) & (x >= margin) & (x <= w - 1 - margin)
-                  & (y >= margin) & (y <= h - 1 - margin))
+        inside = fx & fy & (x >= margin) & (x <= w - 1 - margin) & (y >= margin) & (y <= h - 1 - margin)
     if method == "bilinear":
         return _bilinear(img, x, y, inside | replicate, fill, replicate)
     shp = q.shape[:-1]
-    flat = np.nan_to_num(q.reshape(-1, 2).astype(np.float32), nan=-100.0, posinf=-100.0, neginf=-100.0)
-    n = flat.shape[0]
+    n = x.size
     rows = max(-(-n // _MAP_COLS), 1)
-    pad = np.zeros((rows * _MAP_COLS, 2), np.float32)
-    pad[:n] = flat
+    # the positions as two float32 maps of _MAP_COLS columns (non-finite ones far outside)
+    mx = np.zeros(rows * _MAP_COLS, np.float32)
+    my = np.zeros(rows * _MAP_COLS, np.float32)
+    mx[:n] = np.where(fx, x, -100.0).ravel()
+    my[:n] = np.where(fy, y, -100.0).ravel()
     src = img if img.dtype in (np.float32, np.float64) else img.astype(np.float32)
-    out = _remap_points(src, np.ascontiguousarray(pad[:, 0]).reshape(rows, _MAP_COLS),
-                        np.ascontiguousarray(pad[:, 1]).reshape(rows, _MAP_COLS))
+    out = _remap_points(src, mx.reshape(rows, _MAP_COLS), my.reshape(rows, _MAP_COLS))
     out = out.reshape((-1,) + img.shape[2:])[:n].reshape(shp + img.shape[2:])
     if not replicate:
         out[~inside] = np.nan if fill is None else fill

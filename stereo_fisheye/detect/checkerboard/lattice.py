@@ -105,16 +105,18 @@ class _Lattice:
 
 def _local_spacing(lat: _Lattice) -> np.ndarray:
     """Per-point distance to its nearest lattice neighbour (pixels)."""
-    key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
-    out = np.full(len(lat.pts), np.nan)
-    for k, (a, b) in enumerate(lat.ij.tolist()):
-        ds = []
-        for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            m = key.get((a + da, b + db))
-            if m is not None:
-                ds.append(np.linalg.norm(lat.pts[m] - lat.pts[k]))
-        if ds:
-            out[k] = min(ds)
+    n = len(lat.pts)
+    out = np.full(n, np.nan)
+    if n == 0:
+        return out
+    lo = lat.ij.min(0) - 1
+    grid = np.full(tuple(lat.ij.max(0) - lo + 2), -1, int)
+    grid[tuple((lat.ij - lo).T)] = np.arange(n)
+    a, b = (lat.ij - lo).T
+    for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+        m = grid[a + da, b + db]
+        d = np.where(m >= 0, np.linalg.norm(lat.pts[np.maximum(m, 0)] - lat.pts, axis=1), np.nan)
+        out = np.fmin(out, d)
     return out
 
 

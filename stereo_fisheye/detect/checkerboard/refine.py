@@ -152,10 +152,12 @@ class _LatticeMap:
 # GMSL set: calibration rms on identical points 0.349 px -> 0.318 px, below cv2.cornerSubPix's
 # 0.323 px; on rendered truth 0.021 -> 0.018 px).
 SQUASH = 0.15
+# a saddle fit has converged when its step is below this (px; far below the noise of a corner)
+TOL_PX = 1e-3
 
 
 def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=None, iters: int = 12,
-            radius: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            radius: np.ndarray | None = None, tol: float = TOL_PX) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Saddle-point refinement of ``pts`` (N, 2) on windows laid out by ``mapper`` (default: the
     image itself).  Returns ``(points, ok, strength)``; points that fail keep their input value."""
     n = len(pts)
@@ -169,55 +171,60 @@ def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=Non
     if radius is None:
         sp = np.nan_to_num(spacing, nan=float(np.nanmedian(spacing)) if np.any(np.isfinite(spacing)) else 10.0)
         radius = np.clip(np.round(0.28 * sp), 2, 7).astype(int)
-    for R in np.unique(radius):
-        sel = np.nonzero((radius == R) & mapper.good)[0]
-        if sel.size == 0:
-            continue
-        off, wgt = _window(int(R))
-        P = _quadratic_solver(off, wgt)
-        m = len(off)
-        kth = (m // 10, m // 2, (9 * m) // 10)
-        c = mapper.start(sel)
-        done = np.zeros(sel.size, bool)
-        fail = np.zeros(sel.size, bool)
-        det = np.zeros(sel.size)
-        for _ in range(iters):
-            act = np.nonzero(~(done | fail))[0]  # only windows still moving are sampled again
-            if act.size == 0:
-                break
-            q = mapper.to_image(sel[act], c[act][:, None, :] + off[None])
-            val = sample(smooth, q, margin=1).astype(np.float64)
-            finite = np.isfinite(val)
-            bad = ~np.all(finite, 1)
-            vv = np.where(finite, val, 0.0)
-            part = np.partition(vv, kth, axis=1)
-            mid = part[:, kth[1]:kth[1] + 1]
-            sc = SQUASH * (part[:, kth[2]:kth[2] + 1] - part[:, kth[0]:kth[0] + 1])
-            sq = np.tanh((vv - mid) / np.maximum(sc, 1e-6))
-            sq[~finite] = 0.0
-            coef = sq @ P.T  # (n, 6): a, b, c, d, e, g
-            a_, b_, c_, d_, e_ = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
-            dt = 4 * a_ * c_ - b_ * b_
-            with np.errstate(divide="ignore", invalid="ignore"):
-                sx = (-2 * c_ * d_ + b_ * e_) / dt
-                sy = (-2 * a_ * e_ + b_ * d_) / dt
-            step = np.stack([sx, sy], 1)
-            sn = np.hypot(sx, sy)
-            det[act] = dt
-            f_new = bad | ~(dt < 0) | ~np.isfinite(sn)
-            fail[act] |= f_new
-            # a step beyond the window is not trusted: move half a window that way
-            big = sn > R
-            step[big] *= (R / sn[big])[:, None] * 0.5
-            step[f_new] = 0
-            c[act] += step
-            done[act] |= sn < 1e-3
-        final = mapper.to_image(sel, c[:, None, :])[:, 0, :]
-        moved = np.linalg.norm(final - pts[sel], axis=1)
-        good_sel = ~fail & np.all(np.isfinite(final), 1) & (moved < max(2.0, 0.8 * R))
-        out[sel[good_sel]] = final[good_sel]
-        ok[sel] = good_sel
-        strength[sel] = np.where(good_sel, np.sqrt(np.abs(det)), 0.0)
+    sel = np.nonzero(mapper.good)[0]
+    if sel.size == 0:
+        return out, ok, strength
+    # one window for all: the largest radius's, scaled to each point's radius (a window is a
+    # Gaussian-weighted disc of the continuous image, so its samples need not fall on pixels)
+    rad = np.asarray(radius, np.float64)[sel]
+    R0 = int(rad.max())
+    off, wgt = _window(R0)
+    P = _quadratic_solver(off, wgt)
+    scale = rad / R0
+    m = len(off)
+    kth = (m // 10, m // 2, (9 * m) // 10)
+    c = mapper.start(sel)
+    done = np.zeros(sel.size, bool)
+    fail = np.zeros(sel.size, bool)
+    det = np.zeros(sel.size)
+    for _ in range(iters):
+        act = np.nonzero(~(done | fail))[0]  # only windows still moving are sampled again
+        if act.size == 0:
+            break
+        sa = scale[act][:, None, None]
+        q = mapper.to_image(sel[act], c[act][:, None, :] + off[None] * sa)
+        val = sample(smooth, q, margin=1).astype(np.float32)  # float32 halves the cost of what follows
+        finite = np.isfinite(val)
+        bad = ~np.all(finite, 1)
+        vv = np.where(finite, val, np.float32(0))
+        part = np.partition(vv, kth, axis=1)
+        mid = part[:, kth[1]:kth[1] + 1]
+        sc = np.float32(SQUASH) * (part[:, kth[2]:kth[2] + 1] - part[:, kth[0]:kth[0] + 1])
+        sq = np.tanh((vv - mid) / np.maximum(sc, np.float32(1e-6)))
+        sq[~finite] = 0.0
+        coef = sq @ P.T  # (n, 6): a, b, c, d, e, g in window units (pixels / scale)
+        a_, b_, c_, d_, e_ = coef[:, 0], coef[:, 1], coef[:, 2], coef[:, 3], coef[:, 4]
+        dt = 4 * a_ * c_ - b_ * b_
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sx = (-2 * c_ * d_ + b_ * e_) / dt
+            sy = (-2 * a_ * e_ + b_ * d_) / dt
+        step = np.stack([sx, sy], 1)
+        sn = np.hypot(sx, sy)
+        det[act] = dt / scale[act] ** 4  # in pixel units
+        f_new = bad | ~(dt < 0) | ~np.isfinite(sn)
+        fail[act] |= f_new
+        # a step beyond the window is not trusted: move half a window that way
+        big = sn > R0
+        step[big] *= (R0 / sn[big])[:, None] * 0.5
+        step[f_new] = 0
+        c[act] += step * scale[act][:, None]
+        done[act] |= sn * scale[act] < tol
+    final = mapper.to_image(sel, c[:, None, :])[:, 0, :]
+    moved = np.linalg.norm(final - pts[sel], axis=1)
+    good_sel = ~fail & np.all(np.isfinite(final), 1) & (moved < np.maximum(2.0, 0.8 * rad))
+    out[sel[good_sel]] = final[good_sel]
+    ok[sel] = good_sel
+    strength[sel] = np.where(good_sel, np.sqrt(np.abs(det)), 0.0)
     return out, ok, strength
 
 
@@ -310,7 +317,8 @@ def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
     camera's undistorted patch when a camera is given, else keep the image-frame result."""
     spacing = _local_spacing(lat)
     r1 = np.clip(np.round(0.28 * np.nan_to_num(spacing, nan=10.0)), 2, 7).astype(int)
-    pts, ok, strength = _refine(smooth, lat.pts, spacing, radius=r1)
+    # the first pass only has to place the lattice map's neighbours: 0.02 px is enough
+    pts, ok, strength = _refine(smooth, lat.pts, spacing, radius=r1, tol=0.02)
     lat1 = _Lattice(lat.ij, pts, lat.method, lat.edges)
     r2 = np.clip(np.round(0.38 * np.nan_to_num(spacing, nan=10.0)), 2, 9).astype(int)
     lm = _LatticeMap(lat1)
