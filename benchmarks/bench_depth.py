@@ -2,7 +2,8 @@
 against the usual OpenCV recipe (cv2.fisheye.stereoRectify + initUndistortRectifyMap + StereoSGBM +
 reprojectImageTo3D) on the same rendered pairs of a textured room with known depth.
 
-Prints, per method: the share of the fisheye image (inside the lens's field) with valid depth, the
+Prints, per method: the share of the fisheye image (inside the lens's field) with valid depth (and,
+for a survey's reading of "valid", the share whose depth is also within 1 % of the truth), the
 median and p95 relative range error by incidence angle, the share of 95 % intervals that hold the
 error (ours), and the time per pair (maps built once, outside the timing); then ratios to OpenCV.
 
@@ -29,6 +30,17 @@ def truth_on(rays_left: np.ndarray, scene) -> np.ndarray:
     ok = np.all(np.isfinite(rays_left), 1)
     lam[ok] = scene.cast(np.zeros(3), rays_left[ok])[0]
     return lam
+
+
+def source_share(rig, rect, good, q_src, in_field):
+    """Share of the left fisheye field whose pixel lands on a ``good`` pixel of the rectified view."""
+    qr = rect.rectify_points("left", q_src)
+    H, W = good.shape
+    iu, iv = np.round(qr[:, 0]), np.round(qr[:, 1])
+    ins = np.isfinite(iu) & np.isfinite(iv) & (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H)
+    sv = np.zeros(len(q_src), bool)
+    sv[ins] = good[iv[ins].astype(int), iu[ins].astype(int)]
+    return sv[in_field].mean()
 
 
 def field_pixels(cam):
@@ -85,7 +97,7 @@ def main():
     q_src, in_field = field_pixels(rig.left)
     rects = {k: sf.rectify_rig(rig, k) for k in ("latlon", "perspective")}
     cv = opencv_setup(rig, a.min_range)
-    res = {k: {"cov": [], "t": [], "err": [], "th": [], "z": []} for k in ("latlon", "perspective", "opencv")}
+    res = {k: {"cov": [], "acc": [], "t": [], "err": [], "th": [], "z": []} for k in ("latlon", "perspective", "opencv")}
     for p in range(a.pairs):
         scene = room_scene(half_size=(1.0 + 0.2 * p, 0.8, 1.0 + 0.1 * p), seed=10 * p, texel=0.003)
         t0 = time.perf_counter()
@@ -103,6 +115,8 @@ def main():
             rt = truth_on(rays, scene).reshape(H, W)
             v = dm.valid
             res[kind]["err"].append(np.abs(dm.range[v] - rt[v]) / rt[v])
+            good = v & (np.abs(dm.range - rt) <= 0.01 * rt)
+            res[kind]["acc"].append(source_share(rig, rect, good, q_src, in_field))
             res[kind]["th"].append(np.degrees(np.arccos(np.clip(rays.reshape(H, W, 3)[v][:, 2], -1, 1))))
             res[kind]["z"].append(np.abs(dm.range[v] - rt[v]) / dm.range_std[v])
         t0 = time.perf_counter()
@@ -119,6 +133,14 @@ def main():
         sv = np.zeros(len(q_src), bool)
         sv[ins] = valid[iv[ins].astype(int), iu[ins].astype(int)]
         res["opencv"]["cov"].append(sv[in_field].mean())
+        rng_cv = np.linalg.norm(X, axis=2)
+        ray_cv = X / rng_cv[..., None]
+        rt_cv = truth_on(ray_cv.reshape(-1, 3), scene).reshape(rng_cv.shape)
+        with np.errstate(invalid="ignore"):
+            good_cv = valid & (np.abs(rng_cv - rt_cv) <= 0.01 * rt_cv)
+        sa = np.zeros(len(q_src), bool)
+        sa[ins] = good_cv[iv[ins].astype(int), iu[ins].astype(int)]
+        res["opencv"]["acc"].append(sa[in_field].mean())
         r = np.linalg.norm(X[valid], axis=1)
         ray = X[valid] / r[:, None]
         rt = truth_on(ray, scene)
@@ -137,11 +159,14 @@ def main():
         stats(e, th, label, extra)
     print()
     cov_cv, t_cv = np.mean(res["opencv"]["cov"]), np.mean(res["opencv"]["t"])
+    acc_cv = np.mean(res["opencv"]["acc"])
     for k, label in (("latlon", "sf latlon"), ("perspective", "sf perspective"), ("opencv", "opencv fisheye")):
         c, t = np.mean(res[k]["cov"]), np.mean(res[k]["t"])
         e = np.concatenate(res[k]["err"])
-        print(f"  {label:<16} valid share of the fisheye field {c:6.1%} ({c / cov_cv:4.2f}x opencv)   "
-              f"median error {np.median(e) * 100:.2f} %   time/pair {t:.2f} s ({t / t_cv:4.2f}x opencv)")
+        acc = np.mean(res[k]["acc"])
+        print(f"  {label:<16} valid share of the fisheye field {c:6.1%} ({c / cov_cv:4.2f}x opencv), within 1 % "
+              f"{acc:6.1%} ({acc / acc_cv:4.2f}x)   median error {np.median(e) * 100:.2f} %   time/pair {t:.2f} s "
+              f"({t / t_cv:4.2f}x opencv)")
 
 
 if __name__ == "__main__":
