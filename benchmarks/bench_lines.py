@@ -8,8 +8,10 @@
    ridge samples, and ``slope/minima``: the paper's method on the paper's grey-minimum samples
    (threshold halfway between paper and ink, since our ink is not the paper's black).
    EA / EM over radii against the true mapping, beside the *oracle* of the same model (the best that
-   model can do on the lens) and the ratio; ``target`` says whether EA and EM are within 1.5x the
-   oracle, or within the sample-noise floor (1e-4 EA / 5e-4 EM) where the oracle is below it;
+   model can do on the lens) and the ratio; ``target`` says whether EA and EM are each within 1.5x
+   the oracle, or within the oracle plus what the samples' noise allows (``noise allows``: the 95th
+   percentile of EA / EM between the estimate and corrections drawn from its own coefficient
+   covariance, ``line_truth.noise_allowance``; refined only);
    ``target in``: the same within the largest radius the extracted lines reach (``r lines``), with
    the oracle over the same radii (the image corners beyond the grid are extrapolated).
 2. The paper's Tables 2-3 (its method's row) beside our polynomial and equidistant rows.
@@ -47,7 +49,6 @@ CASES = [("polynomial", 1.2), ("polynomial", 1.45), ("polynomial", 2.0), ("divis
          ("equisolid", 70.0), ("stereographic", 55.0), ("stereographic", 70.0)]
 QUICK = [("polynomial", 1.45), ("equidistant", 55.0), ("equisolid", 70.0)]
 CONDITIONS = [(2.0, 0.7), (5.0, 1.2)]
-FLOOR = (1e-4, 5e-4)  # EA, EM the samples' noise allows (~0.04 / 0.2 px at a 400 px radius)
 
 
 def table(rows, header) -> str:
@@ -86,22 +87,25 @@ def synthetic(cases, size):
                 rs = c.info["max_sample_radius_px"]
                 ea_in, em_in = lt.errors(c.factor, F, Rc, rs)
                 oa_in, om_in = lt.oracle(c.model, c.n_terms, F, Rc, rs)
-                ok_in = (ea_in <= max(1.5 * oa_in, FLOOR[0])) and (em_in <= max(1.5 * om_in, FLOOR[1]))
-                ok = (ea <= max(1.5 * oa, FLOOR[0])) and (em <= max(1.5 * om, FLOOR[1]))
+                allow = lt.noise_allowance(c, Rc) if method == "refined" else (0.0, 0.0)
+                allow_in = lt.noise_allowance(c, Rc, rs) if method == "refined" else (0.0, 0.0)
+                ok_in = lt.within_target(ea_in, em_in, oa_in, om_in, allow_in)
+                ok = lt.within_target(ea, em, oa, om, allow)
                 held = c.info.get("held_out_rms_px")
                 rows.append([fam, st, f"{noise:g}/{blur:g}", label, f"{c.model[:4]}-{c.n_terms}",
                              f"{ea:.2e}", f"{em:.2e}", f"{oa:.2e}", f"{om:.2e}",
                              f"{ra:.2f}" if oa > 1e-9 else "-", f"{rm:.2f}" if om > 1e-9 else "-",
+                             f"{allow[0]:.1e}/{allow[1]:.1e}",
                              "yes" if ok else "NO", f"{rs:.0f}", f"{em_in:.2e}", f"{om_in:.2e}", "yes" if ok_in else "NO",
                              "-" if held is None else f"{held:.3f}", f"{dt:.1f}"])
                 out.append({"family": fam, "strength": st, "noise": noise, "blur": blur, "method": label,
                             "model": c.model, "n_terms": c.n_terms, "EA": ea, "EM": em, "oracle_EA": oa,
-                            "oracle_EM": om, "target": ok, "held_out_rms_px": held, "seconds": dt,
+                            "oracle_EM": om, "allowance": allow, "allowance_in": allow_in, "target": ok, "held_out_rms_px": held, "seconds": dt,
                             "max_sample_radius_px": rs, "EA_in": ea_in, "EM_in": em_in, "oracle_EA_in": oa_in,
                             "oracle_EM_in": om_in, "target_in": ok_in})
         print(f"  {fam} {st:g} done", file=sys.stderr, flush=True)
     print(table(rows, ["family", "strength", "noise/blur", "method", "model", "EA", "EM", "oracle EA", "oracle EM",
-                       "EA/or", "EM/or", "target", "r lines", "EM in", "oracle EM in", "target in",
+                       "EA/or", "EM/or", "noise allows EA/EM", "target", "r lines", "EM in", "oracle EM in", "target in",
                        "held-out px", "s"]))
     return out
 
@@ -249,7 +253,7 @@ def summary(results):
     n_ok = sum(r["target"] for r in results if r["method"] == "refined")
     n_ref = sum(r["method"] == "refined" for r in results)
     n_in = sum(r["target_in"] for r in results if r["method"] == "refined")
-    print(f"\nrefined within target (EA and EM at most 1.5x the oracle of its model, or the noise floor {FLOOR}) "
+    print(f"\nrefined within target (EA and EM at most 1.5x the oracle of its model, or the oracle plus what the noise allows) "
           f"on {n_ok} of {n_ref} images over the whole image, on {n_in} of {n_ref} within the radius the lines reach "
           "('r lines'; the corners beyond it are extrapolated by every model)")
     paper_section(results)

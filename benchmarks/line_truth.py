@@ -130,6 +130,34 @@ def errors(C, F, Rc: float, r_max: float | None = None) -> tuple[float, float]:
     return ea, em
 
 
+def noise_allowance(c, Rc: float, r_max: float | None = None, draws: int = 400, seed: int = 0) -> tuple[float, float]:
+    """What the samples' noise allows: the 95th percentiles of EA and EM between the correction ``c``
+    (a refined LineCorrection) and corrections drawn from its own coefficient covariance
+    (``info["covariance_normalised_k"]``), over radii up to ``r_max``.  ``(0, 0)`` without one."""
+    from stereo_fisheye.lines.refine import factor_and_slope
+
+    C = c.info.get("covariance_normalised_k")
+    if C is None:
+        return 0.0, 0.0
+    k = np.asarray(c.info["normalised_k"], float)
+    R = float(c.info["normalising_radius_px"])
+    rng = np.random.default_rng(seed)
+    K = rng.multivariate_normal(k, np.asarray(C, float), draws)
+
+    def factor(kk):
+        return lambda r: factor_and_slope(c.model, kk, (np.asarray(r, float) / R) ** 2)[0]
+
+    f0 = factor(k)
+    out = np.array([errors(factor(kk), lambda r: r * f0(r), Rc, r_max) for kk in K])
+    return float(np.percentile(out[:, 0], 95)), float(np.percentile(out[:, 1], 95))
+
+
+def within_target(ea: float, em: float, oa: float, om: float, allow: tuple[float, float]) -> bool:
+    """#18's target: EA and EM each at most 1.5 x the oracle's, or at most the oracle's plus what the
+    samples' noise allows (:func:`noise_allowance`)."""
+    return ea <= max(1.5 * oa, oa + allow[0]) and em <= max(1.5 * om, om + allow[1])
+
+
 def _model_factor(model: str, coef: np.ndarray):
     """``C(r)`` of a model with coefficients in the normalised radius ``r / Rc`` (coef[0] = 1)."""
     def C(r, Rc):

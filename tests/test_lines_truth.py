@@ -148,6 +148,48 @@ def test_refined_fixed_model_on_exact_points_recovers_the_coefficients():
     np.testing.assert_allclose(cw.info["normalised_k"], c.info["normalised_k"], rtol=1e-3)
 
 
+def test_refined_coefficient_covariance_is_honest():
+    """The refined fit's coefficient covariance against the truth: 40 sets of 14 noisy lines (0.3 px)
+    under an exactly representable 2-term polynomial; each error's Mahalanobis distance is chi-square
+    with 2 degrees of freedom, so their sum over the sets is chi-square(80) and 95 % ellipses hold the
+    truth as often as a binomial with p = 0.95 allows."""
+    from scipy.stats import binom, chi2
+
+    w, h = 640, 480
+    R = np.hypot(w / 2, h / 2)
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+    k_true = np.array([0.12, 0.03])  # normalised: tC = 1 + k1 s + k2 s^2, s = (r / R)^2
+
+    def distort(u):  # undistorted -> distorted, normalised, by Newton on rho tC(rho) = |u|
+        ru = np.hypot(*u.T)
+        rd = ru.copy()
+        for _ in range(30):
+            s2 = rd * rd
+            rd = rd - (rd * (1 + k_true[0] * s2 + k_true[1] * s2 * s2) - ru) / (1 + 3 * k_true[0] * s2 + 5 * k_true[1] * s2 * s2)
+        return u * (rd / np.maximum(ru, 1e-12))[:, None]
+
+    rng = np.random.default_rng(1)
+    d2 = []
+    for _ in range(40):
+        lines = []
+        for _ in range(14):
+            ang, off = rng.uniform(0, np.pi), rng.uniform(0.15, 0.7)
+            nrm = np.array([np.cos(ang), np.sin(ang)])
+            u = off * nrm + np.linspace(-1.2, 1.2, 120)[:, None] * np.array([-nrm[1], nrm[0]])
+            p = distort(u) * R + c
+            inside = (p[:, 0] > 0) & (p[:, 0] < w - 1) & (p[:, 1] > 0) & (p[:, 1] < h - 1)
+            if inside.sum() > 20:
+                lines.append(p[inside] + rng.normal(0, 0.3, (inside.sum(), 2)))
+        corr = sf.estimate_line_correction(lines, "refined", image_size=(w, h), model="polynomial", n_terms=2,
+                                           center=tuple(c))
+        e = np.array(corr.info["normalised_k"]) - k_true
+        d2.append(e @ np.linalg.solve(np.array(corr.info["covariance_normalised_k"]), e))
+    d2 = np.array(d2)
+    assert chi2.ppf(0.0005, 80) < d2.sum() < chi2.ppf(0.9995, 80), d2.sum()
+    k = int(np.sum(d2 < chi2.ppf(0.95, 2)))
+    assert binom.cdf(k, 40, 0.95) > 1e-3, k
+
+
 def test_straight_edges_of_a_checkerboard():
     # no dark lines at all: the edges between the squares are the straight lines
     img, F, Rc = lt.render_checkerboard("equidistant", 60.0, (640, 480), square=40.0, supersample=3)

@@ -332,6 +332,8 @@ def refine(xs: list[np.ndarray], ws: list[np.ndarray], poly_starts: list[np.ndar
                                                 else poly_starts, scale, rho_max, folds, progress, info, pixel)
             coef, d2 = fit_center(m, n, S, np.asarray(coef), scale)
             shift = d2
+    cov = coefficient_covariance(m, np.asarray(coef, float), shifted(S, shift) if estimate_center else S)
+    info["covariance_normalised_k"] = None if cov is None else cov.tolist()
     if table:
         info["candidates"] = [
             {"model": t["model"], "n_terms": t["n_terms"], "held_out_ms": t["held_out_ms"], "one_to_one": t["one_to_one"]}
@@ -364,3 +366,37 @@ def _choose_and_fit(S, cands, poly_starts, scale, rho_max, folds, progress, info
         coef, _ = fit(m, n, S2, [coef], scale)
         S.lab, S.n_lines = S2.lab, S2.n_lines  # later fits (the centre) see the joined lines
     return m, n, coef, table
+
+
+def coefficient_covariance(model: str, coef: np.ndarray, S: _Samples) -> np.ndarray | None:
+    """Covariance of the fitted coefficients (the distortion centre held fixed), or None where the
+    lines do not determine them.
+
+    The Gauss-Newton covariance ``s^2 (J^T J)^-1`` (``J`` by central differences of
+    :func:`residuals`; ``s^2`` the residuals' mean square with ``n - p - 2 L`` degrees of freedom:
+    every line's two parameters are fitted too), inflated where the samples of a line share
+    errors: the line-clustered sandwich ``B^-1 M B^-1 L / (L - 1)`` (``B = J^T J``, ``M`` the sum
+    over lines of ``(J_l^T r_l)(J_l^T r_l)^T``) measures that, and the covariance is scaled by its
+    mean ratio to the plain one where that exceeds 1 (the sandwich alone runs low with a few dozen
+    lines: on 14 lines of white noise its 95 % ellipses held 80 % of the errors).
+    """
+    L = S.n_lines
+    r0 = residuals(model, coef, S)
+    dof = len(r0) - len(coef) - 2 * L
+    if L < 3 or dof < 1:
+        return None
+    J = np.empty((len(r0), len(coef)))
+    for i in range(len(coef)):
+        h = 1e-6 * max(1.0, abs(coef[i]))
+        e = np.zeros(len(coef))
+        e[i] = h
+        J[:, i] = (residuals(model, coef + e, S) - residuals(model, coef - e, S)) / (2 * h)
+    B = J.T @ J
+    if not np.all(np.isfinite(B)) or np.linalg.cond(B) > 1e14:
+        return None
+    Binv = np.linalg.inv(B)
+    plain = Binv * float(r0 @ r0) / dof
+    g = np.stack([np.bincount(S.lab, J[:, i] * r0, L) for i in range(len(coef))], 1)  # (L, p)
+    clustered = Binv @ (g.T @ g) @ Binv * (L / (L - 1))
+    ratio = float(np.trace(np.linalg.solve(plain, clustered))) / len(coef)
+    return plain * max(1.0, ratio)
