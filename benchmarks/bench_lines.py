@@ -49,6 +49,11 @@ CASES = [("polynomial", 1.2), ("polynomial", 1.45), ("polynomial", 2.0), ("divis
          ("equisolid", 70.0), ("stereographic", 55.0), ("stereographic", 70.0)]
 QUICK = [("polynomial", 1.45), ("equidistant", 55.0), ("equisolid", 70.0)]
 CONDITIONS = [(2.0, 0.7), (5.0, 1.2)]
+# sub-samples per pixel side of the rendered truth: at 4 a line's edges snap to quarter pixels, which
+# puts ~0.05 px of error into the images themselves (axis-aligned lines near the centre, where the
+# snap is the same all along a line); at 12 the samples of a noise-free image lie 0.01-0.02 px from
+# the true lines and the polynomial 1.45 estimate's EA drops from 4.7e-5 to 4e-6
+SUPERSAMPLE = 12
 
 
 def table(rows, header) -> str:
@@ -68,7 +73,7 @@ def synthetic(cases, size):
     rows, out = [], []
     for fam, st in cases:
         for noise, blur in CONDITIONS:
-            img, F, Rc = lt.render(fam, st, size, noise=noise, blur=blur)
+            img, F, Rc = lt.render(fam, st, size, noise=noise, blur=blur, supersample=SUPERSAMPLE)
             thr = 0.5 * (float(np.percentile(img, 0.5)) + float(np.median(img)))
             runs = [("refined", "refined", {})] + [(m, m, {"detector": "ridge"}) for m in ("slope", "gradient", "algebraic")]
             runs.append(("slope/minima", "slope", {"threshold": thr}))

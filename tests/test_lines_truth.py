@@ -81,6 +81,26 @@ def test_ridge_samples_are_sub_pixel_and_each_line_is_one_true_line(grids):
     assert np.median(d) < 0.5 * np.median(dm)
 
 
+def test_ridge_samples_are_not_pixel_locked():
+    """On a noise-free grid rendered finely enough (12 x 12 sub-samples: the edges snap to 1/12 px),
+    the ridge samples lie within a few hundredths of a pixel of the true lines, and the Newton steps
+    on the interpolated derivatives matter: without them the samples are locked towards pixel
+    centres and lie twice as far off."""
+    import stereo_fisheye.lines.extraction as ex
+
+    img, F, _ = lt.render("polynomial", 1.45, SIZE, spacing=GRID["spacing"], noise=0.0, blur=0.7, supersample=12)
+    d_newton = np.concatenate([lt.grid_labels(p, F, SIZE, GRID["spacing"])[1] for p in extract_lines(img, detector="ridge")])
+    steps = ex.RIDGE_NEWTON_STEPS
+    try:
+        ex.RIDGE_NEWTON_STEPS = 0
+        d_taylor = np.concatenate([lt.grid_labels(p, F, SIZE, GRID["spacing"])[1]
+                                   for p in extract_lines(img, detector="ridge")])
+    finally:
+        ex.RIDGE_NEWTON_STEPS = steps
+    rms_n, rms_t = np.sqrt(np.mean(d_newton**2)), np.sqrt(np.mean(d_taylor**2))
+    assert rms_n < 0.03 and rms_n < 0.6 * rms_t, (rms_n, rms_t)
+
+
 # -- the refined estimate at the limit of its model ----------------------------------------------
 
 

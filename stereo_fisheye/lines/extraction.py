@@ -403,6 +403,9 @@ def extract_lines(
     return lines
 
 
+RIDGE_NEWTON_STEPS = 2
+
+
 def _ridge_samples(g: np.ndarray, sigma: float):
     """Sub-pixel centres of dark ridges (see :func:`extract_lines`, ``detector="ridge"``).
 
@@ -429,6 +432,18 @@ def _ridge_samples(g: np.ndarray, sigma: float):
     yy, xx = np.nonzero(cand)
     P = np.stack([xx + ox[yy, xx], yy + oy[yy, xx]], -1)
     tdir = np.stack([-ny[yy, xx], nx[yy, xx]], -1)
+    # the Taylor step from the pixel centre is biased by where the centre falls on the profile
+    # (pixel locking): Newton steps on the derivatives interpolated at the sample itself remove it
+    fields = [np.asarray(f, np.float32) for f in (gx, gy, gxx, gyy, gxy)]
+    for _ in range(RIDGE_NEWTON_STEPS):
+        sx, sy, sxx, syy, sxy = (sample(f, P, "bicubic", replicate=True).astype(np.float64) for f in fields)
+        a = 0.5 * np.arctan2(2 * sxy, sxx - syy)
+        n1, n2 = np.cos(a), np.sin(a)
+        lam_p = 0.5 * (sxx + syy) + np.hypot(0.5 * (sxx - syy), sxy)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tt = np.where(lam_p > 0, -(sx * n1 + sy * n2) / lam_p, 0.0)
+        tt = np.clip(np.nan_to_num(tt), -0.5, 0.5)
+        P = P + tt[:, None] * np.stack([n1, n2], -1)
     # crossings: where the other eigenvalue is ridge-like too; the profile there is no line's,
     # so every sample within 2 sigma + 2 px of one is left out of the grouping
     cross = ndi.binary_dilation(lam2 > 0.35 * thr, iterations=int(np.ceil(2 * sigma + 2)))
