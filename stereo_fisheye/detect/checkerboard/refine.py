@@ -312,28 +312,39 @@ def _complete_lattice(smooth: np.ndarray, lat: "_Lattice", max_extent: int, roun
 
 
 def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
-    """Two-pass refinement: image-frame saddle fit, then a saddle fit in the board frame
-    (:class:`_LatticeMap`); corners the lattice map cannot serve (too few neighbours) use the
-    camera's undistorted patch when a camera is given, else keep the image-frame result."""
+    """Two-pass refinement: the corners placed to a few hundredths of a pixel in the image frame
+    (``cv2.cornerSubPix``: only the lattice map's neighbours depend on it), then a saddle fit in the
+    board frame (:class:`_LatticeMap`); corners the lattice map cannot serve (too few neighbours)
+    use the camera's undistorted patch when a camera is given, else our image-frame saddle fit."""
+    import cv2
+
     spacing = _local_spacing(lat)
-    r1 = np.clip(np.round(0.28 * np.nan_to_num(spacing, nan=10.0)), 2, 7).astype(int)
-    # the first pass only has to place the lattice map's neighbours: 0.02 px is enough
-    pts, ok, strength = _refine(smooth, lat.pts, spacing, radius=r1, tol=0.02)
-    lat1 = _Lattice(lat.ij, pts, lat.method, lat.edges)
-    r2 = np.clip(np.round(0.38 * np.nan_to_num(spacing, nan=10.0)), 2, 9).astype(int)
-    lm = _LatticeMap(lat1)
-    p2, ok2, s2 = _refine(smooth, pts, spacing, lm, radius=r2)
-    use = ok & ok2 & lm.good
+    sp = np.nan_to_num(spacing, nan=10.0)
+    win = int(np.clip(np.round(0.28 * sp.min()), 2, 7))
+    first = cv2.cornerSubPix(smooth, lat.pts.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1),
+                             (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.01)).reshape(-1, 2)
+    first = first.astype(np.float64)
+    strayed = ~np.all(np.isfinite(first), 1) | (np.hypot(*(first - lat.pts).T) > 0.3 * sp)
+    first[strayed] = lat.pts[strayed]
+    r2 = np.clip(np.round(0.38 * sp), 2, 9).astype(int)
+    lm = _LatticeMap(_Lattice(lat.ij, first, lat.method, lat.edges))
+    pts, ok2, s2 = _refine(smooth, first, spacing, lm, radius=r2)
+    use = ok2 & lm.good
+    ok = use.copy()
+    strength = np.where(use, s2, 0.0)
     how = {"board-frame": int(use.sum())}
-    if camera is not None:
-        cm = _CameraMap(camera, pts)
-        cm.good &= ~use
-        p3, ok3, s3 = _refine(smooth, pts, spacing, cm, radius=r2)
-        use3 = ok & ok3 & cm.good
-        p2[use3], s2[use3] = p3[use3], s3[use3]
+    rest = np.nonzero(~use)[0]
+    if camera is not None and rest.size:
+        cm = _CameraMap(camera, first[rest])
+        p3, ok3, s3 = _refine(smooth, first[rest], spacing[rest], cm, radius=r2[rest])
+        use3 = ok3 & cm.good
+        pts[rest[use3]], strength[rest[use3]], ok[rest[use3]] = p3[use3], s3[use3], True
         how["camera-patch"] = int(use3.sum())
-        use |= use3
-    pts[use] = p2[use]
-    strength[use] = s2[use]
-    how["image-frame"] = int((ok & ~use).sum())
+        rest = rest[~use3]
+    if rest.size:  # the image-frame saddle fit
+        r1 = np.clip(np.round(0.28 * sp[rest]), 2, 7).astype(int)
+        p1, ok1, s1 = _refine(smooth, lat.pts[rest], spacing[rest], radius=r1)
+        pts[rest[ok1]], strength[rest[ok1]], ok[rest[ok1]] = p1[ok1], s1[ok1], True
+        how["image-frame"] = int(ok1.sum())
+    pts = np.where(ok[:, None], pts, lat.pts)
     return pts, ok, strength, "saddle fit: " + ", ".join(f"{k} {v}" for k, v in how.items() if v)
