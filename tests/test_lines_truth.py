@@ -88,12 +88,13 @@ def test_ridge_samples_are_not_pixel_locked():
     centres and lie twice as far off."""
     import stereo_fisheye.lines.extraction as ex
 
-    img, F, _ = lt.render("polynomial", 1.45, SIZE, spacing=GRID["spacing"], noise=0.0, blur=0.7, supersample=12)
-    d_newton = np.concatenate([lt.grid_labels(p, F, SIZE, GRID["spacing"])[1] for p in extract_lines(img, detector="ridge")])
+    size = (280, 210)  # small: a 12 x 12 supersampled render is slow
+    img, F, _ = lt.render("polynomial", 1.45, size, spacing=GRID["spacing"], noise=0.0, blur=0.7, supersample=12)
+    d_newton = np.concatenate([lt.grid_labels(p, F, size, GRID["spacing"])[1] for p in extract_lines(img, detector="ridge")])
     steps = ex.RIDGE_NEWTON_STEPS
     try:
         ex.RIDGE_NEWTON_STEPS = 0
-        d_taylor = np.concatenate([lt.grid_labels(p, F, SIZE, GRID["spacing"])[1]
+        d_taylor = np.concatenate([lt.grid_labels(p, F, size, GRID["spacing"])[1]
                                    for p in extract_lines(img, detector="ridge")])
     finally:
         ex.RIDGE_NEWTON_STEPS = steps
