@@ -74,15 +74,39 @@ def _prepare(image) -> tuple[np.ndarray, np.ndarray]:
     if img.dtype == np.bool_ or not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
         raise InputError(f"image dtype {img.dtype} is not a grey-level type")
     f = img.astype(np.float32)
-    if not np.all(np.isfinite(f)):
-        raise InputError("image has non-finite pixels")
-    sub = f[::4, ::4]
-    lo, hi = float(np.percentile(sub, 0.5)), float(np.percentile(sub, 99.5))
+    if img.dtype == np.uint8:  # the common case: percentiles from a histogram, the 8-bit image by a table
+        lo, hi = _percentiles_u8(img[::4, ::4], (0.5, 99.5))
+    else:
+        if not np.all(np.isfinite(f)):
+            raise InputError("image has non-finite pixels")
+        sub = f[::4, ::4]
+        lo, hi = float(np.percentile(sub, 0.5)), float(np.percentile(sub, 99.5))
     if hi - lo <= 0:
         return np.zeros_like(f), np.zeros(f.shape, np.uint8)
-    g = (f - lo) * (255.0 / (hi - lo))
-    g8 = np.clip(g, 0, 255).astype(np.uint8)
-    return g.astype(np.float32), g8
+    g = (f - np.float32(lo)) * np.float32(255.0 / (hi - lo))
+    if img.dtype == np.uint8:
+        import cv2
+
+        lut = np.arange(256, dtype=np.float32)
+        lut = np.clip((lut - np.float32(lo)) * np.float32(255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+        g8 = cv2.LUT(img, lut)
+    else:
+        g8 = np.clip(g, 0, 255).astype(np.uint8)
+    return g.astype(np.float32, copy=False), g8
+
+
+def _percentiles_u8(a: np.ndarray, qs) -> list[float]:
+    """``np.percentile(a, q)`` (linear interpolation) of an 8-bit array, from its histogram."""
+    cum = np.cumsum(np.bincount(a.ravel(), minlength=256))
+    n = int(cum[-1])
+    out = []
+    for q in qs:
+        pos = q / 100.0 * (n - 1)
+        k = int(np.floor(pos))
+        v0 = int(np.searchsorted(cum, k, side="right"))  # the value at rank k (0-based)
+        v1 = int(np.searchsorted(cum, min(k + 1, n - 1), side="right"))
+        out.append(float(v0 + (pos - k) * (v1 - v0)))
+    return out
 
 
 @dataclass
