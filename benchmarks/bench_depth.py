@@ -32,15 +32,20 @@ def truth_on(rays_left: np.ndarray, scene) -> np.ndarray:
     return lam
 
 
-def source_share(rig, rect, good, q_src, in_field):
-    """Share of the left fisheye field whose pixel lands on a ``good`` pixel of the rectified view."""
-    qr = rect.rectify_points("left", q_src)
+def field_share(good, qr, in_field, front=True):
+    """Share of the left fisheye field whose pixels, at ``qr`` (N, 2) in a rectified view, land on a
+    ``good`` pixel of it (``front``: which of them may count at all)."""
     H, W = good.shape
     iu, iv = np.round(qr[:, 0]), np.round(qr[:, 1])
-    ins = np.isfinite(iu) & np.isfinite(iv) & (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H)
-    sv = np.zeros(len(q_src), bool)
+    ins = front & np.isfinite(iu) & np.isfinite(iv) & (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H)
+    sv = np.zeros(len(qr), bool)
     sv[ins] = good[iv[ins].astype(int), iu[ins].astype(int)]
     return sv[in_field].mean()
+
+
+def source_share(rig, rect, good, q_src, in_field):
+    """Share of the left fisheye field whose pixel lands on a ``good`` pixel of our rectified view."""
+    return field_share(good, rect.rectify_points("left", q_src), in_field)
 
 
 def field_pixels(cam):
@@ -125,22 +130,14 @@ def main():
         # which fisheye pixels have valid depth: where they land in the rectified view
         qr = cv2.fisheye.undistortPoints(q_src.reshape(-1, 1, 2).astype(np.float64), cv["K1"], cv["D1"], R=cv["R1"],
                                          P=cv["P1"]).reshape(-1, 2)
-        iu, iv = np.round(qr[:, 0]), np.round(qr[:, 1])
-        w, h = size
         # undistortPoints folds rays behind the image plane onto it: keep rays in front (theta < 90)
         front = (rig.left.unproject(q_src, nan_ok=True) @ cv["R1"].T)[:, 2] > 0
-        ins = front & np.isfinite(iu) & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
-        sv = np.zeros(len(q_src), bool)
-        sv[ins] = valid[iv[ins].astype(int), iu[ins].astype(int)]
-        res["opencv"]["cov"].append(sv[in_field].mean())
+        res["opencv"]["cov"].append(field_share(valid, qr, in_field, front))
         rng_cv = np.linalg.norm(X, axis=2)
-        ray_cv = X / rng_cv[..., None]
-        rt_cv = truth_on(ray_cv.reshape(-1, 3), scene).reshape(rng_cv.shape)
+        rt_cv = truth_on((X / rng_cv[..., None]).reshape(-1, 3), scene).reshape(rng_cv.shape)
         with np.errstate(invalid="ignore"):
             good_cv = valid & (np.abs(rng_cv - rt_cv) <= 0.01 * rt_cv)
-        sa = np.zeros(len(q_src), bool)
-        sa[ins] = good_cv[iv[ins].astype(int), iu[ins].astype(int)]
-        res["opencv"]["acc"].append(sa[in_field].mean())
+        res["opencv"]["acc"].append(field_share(good_cv, qr, in_field, front))
         r = np.linalg.norm(X[valid], axis=1)
         ray = X[valid] / r[:, None]
         rt = truth_on(ray, scene)

@@ -138,7 +138,7 @@ def detect_checkerboard_verbose(
         lat = _Lattice(lat.ij[ok2], pts2[ok2], lat.method)
         strength = strength2[ok2]
         diag["recovered_corners"] = int(len(lat.pts) - n_before)
-    lat.edges = _board_edges(smooth, lat, _image_circle_mask(smooth, 2), mask_step=2)
+    lat.edges = _board_edges(smooth, lat, _image_circle_mask(smooth, CIRCLE_MASK_STEP), mask_step=CIRCLE_MASK_STEP)
     diag["beyond_borders"] = dict(lat.edges)
     if len(lat.pts) < min_corners or len(lat.pts) < 4:
         diag["reason"] = f"only {len(lat.pts)} corners survived refinement (need {min_corners})"
@@ -245,7 +245,10 @@ def _own_lattice(smooth: np.ndarray, target: CheckerboardTarget, camera=None) ->
     return None if lat is None else _trim_to_target(lat, target)
 
 
-def _image_circle_mask(smooth: np.ndarray, step: int = 2) -> np.ndarray:
+CIRCLE_MASK_STEP = 2  # the image circle is found on the image subsampled this much
+
+
+def _image_circle_mask(smooth: np.ndarray, step: int = CIRCLE_MASK_STEP) -> np.ndarray:
     """Pixels that are not the dark surround of a fisheye image circle (nor a dark border), on the
     image subsampled by ``step`` (pixel ``(u, v)`` of the image is ``[v // step, u // step]``)."""
     import cv2

@@ -83,13 +83,12 @@ def _prepare(image) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = float(np.percentile(sub, 0.5)), float(np.percentile(sub, 99.5))
     if hi - lo <= 0:
         return np.zeros_like(f), np.zeros(f.shape, np.uint8)
-    g = (f - np.float32(lo)) * np.float32(255.0 / (hi - lo))
+    lo32, scale = np.float32(lo), np.float32(255.0 / (hi - lo))
+    g = (f - lo32) * scale
     if img.dtype == np.uint8:
         import cv2
 
-        lut = np.arange(256, dtype=np.float32)
-        lut = np.clip((lut - np.float32(lo)) * np.float32(255.0 / (hi - lo)), 0, 255).astype(np.uint8)
-        g8 = cv2.LUT(img, lut)
+        g8 = cv2.LUT(img, np.clip((np.arange(256, dtype=np.float32) - lo32) * scale, 0, 255).astype(np.uint8))
     else:
         g8 = np.clip(g, 0, 255).astype(np.uint8)
     return g.astype(np.float32, copy=False), g8

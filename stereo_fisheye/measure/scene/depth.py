@@ -33,7 +33,7 @@ from ...io.files import write_bytes, write_json
 from ...io.guard import guard_write
 from ...rectify.rig import RectifiedRig
 from ..triangulate import triangulate
-from .match import disparity_scatter, refine_disparity
+from .match import combine_sigma, disparity_scatter, refine_disparity
 from .rectified import max_disparity, rectified_pair
 
 DEPTH_FORMAT = "stereo-fisheye/depth"
@@ -356,11 +356,7 @@ def dense_depth(rig, left_image, right_image, kind: str = "latlon", *, min_range
     # the refinement's window (match module docstring); each pixel takes the larger sigma
     scatter_px = 2 * int(window) - 1
     sc, measured = disparity_scatter(d, ok, scatter_px)
-    ratio = float(np.median(sc[measured] / sd[measured])) if measured.any() else 1.0
-    if not np.isfinite(ratio) or ratio < 1:
-        ratio = 1.0
-    # too few valid neighbours for a plane: the image's median ratio of the two sigmas
-    sd = np.where(measured, np.maximum(sd, sc), sd * ratio)
+    sd, ratio = combine_sigma(sd, sc, measured)
     sd = np.sqrt(sd**2 + sigma_floor**2)
     # the match must be inside the right field
     ur = np.round(uu - np.nan_to_num(d)).astype(int)

@@ -174,11 +174,7 @@ def match_points(left: np.ndarray, right: np.ndarray, q: np.ndarray, d_max: floa
         second[ii] = np.where(np.isfinite(sec), sec, np.nan)
         status[ii] = st
         sigma[ii] = np.where(st == "ok", sig, np.nan)
-    # each match takes the larger of the two sigmas; where its neighbours could not be matched, the
-    # formula's sigma times the median ratio of the two over the points that could
-    meas = np.isfinite(scatter) & np.isfinite(sigma)
-    ratio = float(np.median(scatter[meas] / sigma[meas])) if meas.any() else 1.0
-    sigma = np.where(meas, np.maximum(sigma, scatter), sigma * max(ratio, 1.0))
+    sigma, _ = combine_sigma(sigma, scatter, np.isfinite(scatter) & np.isfinite(sigma))
     sigma = np.sqrt(sigma**2 + sigma_floor**2)
     return {"disparity": disp, "score": score, "second": second, "status": status, "sigma": sigma,
             "scatter": scatter}
@@ -212,14 +208,28 @@ def _point_scatter(left, right, u, v, d, half: int, min_score: float) -> np.ndar
     b = _patches(right, cu - dd, cv, half)
     ok = np.isfinite(dd) & (np.abs(dd - d[:, None]) < 2 * half) & (_ncc(a.reshape(-1, 1, *a.shape[2:]),
                                                                     b.reshape(-1, 1, *b.shape[2:]))[:, 0].reshape(n, -1) >= min_score)
+    # every point's plane at once: the normal equations of the grid points that matched
+    A = np.stack([np.ones_like(gx), gx, gy], 1)  # (25, 3)
+    wt = ok.astype(np.float64)
+    y = np.where(ok, dd, 0.0)
+    enough = ok.sum(1) >= (gx.size + 1) // 2  # (at least 13 of the grid: never collinear)
     out = np.full(n, np.nan)
-    A = np.stack([np.ones_like(gx), gx, gy], 1)
-    for k in np.nonzero(ok.sum(1) >= (gx.size + 1) // 2)[0]:
-        m = ok[k]
-        coef, *_ = np.linalg.lstsq(A[m], dd[k, m], rcond=None)
-        r = dd[k, m] - A[m] @ coef
-        out[k] = np.sqrt(np.sum(r * r) / (m.sum() - 3))
+    if enough.any():
+        AtA = np.einsum("nk,ki,kj->nij", wt[enough], A, A)
+        beta = np.linalg.solve(AtA, ((wt[enough] * y[enough]) @ A)[..., None])[..., 0]
+        r = (y[enough] - beta @ A.T) * wt[enough]
+        out[enough] = np.sqrt(np.sum(r * r, 1) / (wt[enough].sum(1) - 3))
     return out
+
+
+def combine_sigma(formula: np.ndarray, scatter: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, float]:
+    """Each match's sigma (module docstring): the larger of the noise formula's and the measured
+    scatter where the scatter was measured; elsewhere the formula's times the median ratio of the
+    two over the matches where both are known (at least 1).  Returns ``(sigma, ratio)``."""
+    ratio = float(np.median(scatter[measured] / formula[measured])) if measured.any() else 1.0
+    if not np.isfinite(ratio) or ratio < 1:
+        ratio = 1.0
+    return np.where(measured, np.maximum(formula, scatter), formula * ratio), ratio
 
 
 def refine_disparity(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, valid: np.ndarray, *,
