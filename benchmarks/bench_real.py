@@ -67,6 +67,8 @@ def relabel(cv_pts, ours):
 
 def detect_set(paths, target):
     imgs = [read_image(p, grey=True) for p in paths]
+    sf.detect_checkerboard(imgs[0], target)  # untimed first calls: imports and first-use set-up
+    cv_detect(imgs[0], target)
     t0 = time.perf_counter()
     ours = [sf.detect_checkerboard(im, target) for im in imgs]
     t_ours = (time.perf_counter() - t0) / len(imgs)

@@ -2,7 +2,7 @@
 # Set up stereo-fisheye on a fresh Debian/Ubuntu machine: system packages, a virtual environment
 # in .venv, and the package with its extras.  Idempotent: a second run only checks.
 #
-#   bash scripts/setup.sh          the tool (point clouds and Dask included)
+#   bash scripts/setup.sh          the tool (point clouds, Dask and numba included)
 #   bash scripts/setup.sh --test   also the test set-up: torch + kornia pinned by
 #                                  constraints-test.txt, pytest, headless Chromium for the
 #                                  report test
@@ -41,7 +41,7 @@ $pip install -q --upgrade pip >/dev/null 2>&1 || true
 if [ "$want_tests" = 1 ]; then
   $pip install -q -c constraints-test.txt -e ".[all,test]"
 else
-  $pip install -q -e ".[pointcloud,dask]"
+  $pip install -q -e ".[pointcloud,dask,fast]"
 fi
 .venv/bin/python -c "import stereo_fisheye, cv2, numpy, scipy" >/dev/null
 echo "setup: ready (.venv/bin/stereo-fisheye)" >&2

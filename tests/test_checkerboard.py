@@ -288,3 +288,64 @@ def test_stereo_pair_gets_one_labelling_near_the_vertical(cam):
     assert flipped
     e, wf = _errors(fixed, right.q, BOARD)
     assert wf == wl and np.abs(e).max() < 0.25
+
+
+def test_compiled_saddle_loop_matches_numpy(random_scenes, rolled):
+    # the compiled loop (numba) and the numpy loop are one computation: on converged fixed points
+    # (tolerance 1e-7 px) they agree to float32 sampling rounding, in the board frame and the image
+    # frame; the same corners succeed
+    from stereo_fisheye.detect.checkerboard import refine, saddle_jit
+    from stereo_fisheye.detect.checkerboard.lattice import _Lattice, _local_spacing, _prepare
+
+    if not saddle_jit.available():
+        pytest.skip("numba is not installed: only the numpy loop exists here")
+    for sc in [*random_scenes, rolled[12.0]]:
+        det = sf.detect_checkerboard(sc.image, BOARD)
+        grey, _ = _prepare(sc.image)
+        smooth = cv2.GaussianBlur(grey, (0, 0), 1.0)
+        r, c = np.divmod(det.ids, BOARD.cols)
+        start = det.points + np.random.default_rng(3).uniform(-0.3, 0.3, det.points.shape)
+        lat = _Lattice(np.stack([c, r], 1), start, "test")
+        sp = _local_spacing(lat)
+        radius = np.clip(np.round(0.38 * sp), 2, 9).astype(int)
+        for mapper in (refine._LatticeMap(lat), None):
+            a = refine._refine(smooth, start, sp, mapper, radius=radius, tol=1e-7, iters=60, jit=False)
+            b = refine._refine(smooth, start, sp, mapper, radius=radius, tol=1e-7, iters=60, jit=True)
+            assert np.array_equal(a[1], b[1]) and a[1].sum() >= len(det) - 1
+            assert np.abs(a[0] - b[0]).max() < 1e-4
+            assert np.allclose(a[2], b[2], rtol=1e-3)
+        # the camera patch is served by numpy only
+        with pytest.raises(RuntimeError):
+            refine._refine(smooth, start, sp, refine._CameraMap(sf.CameraModel(
+                "equidistant", [1.0, 150.0, 150.0, 199.5, 139.5], SIZE, fov=200), start), radius=radius, jit=True)
+
+
+def test_numpy_loop_alone_meets_the_accuracy(random_scenes, monkeypatch):
+    # where numba is absent the numpy loop serves, with the same accuracy against the truth
+    from stereo_fisheye.detect.checkerboard import saddle_jit
+
+    monkeypatch.setattr(saddle_jit, "numba", None)
+    assert not saddle_jit.available()
+    errs = []
+    for sc in random_scenes:
+        det = sf.detect_checkerboard(sc.image, BOARD)
+        assert det is not None and len(det) >= BOARD.n_points - 1
+        errs.append(_errors(det, sc.q, BOARD)[0])
+    assert np.sqrt(np.mean(np.concatenate(errs) ** 2) * 2) < 0.03
+
+
+def test_board_box_holds_the_board_and_refuses_clutter(rolled):
+    from stereo_fisheye.detect.checkerboard.lattice import _board_box, _prepare
+
+    for sc in rolled.values():
+        grey, _ = _prepare(sc.image)
+        box = _board_box(grey, BOARD.n_points)
+        q = sc.q[sc.visible]
+        if box is None:  # allowed only when the board covers most of the image
+            continue
+        x0, y0, x1, y1 = box
+        assert x0 <= q[:, 0].min() and x1 >= q[:, 0].max() and y0 <= q[:, 1].min() and y1 >= q[:, 1].max()
+        assert (x1 - x0) * (y1 - y0) < 0.6 * grey.size
+    noise = cv2.GaussianBlur(np.random.default_rng(0).uniform(0, 255, (280, 400)).astype(np.float32), (0, 0), 3)
+    assert _board_box(noise, BOARD.n_points) is None or sf.detect_checkerboard(noise, BOARD) is None
+    assert _board_box(np.full((280, 400), 90, np.float32), BOARD.n_points) is None

@@ -12,6 +12,7 @@ from ...targets import CheckerboardTarget
 from ..detection import Detection
 from .label import _label
 from .lattice import (
+    _board_box,
     _board_edges,
     _corner_colours,
     _grow_lattice,
@@ -112,7 +113,7 @@ def detect_checkerboard_verbose(
         diag["reason"] = "blank image"
         return None, diag
     smooth = cv2.GaussianBlur(grey, (0, 0), 1.0)
-    lat = _opencv_lattice(g8, target, slow=False)
+    lat = _opencv_lattice(g8, target, slow=False, box=_board_box(grey, target.n_points))
     if lat is None:
         lat = _own_lattice(smooth, target, camera)
         if lat is None or len(lat.pts) < target.n_points:
@@ -245,7 +246,7 @@ def _own_lattice(smooth: np.ndarray, target: CheckerboardTarget, camera=None) ->
     return None if lat is None else _trim_to_target(lat, target)
 
 
-CIRCLE_MASK_STEP = 2  # the image circle is found on the image subsampled this much
+CIRCLE_MASK_STEP = 4  # the image circle is found on the image subsampled this much
 
 
 def _image_circle_mask(smooth: np.ndarray, step: int = CIRCLE_MASK_STEP) -> np.ndarray:
@@ -254,13 +255,18 @@ def _image_circle_mask(smooth: np.ndarray, step: int = CIRCLE_MASK_STEP) -> np.n
     import cv2
 
     sub = smooth[::step, ::step]
-    dark = sub < 0.08 * float(np.percentile(smooth[::4, ::4], 99))
+    ref = smooth[::4, ::4].ravel()
+    k = 0.99 * (ref.size - 1)  # the 99th percentile (linear, as np.percentile) from one partition
+    lo = int(k)
+    part = np.partition(ref, (lo, min(lo + 1, ref.size - 1)))
+    p99 = float(part[lo]) + (k - lo) * float(part[min(lo + 1, ref.size - 1)] - part[lo])
+    dark = sub < 0.08 * p99
     # keep only large dark regions touching the border (the area outside the image circle)
-    n, lab, stats, _ = cv2.connectedComponentsWithStats(dark.astype(np.uint8), connectivity=4)
+    n, lab = cv2.connectedComponents(dark.view(np.uint8), connectivity=4)
     h, w = sub.shape
-    x, y, bw, bh, area = stats.T
-    touches = (x == 0) | (y == 0) | (x + bw == w) | (y + bh == h)
-    outside = touches & (area > 0.002 * h * w)
+    touches = np.zeros(n, bool)
+    touches[np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]])] = True
+    outside = touches & (np.bincount(lab.ravel(), minlength=n) > 0.002 * h * w)
     outside[0] = False  # label 0: everything that is not dark
     return ~outside[lab]
 

@@ -73,25 +73,24 @@ def _prepare(image) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(f"image of shape {img.shape} is too small for a checkerboard")
     if img.dtype == np.bool_ or not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
         raise InputError(f"image dtype {img.dtype} is not a grey-level type")
-    f = img.astype(np.float32)
-    if img.dtype == np.uint8:  # the common case: percentiles from a histogram, the 8-bit image by a table
-        lo, hi = _percentiles_u8(img[::4, ::4], (0.5, 99.5))
-    else:
-        if not np.all(np.isfinite(f)):
-            raise InputError("image has non-finite pixels")
-        sub = f[::4, ::4]
-        lo, hi = float(np.percentile(sub, 0.5)), float(np.percentile(sub, 99.5))
-    if hi - lo <= 0:
-        return np.zeros_like(f), np.zeros(f.shape, np.uint8)
-    lo32, scale = np.float32(lo), np.float32(255.0 / (hi - lo))
-    g = (f - lo32) * scale
-    if img.dtype == np.uint8:
+    if img.dtype == np.uint8:  # the common case: percentiles from a histogram, both images by tables
         import cv2
 
-        g8 = cv2.LUT(img, np.clip((np.arange(256, dtype=np.float32) - lo32) * scale, 0, 255).astype(np.uint8))
-    else:
-        g8 = np.clip(g, 0, 255).astype(np.uint8)
-    return g.astype(np.float32, copy=False), g8
+        lo, hi = _percentiles_u8(img[::4, ::4], (0.5, 99.5))
+        if hi - lo <= 0:
+            return np.zeros(img.shape, np.float32), np.zeros(img.shape, np.uint8)
+        table = (np.arange(256, dtype=np.float32) - np.float32(lo)) * np.float32(255.0 / (hi - lo))
+        img = np.ascontiguousarray(img)
+        return cv2.LUT(img, table), cv2.LUT(img, np.clip(table, 0, 255).astype(np.uint8))
+    f = img.astype(np.float32)
+    if not np.all(np.isfinite(f)):
+        raise InputError("image has non-finite pixels")
+    sub = f[::4, ::4]
+    lo, hi = float(np.percentile(sub, 0.5)), float(np.percentile(sub, 99.5))
+    if hi - lo <= 0:
+        return np.zeros_like(f), np.zeros(f.shape, np.uint8)
+    g = (f - np.float32(lo)) * np.float32(255.0 / (hi - lo))
+    return g.astype(np.float32, copy=False), np.clip(g, 0, 255).astype(np.uint8)
 
 
 def _percentiles_u8(a: np.ndarray, qs) -> list[float]:
@@ -132,9 +131,7 @@ def _local_spacing(lat: _Lattice) -> np.ndarray:
     out = np.full(n, np.nan)
     if n == 0:
         return out
-    lo = lat.ij.min(0) - 1
-    grid = np.full(tuple(lat.ij.max(0) - lo + 2), -1, int)
-    grid[tuple((lat.ij - lo).T)] = np.arange(n)
+    grid, lo = _index_grid(lat)
     a, b = (lat.ij - lo).T
     for da, db in ((1, 0), (-1, 0), (0, 1), (0, -1)):
         m = grid[a + da, b + db]
@@ -143,21 +140,30 @@ def _local_spacing(lat: _Lattice) -> np.ndarray:
     return out
 
 
+def _index_grid(lat: _Lattice, pad: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``(grid, lo)``: lattice point index at ``grid[i - lo[0], j - lo[1]]`` (-1 where none), with
+    ``pad`` empty cells around the lattice so that neighbour look-ups need no bounds checks."""
+    lo = lat.ij.min(0) - pad
+    grid = np.full(tuple(lat.ij.max(0) - lo + pad + 1), -1, int)
+    grid[tuple((lat.ij - lo).T)] = np.arange(len(lat.ij))
+    return grid, lo
+
+
 def _axis_vectors(lat: _Lattice) -> tuple[np.ndarray, np.ndarray]:
     """Per-point image vectors of one lattice step along +i and +j (central/one-sided differences)."""
-    key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
-    ex = np.full((len(lat.pts), 2), np.nan)
-    ey = np.full((len(lat.pts), 2), np.nan)
-    for k, (a, b) in enumerate(lat.ij.tolist()):
-        for out, (da, db) in ((ex, (1, 0)), (ey, (0, 1))):
-            p, m = key.get((a + da, b + db)), key.get((a - da, b - db))
-            if p is not None and m is not None:
-                out[k] = (lat.pts[p] - lat.pts[m]) / 2
-            elif p is not None:
-                out[k] = lat.pts[p] - lat.pts[k]
-            elif m is not None:
-                out[k] = lat.pts[k] - lat.pts[m]
-    return ex, ey
+    n = len(lat.pts)
+    if n == 0:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    grid, lo = _index_grid(lat)
+    a, b = (lat.ij - lo).T
+    out = []
+    for da, db in ((1, 0), (0, 1)):
+        p, m = grid[a + da, b + db], grid[a - da, b - db]
+        hp, hm = (p >= 0)[:, None], (m >= 0)[:, None]
+        P, M = lat.pts[np.maximum(p, 0)], lat.pts[np.maximum(m, 0)]
+        v = np.where(hp & hm, (P - M) / 2, np.where(hp, P - lat.pts, np.where(hm, lat.pts - M, np.nan)))
+        out.append(v)
+    return out[0], out[1]
 
 
 def _corner_colours(smooth: np.ndarray, lat: _Lattice) -> np.ndarray:
@@ -176,11 +182,93 @@ def _corner_colours(smooth: np.ndarray, lat: _Lattice) -> np.ndarray:
     return np.nan_to_num(c, nan=0.0)
 
 
-def _opencv_lattice(g8: np.ndarray, target: CheckerboardTarget, slow: bool) -> _Lattice | None:
+# The board's box: saddle peaks of the half-resolution image that show an X on a ring of this radius
+# (half-resolution pixels), the strongest LOCATE_PEAKS of them
+LOCATE_RING = 4
+LOCATE_PEAKS = 200
+_LOC_ANG = np.arange(16) * (2 * np.pi / 16)
+_LOC_DU = np.round(LOCATE_RING * np.cos(_LOC_ANG)).astype(int)
+_LOC_DV = np.round(LOCATE_RING * np.sin(_LOC_ANG)).astype(int)
+
+
+def _board_box(grey: np.ndarray, n_points: int) -> tuple[int, int, int, int] | None:
+    """A box ``(x0, y0, x1, y1)`` (inclusive pixels) that should hold the whole board, for a faster
+    lattice search on the crop; None when no compact group of X junctions is seen, or when the box
+    would cover most of the image anyway.
+
+    The strongest saddle points of the half-resolution image (Hessian determinant < 0) that show
+    four alternating sectors, opposite sectors alike, on a 16-sample ring are the candidates; the
+    largest group of them linked by steps of at most 2.5 typical spacings (the median distance to
+    a candidate's second neighbour) is the board, and the box spans it grown by two spacings (the
+    outer squares and their margin).
+    Only a speed device: the caller searches the whole image where the crop finds nothing.
+    """
+    import cv2
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    half = cv2.resize(grey, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    s = cv2.GaussianBlur(half, (5, 5), 1.0)
+    dxx = cv2.Sobel(s, cv2.CV_32F, 2, 0, ksize=3)
+    dyy = cv2.Sobel(s, cv2.CV_32F, 0, 2, ksize=3)
+    dxy = cv2.Sobel(s, cv2.CV_32F, 1, 1, ksize=3)
+    resp = dxy * dxy - dxx * dyy  # -det(H): large at X junctions
+    b = LOCATE_RING + 2
+    if min(resp.shape) <= 2 * b + 2:
+        return None
+    resp[:b] = 0
+    resp[-b:] = 0
+    resp[:, :b] = 0
+    resp[:, -b:] = 0
+    dil = cv2.dilate(resp, np.ones((3, 3), np.uint8))
+    flat = resp.ravel()
+    idx = np.flatnonzero(flat > 0.01 * float(flat.max()))
+    idx = idx[flat[idx] >= dil.ravel()[idx]]
+    if idx.size > LOCATE_PEAKS:
+        idx = idx[np.argpartition(-flat[idx], LOCATE_PEAKS)[:LOCATE_PEAKS]]
+    v, u = np.divmod(idx, resp.shape[1])
+    val = s[v[:, None] + _LOC_DV, u[:, None] + _LOC_DU]  # (n, 16) nearest samples on the ring
+    lo, hi = val.min(1), val.max(1)
+    con = hi - lo
+    bright = val > ((lo + hi) / 2)[:, None]
+    ok = ((bright != np.roll(bright, 1, 1)).sum(1) == 4) & (con > 12.0)
+    ok &= np.abs(val - np.roll(val, 8, 1)).mean(1) < 0.2 * con
+    x = np.stack([u[ok], v[ok]], 1) * 2.0 + 0.5  # full-resolution pixels
+    if len(x) < max(4, n_points // 3):
+        return None
+    tree = cKDTree(x)
+    d3 = tree.query(x, 3)[0][:, 2]
+    sp = float(np.median(d3))
+    # the largest group of candidates linked by steps of at most 2.5 typical spacings
+    n_grp, grp = connected_components(tree.sparse_distance_matrix(tree, 2.5 * sp), directed=False)
+    x = x[grp == np.argmax(np.bincount(grp))]
+    if len(x) < max(4, n_points // 3):
+        return None
+    h, w = grey.shape
+    x0, y0 = np.maximum(np.floor(x.min(0) - 2.0 * sp), 0).astype(int)
+    x1, y1 = np.minimum(np.ceil(x.max(0) + 2.0 * sp), [w - 1, h - 1]).astype(int)
+    if (x1 - x0 + 1) * (y1 - y0 + 1) > 0.8 * h * w:
+        return None
+    return int(x0), int(y0), int(x1), int(y1)
+
+
+def _opencv_lattice(g8: np.ndarray, target: CheckerboardTarget, slow: bool,
+                    box: tuple[int, int, int, int] | None = None) -> _Lattice | None:
+    """OpenCV's lattice of a whole board (``slow``: the sector-based detector).  With ``box``
+    (``_board_box``), the classic detector searches that crop first (3 x faster on a board that
+    fills a third of the image) and the whole image only where the crop finds no board."""
     import cv2
 
     size = (target.cols, target.rows)
     tries = []
+    if not slow and box is not None:
+        x0, y0, x1, y1 = box
+
+        def cropped():
+            ok, c = cv2.findChessboardCorners(g8[y0:y1 + 1, x0:x1 + 1], size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH)
+            return ok, (c + np.array([x0, y0], np.float32) if ok and c is not None else c)
+
+        tries.append(("opencv-classic", cropped))
     if not slow:
         tries.append(("opencv-classic", lambda: cv2.findChessboardCorners(
             g8, size, flags=cv2.CALIB_CB_ADAPTIVE_THRESH)))
@@ -417,28 +505,23 @@ def _board_edges(smooth: np.ndarray, lat: _Lattice, valid_mask: np.ndarray | Non
 
     ``valid_mask`` (optional) marks the image circle on the image subsampled by ``mask_step``.
     """
-    key = {tuple(v): k for k, v in enumerate(lat.ij.tolist())}
+    grid, lo = _index_grid(lat)
+    imin, jmin = lat.ij.min(0)
     imax, jmax = lat.ij.max(0)
     h, w = smooth.shape
     out = {}
     tests = []  # (side, predicted corners inside the image, ring radius): one ring test for all
-    for name, axis, val, sgn in (("i-", 0, 0, -1), ("i+", 0, imax, 1), ("j-", 1, 0, -1), ("j+", 1, jmax, 1)):
-        preds, rads = [], []
-        d = (sgn, 0) if axis == 0 else (0, sgn)
-        for (a, b), k in key.items():
-            if (a, b)[axis] != val:
-                continue
-            prev = key.get((a - d[0], b - d[1]))
-            if prev is None:
-                continue
-            step = lat.pts[k] - lat.pts[prev]
-            preds.append(lat.pts[k] + step)
-            rads.append(np.hypot(step[0], step[1]))
-        if not preds:
+    for name, axis, val, sgn in (("i-", 0, imin, -1), ("i+", 0, imax, 1), ("j-", 1, jmin, -1), ("j+", 1, jmax, 1)):
+        d = np.array((sgn, 0) if axis == 0 else (0, sgn))
+        k = np.nonzero(lat.ij[:, axis] == val)[0]
+        prev = grid[tuple((lat.ij[k] - d - lo).T)]
+        k, prev = k[prev >= 0], prev[prev >= 0]
+        if k.size == 0:
             out[name] = "unseen"
             continue
-        preds = np.array(preds)
-        rads = np.array(rads)
+        step = lat.pts[k] - lat.pts[prev]
+        preds = lat.pts[k] + step
+        rads = np.hypot(step[:, 0], step[:, 1])
         m = 0.5 * rads
         inside = (preds[:, 0] > m) & (preds[:, 0] < w - 1 - m) & (preds[:, 1] > m) & (preds[:, 1] < h - 1 - m)
         if valid_mask is not None and np.any(inside):

@@ -3,12 +3,16 @@ coordinates, and the completion of a lattice by prediction and refinement."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ...imaging.sample import sample
+from . import saddle_jit
 from .lattice import _Lattice, _local_spacing, _ring_test
 
 
+@functools.lru_cache(maxsize=32)
 def _window(radius: int) -> tuple[np.ndarray, np.ndarray]:
     r = np.arange(-radius, radius + 1, dtype=np.float64)
     dx, dy = np.meshgrid(r, r)
@@ -17,14 +21,21 @@ def _window(radius: int) -> tuple[np.ndarray, np.ndarray]:
     off = off[m]
     sw = 0.6 * radius
     wgt = np.exp(-(off**2).sum(1) / (2 * sw * sw))
+    off.flags.writeable = wgt.flags.writeable = False  # shared by every call (cached)
     return off, wgt
 
 
-def _quadratic_solver(off: np.ndarray, wgt: np.ndarray) -> np.ndarray:
+@functools.lru_cache(maxsize=32)
+def _window_solver(radius: int) -> np.ndarray:
+    """The weighted least-squares solver (6, M) of a quadratic surface on ``_window(radius)``:
+    coefficients ``a, b, c, d, e, g`` of ``a x^2 + b x y + c y^2 + d x + e y + g`` = P @ samples."""
+    off, wgt = _window(radius)
     x, y = off[:, 0], off[:, 1]
     A = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], 1)
     Aw = A * wgt[:, None]
-    return np.linalg.solve(A.T @ Aw, Aw.T)  # (6, M): coefficients = P @ samples
+    P = np.linalg.solve(A.T @ Aw, Aw.T)
+    P.flags.writeable = False
+    return P
 
 
 class _ImageMap:
@@ -101,25 +112,27 @@ class _LatticeMap:
 
     def __init__(self, lat: "_Lattice"):
         n = len(lat.pts)
-        self.coef = np.full((n, 6, 2), np.nan)
-        self.good = np.zeros(n, bool)
         # neighbours within two lattice steps, as a (n, 25) index table (-1: absent)
         lo = lat.ij.min(0) - 2
         shape = lat.ij.max(0) - lo + 3
         grid = np.full(tuple(shape), -1, int)
         grid[tuple((lat.ij - lo).T)] = np.arange(n)
         nb = grid[(lat.ij[:, 0:1] - lo[0] + _DA), (lat.ij[:, 1:2] - lo[1] + _DB)]
-        w_full = _LATTICE_W
-        # points sharing a neighbourhood pattern share one weighted pseudo-inverse
-        patterns, inverse = np.unique(nb >= 0, axis=0, return_inverse=True)
-        for g, mask in enumerate(patterns):
-            pinv = _lattice_pinv(mask)
-            if pinv is None:
-                continue
-            members = np.nonzero(inverse.ravel() == g)[0]
-            tgt = lat.pts[nb[members][:, mask]] - lat.pts[members][:, None, :]  # (k, m, 2)
-            self.coef[members] = np.einsum("cm,kmd->kcd", pinv, tgt * w_full[mask][None, :, None])
-            self.good[members] = True
+        # points sharing a neighbourhood pattern share one weighted pseudo-inverse, laid out on all
+        # 25 offsets (zero where a neighbour is absent) so that one product serves every point
+        present = nb >= 0
+        _, first, inverse = np.unique(present @ (1 << np.arange(25)), return_index=True, return_inverse=True)
+        pinvs = [_lattice_pinv(present[f]) for f in first]
+        solvable = np.array([p is not None for p in pinvs])
+        full = np.zeros((len(pinvs), 6, 25))
+        for g, (f, pinv) in enumerate(zip(first, pinvs)):
+            if pinv is not None:
+                full[g][:, present[f]] = pinv
+        inverse = inverse.ravel()
+        tgt = np.where(present[..., None], lat.pts[np.maximum(nb, 0)] - lat.pts[:, None, :], 0.0)
+        self.coef = np.einsum("ncm,nmd->ncd", full[inverse], tgt * _LATTICE_W[None, :, None])
+        self.good = solvable[inverse]
+        self.coef[~self.good] = np.nan
         self.pts = lat.pts
         J = self.coef[:, 1:3, :]  # d pixel / d (di, dj)
         det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
@@ -157,9 +170,13 @@ TOL_PX = 1e-3
 
 
 def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=None, iters: int = 12,
-            radius: np.ndarray | None = None, tol: float = TOL_PX) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            radius: np.ndarray | None = None, tol: float = TOL_PX,
+            jit: bool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Saddle-point refinement of ``pts`` (N, 2) on windows laid out by ``mapper`` (default: the
-    image itself).  Returns ``(points, ok, strength)``; points that fail keep their input value."""
+    image itself).  Returns ``(points, ok, strength)``; points that fail keep their input value.
+
+    ``jit``: run the iterations in the compiled loop of :mod:`.saddle_jit` (default: where numba
+    is installed; image- and board-frame windows only) or in numpy (False)."""
     n = len(pts)
     out = pts.astype(np.float64).copy()
     ok = np.zeros(n, bool)
@@ -178,8 +195,8 @@ def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=Non
     # Gaussian-weighted disc of the continuous image, so its samples need not fall on pixels)
     rad = np.asarray(radius, np.float64)[sel]
     R0 = int(rad.max())
-    off, wgt = _window(R0)
-    P = _quadratic_solver(off, wgt)
+    off, _ = _window(R0)
+    P = _window_solver(R0)
     scale = rad / R0
     m = len(off)
     kth = (m // 10, m // 2, (9 * m) // 10)
@@ -187,7 +204,20 @@ def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=Non
     done = np.zeros(sel.size, bool)
     fail = np.zeros(sel.size, bool)
     det = np.zeros(sel.size)
-    for _ in range(iters):
+    quadratic = isinstance(mapper, (_ImageMap, _LatticeMap))
+    if jit is None:
+        jit = quadratic and saddle_jit.available()
+    elif jit and not (quadratic and saddle_jit.available()):
+        raise RuntimeError("the compiled saddle loop needs numba and an image- or board-frame mapper")
+    if jit:
+        if isinstance(mapper, _LatticeMap):
+            origin, coef, L = mapper.pts[sel], mapper.coef[sel], mapper.L[sel]
+        else:  # the image frame: the identity quadratic map
+            origin, L = np.zeros((sel.size, 2)), np.ones(sel.size)
+            coef = np.zeros((sel.size, 6, 2))
+            coef[:, 1, 0] = coef[:, 2, 1] = 1.0
+        saddle_jit.iterate(smooth, origin, coef, L, c, scale, off, P, R0, iters, tol, SQUASH, kth, fail, done, det)
+    for _ in range(0 if jit else iters):
         act = np.nonzero(~(done | fail))[0]  # only windows still moving are sampled again
         if act.size == 0:
             break
@@ -311,6 +341,10 @@ def _complete_lattice(smooth: np.ndarray, lat: "_Lattice", max_extent: int, roun
     return _Lattice(ij - ij.min(0), pts, lat.method, {})
 
 
+SUBPIX_ITERS, SUBPIX_EPS = 20, 0.01
+BOARD_PASSES = 1
+
+
 def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
     """Two-pass refinement: the corners placed to a few hundredths of a pixel in the image frame
     (``cv2.cornerSubPix``: only the lattice map's neighbours depend on it), then a saddle fit in the
@@ -322,7 +356,7 @@ def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
     sp = np.nan_to_num(spacing, nan=10.0)
     win = int(np.clip(np.round(0.28 * sp.min()), 2, 7))
     first = cv2.cornerSubPix(smooth, lat.pts.astype(np.float32).reshape(-1, 1, 2), (win, win), (-1, -1),
-                             (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 20, 0.01)).reshape(-1, 2)
+                             (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, SUBPIX_ITERS, SUBPIX_EPS)).reshape(-1, 2)
     first = first.astype(np.float64)
     strayed = ~np.all(np.isfinite(first), 1) | (np.hypot(*(first - lat.pts).T) > 0.3 * sp)
     first[strayed] = lat.pts[strayed]
@@ -330,6 +364,13 @@ def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
     lm = _LatticeMap(_Lattice(lat.ij, first, lat.method, lat.edges))
     pts, ok2, s2 = _refine(smooth, first, spacing, lm, radius=r2)
     use = ok2 & lm.good
+    for _ in range(BOARD_PASSES - 1):
+        # the lattice map again, from the board-frame corners: the map, and so the corners, no
+        # longer depend on where the first pass happened to stop
+        base = np.where(use[:, None], pts, first)
+        lm = _LatticeMap(_Lattice(lat.ij, base, lat.method, lat.edges))
+        pts, ok2, s2 = _refine(smooth, base, spacing, lm, radius=r2)
+        use = ok2 & lm.good
     ok = use.copy()
     strength = np.where(use, s2, 0.0)
     how = {"board-frame": int(use.sum())}
