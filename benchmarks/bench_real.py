@@ -4,7 +4,8 @@ Data: the GMSL fisheye sets in ``../shared/data`` (800 x 503 grey, checkerboard 
 see their SOURCE.md).  For each set the program
 
 1. detects every image with ``sf.detect_checkerboard`` and with OpenCV's usual recipe
-   (``cv2.findChessboardCorners`` + ``cv2.cornerSubPix`` 11 x 11) — images found, time per image;
+   (``cv2.findChessboardCorners`` + ``cv2.cornerSubPix`` 11 x 11) — images found, time per image
+   (each image's fastest of ``--repeat`` passes, default 3, the two detectors interleaved);
 2. calibrates one camera (mono set; and each side of the stereo set) with ``sf.calibrate_camera``
    (kannala_brandt, 5 terms) and with ``cv2.fisheye.calibrate`` (the same polynomial family:
    theta (1 + k1 theta^2 + ... + k4 theta^8)) **on the same corners**: ours; and OpenCV's
@@ -65,16 +66,30 @@ def relabel(cv_pts, ours):
     return sf.Detection(cv_pts[keep], ours.ids[i[keep]], ours.image_size)
 
 
+REPEAT = 3  # timed passes over a set (--repeat)
+
+
 def detect_set(paths, target):
+    """Both detectors on every image; the time per image is each side's fastest of ``REPEAT``
+    passes, the two sides interleaved image by image (a change of the machine's load hits both)."""
     imgs = [read_image(p, grey=True) for p in paths]
     sf.detect_checkerboard(imgs[0], target)  # untimed first calls: imports and first-use set-up
     cv_detect(imgs[0], target)
-    t0 = time.perf_counter()
-    ours = [sf.detect_checkerboard(im, target) for im in imgs]
-    t_ours = (time.perf_counter() - t0) / len(imgs)
-    t0 = time.perf_counter()
-    cvc = [cv_detect(im, target) for im in imgs]
-    t_cv = (time.perf_counter() - t0) / len(imgs)
+    t_o = np.full((REPEAT, len(imgs)), np.inf)
+    t_c = np.full((REPEAT, len(imgs)), np.inf)
+    for r in range(REPEAT):
+        for i, im in enumerate(imgs):
+            t0 = time.perf_counter()
+            d = sf.detect_checkerboard(im, target)
+            t1 = time.perf_counter()
+            c = cv_detect(im, target)
+            t_o[r, i], t_c[r, i] = t1 - t0, time.perf_counter() - t1
+            if r == 0:
+                if i == 0:
+                    ours, cvc = [], []
+                ours.append(d)
+                cvc.append(c)
+    t_ours, t_cv = float(t_o.min(0).mean()), float(t_c.min(0).mean())
     theirs = [relabel(c, o) for c, o in zip(cvc, ours)]
     return imgs, ours, theirs, t_ours, t_cv, sum(c is not None for c in cvc)
 
@@ -398,14 +413,17 @@ def reference_section(data, report, cals, rc):
 
 
 def main(argv=None) -> int:
+    global REPEAT
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(REPO.parent / "shared" / "data"))
     ap.add_argument("--json", help="write the figures as JSON")
     ap.add_argument("--splits", type=int, default=8, help="random halves for the uncertainty check (0: none)")
+    ap.add_argument("--repeat", type=int, default=REPEAT, help="timed detection passes (the fastest counts)")
     ap.add_argument("--board-warp", action="store_true", help="ours fits the board's deflection (board_warp=True)")
     args = ap.parse_args(argv)
     if args.board_warp:
         OURS["board_warp"] = True
+    REPEAT = max(1, args.repeat)
     data = Path(args.data)
     if not (data / "ros_gmsl_mono").is_dir():
         print(f"no real data at {data} (expected ros_gmsl_mono/ and ros_gmsl_stereo/)", file=sys.stderr)

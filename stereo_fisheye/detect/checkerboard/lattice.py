@@ -204,7 +204,6 @@ def _board_box(grey: np.ndarray, n_points: int) -> tuple[int, int, int, int] | N
     Only a speed device: the caller searches the whole image where the crop finds nothing.
     """
     import cv2
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
     half = cv2.resize(grey, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
@@ -237,10 +236,10 @@ def _board_box(grey: np.ndarray, n_points: int) -> tuple[int, int, int, int] | N
     if len(x) < max(4, n_points // 3):
         return None
     tree = cKDTree(x)
-    d3 = tree.query(x, 3)[0][:, 2]
-    sp = float(np.median(d3))
+    d3 = np.sort(tree.query(x, 3)[0][:, 2])
+    sp = float(0.5 * (d3[(len(d3) - 1) // 2] + d3[len(d3) // 2]))  # the median
     # the largest group of candidates linked by steps of at most 2.5 typical spacings
-    n_grp, grp = connected_components(tree.sparse_distance_matrix(tree, 2.5 * sp), directed=False)
+    grp = _linked_groups(len(x), tree.query_pairs(2.5 * sp, output_type="ndarray"))
     x = x[grp == np.argmax(np.bincount(grp))]
     if len(x) < max(4, n_points // 3):
         return None
@@ -250,6 +249,24 @@ def _board_box(grey: np.ndarray, n_points: int) -> tuple[int, int, int, int] | N
     if (x1 - x0 + 1) * (y1 - y0 + 1) > 0.8 * h * w:
         return None
     return int(x0), int(y0), int(x1), int(y1)
+
+
+def _linked_groups(n: int, pairs: np.ndarray) -> np.ndarray:
+    """Connected components of ``n`` nodes joined by ``pairs`` (k, 2): each node's label is the
+    smallest node of its component (label propagation with pointer jumping)."""
+    lab = np.arange(n)
+    if len(pairs) == 0:
+        return lab
+    a, b = pairs[:, 0], pairs[:, 1]
+    while True:
+        m = np.minimum(lab[a], lab[b])
+        new = lab.copy()
+        np.minimum.at(new, a, m)
+        np.minimum.at(new, b, m)
+        new = new[new]
+        if np.array_equal(new, lab):
+            return lab
+        lab = new
 
 
 def _opencv_lattice(g8: np.ndarray, target: CheckerboardTarget, slow: bool,

@@ -341,8 +341,7 @@ def _complete_lattice(smooth: np.ndarray, lat: "_Lattice", max_extent: int, roun
     return _Lattice(ij - ij.min(0), pts, lat.method, {})
 
 
-SUBPIX_ITERS, SUBPIX_EPS = 20, 0.01
-BOARD_PASSES = 1
+SUBPIX_ITERS, SUBPIX_EPS = 20, 0.01  # the first pass (cv2.cornerSubPix): iterations, step (px)
 
 
 def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
@@ -364,13 +363,6 @@ def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
     lm = _LatticeMap(_Lattice(lat.ij, first, lat.method, lat.edges))
     pts, ok2, s2 = _refine(smooth, first, spacing, lm, radius=r2)
     use = ok2 & lm.good
-    for _ in range(BOARD_PASSES - 1):
-        # the lattice map again, from the board-frame corners: the map, and so the corners, no
-        # longer depend on where the first pass happened to stop
-        base = np.where(use[:, None], pts, first)
-        lm = _LatticeMap(_Lattice(lat.ij, base, lat.method, lat.edges))
-        pts, ok2, s2 = _refine(smooth, base, spacing, lm, radius=r2)
-        use = ok2 & lm.good
     ok = use.copy()
     strength = np.where(use, s2, 0.0)
     how = {"board-frame": int(use.sum())}

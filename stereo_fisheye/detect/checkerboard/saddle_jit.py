@@ -130,9 +130,9 @@ def _iterate(img, origin, coef, L, c, scale, off, P, R0, iters, tol, squash, k0,
                     vals[j] = _bicubic(img, qx32, qy32)
             for j in range(m):
                 work[j] = vals[j]
-            p0 = _select(work, 0, m - 1, k0)
-            p1 = _select(work, 0, m - 1, k1)
-            p2 = _select(work, 0, m - 1, k2)
+            p0 = _select(work, 0, m - 1, k0)  # each selection leaves the larger values above it
+            p1 = _select(work, k0 + 1, m - 1, k1)
+            p2 = _select(work, k1 + 1, m - 1, k2)
             sc = np.float32(squash) * (p2 - p0)
             if sc < np.float32(1e-6):
                 sc = np.float32(1e-6)
