@@ -324,7 +324,7 @@ def test_numpy_loop_alone_meets_the_accuracy(random_scenes, monkeypatch):
     # where numba is absent the numpy loop serves, with the same accuracy against the truth
     from stereo_fisheye.detect.checkerboard import saddle_jit
 
-    monkeypatch.setattr(saddle_jit, "numba", None)
+    monkeypatch.setattr(saddle_jit, "_ENABLED", False)
     assert not saddle_jit.available()
     errs = []
     for sc in random_scenes:
@@ -349,3 +349,17 @@ def test_board_box_holds_the_board_and_refuses_clutter(rolled):
     noise = cv2.GaussianBlur(np.random.default_rng(0).uniform(0, 255, (280, 400)).astype(np.float32), (0, 0), 3)
     assert _board_box(noise, BOARD.n_points) is None or sf.detect_checkerboard(noise, BOARD) is None
     assert _board_box(np.full((280, 400), 90, np.float32), BOARD.n_points) is None
+
+
+def test_numba_is_loaded_only_by_a_refinement_and_can_be_switched_off():
+    # importing the tool costs no numba import; STEREO_FISHEYE_JIT=0 leaves the numpy loop
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, stereo_fisheye.cli.calibrate; from stereo_fisheye.detect.checkerboard import saddle_jit; "
+            "print('numba' in sys.modules, saddle_jit.available())")
+    for env, want in (({}, "False "), ({"STEREO_FISHEYE_JIT": "0"}, "False False")):
+        out = subprocess.run([sys.executable, "-c", code], env={**os.environ, **env}, capture_output=True,
+                             text=True, check=True).stdout.strip()
+        assert out.startswith(want), out

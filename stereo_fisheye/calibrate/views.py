@@ -235,9 +235,13 @@ def _map_views(fn, n: int, progress=None, parallel: bool = True) -> list:
         return out
     _JOB.append(fn)
     try:
+        # the first view here: what it loads on first use (imports, compiled kernels, caches) the
+        # forked workers then inherit instead of each loading it again
+        out[0] = fn(0)
         with mp.get_context("fork").Pool(workers, initializer=_worker_init) as pool:
             def finished():
-                for i, r in enumerate(pool.imap(_run_job, range(n))):
+                yield 0
+                for i, r in enumerate(pool.imap(_run_job, range(1, n)), start=1):
                     out[i] = r
                     yield i
 

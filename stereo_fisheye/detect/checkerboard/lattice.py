@@ -192,7 +192,8 @@ _LOC_DV = np.round(LOCATE_RING * np.sin(_LOC_ANG)).astype(int)
 
 
 def _board_box(grey: np.ndarray, n_points: int) -> tuple[int, int, int, int] | None:
-    """A box ``(x0, y0, x1, y1)`` (inclusive pixels) that should hold the whole board, for a faster
+    """A box ``(x0, y0, x1, y1)`` (inclusive pixels) of ``grey`` (grey levels 0..255, 8-bit or float)
+    that should hold the whole board, for a faster
     lattice search on the crop; None when no compact group of X junctions is seen, or when the box
     would cover most of the image anyway.
 
@@ -206,7 +207,7 @@ def _board_box(grey: np.ndarray, n_points: int) -> tuple[int, int, int, int] | N
     import cv2
     from scipy.spatial import cKDTree
 
-    half = cv2.resize(grey, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)
+    half = cv2.resize(grey, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA).astype(np.float32, copy=False)
     s = cv2.GaussianBlur(half, (5, 5), 1.0)
     dxx = cv2.Sobel(s, cv2.CV_32F, 2, 0, ksize=3)
     dyy = cv2.Sobel(s, cv2.CV_32F, 0, 2, ksize=3)

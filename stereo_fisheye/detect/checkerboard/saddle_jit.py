@@ -3,11 +3,14 @@ out by a quadratic map (the board frame; the image frame is its identity case).
 
 The numpy loop in ``refine`` is the reference and the fallback: it runs where numba is not
 installed, where ``STEREO_FISHEYE_JIT=0`` is set, and for the camera-patch windows (they project
-through a lens model).  This loop does the same arithmetic per corner: bicubic samples as
-``cv2.remap`` takes them (Keys' kernel, a = -0.75, float weights, border replicated), the same
-order statistics, the squash in float32 (tanh through exp) and the quadratic fit in float64, so the
-two agree to float rounding (tests compare them).  What it saves is numpy's per-call cost on small arrays, and
-the samples of windows that have converged.
+through a lens model).  numba is imported, and the loop compiled (or loaded from numba's cache,
+~0.3 s), on first use.
+
+This loop does the same arithmetic per corner: bicubic samples as ``cv2.remap`` takes them (Keys'
+kernel, a = -0.75, float weights, border replicated), the same order statistics, the squash in
+float32 (tanh through exp) and the quadratic fit in float64, so the two agree to float rounding
+(tests compare them).  What it saves is numpy's per-call cost on small arrays, and the samples of
+windows that have converged.
 """
 
 from __future__ import annotations
@@ -16,17 +19,20 @@ import os
 
 import numpy as np
 
-try:
-    if os.environ.get("STEREO_FISHEYE_JIT", "1").strip() in ("0", "false", "no", "off"):
-        raise ImportError("disabled by STEREO_FISHEYE_JIT")
-    import numba
-except ImportError:  # the numpy loop serves
-    numba = None
+_ENABLED: bool | None = None  # numba found and not disabled (None: not looked for yet)
+_COMPILED = False
 
 
 def available() -> bool:
-    """Whether the compiled loop can run here (numba installed and not disabled)."""
-    return numba is not None
+    """Whether the compiled loop can run here: numba installed and ``STEREO_FISHEYE_JIT`` not 0
+    (looked up without importing numba: only the first refinement pays that)."""
+    global _ENABLED
+    if _ENABLED is None:
+        import importlib.util
+
+        off = os.environ.get("STEREO_FISHEYE_JIT", "1").strip().lower() in ("0", "false", "no", "off")
+        _ENABLED = not off and importlib.util.find_spec("numba") is not None
+    return _ENABLED
 
 
 def _bicubic(img, x, y):  # one sample of a float32 image, as cv2.remap INTER_CUBIC (replicated border)
@@ -163,15 +169,25 @@ def _iterate(img, origin, coef, L, c, scale, off, P, R0, iters, tol, squash, k0,
                 done[n] = True
 
 
-if numba is not None:
-    _FAST = {"reassoc", "contract", "arcp"}  # reordering and fused multiply-adds; NaN and inf kept
-    _bicubic = numba.njit(cache=True, nogil=True, fastmath=_FAST)(_bicubic)
+def _compile() -> None:
+    """Compile the three functions in place (from numba's on-disk cache after the first time): the
+    loop finds the other two as module globals when it is compiled."""
+    global _bicubic, _select, _iterate, _COMPILED
+    import numba
+
+    fast = {"reassoc", "contract", "arcp"}  # reordering and fused multiply-adds; NaN and inf kept
+    _bicubic = numba.njit(cache=True, nogil=True, fastmath=fast)(_bicubic)
     _select = numba.njit(cache=True, nogil=True)(_select)
-    _iterate = numba.njit(cache=True, nogil=True, fastmath=_FAST)(_iterate)
+    _iterate = numba.njit(cache=True, nogil=True, fastmath=fast)(_iterate)
+    _COMPILED = True
 
 
 def iterate(img, origin, coef, L, c, scale, off, P, R0, iters, tol, squash, kth, fail, done, det) -> None:
     """The compiled loop (see the module docstring); arrays are converted to the types it takes."""
+    if not available():
+        raise RuntimeError("the compiled saddle loop needs numba (pip install numba), or STEREO_FISHEYE_JIT is 0")
+    if not _COMPILED:
+        _compile()
     _iterate(np.ascontiguousarray(img, np.float32), np.ascontiguousarray(origin, np.float64),
              np.ascontiguousarray(coef, np.float64), np.ascontiguousarray(L, np.float64), c,
              np.ascontiguousarray(scale, np.float64), np.ascontiguousarray(off, np.float64),
