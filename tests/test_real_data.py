@@ -194,7 +194,7 @@ def test_auto_takes_the_spline_only_where_its_halves_agree(tmp_path, capsys):
     bound, against the 85 % the rule asks.  This set sits on that boundary: corner moves far below the
     pixel noise (the lattice searched on a crop, 1e-4-0.06 px) carried it across.  So what is asserted is
     that the choice follows the halves' verdict, whichever it is, that the report says so, and that the
-    camera file records it."""
+    camera file records it (test_spline.py holds both verdicts on clear synthetic cases)."""
     out = tmp_path / "right.json"
     rc = main(["calibrate", "--images", str(RIGHT), "--target", str(TARGET), "-o", str(out), "--no-redetect",
                "--model", "auto"])

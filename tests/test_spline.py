@@ -117,6 +117,30 @@ def test_auto_keeps_the_plain_model_on_a_plain_lens():
     assert cal.camera.meta["calibration"]["model_choice"] == ch
 
 
+def test_auto_takes_the_spline_only_where_its_halves_agree(swirl):
+    """model="auto" on the swirl: the spline's held-out error is about half the plain model's, and its
+    fits to the even and the odd views agree, so it is taken.  When the odd views come from a lens with
+    twice the swirl (0.6 px), the spline still wins held out (it fits the mean field) but its two halves
+    fit two different fields, far beyond their stated uncertainty: it is not determined by the data and
+    the plain model is kept (the real right GMSL camera sits near this boundary; this case does not)."""
+    views, _, _ = swirl
+    spline = "kannala_brandt_spline"
+    cal = sf.calibrate_camera(views, BIG, model="auto", spline_grid=10)
+    ch = cal.info["model_choice"]
+    assert cal.camera.model == ch["chosen"] == spline
+    assert ch[spline] < 0.7 * ch["kannala_brandt"]
+    assert ch["split_halves"][spline]["agree"] is True and ch["split_halves"][spline]["frac_within_95"] > 0.9
+    other = _views(TRUTH, BIG, 30, 3, synthetic.Swirl(amplitude_px=0.6, period_px=900.0), distance=(0.2, 0.45),
+                   full=False)
+    two = [v if i % 2 == 0 else w for i, (v, w) in enumerate(zip(views, other))]
+    cal2 = sf.calibrate_camera(two, BIG, model="auto", spline_grid=10)
+    ch2 = cal2.info["model_choice"]
+    assert ch2[spline] < 0.7 * ch2["kannala_brandt"]  # what the held-out error alone would take
+    h = ch2["split_halves"][spline]
+    assert h["agree"] is False and h["frac_within_95"] < 0.5, h
+    assert cal2.camera.model == ch2["chosen"] != spline
+
+
 def test_halves_agree_tells_one_lens_from_two():
     """The determinacy check of model="auto" (calibrate.camera._halves_agree): the even and the odd
     views of one lens agree within their stated uncertainty; when the odd views come from a lens whose
