@@ -430,7 +430,10 @@ def main(argv=None) -> int:
         return 2
     target = sf.load_target(TARGET_FILE)
     report: dict = {}
-    print(f"stereo-fisheye {sf.__version__}, OpenCV {cv2.__version__}; target {target}")
+    from stereo_fisheye.detect.checkerboard import saddle_jit
+
+    loop = "compiled (numba)" if saddle_jit.available() else "numpy (no numba, or STEREO_FISHEYE_JIT=0)"
+    print(f"stereo-fisheye {sf.__version__}, OpenCV {cv2.__version__}; target {target}; corner refinement loop: {loop}")
     mono_section("mono", list_images(data / "ros_gmsl_mono" / "images"), target, report, args.splits)
     cals = {}
     for side in ("left", "right"):
