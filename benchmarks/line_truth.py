@@ -133,7 +133,8 @@ def errors(C, F, Rc: float, r_max: float | None = None) -> tuple[float, float]:
 def noise_allowance(c, Rc: float, r_max: float | None = None, draws: int = 400, seed: int = 0) -> tuple[float, float]:
     """What the samples' noise allows: the 95th percentiles of EA and EM between the correction ``c``
     (a refined LineCorrection) and corrections drawn from its own coefficient covariance
-    (``info["covariance_normalised_k"]``), over radii up to ``r_max``.  ``(0, 0)`` without one."""
+    (``info["covariance_normalised_k"]``), over radii up to ``r_max``.  ``(0, 0)`` without one; NaN
+    (the target not met) where more than 5 % of the draws are no correction at all."""
     from stereo_fisheye.lines.refine import factor_and_slope
 
     C = c.info.get("covariance_normalised_k")
@@ -149,6 +150,10 @@ def noise_allowance(c, Rc: float, r_max: float | None = None, draws: int = 400, 
 
     f0 = factor(k)
     out = np.array([errors(factor(kk), lambda r: r * f0(r), Rc, r_max) for kk in K])
+    bad = ~np.all(np.isfinite(out), axis=1)  # draws that are no correction (past a pole of the model)
+    if bad.mean() > 0.05:  # the 95th percentile is one of them: nothing can be read (not judged: NaN)
+        return float("nan"), float("nan")
+    out = out[~bad]
     return float(np.percentile(out[:, 0], 95)), float(np.percentile(out[:, 1], 95))
 
 
@@ -159,19 +164,37 @@ def within_target(ea: float, em: float, oa: float, om: float, allow: tuple[float
 
 
 def _model_factor(model: str, coef: np.ndarray):
-    """``C(r)`` of a model with coefficients in the normalised radius ``r / Rc`` (coef[0] = 1)."""
+    """``C(r)`` of a model with coefficients in the normalised radius ``r / Rc`` (after the constant 1).
+
+    ``fisheye``: ``C = tan(theta) / (a rho)`` with ``theta = a rho (1 + b2 rho^2 + ...)``, ``a^2 = coef[0]``
+    (``tanh`` where ``coef[0] < 0``), written out here apart from the project's formula."""
     def C(r, Rc):
         s = (r / Rc) ** 2
+        if model == "fisheye":
+            q = float(coef[0])
+            B = np.polynomial.polynomial.polyval(s, np.concatenate([[1.0], coef[1:]]))
+            a = np.sqrt(abs(q))
+            x = a * np.sqrt(s) * B
+            with np.errstate(invalid="ignore", divide="ignore"):
+                if q > 1e-12:
+                    out = np.where(x < np.pi / 2, np.tan(x), np.nan) / (a * np.sqrt(s))
+                elif q < -1e-12:
+                    out = np.tanh(x) / (a * np.sqrt(s))
+                else:
+                    out = B.copy()
+            return np.where(s > 0, out, 1.0)
         p = np.polynomial.polynomial.polyval(s, np.concatenate([[1.0], coef]))
         return p if model == "polynomial" else 1.0 / p
     return C
 
 
 def oracle(model: str, n_terms: int, F, Rc: float, r_max: float | None = None) -> tuple[float, float]:
-    """(EA, EM) of the best fit of a model (``polynomial`` or ``division``, ``n_terms`` after the
-    constant) to the true mapping: each minimised on its own (over radii up to ``r_max``)."""
+    """(EA, EM) of the best fit of a model (``polynomial``, ``division`` or ``fisheye``, ``n_terms``
+    after the constant) to the true mapping: each minimised on its own (over radii up to ``r_max``)."""
     from scipy.optimize import linprog, minimize
 
+    if model == "fisheye":
+        return _fisheye_oracle(n_terms, F, Rc, r_max)
     r = _radii(Rc, r_max)
     Ct = F(r) / r
     s = (r / Rc) ** 2
@@ -202,6 +225,43 @@ def oracle(model: str, n_terms: int, F, Rc: float, r_max: float | None = None) -
         if model == "division":
             res = minimize(f, k[1:], method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-12, "maxiter": 4000})
             best = min(best, float(res.fun))
+        out.append(best)
+    return out[0], out[1]
+
+
+def _fisheye_oracle(n_terms: int, F, Rc: float, r_max: float | None) -> tuple[float, float]:
+    """The fisheye family's oracle: a nonlinear model, so Nelder-Mead on EA and on EM, from the
+    angle alone matched to the lens's second-order term and from the least-squares fit of the lens's
+    angle ``atan(C_true rho)`` by ``a rho B``; the best of the starts (``a^2 = q``)."""
+    from scipy.optimize import least_squares, minimize
+
+    r = _radii(Rc, r_max)
+    rho = r / Rc
+    Ct = F(r) / r
+    starts = [np.zeros(n_terms)]
+    c1 = (Ct[0] - 1) / rho[0] ** 2  # C ~ 1 + q rho^2 / 3 near the centre
+    starts[0][0] = 3 * c1
+    # theta(rho) = atan(zoom C_true rho), any zoom: fit a rho B(rho^2) to it, zoom free
+    def res(p):
+        zoom, a, b = p[0], p[1], p[2:]
+        theta = np.arctan(zoom * Ct * rho)
+        return a * rho * np.polynomial.polynomial.polyval(rho**2, np.concatenate([[1.0], b])) - theta
+    try:
+        sol = least_squares(res, np.concatenate([[1.0, np.sqrt(max(3 * c1, 1e-6))], np.zeros(n_terms - 1)]))
+        starts.append(np.concatenate([[sol.x[1] ** 2 * np.sign(sol.x[1])], sol.x[2:]]))
+    except (ValueError, np.linalg.LinAlgError):
+        pass
+    out = []
+    for i in (0, 1):
+        def f(kk, i=i):
+            return errors(lambda rr: _model_factor("fisheye", kk)(rr, Rc), F, Rc, r_max)[i]
+
+        best = np.inf
+        for x0 in starts:
+            best = min(best, f(x0))
+            res_ = minimize(f, x0, method="Nelder-Mead",
+                            options={"xatol": 1e-12, "fatol": 1e-14, "maxiter": 6000, "maxfev": 12000})
+            best = min(best, float(res_.fun))
         out.append(best)
     return out[0], out[1]
 

@@ -139,10 +139,11 @@ def test_refined_on_exact_points_reaches_the_model_limit(fam, strength):
 
 
 def test_model_choice_finds_the_family_that_holds_the_lens(refined):
-    # the polynomial lens is the paper's 2-term polynomial; the stereographic one is one division term
+    # the polynomial lens is the paper's 2-term polynomial; the stereographic one is one division term;
+    # the equidistant one is the fisheye family's first term (the perspective view of theta = r / f)
     assert (refined["polynomial"].model, refined["polynomial"].n_terms) == ("polynomial", 2)
     assert (refined["stereographic"].model, refined["stereographic"].n_terms) == ("division", 1)
-    assert refined["equidistant"].model == "division"
+    assert (refined["equidistant"].model, refined["equidistant"].n_terms) == ("fisheye", 1)
     for c in refined.values():
         info = c.info
         # the held-out lines are straight to the samples' precision (a few hundredths of a pixel)
@@ -291,7 +292,36 @@ def test_division_model_formula_round_trip_and_pole():
     pole = LineCorrection([1.0, -4e-6], image_size=(640, 480), model="division")
     assert pole.valid_radius == pytest.approx(500.0, rel=1e-9)
     with pytest.raises(sf.ModelError, match="model"):
-        LineCorrection([1.0], image_size=(64, 48), model="fisheye")
+        LineCorrection([1.0], image_size=(64, 48), model="rational")
+
+
+def test_fisheye_family_formula_round_trip_and_limit():
+    # q alone: the perspective view of an equidistant lens, r_u = k0 f tan(r / f) with q = 1 / f^2
+    f = 300.0
+    c = LineCorrection([0.9, 1 / f**2], image_size=(640, 480), model="fisheye")
+    r = np.linspace(0.5, 460.0, 200)
+    np.testing.assert_allclose(c.radius(r), 0.9 * f * np.tan(r / f), rtol=1e-12)
+    assert c.valid_radius == pytest.approx(np.pi / 2 * f, rel=1e-9)  # theta = 90 degrees
+    d = np.random.default_rng(5).uniform([0, 0], [639, 479], (300, 2))
+    np.testing.assert_allclose(c.distort_points(c.undistort_points(d)), d, atol=1e-7)
+    # q < 0 is the tanh branch, b2 and b4 the angle's series: against the formula written out
+    g = LineCorrection([1.1, -2e-6, 3e-7, -1e-12], image_size=(640, 480), model="fisheye")
+    a = np.sqrt(2e-6)
+    theta = a * r * (1 + 3e-7 * r**2 - 1e-12 * r**4)
+    np.testing.assert_allclose(g.factor(r), 1.1 * np.tanh(theta) / (a * r), rtol=1e-12)
+    h = 1e-4  # the radius derivative the inverse polishes with
+    np.testing.assert_allclose(g._radius_derivative(r), (g.radius(r + h) - g.radius(r - h)) / (2 * h), rtol=1e-7)
+    back = LineCorrection.from_dict(json.loads(json.dumps(g.to_dict())))
+    assert back.model == "fisheye" and np.array_equal(back.k, g.k) and g.to_dict()["k_names"] == ["k0", "q", "b2", "b4"]
+
+
+def test_fisheye_family_holds_an_equidistant_lens_exactly():
+    lines, F, Rc = lt.exact_lines("equidistant", 60.0, SIZE, spacing=28.0, step=3.0)
+    c = sf.estimate_line_correction(lines, image_size=SIZE)
+    assert (c.model, c.n_terms) == ("fisheye", 1)
+    assert max(lt.errors(c.factor, F, Rc)) < 1e-9
+    f = Rc / np.radians(60.0)  # the lens's focal length (px): q = 1 / f^2
+    assert c.k[1] == pytest.approx(1 / f**2, rel=1e-6)
 
 
 def test_saved_corrections_load_old_and_new():

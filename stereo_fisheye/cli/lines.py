@@ -12,7 +12,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Estimate a radial correction C(r) about the image centre from the dark straight lines "
         "of IMAGE and write the corrected image (weighted bilinear interpolation, same size). By default "
         "(--method refined) the lines are found to a fraction of a pixel, made straight in the image's pixels "
-        "and the model (polynomial k0 + k2 r^2 + ... or division k0 / (1 + k2 r^2 + ...), 1 to 4 terms) is "
+        "and the model (polynomial k0 + k2 r^2 + ..., division k0 / (1 + k2 r^2 + ...) or fisheye "
+        "k0 tan(theta) / theta B with theta^2 = q r^2 B^2, B = 1 + b2 r^2 + ..., 1 to 4 terms) is "
         "chosen by the straightness of held-out lines; --method slope is the paper's (Yang, Chen & Yin 2012: "
         "local grey minima below a threshold, equidistant pairs, one linear solve). "
         "Never overwrites the input; files are written atomically. Exit status 0 on success, 2 on bad "
@@ -24,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="refined: straightness in image pixels, model chosen by held-out lines (default); "
                    "slope: the paper's linear solve; gradient: iterative line fit (Devernay & Faugeras); "
                    "algebraic: Alvarez, Gomez & Sendra")
-    p.add_argument("--model", choices=("auto", "polynomial", "division"), default="auto",
+    p.add_argument("--model", choices=("auto", "polynomial", "division", "fisheye"), default="auto",
                    help="model family of --method refined (default auto: chosen by held-out lines)")
     p.add_argument("--json", metavar="PARAMS", help="also write the correction (k, centre, zoom, diagnostics) as JSON")
     p.add_argument("--n-terms", type=int, default=None, metavar="N",
@@ -96,8 +97,8 @@ def run(args: argparse.Namespace) -> int:
              "-" if held is None else f"{held:.3f}"]]
     print(f"distortion centre ({corr.center[0]:.2f}, {corr.center[1]:.2f})"
           + (" (estimated)" if args.estimate_center else ""))
-    print(table(rows, ["method", "model", "n_terms", "lines", "through centre", "rejected", "k0 k2 k4 ...", "zoom",
-                       "line rms px", "held-out rms px"]))
+    print(table(rows, ["method", "model", "n_terms", "lines", "through centre", "rejected",
+                       " ".join(corr.to_dict()["k_names"]), "zoom", "line rms px", "held-out rms px"]))
     if info.get("warning"):
         import sys
 

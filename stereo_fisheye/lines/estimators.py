@@ -80,6 +80,8 @@ from .model import (
     _even_poly,
     _half_diagonal,
     _image_size,
+    factor_px,
+    radius_powers,
 )
 
 
@@ -254,11 +256,8 @@ def _zoom_factor(tk: np.ndarray, center: np.ndarray, image_size: tuple[int, int]
     ys = np.arange(h) - center[1]
     r = np.hypot(xs[None, :], ys[:, None]).ravel()
     r = r[r > 0]
-    c = _even_poly(tk, r * r)
-    if model == "division":
-        with np.errstate(divide="ignore"):
-            c = np.where(c > 0, 1.0 / np.where(c > 0, c, 1.0), -1.0)
-    ok = c > 0
+    c = factor_px(model, tk, r * r)
+    ok = np.isfinite(c) & (c > 0)
     r, c = r[ok], c[ok]
     ratio = 1.0 / c
     wts = r * c
@@ -306,7 +305,7 @@ def estimate_line_correction(
     n_terms : int, optional
         Number of estimated coefficients after ``k0`` (1 to 4; "algebraic" 1 or 2).  Default: 2 (the
         paper's 4th-order model) for the paper's methods; chosen by held-out lines for "refined".
-    model : {"auto", "polynomial", "division"}
+    model : {"auto", "polynomial", "division", "fisheye"}
         The family of "refined" (:class:`LineCorrection`); "auto" (default) picks it, and the
         number of terms unless ``n_terms`` is given, by the straightness of held-out lines.  The
         paper's methods take "auto" or "polynomial" (both mean the polynomial).
@@ -376,8 +375,8 @@ def estimate_line_correction(
         raise InputError(f"method must be one of {METHODS}, got {method!r}")
     if model not in ("auto",) + MODELS:
         raise InputError(f"model must be 'auto' or one of {MODELS}, got {model!r}")
-    if method != "refined" and model == "division":
-        raise InputError(f"the {method} method fits the paper's polynomial only; the division model needs method='refined'")
+    if method != "refined" and model in ("division", "fisheye"):
+        raise InputError(f"the {method} method fits the paper's polynomial only; the {model} model needs method='refined'")
     if n_terms is not None and (
         isinstance(n_terms, bool) or not isinstance(n_terms, (int, np.integer)) or not (1 <= n_terms <= MAX_TERMS)
     ):
@@ -524,7 +523,7 @@ def estimate_line_correction(
                 xs = [(p - c) / R for p in informative]
         rejected = int((~keep).sum())
     rms_after = line_rms(fam, kappa)
-    tk = np.concatenate([[1.0], kappa / R ** (2.0 * np.arange(1, n + 1))])
+    tk = np.concatenate([[1.0], kappa / R ** (2.0 * radius_powers(fam, n))])
     warnings = []
     if not rf.one_to_one(fam, kappa, rho_max):
         warnings.append("the estimated correction is not one-to-one over the whole image")

@@ -15,7 +15,10 @@ from ..models.base import as_pixels
 METHODS = ("refined", "slope", "gradient", "algebraic")
 
 
-MODELS = ("polynomial", "division")
+# the families, in the order that breaks ties at equal size in the model choice: the paper's
+# polynomial, then the fisheye family (the projection this project's lenses follow; it extrapolates
+# past the last line as the lens does), then the division model (an approximation of it)
+MODELS = ("polynomial", "fisheye", "division")
 
 
 GREY_THRESHOLD = 40.0  # paper: a sample is darker than 40 (8-bit grey levels)
@@ -62,6 +65,48 @@ def _half_diagonal(image_size: tuple[int, int]) -> float:
     return 0.5 * float(np.hypot(w, h))
 
 
+def tan_ratio(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``T(z) = tan(sqrt z) / sqrt z`` (``tanh(sqrt -z) / sqrt -z`` for ``z < 0``; 1 at 0) and ``T'(z)``,
+    elementwise; NaN where ``sqrt z >= pi / 2`` (beyond the perspective plane)."""
+    z = np.asarray(z, dtype=np.float64)
+    T = np.empty_like(z)
+    dT = np.empty_like(z)
+    small = np.abs(z) < 1e-4
+    zs = z[small]
+    T[small] = 1 + zs / 3 + 2 * zs**2 / 15 + 17 * zs**3 / 315
+    dT[small] = 1 / 3 + 4 * zs / 15 + 17 * zs**2 / 105
+    pos = ~small & (z > 0)
+    w = np.sqrt(z[pos])
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        t = np.where(w < np.pi / 2, np.tan(w), np.nan)
+        T[pos] = t / w
+        dT[pos] = (1 + t * t - T[pos]) / (2 * z[pos])
+    neg = ~small & (z < 0)
+    w = np.sqrt(-z[neg])
+    t = np.tanh(w)
+    T[neg] = t / w
+    dT[neg] = (1 - t * t - T[neg]) / (2 * z[neg])
+    return T, dT
+
+
+def fisheye_factor(coef: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The fisheye family's ``tC(s)`` and ``d tC / d s`` at ``s = r^2`` for ``coef = (q, b2, b4, ...)``:
+    ``tC = T(q s B^2) B`` with ``B = 1 + b2 s + b4 s^2 + ...`` and ``T`` of :func:`tan_ratio` — the
+    perspective view ``tan(theta)`` of a lens whose angle is ``theta = sqrt(q) r B(r^2)``.  One term is
+    the equidistant lens exactly; the equisolid's ``theta = 2 asin(r / 2f)`` is the series ``B``.
+    Units follow ``s``: normalised radii in the fit, pixels in :class:`LineCorrection`."""
+    P = np.polynomial.polynomial
+    coef = np.asarray(coef, dtype=np.float64)
+    s = np.asarray(s, dtype=np.float64)
+    b = np.concatenate([[1.0], coef[1:]])
+    B = P.polyval(s, b)
+    dB = P.polyval(s, P.polyder(b)) if b.size > 1 else np.zeros_like(s)
+    q = coef[0]
+    z = q * s * B * B
+    T, dT = tan_ratio(z)
+    return T * B, dT * q * (B * B + 2 * s * B * dB) * B + T * dB
+
+
 class LineCorrection:
     """A radial correction ``u - c = C(r_d) (d - c)`` about a centre ``c``.
 
@@ -73,6 +118,10 @@ class LineCorrection:
         ``C(r) = k0 / (1 + k2 r^2 + k4 r^4 + ...)``; ``k0 = Z`` again, ``k2, k4, ...`` the
         coefficients of the denominator (a barrel correction has ``k2 < 0``).  It follows the
         ``tan(theta) / theta`` of a fisheye with fewer terms than the polynomial.
+    ``"fisheye"``
+        ``C(r) = k0 T(q r^2 B^2) B``, ``B = 1 + b2 r^2 + b4 r^4 + ...``, ``T(z) = tan(sqrt z) / sqrt z``
+        (:func:`fisheye_factor`): the perspective view of a lens whose angle grows as
+        ``sqrt(q) r B``; ``k = (k0, q, b2, b4, ...)``.  Exact for an equidistant lens with ``q`` alone.
 
     Parameters
     ----------
@@ -159,17 +208,14 @@ class LineCorrection:
     @property
     def tk(self) -> np.ndarray:
         """Coefficients of ``C / Z`` (``tk0 = 1``): the paper's ``tk0, tk2, tk4`` for the polynomial."""
-        if self.model == "division":
+        if self.model in ("division", "fisheye"):
             return np.concatenate([[1.0], self.k[1:]])
         return self.k / self.k[0]
 
     def factor(self, r_d) -> np.ndarray:
         """``C(r_d)`` for distorted radii ``r_d`` (pixels), any shape."""
         r2 = np.square(np.asarray(r_d, dtype=np.float64))
-        if self.model == "division":
-            with np.errstate(divide="ignore", invalid="ignore"):
-                return self.k[0] / _even_poly(self.tk, r2)
-        return _even_poly(self.k, r2)
+        return self.k[0] * factor_px(self.model, self.tk, r2)
 
     def radius(self, r_d) -> np.ndarray:
         """Corrected radius ``r_u = C(r_d) r_d`` (pixels)."""
@@ -185,6 +231,8 @@ class LineCorrection:
         cap = 20.0 * _half_diagonal(self.image_size)
         if self.model == "division":
             return _division_limit(self.tk, cap)
+        if self.model == "fisheye":
+            return _fisheye_limit(self.k[1:], cap)
         return _monotonic_limit(self.k, cap)
 
     def undistort_points(self, pixels) -> np.ndarray:
@@ -230,6 +278,10 @@ class LineCorrection:
 
     def _radius_derivative(self, rd: np.ndarray) -> np.ndarray:
         """``d r_u / d r_d``."""
+        if self.model == "fisheye":
+            s = np.square(rd)
+            tc, dtc = fisheye_factor(self.k[1:], s)
+            return self.k[0] * (tc + 2 * s * dtc)
         if self.model == "division":
             t = self.tk
             den = _even_poly(t, np.square(rd))
@@ -282,13 +334,17 @@ class LineCorrection:
         formula = {
             "polynomial": "C(r) = k0 + k2 r^2 + k4 r^4 + ..., u - c = C(|d - c|) (d - c), r in pixels",
             "division": "C(r) = k0 / (1 + k2 r^2 + k4 r^4 + ...), u - c = C(|d - c|) (d - c), r in pixels",
+            "fisheye": "C(r) = k0 T(q r^2 B^2) B, B = 1 + b2 r^2 + b4 r^4 + ..., T(z) = tan(sqrt z) / sqrt z "
+                       "(tanh(sqrt -z) / sqrt -z for z < 0), u - c = C(|d - c|) (d - c), r in pixels",
         }[self.model]
+        names = ["k0", "q"] + [f"b{2 * i}" for i in range(1, self.k.size - 1)] if self.model == "fisheye" else \
+            [f"k{2 * i}" for i in range(self.k.size)]
         return {
             "format": "stereo-fisheye/line-correction",
             "model": formula,
             "family": self.model,
             "k": [float(x) for x in self.k],
-            "k_names": [f"k{2 * i}" for i in range(self.k.size)],
+            "k_names": names[: self.k.size],
             "center": [float(x) for x in self.center],
             "zoom": self.zoom,
             "image_size": list(self.image_size),
@@ -360,6 +416,48 @@ def _monotonic_limit(k: np.ndarray, cap: float) -> float:
     if s.size == 0:
         return cap
     return float(min(cap, np.sqrt(s.min())))
+
+
+def factor_px(model: str, tk: np.ndarray, r2: np.ndarray) -> np.ndarray:
+    """``C / Z`` of a family at squared radii ``r2`` for its coefficients ``tk`` (``tk0 = 1``, the
+    units of ``r2``); NaN or inf where the division model's denominator vanishes."""
+    if model == "fisheye":
+        return fisheye_factor(tk[1:], r2)[0]
+    p = _even_poly(tk, r2)
+    if model == "division":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return 1.0 / p
+    return p
+
+
+def radius_powers(model: str, n_terms: int) -> np.ndarray:
+    """The power of the radius each fitted coefficient (after the constant) multiplies in ``r^2``
+    units: ``1, 2, 3, ...`` for the polynomial and division models (``k2 r^2, k4 r^4, ...``);
+    ``1, 1, 2, ...`` for the fisheye family (``q r^2``, then ``b2 r^2, b4 r^4, ...``).  A coefficient
+    fitted in radii normalised by ``R`` is ``coef / R^(2 power)`` in pixels."""
+    if model == "fisheye":
+        return np.concatenate([[1.0], np.arange(1, n_terms)]).astype(float)[:n_terms]
+    return np.arange(1, n_terms + 1, dtype=float)
+
+
+def _fisheye_limit(coef: np.ndarray, cap: float) -> float:
+    """First r > 0 where the fisheye family's ``r tC`` stops increasing or ``tC`` leaves (0, inf), or ``cap``
+    (a scan of 4097 radii, then bisection)."""
+    def ok(r):
+        s = np.square(np.atleast_1d(r))
+        tc, dtc = fisheye_factor(coef, s)
+        return np.isfinite(tc) & (tc > 0) & np.isfinite(dtc) & (tc + 2 * s * dtc > 0)
+
+    r = np.linspace(0.0, cap, 4097)
+    good = ok(r)
+    if good.all():
+        return float(cap)
+    i = int(np.argmin(good))  # the first bad radius; r[i - 1] is good
+    lo, hi = float(r[max(i - 1, 0)]), float(r[i])
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid)[0] else (lo, mid)
+    return lo
 
 
 def _division_ok(k: np.ndarray, r: float) -> bool:

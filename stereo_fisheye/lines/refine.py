@@ -12,15 +12,23 @@ squares with weights ``w / |J n|^2`` (its parameters are eliminated, a variable 
 ``sum_i w_i (delta_i / |J_i n|)^2`` is minimised over the model's coefficients by Levenberg-Marquardt
 with a soft-L1 loss (samples more than ~3 noise sigmas off their line count less).
 
-Models: the polynomial ``tC = 1 + k2 rho^2 + ...`` (the paper's) and the division model
-``tC = 1 / (1 + k2 rho^2 + ...)``, 1 to 4 terms.  With ``model="auto"`` each candidate is fitted
+Models: the polynomial ``tC = 1 + k2 rho^2 + ...`` (the paper's), the division model
+``tC = 1 / (1 + k2 rho^2 + ...)`` and the fisheye family ``tC = T(q rho^2 B^2) B`` (``T(z) =
+tan(sqrt z) / sqrt z``, ``B = 1 + b2 rho^2 + ...``: the perspective view of a lens whose angle grows
+as ``sqrt(q) rho B``), 1 to 4 terms.  With ``model="auto"`` each candidate is fitted
 ``folds`` times, each time without one fold of the lines (lines dealt to folds in order of their
 distance from the centre, so that every fold spans the image), and scored by the weighted mean square
 distance of the held-out samples from their own best straight line after the correction (pixels of
-the distorted image).  Candidates are taken in order of size (fewest terms first, the polynomial
-before the division model at equal size); a later one replaces the one taken so far only when its
+the distorted image).  Candidates are taken in order of size (fewest terms first, then polynomial,
+fisheye, division at equal size: where the lines cannot tell two models apart, the lens's own
+projection is preferred to its approximation); a later one replaces the one taken so far only when its
 held-out score is lower by more than 0.5 % and by more than (0.003 px)^2 (a practical gain, not
-a fit of what is left of the samples' own systematic error).  A candidate that is not one-to-one
+a fit of what is left of the samples' own systematic error); a model of another family must also
+show that gain across the held-out lines: their paired per-line differences sum to more than twice
+their standard error (on a stereographic grid, exactly one division term, a three-term fisheye model
+was otherwise taken for a 1 % gain that a few lines carried).  Within a family the larger model holds
+the smaller one, and the test is not asked (on scene edges, where curved edges make the per-line
+differences noisy, it kept the one-term polynomial).  A candidate that is not one-to-one
 over the image is never chosen.  Within a family, a term that fails the same test ends the family's
 search.  (Both thresholds were set on this project's rendered grids: 1 % kept a
 two-term division model on an equisolid lens whose third term was worth 0.004 px; without the
@@ -34,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from .model import MAX_TERMS, MODELS
+from .model import MAX_TERMS, MODELS, fisheye_factor
 
 PARSIMONY = 0.995  # a larger model must lower the held-out mean square by more than 0.5 % ...
 MIN_GAIN_PX = 0.003  # ... and by more than (0.003 px)^2: straighter by a practical amount, not
@@ -65,6 +73,8 @@ class _Samples:
 
 def factor_and_slope(model: str, coef: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``tC`` and ``d tC / d s`` at ``s = rho^2`` for normalised coefficients ``coef`` (after the 1)."""
+    if model == "fisheye":
+        return fisheye_factor(coef, s)
     P = np.polynomial.polynomial
     c = np.concatenate([[1.0], coef])
     p = P.polyval(s, c)
@@ -173,6 +183,9 @@ def start_points(model: str, n_terms: int, poly_starts: list[np.ndarray]) -> lis
         if model == "division":
             # 1 / (1 + k1 s + k2 s^2) = 1 - k1 s + (k1^2 - k2) s^2 + ...
             k = np.array([-k[0]] + ([k[0] ** 2 - k[1]] if k.size > 1 else []))
+        elif model == "fisheye":
+            # T(q s) = 1 + q s / 3 + 2 q^2 s^2 / 15 + ...: the lens's angle alone, B = 1
+            k = np.array([3.0 * k[0]])
         z = np.zeros(n_terms)
         z[: min(n_terms, k.size)] = k[:n_terms]
         out.append(z)
@@ -182,6 +195,17 @@ def start_points(model: str, n_terms: int, poly_starts: list[np.ndarray]) -> lis
 def _better(score: float, than: float, pixel: float) -> bool:
     """A held-out mean square worth a larger model (see PARSIMONY, MIN_GAIN_PX)."""
     return score < PARSIMONY * than and than - score > (MIN_GAIN_PX * pixel) ** 2
+
+
+def _gain_is_significant(current: np.ndarray, candidate: np.ndarray) -> bool:
+    """Whether a candidate's held-out gain over the model taken so far holds across the lines: the
+    paired per-line differences of their held-out squares sum to more than twice their standard
+    error (the rule the camera calibration's model choice applies per view).  A gain a few lines
+    carry is the noise of those lines, not a better model."""
+    d = np.asarray(current) - np.asarray(candidate)
+    if d.size < 3:
+        return bool(d.sum() > 0)
+    return bool(d.sum() > 2.0 * np.sqrt(d.size) * d.std(ddof=1))
 
 
 def held_out_score(model: str, coef: np.ndarray, S: _Samples) -> float:
@@ -212,7 +236,8 @@ def choose_model(S: _Samples, candidates, poly_starts, scale: float, rho_max: fl
             starts.append(np.concatenate([prev[-1]["coef"], [0.0]]))
         coef, sol = fit(model, n, S, starts, scale)
         ok = one_to_one(model, coef, rho_max)
-        num, den = 0.0, 0.0
+        per_line = np.zeros(S.n_lines)  # each line's held-out sum of squares
+        den = 0.0
         for f in range(folds):
             train = fold_of != f
             if train.sum() < 2 or (~train).sum() < 1:
@@ -220,20 +245,24 @@ def choose_model(S: _Samples, candidates, poly_starts, scale: float, rho_max: fl
             ck, _ = fit(model, n, S.subset(train), [coef], scale, max_nfev=20 * (n + 1))
             test = S.subset(~train)
             r = residuals(model, ck, test)
-            num += float(np.sum(r * r))
+            per_line[np.nonzero(~train)[0]] += np.bincount(test.lab, r * r, test.n_lines)
             den += float(np.sum(test.w))
-        score = num / den if den > 0 else np.inf
+        score = float(per_line.sum()) / den if den > 0 else np.inf
         table.append({"model": model, "n_terms": n, "coef": coef, "held_out_ms": score, "one_to_one": ok,
-                      "rms_all": float(np.sqrt(np.sum(sol.fun**2) / np.sum(S.w)))})
+                      "rms_all": float(np.sqrt(np.sum(sol.fun**2) / np.sum(S.w))),
+                      "held_out_lines": per_line / den if den > 0 else per_line})
         best_fam = min((t["held_out_ms"] for t in prev), default=np.inf)
         if prev and not _better(score, best_fam, pixel):
             stalled.add(model)
-    # fewest terms first (the polynomial before the division model at equal size); a larger model
-    # is taken only when its held-out score beats the one taken so far by more than 0.5 %
+    # fewest terms first (polynomial, fisheye, division at equal size); a larger model
+    # is taken only when its held-out score beats the one taken so far by more than 0.5 % (another
+    # family's: across the lines)
     pick = None
     rows = [t for t in table if t["one_to_one"] and np.isfinite(t["held_out_ms"])]
     for t in sorted(rows, key=lambda t: (t["n_terms"], MODELS.index(t["model"]))):
-        if pick is None or _better(t["held_out_ms"], pick["held_out_ms"], pixel):
+        if pick is None or (_better(t["held_out_ms"], pick["held_out_ms"], pixel)
+                            and (t["model"] == pick["model"]
+                                 or _gain_is_significant(pick["held_out_lines"], t["held_out_lines"]))):
             pick = t
     if pick is None:
         raise InputError("no candidate model is one-to-one over the image: the lines do not constrain the distortion")
