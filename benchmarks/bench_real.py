@@ -77,6 +77,7 @@ def detect_set(paths, target):
     cv_detect(imgs[0], target)
     t_o = np.full((REPEAT, len(imgs)), np.inf)
     t_c = np.full((REPEAT, len(imgs)), np.inf)
+    ours, cvc = [], []  # the first pass's results
     for r in range(REPEAT):
         for i, im in enumerate(imgs):
             t0 = time.perf_counter()
@@ -85,8 +86,6 @@ def detect_set(paths, target):
             c = cv_detect(im, target)
             t_o[r, i], t_c[r, i] = t1 - t0, time.perf_counter() - t1
             if r == 0:
-                if i == 0:
-                    ours, cvc = [], []
                 ours.append(d)
                 cvc.append(c)
     t_ours, t_cv = float(t_o.min(0).mean()), float(t_c.min(0).mean())

@@ -341,8 +341,7 @@ def test_board_box_holds_the_board_and_refuses_clutter(rolled):
         grey, _ = _prepare(sc.image)
         box = _board_box(grey, BOARD.n_points)
         q = sc.q[sc.visible]
-        if box is None:  # allowed only when the board covers most of the image
-            continue
+        assert box is not None  # the board covers a fifth of the image: a crop pays
         x0, y0, x1, y1 = box
         assert x0 <= q[:, 0].min() and x1 >= q[:, 0].max() and y0 <= q[:, 1].min() and y1 >= q[:, 1].max()
         assert (x1 - x0) * (y1 - y0) < 0.6 * grey.size

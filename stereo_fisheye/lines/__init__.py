@@ -1,10 +1,10 @@
 """Target-free correction from straight lines (Yang, Chen and Yin 2012).
 
 Owns: the correction model (``model``: ``LineCorrection``, the even polynomial of the paper's eq 3,
-a division model and the fisheye family), line extraction (``extraction``: the paper's grey minima, sub-pixel ridges
-and edges), the estimators (``estimators``: the paper's slope method of §3.2 and the gradient
-baseline; ``algebraic``: the algebraic baseline; ``refine``: the default, straightness in image
-pixels with the model chosen by held-out lines) and the metrics of §4 (``metrics``: EA, EM).
+a division model and the fisheye family), line extraction (``extraction``: the paper's grey minima,
+sub-pixel ridges and edges), the estimators (``estimators``: the paper's slope method of §3.2 and
+the gradient baseline; ``algebraic``: the algebraic baseline; ``refine``: the default, straightness
+in image pixels with the model chosen by held-out lines) and the metrics of §4 (``metrics``: EA, EM).
 
 May import: errors, imaging, io, models, camera.
 """

@@ -337,14 +337,16 @@ class LineCorrection:
             "fisheye": "C(r) = k0 T(q r^2 B^2) B, B = 1 + b2 r^2 + b4 r^4 + ..., T(z) = tan(sqrt z) / sqrt z "
                        "(tanh(sqrt -z) / sqrt -z for z < 0), u - c = C(|d - c|) (d - c), r in pixels",
         }[self.model]
-        names = ["k0", "q"] + [f"b{2 * i}" for i in range(1, self.k.size - 1)] if self.model == "fisheye" else \
-            [f"k{2 * i}" for i in range(self.k.size)]
+        if self.model == "fisheye":
+            names = ["k0", "q"] + [f"b{2 * i}" for i in range(1, self.k.size - 1)]
+        else:
+            names = [f"k{2 * i}" for i in range(self.k.size)]
         return {
             "format": "stereo-fisheye/line-correction",
             "model": formula,
             "family": self.model,
             "k": [float(x) for x in self.k],
-            "k_names": names[: self.k.size],
+            "k_names": names[: self.k.size],  # (k0 alone: no q)
             "center": [float(x) for x in self.center],
             "zoom": self.zoom,
             "image_size": list(self.image_size),
@@ -436,8 +438,15 @@ def radius_powers(model: str, n_terms: int) -> np.ndarray:
     ``1, 1, 2, ...`` for the fisheye family (``q r^2``, then ``b2 r^2, b4 r^4, ...``).  A coefficient
     fitted in radii normalised by ``R`` is ``coef / R^(2 power)`` in pixels."""
     if model == "fisheye":
-        return np.concatenate([[1.0], np.arange(1, n_terms)]).astype(float)[:n_terms]
+        return np.r_[1.0, np.arange(1, n_terms)][:n_terms]
     return np.arange(1, n_terms + 1, dtype=float)
+
+
+def one_to_one_at(tc: np.ndarray, dtc: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Where a correction factor ``tC`` (with ``d tC / d s`` at ``s = r^2``) is one-to-one: ``tC`` finite
+    and positive, and ``r tC`` increasing (``d (r tC) / dr = tC + 2 s tC' > 0``)."""
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(tc) & (tc > 0) & np.isfinite(dtc) & (tc + 2 * s * dtc > 0)
 
 
 def _fisheye_limit(coef: np.ndarray, cap: float) -> float:
@@ -445,8 +454,7 @@ def _fisheye_limit(coef: np.ndarray, cap: float) -> float:
     (a scan of 4097 radii, then bisection)."""
     def ok(r):
         s = np.square(np.atleast_1d(r))
-        tc, dtc = fisheye_factor(coef, s)
-        return np.isfinite(tc) & (tc > 0) & np.isfinite(dtc) & (tc + 2 * s * dtc > 0)
+        return one_to_one_at(*fisheye_factor(coef, s), s)
 
     r = np.linspace(0.0, cap, 4097)
     good = ok(r)

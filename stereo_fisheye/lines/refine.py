@@ -42,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
-from .model import MAX_TERMS, MODELS, fisheye_factor
+from .model import MAX_TERMS, MODELS, fisheye_factor, one_to_one_at
 
 PARSIMONY = 0.995  # a larger model must lower the held-out mean square by more than 0.5 % ...
 MIN_GAIN_PX = 0.003  # ... and by more than (0.003 px)^2: straighter by a practical amount, not
@@ -150,8 +150,7 @@ def fit_center(model: str, n_terms: int, S: _Samples, coef0: np.ndarray, scale: 
 def one_to_one(model: str, coef: np.ndarray, rho_max: float) -> bool:
     """``rho tC(rho)`` increasing and ``tC`` positive on ``[0, rho_max]``."""
     s = np.linspace(0.0, rho_max, 257) ** 2
-    tc, dtc = factor_and_slope(model, coef, s)
-    return bool(np.all(np.isfinite(tc)) and np.all(tc > 0) and np.all(tc + 2 * s * dtc > 0))
+    return bool(np.all(one_to_one_at(*factor_and_slope(model, coef, s), s)))
 
 
 def fit(model: str, n_terms: int, S: _Samples, starts: list[np.ndarray], scale: float, max_nfev: int | None = None):

@@ -193,9 +193,8 @@ _LOC_DV = np.round(LOCATE_RING * np.sin(_LOC_ANG)).astype(int)
 
 def _board_box(grey: np.ndarray, n_points: int) -> tuple[int, int, int, int] | None:
     """A box ``(x0, y0, x1, y1)`` (inclusive pixels) of ``grey`` (grey levels 0..255, 8-bit or float)
-    that should hold the whole board, for a faster
-    lattice search on the crop; None when no compact group of X junctions is seen, or when the box
-    would cover most of the image anyway.
+    that should hold the whole board, for a faster lattice search on the crop; None when no compact
+    group of X junctions is seen, or when the box would cover most of the image anyway.
 
     The strongest saddle points of the half-resolution image (Hessian determinant < 0) that show
     four alternating sectors, opposite sectors alike, on a 16-sample ring are the candidates; the
@@ -254,7 +253,8 @@ def _board_box(grey: np.ndarray, n_points: int) -> tuple[int, int, int, int] | N
 
 def _linked_groups(n: int, pairs: np.ndarray) -> np.ndarray:
     """Connected components of ``n`` nodes joined by ``pairs`` (k, 2): each node's label is the
-    smallest node of its component (label propagation with pointer jumping)."""
+    smallest node of its component (label propagation with pointer jumping; for the few dozen
+    candidates of a board, scipy's ``connected_components`` spends ~0.5 ms building its sparse graph)."""
     lab = np.arange(n)
     if len(pairs) == 0:
         return lab

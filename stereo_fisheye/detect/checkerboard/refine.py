@@ -217,7 +217,7 @@ def _refine(smooth: np.ndarray, pts: np.ndarray, spacing: np.ndarray, mapper=Non
             coef = np.zeros((sel.size, 6, 2))
             coef[:, 1, 0] = coef[:, 2, 1] = 1.0
         saddle_jit.iterate(smooth, origin, coef, L, c, scale, off, P, R0, iters, tol, SQUASH, kth, fail, done, det)
-    for _ in range(0 if jit else iters):
+    for _ in range(0 if jit else iters):  # the numpy loop (the compiled one has run them all)
         act = np.nonzero(~(done | fail))[0]  # only windows still moving are sampled again
         if act.size == 0:
             break
