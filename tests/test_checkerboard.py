@@ -362,3 +362,76 @@ def test_numba_is_loaded_only_by_a_refinement_and_can_be_switched_off():
         out = subprocess.run([sys.executable, "-c", code], env={**os.environ, **env}, capture_output=True,
                              text=True, check=True).stdout.strip()
         assert out.startswith(want), out
+
+
+def _grid_points(rows, cols, step=20.0, bend=0.004):
+    """A rows x cols lattice of junctions bent like a lens bends a board (pixels), and its cells."""
+    i, j = np.indices((rows, cols)).reshape(2, -1)
+    u, v = (j - cols / 2) * step, (i - rows / 2) * step
+    r2 = (u * u + v * v) / step ** 2
+    pts = np.stack([200 + u * (1 - bend * r2), 140 + v * (1 - bend * r2)], 1)
+    return pts, np.stack([i, j], 1)
+
+
+def _nearest_distance(a, b):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(b).query(a)[0]
+
+
+def _junctions(pts):
+    from stereo_fisheye.detect.checkerboard.lattice import _Junctions
+
+    return _Junctions(np.asarray(pts, float), 20.0, (280, 400))
+
+
+def test_junction_lattice_links_a_whole_board_or_nothing():
+    from stereo_fisheye.detect.checkerboard.lattice import JUNCTION_MISSING, _junction_lattice
+
+    rows, cols = BOARD.rows, BOARD.cols
+    pts, cells = _grid_points(rows, cols)
+    order = np.random.default_rng(0).permutation(len(pts))  # the junctions come in no order
+    lat = _junction_lattice(_junctions(pts[order]), BOARD)
+    assert lat is not None and len(lat.pts) == BOARD.n_points
+    # every lattice step joins two neighbours of the true grid
+    truth = {tuple(np.round(p, 6)): tuple(c) for p, c in zip(pts, cells)}
+    ij_true = np.array([truth[tuple(np.round(p, 6))] for p in lat.pts])
+    a, b = np.nonzero(np.abs(lat.ij[:, None] - lat.ij[None]).sum(2) == 1)
+    assert np.all(np.abs(ij_true[a] - ij_true[b]).sum(1) == 1)
+    # corners that show no junction (at most JUNCTION_MISSING) are placed where their neighbours say
+    gone = [0, 9, 17, len(pts) - 1][:JUNCTION_MISSING]
+    lat = _junction_lattice(_junctions(np.delete(pts, gone, 0)), BOARD)
+    assert lat is not None and len(lat.pts) == BOARD.n_points
+    assert np.max(_nearest_distance(lat.pts, pts)) < 0.1 * 20.0  # well within the refinement's window
+    # one more missing, or a board of another size: left to OpenCV's search
+    assert _junction_lattice(_junctions(np.delete(pts, gone + [20], 0)), BOARD) is None
+    assert _junction_lattice(_junctions(_grid_points(rows + 1, cols)[0]), BOARD) is None
+    # a stray junction where a corner is expected could be taken for it: not for the shortcut
+    stray = pts[cells.tolist().index([0, 3])] + [3.0, 1.5]
+    assert _junction_lattice(_junctions(np.vstack([pts, stray])), BOARD) is None
+    # the lattice's rows and columns must be smooth: a lens's bend and the junctions' pixel error
+    # pass, a kink (a stray taken at a border cell, as a wrong step can do) does not
+    from stereo_fisheye.detect.checkerboard.lattice import _is_smooth
+
+    grid = np.full((rows, cols, 2), np.nan)
+    grid[cells[:, 0], cells[:, 1]] = pts + np.random.default_rng(1).uniform(-1, 1, pts.shape)
+    assert _is_smooth(grid) and _is_smooth(grid.transpose(1, 0, 2))
+    grid[0, 3] += [0.0, -12.0]  # 0.6 of a step off its row
+    assert not _is_smooth(grid.transpose(1, 0, 2))
+
+
+def test_junction_lattice_and_opencv_lattice_give_one_detection(random_scenes, rolled, monkeypatch):
+    # the shortcut serves every rendered whole board; forced off, OpenCV's lattice gives the same
+    # corners and ids (the refinement starts from either)
+    from stereo_fisheye.detect.checkerboard import detector
+
+    scenes = [*random_scenes, *rolled.values()]
+    fast = [detect_checkerboard_verbose(sc.image, BOARD) for sc in scenes]
+    assert all(info["method"] == "junctions" for _, info in fast)
+    monkeypatch.setattr(detector, "_junction_lattice", lambda found, target: None)
+    for (d, _), sc in zip(fast, scenes):
+        slow, info = detect_checkerboard_verbose(sc.image, BOARD)
+        assert info["method"] != "junctions"  # OpenCV's, or our grower's where OpenCV fails
+        assert np.array_equal(slow.ids, d.ids)
+        assert np.abs(slow.points - d.points).max() < 0.05
+        assert np.abs(_errors(d, sc.q, BOARD)[0]).max() < 0.2

@@ -118,6 +118,32 @@ def test_board_box_holds_every_corner_of_the_real_boards(mono, stereo, target):
     assert n_box >= 0.9 * n_all, (n_box, n_all)
 
 
+def test_junction_lattice_agrees_with_opencvs_on_the_real_boards(mono, stereo, target, monkeypatch):
+    # the shortcut that links the board's X junctions must serve most whole boards of captures we
+    # did not make, and give the corners and ids that OpenCV's lattice gives, up to the few
+    # hundredths of a pixel by which the refinement depends on where it starts
+    from stereo_fisheye.detect.checkerboard import detector
+
+    n_fast, n_all, moved, more = 0, 0, [], 0
+    for (dets, names), folder in zip((mono, *stereo), (MONO, LEFT, RIGHT)):
+        for d, n in zip(dets, names):
+            n_all += 1
+            if d is None or d.info["method"] != "junctions":
+                continue
+            n_fast += 1
+            with monkeypatch.context() as m:
+                m.setattr(detector, "_junction_lattice", lambda found, target: None)
+                slow = sf.detect_checkerboard(read_image(folder / n, grey=True), target)
+            assert slow is not None and set(slow.ids) <= set(d.ids), n
+            if len(d) > len(slow):  # a corner more moves its neighbours' board-frame fit
+                more += 1
+                continue
+            moved.append(np.abs(d.points - slow.points).max())
+    assert n_fast >= 0.75 * n_all, (n_fast, n_all)
+    assert more <= 2  # the shortcut may find a corner that OpenCV's start lost, rarely
+    assert np.percentile(moved, 90) < 0.05 and max(moved) < 0.15, np.percentile(moved, [50, 90, 100])
+
+
 def test_cli_calibrate_mono_set(tmp_path, capsys):
     out = tmp_path / "mono.json"
     rc = main(["calibrate", "--images", str(MONO), "--target", str(TARGET), "-o", str(out), "--no-redetect"])

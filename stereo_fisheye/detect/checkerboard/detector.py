@@ -12,10 +12,11 @@ from ...targets import CheckerboardTarget
 from ..detection import Detection
 from .label import _label
 from .lattice import (
-    _board_box,
+    _board_junctions,
     _board_edges,
     _corner_colours,
     _grow_lattice,
+    _junction_lattice,
     _Lattice,
     _opencv_lattice,
     _prepare,
@@ -113,7 +114,10 @@ def detect_checkerboard_verbose(
         diag["reason"] = "blank image"
         return None, diag
     smooth = cv2.GaussianBlur(grey, (0, 0), 1.0)
-    lat = _opencv_lattice(g8, target, slow=False, box=_board_box(grey, target.n_points))
+    found = _board_junctions(grey, target.n_points)
+    lat = None if found is None else _junction_lattice(found, target)
+    if lat is None:
+        lat = _opencv_lattice(g8, target, slow=False, box=None if found is None else found.box())
     if lat is None:
         lat = _own_lattice(smooth, target, camera)
         if lat is None or len(lat.pts) < target.n_points:

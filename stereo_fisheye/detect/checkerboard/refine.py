@@ -342,6 +342,7 @@ def _complete_lattice(smooth: np.ndarray, lat: "_Lattice", max_extent: int, roun
 
 
 SUBPIX_ITERS, SUBPIX_EPS = 20, 0.01  # the first pass (cv2.cornerSubPix): iterations, step (px)
+REFIT_PX = 1.5  # a board-frame fit that moves a corner this far (px) from its first pass is done again
 
 
 def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
@@ -362,6 +363,13 @@ def _refine_corners(smooth: np.ndarray, lat: "_Lattice", camera=None):
     r2 = np.clip(np.round(0.38 * sp), 2, 9).astype(int)
     lm = _LatticeMap(_Lattice(lat.ij, first, lat.method, lat.edges))
     pts, ok2, s2 = _refine(smooth, first, spacing, lm, radius=r2)
+    fitted = ok2 & lm.good
+    if np.any(fitted & (np.hypot(*(pts - first).T) > REFIT_PX)):
+        # a first pass that was off (a start the image-frame pass could not reach) bent the map of
+        # its neighbourhood: map and fit again from the fitted corners
+        first = np.where(fitted[:, None], pts, first)
+        lm = _LatticeMap(_Lattice(lat.ij, first, lat.method, lat.edges))
+        pts, ok2, s2 = _refine(smooth, first, spacing, lm, radius=r2)
     use = ok2 & lm.good
     ok = use.copy()
     strength = np.where(use, s2, 0.0)
