@@ -64,3 +64,37 @@ def test_many_pixels_unproject_as_few_do():
     both = np.isfinite(many[:, 0])
     assert np.array_equal(both, np.isfinite(few[:, 0]))
     assert np.abs(many[both] - few[both]).max() < 1e-12
+
+
+@pytest.mark.parametrize("name", LENSES)
+def test_ray_table_gives_the_rays_of_the_solve(name):
+    # many pixels unproject through a table of sin and cos of theta against r (no solve, no
+    # trigonometry); the rays must be those of the solved theta to 1e-13 wherever theta is well
+    # determined by r, the same pixels must be valid, and the cells near a flat end of r(theta)
+    # (theta ~ sqrt there, no cubic holds it) must be left to the solve
+    from stereo_fisheye.models.base import RAY_TABLE_TOL
+
+    cam = sf.CameraModel("kannala_brandt", LENSES[name] + [300.0, 300.0, 640.0, 480.0], image_size=(1280, 960))
+    lens, p = cam.lens, cam.params
+    tmax = lens.theta_limit(p)
+    rng = np.random.default_rng(3)
+    theta = np.concatenate([rng.uniform(0, tmax * 1.02, 60_000), [0.0, 1e-9, tmax]])
+    rd = lens.radius(np.minimum(theta, tmax), p) * np.where(theta > tmax, 1.01, 1.0)
+    phi = rng.uniform(0, 2 * np.pi, rd.size)
+    q = np.stack([640 + 300 * rd * np.cos(phi), 480 + 300 * rd * np.sin(phi)], 1)
+    v, valid = lens.unproject(q, p)
+    assert rd.size >= TABLE_MIN_POINTS
+    th = lens.inverse_radius(rd, p)
+    ref = np.stack([np.sin(th) * np.cos(phi), np.sin(th) * np.sin(phi), np.cos(th)], 1)
+    assert np.array_equal(valid, np.isfinite(th)) and (~valid).sum() > 0
+    # theta from r is good to 1e-13 / r' (the solve's own tolerance is in r): compare rays where r'
+    # is not small, and everywhere in r
+    steep = valid & (lens.radius_derivative(np.nan_to_num(th), p) > 0.1)
+    assert np.abs(v - ref)[steep].max() < 2 * RAY_TABLE_TOL
+    back = lens.radius(np.arctan2(np.hypot(v[valid, 0], v[valid, 1]), v[valid, 2]), p)
+    assert np.abs(back - rd[valid]).max() < 1e-12
+    assert np.allclose(np.linalg.norm(v[valid], axis=1), 1.0, atol=1e-12)
+    good = lens._ray_table(p[:5], p)[3]
+    assert good[:len(good) // 2].all()  # the steep half of the range is served by the table
+    if name == "flat end":
+        assert not good[-1]  # r' = 0 at the limit: the solve answers there

@@ -270,6 +270,29 @@ def test_classic_unit_radius_is_the_registry_formula():
         classic_unit_radius("kannala_brandt", th)
 
 
+@pytest.mark.parametrize("name", ["perspective", "stereographic", "equisolid", "orthographic"])
+def test_closed_form_rays_are_the_inverse_s(name):
+    # these classics unproject by half-angle identities (no inverse trigonometry); the rays must be
+    # those of theta = g^-1(r), valid at the same pixels, on the axis and at the end of the range
+    import dataclasses
+
+    from stereo_fisheye.models.radial import RadialModel
+
+    m = get_model(name)
+    assert m._radial.ray is not None
+    by_theta = RadialModel(m.name, m.radial_names, dataclasses.replace(m._radial, ray=None))
+    p = np.array([1.3, 300.0, 303.0, 641.2, 479.6])
+    rng = np.random.default_rng(0)
+    rim = 641.2 + 300.0 * 1.3 * float(classic_unit_radius(name, np.array([m.theta_limit(p)]))[0])
+    q = np.concatenate([rng.uniform(-3000, 4000, (20_000, 2)), [[641.2, 479.6], [rim, 479.6]]])
+    q = q[np.isfinite(q).all(1)]
+    a, va = m.unproject(q, p)
+    b, vb = by_theta.unproject(q, p)
+    assert np.array_equal(va, vb) and va.sum() > 100
+    assert np.abs(a - b)[va].max() < 1e-14
+    assert np.allclose(a[-2], [0, 0, 1])
+
+
 def test_models_pickle_as_their_registry_entries():
     """A model crosses to another process (the rig calibration's forked sides) as its registry entry; a
     memoising copy (the solver's) pickles to the entry too and never changes it."""

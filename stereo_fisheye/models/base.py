@@ -204,6 +204,72 @@ def inverse_table(f, df, tmax: float, nodes: int = 4096) -> tuple[float, np.ndar
     return fmax, _bracketed_newton(f, df, np.linspace(0.0, fmax, nodes), tmax)
 
 
+RAY_TABLE_TOL = 1e-13  # a ray table's cell serves where its cubics are this close to the solve
+
+
+def ray_table(f, df, tmax: float, nodes: int = 4096) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """``(f(tmax), h, coef, good)``: sin(theta) and cos(theta) as functions of ``r = f(theta)`` on
+    [0, f(tmax)], one cubic per cell of width ``h`` (``nodes - 1`` cells): ``coef`` (cells, 8) holds
+    the Hermite cubics in the cell's own coordinate (powers 0-3 of sin, then of cos), from the
+    values and the derivatives d/dr = (cos, -sin) theta'(r), theta'(r) = 1 / f'(theta), at the
+    nodes.  ``good`` (cells,) marks the cells whose cubics agree with the safeguarded solve to
+    ``RAY_TABLE_TOL`` at a quarter, half and three quarters of the cell (not those near a flat end
+    of f, where theta(r) has a square-root singularity): :func:`tabulated_ray`.  Built once per
+    parameter vector."""
+    fmax, th = inverse_table(f, df, tmax, nodes)
+    h = fmax / (nodes - 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dth = h / df(th)  # d theta per cell width
+    sn, cs = np.sin(th), np.cos(th)
+    coef = np.concatenate([_hermite(sn, cs * dth), _hermite(cs, -sn * dth)], 1)
+    good = np.all(np.isfinite(coef), 1)
+    t = np.array([0.25, 0.5, 0.75])
+    theta = _bracketed_newton(f, df, ((np.arange(nodes - 1)[:, None] + t) * h).ravel(), tmax).reshape(-1, 3)
+    with np.errstate(invalid="ignore"):
+        err = np.maximum(np.abs(_cubic(coef[:, None, :4], t) - np.sin(theta)),
+                         np.abs(_cubic(coef[:, None, 4:], t) - np.cos(theta)))
+        good &= np.all(err <= RAY_TABLE_TOL, 1)
+    return fmax, h, coef, good
+
+
+def _hermite(v: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Per cell, the cubic's coefficients (powers 0-3 of t in [0, 1]) through the values ``v`` and
+    the derivatives per cell ``d`` at both ends."""
+    v0, v1, d0, d1 = v[:-1], v[1:], d[:-1], d[1:]
+    return np.stack([v0, d0, 3 * (v1 - v0) - 2 * d0 - d1, 2 * (v0 - v1) + d0 + d1], 1)
+
+
+def _cubic(c: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return c[..., 0] + t * (c[..., 1] + t * (c[..., 2] + t * c[..., 3]))
+
+
+def tabulated_ray(r: np.ndarray, table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(sin(theta), cos(theta), served)`` at ``r`` from a :func:`ray_table`: one row look-up and
+    two cubics a point, no trigonometric call; ``served`` False where the table cannot answer (NaN
+    or negative r, r beyond f(tmax), a cell near a flat end): there the values are not to be used."""
+    fmax, h, coef, good = table
+    cells = coef.shape[0]
+    with np.errstate(invalid="ignore"):
+        x = r * (1.0 / h)
+        served = (x >= 0) & (x <= cells)
+    x = np.where(served, x, 0.0)
+    i = np.minimum(x.astype(np.intp), cells - 1)
+    t = x - i
+    c = np.take(coef, i, axis=0)  # (take: 4 x faster than fancy indexing here)
+    served &= np.take(good, i)
+    sn = c[..., 3] * t  # Horner, in place
+    for k in (2, 1, 0):
+        sn += c[..., k]
+        if k:
+            sn *= t
+    cs = c[..., 7] * t
+    for k in (6, 5, 4):
+        cs += c[..., k]
+        if k > 4:
+            cs *= t
+    return sn, cs, served
+
+
 def tabulated_newton(f, df, target: np.ndarray, tmax: float, table: tuple[float, np.ndarray],
                      steps: int = 2, tol: float = 1e-12, fdf=None) -> np.ndarray:
     """Solve f(t) = target on [0, tmax] as :func:`_bracketed_newton` does, for many points at once.

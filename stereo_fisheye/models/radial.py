@@ -43,7 +43,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import ModelError
-from .base import COMMON_PARAMS, LensModel, _bracketed_newton, inverse_table, tabulated_newton
+from .base import COMMON_PARAMS, LensModel, _bracketed_newton, inverse_table, ray_table, tabulated_newton, tabulated_ray
 from .registry import REGISTRY, register_model
 
 KB_MAX_TERMS = 5
@@ -59,6 +59,9 @@ class _Radial:
     inverse: Callable[[np.ndarray, np.ndarray, float], np.ndarray] | None  # (r, params, theta_max)
     limit: Callable[[np.ndarray], float]
     r_and_dr: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None  # both at once
+    # (r, params) -> (sin(theta) / r, cos(theta)) without theta (no inverse trigonometry), NaN where
+    # r has no theta; only where that is cheaper than the inverse and two trigonometric calls
+    ray: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
 
 
 class RadialModel(LensModel):
@@ -218,18 +221,37 @@ class RadialModel(LensModel):
         xd = (q[..., 0] - u0) / mu
         yd = (q[..., 1] - v0) / mv
         rd = np.sqrt(xd * xd + yd * yd)
-        theta = self.inverse_radius(rd, params)  # NaN outside the valid range
-        valid = np.isfinite(theta)
+        if self._radial.ray is not None:  # the ray in closed form (sin(theta) / r stays finite on the axis)
+            s, cz = self._radial.ray(rd, kr)
+            valid = np.isfinite(s) & np.isfinite(rd)  # (an infinite radius gives s = 0)
+            v = np.empty(q.shape[:-1] + (3,))
+            np.multiply(s, xd, out=v[..., 0])
+            np.multiply(s, yd, out=v[..., 1])
+            v[..., 2] = cz
+            if not valid.all():
+                v[~valid] = np.nan
+            return v, valid
+        if self._radial.inverse is None and rd.size >= TABLE_MIN_POINTS:
+            # many pixels: sin and cos of theta straight from a table of r (no solve, no trigonometry)
+            sn, cz, served = tabulated_ray(rd, self._ray_table(kr, params))
+            if not served.all():  # beyond the range, or near a flat end of r(theta)
+                theta = self.inverse_radius(rd[~served], params)
+                sn[~served], cz[~served] = np.sin(theta), np.cos(theta)
+        else:
+            theta = self.inverse_radius(rd, params)  # NaN outside the valid range
+            sn, cz = np.sin(theta), np.cos(theta)
+        valid = np.isfinite(cz)
         v = np.empty(q.shape[:-1] + (3,))
         with np.errstate(invalid="ignore", divide="ignore"):
-            s = np.sin(theta) / rd  # sin(theta) * (cos phi, sin phi) = s * (xd, yd)
+            s = sn / rd  # sin(theta) * (cos phi, sin phi) = s * (xd, yd)
         np.multiply(s, xd, out=v[..., 0])
         np.multiply(s, yd, out=v[..., 1])
-        np.cos(theta, out=v[..., 2])
+        v[..., 2] = cz
         centre = rd == 0
         if centre.any():  # the principal point: the optical axis
             v[centre] = (0.0, 0.0, 1.0)
-        v[~valid] = np.nan
+        if not valid.all():
+            v[~valid] = np.nan
         return v, valid
 
     def inverse_radius(self, rd: np.ndarray, params: np.ndarray) -> np.ndarray:
@@ -256,6 +278,17 @@ class RadialModel(LensModel):
         return th
 
 
+    def _ray_table(self, kr: np.ndarray, params: np.ndarray):
+        key = ("ray", self.name, kr.tobytes())
+        table = _TABLES.get(key)
+        if table is None:
+            if len(_TABLES) >= 32:
+                _TABLES.clear()
+            f = functools.partial(self._radial.r, k=kr)
+            df = functools.partial(self._radial.dr_dtheta, k=kr)
+            table = _TABLES[key] = ray_table(f, df, self.theta_limit(params))
+        return table
+
     def _table(self, kr: np.ndarray, tmax: float, f, df) -> tuple[float, np.ndarray]:
         key = (self.name, kr.tobytes(), tmax)
         table = _TABLES.get(key)
@@ -269,14 +302,17 @@ class RadialModel(LensModel):
 # inverse tables of r(theta), per (model, radial parameters, theta limit): one is built the first
 # time an unprojection has at least TABLE_MIN_POINTS pixels (a map, a triangulation), then reused
 TABLE_MIN_POINTS = 4096
-_TABLES: dict[tuple, tuple[float, np.ndarray]] = {}
+_TABLES: dict[tuple, tuple] = {}  # (and ray tables: base.ray_table)
 
 
 def _const(v: float) -> Callable[[np.ndarray], float]:
     return lambda k: v if k[0] > 0 else 0.0
 
 
-def _classic(name: str, r, drdt, inv, limit: float, doc: str) -> RadialModel:
+def _classic(name: str, r, drdt, inv, limit: float, doc: str, ray=None) -> RadialModel:
+    """A one-parameter model r = f g(theta): ``r``, ``drdt``, ``inv`` are g, g' and g^-1 (NaN beyond
+    the range); ``ray(x)``, where given, is ``(sin(theta) / x, cos(theta))`` at x = g(theta), NaN
+    beyond the range (the ray by half-angle identities: no trigonometric call at all)."""
     return RadialModel(
         name,
         ("f",),
@@ -286,9 +322,45 @@ def _classic(name: str, r, drdt, inv, limit: float, doc: str) -> RadialModel:
             dr_dparams=lambda t, k: r(t)[..., None],
             inverse=lambda rd, k, tmax: inv(rd / k[0]),
             limit=_const(limit),
+            ray=None if ray is None else (lambda rd, k: _scaled_ray(ray, rd, k[0])),
         ),
         doc,
     )
+
+
+def _scaled_ray(ray, rd: np.ndarray, f: float) -> tuple[np.ndarray, np.ndarray]:
+    s, c = ray(rd / f)
+    return s / f, c
+
+
+def _root_or_nan(a: np.ndarray) -> np.ndarray:
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(np.where(a >= 0, a, np.nan))
+
+
+def _perspective_ray(x):  # tan(theta) = x
+    s = 1.0 / np.sqrt(1.0 + x * x)
+    return s, s
+
+
+def _stereographic_ray(x):  # tan(theta / 2) = x / 2
+    t2 = 0.25 * x * x
+    s = 1.0 / (1.0 + t2)
+    return s, (1.0 - t2) * s
+
+
+_EQUISOLID_RIM = np.cos(np.pi / 2) ** 2  # cos^2(theta / 2) at theta = pi in floating point (3.7e-33)
+
+
+def _equisolid_ray(x):  # sin(theta / 2) = x / 2: sin(theta) = x cos(theta / 2), cos(theta) = 1 - x^2 / 2
+    c2 = 1.0 - 0.25 * x * x  # cos^2(theta / 2), < 0 beyond theta = pi
+    # at the rim (x rounds to 2) the ray keeps its azimuth, as sin(pi) > 0 keeps it in floating point
+    return _root_or_nan(np.where(c2 >= 0, np.maximum(c2, _EQUISOLID_RIM), c2)), 2.0 * c2 - 1.0
+
+
+def _orthographic_ray(x):  # sin(theta) = x
+    c = _root_or_nan(1.0 - x * x)
+    return np.where(np.isfinite(c), 1.0, np.nan), c
 
 
 _HALF_PI = np.pi / 2
@@ -297,12 +369,14 @@ _HALF_PI = np.pi / 2
 PERSPECTIVE = _classic(
     "perspective", np.tan, lambda t: 1.0 / np.cos(t) ** 2, np.arctan,
     np.nextafter(_HALF_PI, 0), "central projection r = f tan(theta) (eq 4), valid below 90 degrees",
+    ray=_perspective_ray,
 )
 
 
 STEREOGRAPHIC = _classic(
     "stereographic", lambda t: 2 * np.tan(t / 2), lambda t: 1.0 / np.cos(t / 2) ** 2,
     lambda x: 2 * np.arctan(x / 2), np.nextafter(np.pi, 0), "r = 2 f tan(theta / 2) (eq 5)",
+    ray=_stereographic_ray,
 )
 
 
@@ -314,12 +388,13 @@ EQUIDISTANT = _classic(
 EQUISOLID = _classic(
     "equisolid", lambda t: 2 * np.sin(t / 2), lambda t: np.cos(t / 2),
     lambda x: 2 * np.arcsin(np.where(x <= 2, x / 2, np.nan)), np.pi, "r = 2 f sin(theta / 2) (eq 7)",
+    ray=_equisolid_ray,
 )
 
 
 ORTHOGRAPHIC = _classic(
     "orthographic", np.sin, np.cos, lambda x: np.arcsin(np.where(x <= 1, x, np.nan)), _HALF_PI,
-    "r = f sin(theta) (eq 8)",
+    "r = f sin(theta) (eq 8)", ray=_orthographic_ray,
 )
 
 
