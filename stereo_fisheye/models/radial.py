@@ -29,6 +29,12 @@ the focal length (the paper uses mm) and ``mu, mv`` in pixels per that unit, so 
 Functions never return sentinels: a point outside a model's valid range projects to NaN and
 ``valid`` is False; a pixel outside the image of the valid range unprojects to a NaN ray.
 
+Unprojection needs ``sin(theta) / r`` and ``cos(theta)`` of a radius.  The perspective,
+stereographic, equisolid and orthographic models give them by half-angle identities, with no
+trigonometric call (``_Radial.ray``); the others solve ``r(theta) = r`` (a safeguarded Newton solve)
+and, for arrays of at least ``TABLE_MIN_POINTS`` pixels, read both from a table of Hermite cubics
+against ``r`` checked against that solve (:func:`~stereo_fisheye.models.base.ray_table`).
+
 Adding a model is registering one :class:`~stereo_fisheye.models.base.LensModel` instance
 (:func:`~stereo_fisheye.models.registry.register_model`); the conformance test
 (``tests/test_conformance.py``) runs every public path over every entry.
