@@ -335,7 +335,8 @@ def test_numpy_loop_alone_meets_the_accuracy(random_scenes, monkeypatch):
 
 
 def test_board_box_holds_the_board_and_refuses_clutter(rolled):
-    from stereo_fisheye.detect.checkerboard.lattice import _board_box, _prepare
+    from stereo_fisheye.detect.checkerboard.junctions import _board_box
+    from stereo_fisheye.detect.checkerboard.lattice import _prepare
 
     for sc in rolled.values():
         grey, _ = _prepare(sc.image)
@@ -380,13 +381,13 @@ def _nearest_distance(a, b):
 
 
 def _junctions(pts):
-    from stereo_fisheye.detect.checkerboard.lattice import _Junctions
+    from stereo_fisheye.detect.checkerboard.junctions import _Junctions
 
     return _Junctions(np.asarray(pts, float), 20.0, (280, 400))
 
 
 def test_junction_lattice_links_a_whole_board_or_nothing():
-    from stereo_fisheye.detect.checkerboard.lattice import JUNCTION_MISSING, _junction_lattice
+    from stereo_fisheye.detect.checkerboard.junctions import JUNCTION_MISSING, _junction_lattice
 
     rows, cols = BOARD.rows, BOARD.cols
     pts, cells = _grid_points(rows, cols)
@@ -411,7 +412,7 @@ def test_junction_lattice_links_a_whole_board_or_nothing():
     assert _junction_lattice(_junctions(np.vstack([pts, stray])), BOARD) is None
     # the lattice's rows and columns must be smooth: a lens's bend and the junctions' pixel error
     # pass, a kink (a stray taken at a border cell, as a wrong step can do) does not
-    from stereo_fisheye.detect.checkerboard.lattice import _is_smooth
+    from stereo_fisheye.detect.checkerboard.junctions import _is_smooth
 
     grid = np.full((rows, cols, 2), np.nan)
     grid[cells[:, 0], cells[:, 1]] = pts + np.random.default_rng(1).uniform(-1, 1, pts.shape)

@@ -23,11 +23,15 @@ LENSES = {
 }
 
 
+def _camera(name):
+    """The 1280 x 960 camera of lens ``name``, its model, parameters and theta limit."""
+    cam = sf.CameraModel("kannala_brandt", LENSES[name] + [300.0, 300.0, 640.0, 480.0], image_size=(1280, 960))
+    return cam, cam.lens, cam.params, cam.lens.theta_limit(cam.params)
+
+
 @pytest.mark.parametrize("name", LENSES)
 def test_theta_comes_back_from_its_radius(name):
-    cam = sf.CameraModel("kannala_brandt", LENSES[name] + [300.0, 300.0, 640.0, 480.0], image_size=(1280, 960))
-    lens, p = cam.lens, cam.params
-    tmax = lens.theta_limit(p)
+    cam, lens, p, tmax = _camera(name)
     rng = np.random.default_rng(1)
     theta = np.concatenate([rng.uniform(0, tmax, 50_000), tmax * (1 - np.logspace(-12, -1, 200)), [0.0, tmax]])
     r = lens.radius(theta, p)
@@ -74,9 +78,7 @@ def test_ray_table_gives_the_rays_of_the_solve(name):
     # (theta ~ sqrt there, no cubic holds it) must be left to the solve
     from stereo_fisheye.models.base import RAY_TABLE_TOL
 
-    cam = sf.CameraModel("kannala_brandt", LENSES[name] + [300.0, 300.0, 640.0, 480.0], image_size=(1280, 960))
-    lens, p = cam.lens, cam.params
-    tmax = lens.theta_limit(p)
+    cam, lens, p, tmax = _camera(name)
     rng = np.random.default_rng(3)
     theta = np.concatenate([rng.uniform(0, tmax * 1.02, 60_000), [0.0, 1e-9, tmax]])
     rd = lens.radius(np.minimum(theta, tmax), p) * np.where(theta > tmax, 1.01, 1.0)

@@ -98,7 +98,8 @@ def test_board_box_holds_every_corner_of_the_real_boards(mono, stereo, target):
     # cannot be drawn the whole image is searched, which must stay rare
     from scipy.spatial import cKDTree
 
-    from stereo_fisheye.detect.checkerboard.lattice import _board_box, _prepare
+    from stereo_fisheye.detect.checkerboard.junctions import _board_box
+    from stereo_fisheye.detect.checkerboard.lattice import _prepare
 
     n_box = n_all = 0
     for (dets, names), folder in zip((mono, *stereo), (MONO, LEFT, RIGHT)):

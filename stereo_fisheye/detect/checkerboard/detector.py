@@ -11,12 +11,11 @@ from ...errors import InputError
 from ...targets import CheckerboardTarget
 from ..detection import Detection
 from .label import _label
+from .junctions import _board_junctions, _junction_lattice
 from .lattice import (
-    _board_junctions,
     _board_edges,
     _corner_colours,
     _grow_lattice,
-    _junction_lattice,
     _Lattice,
     _opencv_lattice,
     _prepare,
