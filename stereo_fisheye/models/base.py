@@ -240,7 +240,13 @@ def _hermite(v: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 
 def _cubic(c: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return c[..., 0] + t * (c[..., 1] + t * (c[..., 2] + t * c[..., 3]))
+    """``c[..., 0] + c[..., 1] t + c[..., 2] t^2 + c[..., 3] t^3`` (Horner, in place: one array)."""
+    out = c[..., 3] * t
+    for k in (2, 1, 0):
+        out += c[..., k]
+        if k:
+            out *= t
+    return out
 
 
 def tabulated_ray(r: np.ndarray, table) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -257,17 +263,7 @@ def tabulated_ray(r: np.ndarray, table) -> tuple[np.ndarray, np.ndarray, np.ndar
     t = x - i
     c = np.take(coef, i, axis=0)  # (take: 4 x faster than fancy indexing here)
     served &= np.take(good, i)
-    sn = c[..., 3] * t  # Horner, in place
-    for k in (2, 1, 0):
-        sn += c[..., k]
-        if k:
-            sn *= t
-    cs = c[..., 7] * t
-    for k in (6, 5, 4):
-        cs += c[..., k]
-        if k > 4:
-            cs *= t
-    return sn, cs, served
+    return _cubic(c[..., :4], t), _cubic(c[..., 4:], t), served
 
 
 def tabulated_newton(f, df, target: np.ndarray, tmax: float, table: tuple[float, np.ndarray],

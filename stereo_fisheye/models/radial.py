@@ -283,7 +283,6 @@ class RadialModel(LensModel):
         th[bad] = np.nan
         return th
 
-
     def _ray_table(self, kr: np.ndarray, params: np.ndarray):
         key = ("ray", self.name, kr.tobytes())
         table = _TABLES.get(key)

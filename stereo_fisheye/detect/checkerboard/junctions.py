@@ -187,7 +187,8 @@ def _fill_and_snap(grid: np.ndarray, x: np.ndarray, tree, used: list) -> bool:
         if len(empty) == 0 or not free.any():
             grid[...] = trial
             return True
-        reach = JUNCTION_TOL * np.nanmedian(np.hypot(*np.diff(trial, axis=0).transpose(2, 0, 1)))
+        steps = [np.hypot(*np.diff(trial, axis=a).reshape(-1, 2).T) for a in (0, 1)]
+        reach = JUNCTION_TOL * float(np.median(np.concatenate(steps)))  # of a step along either axis
         d, k = tree.query(trial[empty[:, 0], empty[:, 1]])
         taken = False
         for (a, b), dk, kk in zip(empty.tolist(), d, k):
