@@ -387,7 +387,7 @@ def _junctions(pts):
 
 
 def test_junction_lattice_links_a_whole_board_or_nothing():
-    from stereo_fisheye.detect.checkerboard.junctions import JUNCTION_MISSING, _junction_lattice
+    from stereo_fisheye.detect.checkerboard.junctions import _junction_lattice, most_missing
 
     rows, cols = BOARD.rows, BOARD.cols
     pts, cells = _grid_points(rows, cols)
@@ -399,8 +399,11 @@ def test_junction_lattice_links_a_whole_board_or_nothing():
     ij_true = np.array([truth[tuple(np.round(p, 6))] for p in lat.pts])
     a, b = np.nonzero(np.abs(lat.ij[:, None] - lat.ij[None]).sum(2) == 1)
     assert np.all(np.abs(ij_true[a] - ij_true[b]).sum(1) == 1)
-    # corners that show no junction (at most JUNCTION_MISSING) are placed where their neighbours say
-    gone = [0, 9, 17, len(pts) - 1][:JUNCTION_MISSING]
+    # corners that show no junction (at most most_missing: 2 of this board's 35) are placed where
+    # their neighbours say
+    assert most_missing(BOARD) == 2 and most_missing(sf.CheckerboardTarget(6, 8, 0.03)) == 4
+    assert most_missing(sf.CheckerboardTarget(3, 3, 0.03)) == 0
+    gone = [0, 17, 9, len(pts) - 1][:most_missing(BOARD)]
     lat = _junction_lattice(_junctions(np.delete(pts, gone, 0)), BOARD)
     assert lat is not None and len(lat.pts) == BOARD.n_points
     assert np.max(_nearest_distance(lat.pts, pts)) < 0.1 * 20.0  # well within the refinement's window

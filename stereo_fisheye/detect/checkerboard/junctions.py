@@ -124,7 +124,15 @@ def _linked_groups(n: int, pairs: np.ndarray) -> np.ndarray:
 JUNCTION_SEEDS = 3  # junctions nearest the group's centre tried as the lattice's seed
 JUNCTION_TOL = 0.3  # a predicted corner takes the nearest junction within this share of a step
 JUNCTION_MISSING = 4  # most corners of a whole board that may show no junction (placed by prediction)
+JUNCTION_MISSING_SHARE = 12  # ... and at most one in this many of the target's corners (none below 12)
 JUNCTION_BEND = 0.35  # most a lattice row may bend at a corner, as a share of its step (see below)
+
+
+def most_missing(target: CheckerboardTarget) -> int:
+    """How many of ``target``'s corners a lattice linked from junctions may place by prediction:
+    ``JUNCTION_MISSING``, and at most one in ``JUNCTION_MISSING_SHARE`` (a small board is mostly
+    border, where a prediction extrapolates)."""
+    return min(JUNCTION_MISSING, target.n_points // JUNCTION_MISSING_SHARE)
 
 
 def _junction_lattice(found: _Junctions, target: CheckerboardTarget) -> _Lattice | None:
@@ -137,7 +145,7 @@ def _junction_lattice(found: _Junctions, target: CheckerboardTarget) -> _Lattice
     ``JUNCTION_TOL`` of a step (along a row, the prediction carries the row's bend on from the two
     corners before).  Two junctions within reach of one prediction, a junction placed at two cells,
     or two junctions at one cell end the try.  A lattice is returned only where it spans the target's exact rows x cols,
-    at most ``JUNCTION_MISSING`` of the target's corners are not reached (each is placed where its
+    at most ``most_missing(target)`` of the target's corners are not reached (each is placed where its
     neighbours on both sides predict, or at a free junction within reach of that, for the
     refinement to find or drop), and its rows and
     columns are smooth (every second difference along them within ``JUNCTION_BEND`` of the step:
@@ -148,7 +156,7 @@ def _junction_lattice(found: _Junctions, target: CheckerboardTarget) -> _Lattice
     from scipy.spatial import cKDTree
 
     x = found.pts
-    need = target.n_points - JUNCTION_MISSING
+    need = target.n_points - most_missing(target)
     if len(x) < need:
         return None
     tree = cKDTree(x)
