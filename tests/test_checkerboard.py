@@ -439,3 +439,13 @@ def test_junction_lattice_and_opencv_lattice_give_one_detection(random_scenes, r
         assert np.array_equal(slow.ids, d.ids)
         assert np.abs(slow.points - d.points).max() < 0.05
         assert np.abs(_errors(d, sc.q, BOARD)[0]).max() < 0.2
+
+
+def test_percentiles_from_one_partition_are_numpys():
+    # the ring test's and the image-circle mask's percentiles come from one partial sort
+    from stereo_fisheye.detect.checkerboard.lattice import _percentiles_last_axis
+
+    a = np.random.default_rng(0).normal(size=(7, 48)).astype(np.float32)
+    for got, q in zip(_percentiles_last_axis(a, (0, 10, 90, 99, 100)), (0, 10, 90, 99, 100)):
+        assert np.allclose(got, np.percentile(a.astype(np.float64), q, axis=-1), rtol=0, atol=1e-12)
+    assert float(_percentiles_last_axis(a[0], (50,))[0]) == float(np.median(a[0].astype(np.float64)))

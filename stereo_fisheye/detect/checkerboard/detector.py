@@ -18,6 +18,7 @@ from .lattice import (
     _grow_lattice,
     _Lattice,
     _opencv_lattice,
+    _percentiles_last_axis,
     _prepare,
     _ring_test,
     _saddle_candidates,
@@ -258,12 +259,8 @@ def _image_circle_mask(smooth: np.ndarray, step: int = CIRCLE_MASK_STEP) -> np.n
     import cv2
 
     sub = smooth[::step, ::step]
-    ref = smooth[::4, ::4].ravel()
-    k = 0.99 * (ref.size - 1)  # the 99th percentile (linear, as np.percentile) from one partition
-    lo = int(k)
-    part = np.partition(ref, (lo, min(lo + 1, ref.size - 1)))
-    p99 = float(part[lo]) + (k - lo) * float(part[min(lo + 1, ref.size - 1)] - part[lo])
-    dark = sub < 0.08 * p99
+    (p99,) = _percentiles_last_axis(smooth[::4, ::4].ravel(), (99,))
+    dark = sub < 0.08 * float(p99)
     # keep only large dark regions touching the border (the area outside the image circle)
     n, lab = cv2.connectedComponents(dark.view(np.uint8), connectivity=4)
     h, w = sub.shape

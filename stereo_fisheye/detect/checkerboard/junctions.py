@@ -143,13 +143,13 @@ def _junction_lattice(found: _Junctions, target: CheckerboardTarget) -> _Lattice
     four neighbours one step away, the step measured to a neighbour already placed where there is
     one (so it bends with the lens), and a prediction takes the nearest junction within
     ``JUNCTION_TOL`` of a step (along a row, the prediction carries the row's bend on from the two
-    corners before).  Two junctions within reach of one prediction, a junction placed at two cells,
-    or two junctions at one cell end the try.  A lattice is returned only where it spans the target's exact rows x cols,
-    at most ``most_missing(target)`` of the target's corners are not reached (each is placed where its
+    corners before).  Two junctions within reach of one prediction, or a junction reached at two
+    cells, end the try.  A lattice is returned only where it spans the target's exact rows x cols,
+    at most ``most_missing(target)`` of its corners were not reached (each is placed where its
     neighbours on both sides predict, or at a free junction within reach of that, for the
-    refinement to find or drop), and its rows and
-    columns are smooth (every second difference along them within ``JUNCTION_BEND`` of the step:
-    a stray junction taken at a border cell is not).  Anything else is left to OpenCV's search.
+    refinement to find or drop), and its rows and columns are smooth (every second difference
+    along them within ``JUNCTION_BEND`` of the step: a stray junction taken at a border cell is
+    not).  Anything else is left to OpenCV's search.
     About 1 ms a board (plain Python: a board is a few dozen corners), where OpenCV's search takes
     3 ms on the board's crop and 8-12 ms on a whole 800 x 503 image.
     """

@@ -111,6 +111,21 @@ def _percentiles_u8(a: np.ndarray, qs) -> list[float]:
     return out
 
 
+def _percentiles_last_axis(a: np.ndarray, qs) -> list[np.ndarray]:
+    """``np.percentile(a, q, axis=-1)`` (linear interpolation) for each ``q`` of ``qs``, from one
+    partial sort of the last axis (float64; a 0-d array for a 1-d ``a``)."""
+    n = a.shape[-1]
+    ranks = [q / 100.0 * (n - 1) for q in qs]
+    kth = sorted({min(int(k) + d, n - 1) for k in ranks for d in (0, 1)})
+    part = np.partition(a, kth, axis=-1)
+    out = []
+    for k in ranks:
+        i = int(k)
+        lo = part[..., i].astype(np.float64)
+        out.append(lo + (k - i) * (part[..., min(i + 1, n - 1)] - lo))
+    return out
+
+
 @dataclass
 class _Lattice:
     """Corner positions with integer lattice coordinates (i along one board axis, j the other)."""
@@ -255,12 +270,7 @@ def _ring_test(smooth: np.ndarray, pts: np.ndarray, radius) -> tuple[np.ndarray,
     val = sample(smooth, pts[:, None, :] + ring[None] * rad[:, None, None], margin=1).astype(np.float64)
     ok = np.all(np.isfinite(val), axis=1)
     val = np.nan_to_num(val)
-    # the 10th and 90th percentiles (linear interpolation, as np.percentile) from one partition
-    k10, k90 = 0.1 * (n_a - 1), 0.9 * (n_a - 1)
-    i10, i90 = int(k10), int(k90)
-    part = np.partition(val, (i10, i10 + 1, i90, i90 + 1), axis=1)
-    lo = part[:, i10] + (k10 - i10) * (part[:, i10 + 1] - part[:, i10])
-    hi = part[:, i90] + (k90 - i90) * (part[:, i90 + 1] - part[:, i90])
+    lo, hi = _percentiles_last_axis(val, (10, 90))
     contrast = hi - lo
     mid = (lo + hi) / 2
     b = val > mid[:, None]

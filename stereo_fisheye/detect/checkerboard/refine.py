@@ -9,7 +9,7 @@ import numpy as np
 
 from ...imaging.sample import sample
 from . import saddle_jit
-from .lattice import _Lattice, _local_spacing, _ring_test
+from .lattice import _index_grid, _Lattice, _local_spacing, _ring_test
 
 
 @functools.lru_cache(maxsize=32)
@@ -111,12 +111,8 @@ class _LatticeMap:
     without a lens model."""
 
     def __init__(self, lat: "_Lattice"):
-        n = len(lat.pts)
         # neighbours within two lattice steps, as a (n, 25) index table (-1: absent)
-        lo = lat.ij.min(0) - 2
-        shape = lat.ij.max(0) - lo + 3
-        grid = np.full(tuple(shape), -1, int)
-        grid[tuple((lat.ij - lo).T)] = np.arange(n)
+        grid, lo = _index_grid(lat, pad=2)
         nb = grid[(lat.ij[:, 0:1] - lo[0] + _DA), (lat.ij[:, 1:2] - lo[1] + _DB)]
         # points sharing a neighbourhood pattern share one weighted pseudo-inverse, laid out on all
         # 25 offsets (zero where a neighbour is absent) so that one product serves every point
